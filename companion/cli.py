@@ -1,0 +1,318 @@
+"""Command line of interfaces.md: argument parsing and output only.
+
+Exit status: 0 success; 2 bad usage or invalid configuration; 3 a well-formed request that
+cannot be met (the achievable set is printed); 1 anything else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from .config import Config, ConfigError, load
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_INFEASIBLE = 0, 1, 2, 3
+
+
+def _num(v: float | None) -> float | None:
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+def _engagement_time_arg(text: str) -> float | str:
+    if text == "min":
+        return "min"
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a number of seconds or "min"') from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be > 0 s")
+    return v
+
+
+def plan_json(plan) -> dict[str, Any]:
+    """The `plan` JSON object: the keys of interfaces.md, then extras."""
+
+    def limits(lims):
+        return [
+            {
+                "x": o.obstacle.x,
+                "y": o.obstacle.y,
+                "radius": o.obstacle.radius,
+                "k_l": _num(o.k_l),
+                "k_u": _num(o.k_u),
+                "hindrance": o.hindrance,
+                "reason": o.reason,
+            }
+            for o in lims
+        ]
+
+    return {
+        "y_final": plan.y_final,
+        "k": _num(plan.k),
+        "k_min": plan.k_min,
+        "k_min_heading": plan.k_min_heading,
+        "k_min_curvature": plan.k_min_curvature,
+        "engagement_time": _num(plan.engagement_time),
+        "engagement_time_min": _num(plan.engagement_time_min),
+        "feasible_k": plan.feasible_k.to_json(),
+        "feasible_engagement_time": plan.feasible_engagement_time.to_json(),
+        "kv_min": _num(plan.kv_min),
+        "initial_heading_deg": _num(plan.initial_heading_deg),
+        "max_curvature": _num(plan.max_curvature),
+        "leader_x0_min": _num(plan.leader_x0_min),
+        "leader_x0_max": _num(plan.leader_x0_max),
+        "warnings": list(plan.warnings),
+        "feasible": plan.feasible,
+        "refusal": plan.refusal,
+        "initial_heading_frame_deg": _num(plan.initial_heading_frame_deg),
+        "x_star": _num(plan.x_star),
+        "max_curvature_limit": 1.0 / plan.scenario.follower.min_turn_radius,
+        "obstacle_test": plan.scenario.guidance.obstacle_test,
+        "obstacles": limits(plan.obstacle_limits),
+        "obstacles_square": limits(plan.obstacle_limits_square),
+        "obstacles_exact": limits(plan.obstacle_limits_exact),
+        "feasible_engagement_time_square": plan.feasible_engagement_time_square.to_json(),
+        "feasible_engagement_time_exact": plan.feasible_engagement_time_exact.to_json(),
+        "k_bounds": [
+            {"name": b.name, "lo": _num(b.lo), "hi": _num(b.hi), "why": b.why}
+            for b in plan.k_bounds
+        ],
+        "speed_min": _num(plan.speed.min_speed) if plan.speed else None,
+        "speed_max": _num(plan.speed.max_speed) if plan.speed else None,
+        "degenerate": plan.degenerate,
+    }
+
+
+def _plan_text(plan) -> str:
+    def f(v, unit="", fmt=".3f"):
+        return "-" if v is None or not math.isfinite(v) else f"{v:{fmt}}{unit}"
+
+    lines = [
+        f"y_final            {plan.y_final:.3f} m",
+        f"k_min              {f(plan.k_min, ' m')}  (heading {f(plan.k_min_heading, ' m', '.4f')}, "
+        f"curvature {f(plan.k_min_curvature, ' m')})",
+        f"t_f,min            {f(plan.engagement_time_min, ' s')}",
+        f"achievable t_f     {plan.feasible_engagement_time.describe(' s')}",
+        f"feasible k         {plan.feasible_k.describe(' m')}",
+    ]
+    for lim in plan.obstacle_limits:
+        o = lim.obstacle
+        lines.append(
+            f"  obstacle ({o.x:g}, {o.y:g}) r={o.radius:g}: k_l {f(lim.k_l, ' m')}, "
+            f"k_u {f(lim.k_u, ' m')}  ({lim.reason})"
+        )
+    if plan.scenario.obstacles:
+        lines.append(f"  exact test allows {plan.feasible_engagement_time_exact.describe(' s')}")
+    lines += [
+        f"engagement time    {f(plan.engagement_time, ' s')}",
+        f"k                  {f(plan.k, ' m')}",
+        f"initial heading    {f(plan.initial_heading_deg, ' deg', '.2f')} geographic "
+        f"(psi_0 = {f(plan.initial_heading_frame_deg, ' deg', '.2f')})",
+        f"max curvature      {f(plan.max_curvature, ' 1/m', '.5f')}  "
+        f"(limit {1.0 / plan.scenario.follower.min_turn_radius:.5f})",
+        f"kv_min             {f(plan.kv_min, ' m', '.4f')}",
+        f"leader x0 range    [{f(plan.leader_x0_min, ' m')}, {f(plan.leader_x0_max, ' m')}]",
+    ]
+    if plan.speed:
+        lines.append(
+            f"follower speed     {plan.speed.min_speed:.2f} .. {plan.speed.max_speed:.2f} m/s"
+        )
+    for w in plan.warnings:
+        lines.append(f"warning: {w}")
+    if not plan.feasible:
+        lines.append(f"REFUSED: {plan.refusal}")
+    return "\n".join(lines)
+
+
+def _load_plan(args) -> tuple[Config, Any]:
+    from .guidance.plan import make_plan, with_engagement_time
+
+    cfg = load(args.config)
+    scenario = with_engagement_time(cfg.scenario, getattr(args, "engagement_time", None))
+    if getattr(args, "engagement_time", None) is not None and scenario.guidance.k is not None:
+        scenario = replace(scenario, guidance=replace(scenario.guidance, k=None))
+    return cfg, make_plan(scenario)
+
+
+def cmd_plan(args) -> int:
+    _, plan = _load_plan(args)
+    if args.json:
+        print(json.dumps(plan_json(plan)))
+    else:
+        print(_plan_text(plan))
+    if args.plot:
+        from .analysis import default_feasibility_grid, feasibility_curves
+        from .report import write_feasibility_figures, write_limiting_paths_figure
+
+        out = Path(args.plot)
+        if plan.k is not None:
+            r_grid, v_grid = default_feasibility_grid()
+            write_feasibility_figures(
+                out, feasibility_curves(plan.scenario, plan.k, r_grid, v_grid)
+            )
+        if plan.scenario.obstacles:
+            write_limiting_paths_figure(out, plan, "limiting_paths")
+    if not plan.feasible:
+        print(f"companion plan: {plan.refusal}", file=sys.stderr)
+        return EXIT_INFEASIBLE
+    return EXIT_OK
+
+
+def result_line(summary: dict[str, Any]) -> str:
+    def f(v, fmt=".3f"):
+        return "-" if v is None else f"{v:{fmt}}"
+
+    if summary["reached"]:
+        head = f"reached formation at t = {f(summary['engagement_time_actual'])} s"
+    else:
+        head = f"did NOT reach formation (terminal distance {f(summary['terminal_distance'])} m)"
+    planned = summary.get("engagement_time")
+    tail = ""
+    if planned is not None:
+        tail = (
+            f" (planned {f(planned)} s, e_t = {f(summary['engagement_time_error_pct'], '+.3f')} %,"
+            f" {f(summary['engagement_time_error_s'], '+.4f')} s)"
+        )
+    return (
+        f"[{summary['model']}/{summary.get('guidance', 'track')}] {head}{tail}; "
+        f"k = {f(summary['k'])} m, max turn rate {f(summary['max_turn_rate_deg_s'], '.2f')} deg/s, "
+        f"speed {f(summary['min_speed'], '.2f')}..{f(summary['max_speed'], '.2f')} m/s"
+    )
+
+
+def cmd_simulate(args) -> int:
+    from .simulate import simulate
+
+    cfg, plan = _load_plan(args)
+    if not plan.feasible:
+        print(f"companion simulate: {plan.refusal}", file=sys.stderr)
+        if args.json:
+            print(
+                json.dumps(
+                    {
+                        "model": args.model,
+                        "reached": False,
+                        "refusal": plan.refusal,
+                        "feasible_engagement_time": plan.feasible_engagement_time.to_json(),
+                    }
+                )
+            )
+        return EXIT_INFEASIBLE
+    rate = args.rate if args.rate is not None else cfg.mavlink.rate_hz
+    result = simulate(plan, model=args.model, guidance=args.guidance, rate_hz=rate)
+    summary = result.summary()
+    comparison = None
+    if args.guidance == "lee":
+        from .analysis import lee_comparison
+
+        runs = lee_comparison(plan, model=args.model)
+        comparison = [dict(r.summary(), label=label) for label, _, r in runs]
+        summary["comparison"] = comparison
+    summary["plan"] = plan_json(plan)
+    if args.plot:
+        _simulate_plots(Path(args.plot), plan, result, args, rate)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(result_line(summary))
+        for row in comparison or []:
+            clearance = row["min_obstacle_clearance"]
+            extra = "" if clearance is None else f", obstacle clearance {clearance:.2f} m"
+            print(f"  {row['label']:<28} {result_line(row)}{extra}")
+        for w in plan.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _simulate_plots(out: Path, plan, result, args, rate: float) -> None:
+    from . import report
+
+    files = report.write_flight_figures(out, plan, result, args.model)
+    if plan.scenario.obstacles:
+        files.append(report.write_limiting_paths_figure(out, plan, "limiting_paths"))
+    if args.guidance == "lee":
+        from .analysis import lee_comparison
+
+        files += report.write_comparison_figure(
+            out, plan, lee_comparison(plan, args.model), "lee_comparison"
+        )
+    elif args.model == "kinematic" and not args.no_sweep:
+        import numpy as np
+        from tqdm import tqdm
+
+        from .analysis import sweep_k
+
+        k0 = plan.k
+        ks = np.linspace(max(plan.k_min, 0.5 * k0), 1.6 * k0, 17)
+        with tqdm(
+            total=len(ks), desc="e_t sweep over k", unit="run", file=sys.stderr, disable=args.json
+        ) as bar:
+            rows = sweep_k(plan.scenario, ks, rate_hz=rate, progress=bar.update)
+        files.append(
+            report.write_sweep_figure(out, [r[0] for r in rows], [r[2] for r in rows], "et_vs_k")
+        )
+    print(f"wrote {len(files)} figures to {out}", file=sys.stderr)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="companion",
+        description="Time-constrained formation flight by track guidance (MAVLink companion).",
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    sp = sub.add_parser("plan", help="Algorithm 1 and the feasibility analysis (no simulation)")
+    sp.add_argument("config", help="TOML config")
+    sp.add_argument(
+        "--engagement-time",
+        type=_engagement_time_arg,
+        metavar="S",
+        help='desired t_f in s, or "min" (overrides the config)',
+    )
+    sp.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    sp.add_argument("--plot", metavar="DIR", help="write feasibility figures (paper Figs 7, 8)")
+    sp.set_defaults(func=cmd_plan)
+
+    ss = sub.add_parser("simulate", help="offline closed-loop simulation (no network)")
+    ss.add_argument("config", help="TOML config")
+    ss.add_argument("--model", choices=("ideal", "kinematic"), default="ideal")
+    ss.add_argument(
+        "--guidance",
+        choices=("track", "lee"),
+        default="track",
+        help="track: the proposed method; lee: Lee et al.'s, beside the proposed",
+    )
+    ss.add_argument("--engagement-time", type=_engagement_time_arg, metavar="S")
+    ss.add_argument(
+        "--rate", type=float, metavar="HZ", help="guidance rate (default mavlink.rate_hz)"
+    )
+    ss.add_argument("--json", action="store_true")
+    ss.add_argument("--plot", metavar="DIR", help="write the paper's figures as PNG")
+    ss.add_argument("--no-sweep", action="store_true", help="skip the e_t-vs-k sweep when plotting")
+    ss.set_defaults(func=cmd_simulate)
+
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as exc:
+        print(f"companion {args.command}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return EXIT_OK
+    except BrokenPipeError:
+        return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,259 @@
+"""TOML configuration -> frozen dataclasses, with one key reference for validator and README.
+
+Like ArduPilot's @Param blocks, every key has a unit, a range, a default and one line of
+meaning, here in KEYS; `validate` and `reference_markdown` (README's config reference) both
+read it, so they cannot drift apart. Unknown sections and keys are errors: a typo must not
+silently fall back to a default.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .guidance.obstacles import Obstacle
+from .guidance.scenario import FollowerLimits, GuidanceParams, Scenario
+
+
+class ConfigError(ValueError):
+    """An invalid configuration: names the key, the value and what is allowed (exit 2)."""
+
+    def __init__(self, key: str, value: Any, allowed: str):
+        self.key, self.value, self.allowed = key, value, allowed
+        super().__init__(f"invalid configuration: {key} = {value!r}: {allowed}")
+
+
+@dataclass(frozen=True)
+class Key:
+    section: str
+    name: str
+    kind: str  # "float", "int", "bool", "str", "float|min", "float?"
+    default: Any
+    unit: str
+    allowed: str  # human text, shown in errors and the README
+    meaning: str
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    choices: tuple[str, ...] | None = None
+
+    @property
+    def path(self) -> str:
+        return f"{self.section}.{self.name}"
+
+
+def _k(section, name, kind, default, unit, meaning, lo=None, hi=None, lo_open=False,
+       choices=None, allowed=None) -> Key:
+    if allowed is None:
+        if choices:
+            allowed = "one of " + ", ".join(f'"{c}"' for c in choices)
+        elif kind == "bool":
+            allowed = "true or false"
+        else:
+            lo_s = "" if lo is None else (f"> {lo:g}" if lo_open else f">= {lo:g}")
+            hi_s = "" if hi is None else f"<= {hi:g}"
+            allowed = " and ".join(p for p in (lo_s, hi_s) if p) or "any number"
+    return Key(section, name, kind, default, unit, allowed, meaning, lo, hi, lo_open, choices)
+
+
+KEYS: tuple[Key, ...] = (
+    # [scenario]: the engagement frame of guidance.md section 1
+    _k("scenario", "leader_x0", "float", 30.0, "m", "leader's initial along-track position x_l0 (follower at the origin)", -1e6, 1e6),
+    _k("scenario", "leader_y0", "float", 100.0, "m", "leader's lateral position y_l0 (left of the follower is positive)", -1e6, 1e6),
+    _k("scenario", "leader_speed", "float", 12.0, "m/s", "leader ground speed v_l (initial, with leader_accel)", 0.0, 200.0, lo_open=True),
+    _k("scenario", "leader_accel", "float", 0.0, "m/s^2", "leader along-track acceleration a [56]-[59]", -5.0, 5.0),
+    _k("scenario", "leader_course_deg", "float", 90.0, "deg", "leader's geographic course; the X axis points this way", -360.0, 360.0),
+    # [formation]
+    _k("formation", "forward_clearance", "float", 25.0, "m", "f_c: the slot is this far behind the leader", -1e4, 1e4),
+    _k("formation", "lateral_clearance", "float", 25.0, "m", "l_c: the slot is this far to the leader's right", -1e4, 1e4),
+    _k("formation", "engagement_time", "float|min", "min", "s", "desired t_f; \"min\" means t_f,min [33]", 0.0, 1e6, lo_open=True, allowed='a number > 0, or "min"'),
+    # [follower]
+    _k("follower", "min_turn_radius", "float", 25.0, "m", "R_min: C_UAV = 1/R_min bounds k [18]", 0.0, 1e5, lo_open=True),
+    _k("follower", "stall_speed", "float", 8.0, "m/s", "v_stall: lower speed bound [35]-[38]", 0.0, 200.0),
+    _k("follower", "max_speed", "float", 30.0, "m/s", "upper speed bound of the follower", 0.0, 300.0, lo_open=True),
+    _k("follower", "initial_heading_deg", "float?", None, "deg", "initial heading, clockwise from North; default: the path's psi_0 [5]", -360.0, 360.0),
+    _k("follower", "initial_speed", "float?", None, "m/s", "initial airspeed; default: the speed the ideal path needs", 0.0, 300.0, lo_open=True),
+    # [guidance]
+    _k("guidance", "speed_advantage", "float", 10.0, "-", "r of [19]: v_fx < v_l (r+1)/r", 0.0, 1e4, lo_open=True),
+    _k("guidance", "kv", "float", 1.0, "m", "k_v of [19]; [21] gives its lower bound", 0.0, 1e5, lo_open=True),
+    _k("guidance", "position_tolerance", "float", 0.01, "m", "eps_p: arrival is closing distance < eps_p", 0.0, 100.0, lo_open=True),
+    _k("guidance", "heading_tolerance_deg", "float", 0.01, "deg", "eps_psi of [6]-[7]", 0.0, 45.0, lo_open=True),
+    _k("guidance", "speed_tolerance", "float", 0.01, "m/s", "eps_v of [20]-[21]", 0.0, 100.0, lo_open=True),
+    _k("guidance", "lead_distance", "float", 30.0, "m", "virtual-target distance R ([39]-[50], paper: 30 m)", 0.0, 1e4, lo_open=True),
+    _k("guidance", "obstacle_test", "str", "square", "-", "square: the paper's bounding square [52]; exact: circle clearance", choices=("square", "exact")),
+    _k("guidance", "k", "float?", None, "m", "override Algorithm 1's k (the engagement time then follows from [32])", 0.0, 1e7, lo_open=True),
+    _k("guidance", "replan", "bool", False, "-", "re-anchor the exponential at the follower each tick (guidance.md section 10)"),
+    _k("guidance", "heading_gain", "float", 2.0, "1/s", "follower heading-hold bandwidth b_psi in the kinematic model", 0.0, 100.0, lo_open=True),
+    _k("guidance", "airspeed_gain", "float", 1.0, "1/s", "follower airspeed-hold bandwidth b_Va in the kinematic model", 0.0, 100.0, lo_open=True),
+    _k("guidance", "lee_k", "float", 175.0, "m", "Lee et al.'s guidance constant (paper: 175 m)", 0.0, 1e7, lo_open=True),
+    _k("guidance", "lee_kp", "float", 1.0, "1/s", "Lee et al.'s proportional heading-rate gain k_p", 0.0, 100.0, lo_open=True),
+    _k("guidance", "lee_speed", "float?", None, "m/s", "Lee et al.'s constant speed; default: the leader's speed", 0.0, 300.0, lo_open=True),
+    # [[obstacles]]
+    _k("obstacles", "x", "float", None, "m", "obstacle centre, engagement frame", -1e6, 1e6, allowed="a number (required)"),
+    _k("obstacles", "y", "float", None, "m", "obstacle centre, engagement frame", -1e6, 1e6, allowed="a number (required)"),
+    _k("obstacles", "radius", "float", None, "m", "obstacle radius", 0.0, 1e5, lo_open=True, allowed="a number > 0 (required)"),
+    # [wind]
+    _k("wind", "north", "float", 0.0, "m/s", "wind toward the north (air-mass velocity)", -100.0, 100.0),
+    _k("wind", "east", "float", 0.0, "m/s", "wind toward the east (air-mass velocity)", -100.0, 100.0),
+    # [mavlink]: run / demo
+    _k("mavlink", "leader", "str", "udpin:0.0.0.0:14550", "-", "leader's pymavlink connection string (same string twice: one shared link)", allowed="a pymavlink connection string"),
+    _k("mavlink", "follower", "str", "udpin:0.0.0.0:14550", "-", "follower's pymavlink connection string", allowed="a pymavlink connection string"),
+    _k("mavlink", "leader_sysid", "int", 1, "-", "leader's MAVLink system id", 1, 255),
+    _k("mavlink", "follower_sysid", "int", 2, "-", "follower's MAVLink system id", 1, 255),
+    _k("mavlink", "source_system", "int", 0, "-", "the companion's own sysid; 0: the follower's (ArduPilot routes same-sysid companions)", 0, 255),
+    _k("mavlink", "rate_hz", "float", 20.0, "Hz", "guidance and telemetry rate (ArduCopter GUIDED wants > 1/GUID_TIMEOUT)", 1.0, 100.0),
+    _k("mavlink", "output", "str", "velocity", "-", "velocity: SET_POSITION_TARGET_LOCAL_NED; arduplane: GUIDED_CHANGE_* commands", choices=("velocity", "arduplane")),
+    _k("mavlink", "takeover", "bool", False, "-", "switch the follower to GUIDED at start instead of waiting for the operator"),
+    _k("mavlink", "leader_timeout", "float", 1.0, "s", "leader telemetry age before the failsafe starts (dead reckoning)", 0.05, 60.0),
+    _k("mavlink", "failsafe_hold", "float", 3.0, "s", "time dead-reckoning the leader before failsafe_action (GUID_TIMEOUT-like)", 0.0, 600.0),
+    _k("mavlink", "follower_timeout", "float", 1.0, "s", "follower telemetry age after which commanding stops", 0.05, 60.0),
+    _k("mavlink", "failsafe_action", "str", "LOITER", "-", "mode commanded when the failsafe gives up", choices=("LOITER", "RTL", "none")),
+    _k("mavlink", "exit_action", "str", "LOITER", "-", "mode commanded on SIGINT/SIGTERM while engaged", choices=("LOITER", "RTL", "none")),
+    _k("mavlink", "altitude", "float?", None, "m", "altitude held (relative to home); default: the follower's at start", -1000.0, 10000.0),
+    _k("mavlink", "record", "str?", None, "-", "tlog path of everything received and sent; events go to <name>.events.jsonl", allowed="a file path"),
+    _k("mavlink", "duration", "float?", None, "s", "stop after this much telemetry time (default: run until stopped)", 0.0, 1e7, lo_open=True),
+    _k("mavlink", "hold_after_arrival", "float?", None, "s", "end this long after formation is reached (default: keep station)", 0.0, 1e7),
+)
+
+SECTIONS = ("scenario", "formation", "follower", "guidance", "obstacles", "wind", "mavlink")
+_BY_PATH = {k.path: k for k in KEYS}
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    leader: str = "udpin:0.0.0.0:14550"
+    follower: str = "udpin:0.0.0.0:14550"
+    leader_sysid: int = 1
+    follower_sysid: int = 2
+    source_system: int = 0
+    rate_hz: float = 20.0
+    output: str = "velocity"
+    takeover: bool = False
+    leader_timeout: float = 1.0
+    failsafe_hold: float = 3.0
+    follower_timeout: float = 1.0
+    failsafe_action: str = "LOITER"
+    exit_action: str = "LOITER"
+    altitude: float | None = None
+    record: str | None = None
+    duration: float | None = None
+    hold_after_arrival: float | None = None
+
+
+@dataclass(frozen=True)
+class Config:
+    scenario: Scenario
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    source: str = "<defaults>"
+
+
+def _check(key: Key, value: Any, where: str) -> Any:
+    if key.kind == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(where, value, key.allowed)
+        return value
+    if key.kind in ("str", "str?"):
+        if not isinstance(value, str) or (key.choices and value not in key.choices):
+            raise ConfigError(where, value, key.allowed)
+        if not value:
+            raise ConfigError(where, value, key.allowed)
+        return value
+    if key.kind == "float|min" and value == "min":
+        return value
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(where, value, key.allowed)
+    if key.kind == "int" and not isinstance(value, int):
+        raise ConfigError(where, value, key.allowed + " (an integer)")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ConfigError(where, value, key.allowed)
+    if key.lo is not None and (v < key.lo or (key.lo_open and v <= key.lo)):
+        raise ConfigError(where, value, key.allowed)
+    if key.hi is not None and v > key.hi:
+        raise ConfigError(where, value, key.allowed)
+    return int(value) if key.kind == "int" else v
+
+
+def _section(raw: dict, name: str) -> dict[str, Any]:
+    table = raw.get(name, {})
+    if not isinstance(table, dict):
+        raise ConfigError(name, table, "a table")
+    out = {}
+    for key, value in table.items():
+        spec = _BY_PATH.get(f"{name}.{key}")
+        if spec is None:
+            known = ", ".join(k.name for k in KEYS if k.section == name)
+            raise ConfigError(f"{name}.{key}", value, f"unknown key; {name} takes: {known}")
+        out[key] = _check(spec, value, f"{name}.{key}")
+    return out
+
+
+def from_dict(raw: dict[str, Any], source: str = "<dict>") -> Config:
+    """Validate a parsed TOML document and build the frozen Config."""
+    for name in raw:
+        if name not in SECTIONS:
+            raise ConfigError(name, raw[name], "unknown section; sections: " + ", ".join(SECTIONS))
+    sc, fm, fo = _section(raw, "scenario"), _section(raw, "formation"), _section(raw, "follower")
+    gu, wi, mv = _section(raw, "guidance"), _section(raw, "wind"), _section(raw, "mavlink")
+    obstacles_raw = raw.get("obstacles", [])
+    if not isinstance(obstacles_raw, list):
+        raise ConfigError("obstacles", obstacles_raw, "an array of tables ([[obstacles]])")
+    obstacles = []
+    for i, ob in enumerate(obstacles_raw):
+        if not isinstance(ob, dict):
+            raise ConfigError(f"obstacles[{i}]", ob, "a table with x, y, radius")
+        vals = {}
+        for key, value in ob.items():
+            spec = _BY_PATH.get(f"obstacles.{key}")
+            if spec is None:
+                raise ConfigError(f"obstacles[{i}].{key}", value, "unknown key; obstacles take: x, y, radius")
+            vals[key] = _check(spec, value, f"obstacles[{i}].{key}")
+        for key in ("x", "y", "radius"):
+            if key not in vals:
+                raise ConfigError(f"obstacles[{i}].{key}", None, "required")
+        obstacles.append(Obstacle(vals["x"], vals["y"], vals["radius"]))
+    follower = FollowerLimits(**fo)
+    if follower.max_speed <= follower.stall_speed:
+        raise ConfigError("follower.max_speed", follower.max_speed, f"must exceed stall_speed = {follower.stall_speed:g}")
+    guidance = GuidanceParams(**gu)
+    scenario = Scenario(
+        **sc, **fm, follower=follower, guidance=guidance, obstacles=tuple(obstacles),
+        wind_north=wi.get("north", 0.0), wind_east=wi.get("east", 0.0),
+    )
+    return Config(scenario=scenario, mavlink=MavlinkConfig(**mv), source=source)
+
+
+def load(path: str | Path) -> Config:
+    """Read and validate a TOML config; ConfigError (exit 2) on any problem."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError("CONFIG", str(p), f"a readable TOML file ({exc.strerror})") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("CONFIG", str(p), f"valid TOML ({exc})") from None
+    return from_dict(raw, source=str(p))
+
+
+def reference_markdown() -> str:
+    """The README's configuration reference, generated from KEYS."""
+    lines = []
+    for section in SECTIONS:
+        header = f"[[{section}]]" if section == "obstacles" else f"[{section}]"
+        lines += [f"#### `{header}`", "", "| key | default | unit | allowed | meaning |",
+                  "|---|---|---|---|---|"]
+        for k in KEYS:
+            if k.section != section:
+                continue
+            default = "required" if k.default is None and section == "obstacles" else (
+                "unset" if k.default is None else repr(k.default).replace("'", '"'))
+            if isinstance(k.default, bool):
+                default = str(k.default).lower()
+            lines.append(f"| `{k.name}` | {default} | {k.unit} | {k.allowed} | {k.meaning} |")
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,150 @@
+"""The per-tick guidance law: virtual target on the planned path plus the speed profile.
+
+guidance.md section 9: a virtual target moves along the fixed spatial path [1] at lead
+distance R ahead of the follower, which steers toward it (pursuit path following, the
+"carrot" of Beard and McLain ch. 10); the along-track speed comes from [19] with the current
+along-track error, and the ground speed from [46]. After the follower reaches the track line
+the path *is* the track line, so the same law keeps station in the slot.
+
+State in, command out; no clocks: the caller passes the telemetry time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class TrackPath:
+    """The exponential path in the engagement frame, anchored at (x0, y0) [1].
+
+    y = y_f - (y_f - y0) e^(-(x - x0)/k). With (x0, y0) = (0, 0) this is [1]; a re-anchored
+    path (guidance.md section 10) starts from the follower's current position.
+    """
+
+    k: float
+    y_final: float
+    x0: float = 0.0
+    y0: float = 0.0
+
+    def y(self, x: float) -> float:
+        return self.y_final - (self.y_final - self.y0) * math.exp(-(x - self.x0) / self.k)
+
+    def dy(self, x: float) -> float:
+        return (self.y_final - self.y0) / self.k * math.exp(-(x - self.x0) / self.k)
+
+    def d2y(self, x: float) -> float:
+        return -self.dy(x) / self.k
+
+
+@dataclass(frozen=True)
+class GuidanceCommand:
+    """Desired motion over ground in the engagement frame."""
+
+    course: float  # psi, rad clockwise from +Y (the leader's course is pi/2)
+    ground_speed: float  # m/s, [46]
+    along_track_speed: float  # v_fx from [19]
+    along_track_error: float  # x_d - x, m
+    cross_track_error: float  # signed distance to the path, m
+    target_x: float
+    target_y: float
+    path_course: float  # psi of the path at the follower's projection
+
+
+def project(path: TrackPath, x: float, y: float) -> float:
+    """x of the path point nearest (x, y): Newton on d/dx_p [(x_p - x)^2 + (y(x_p) - y)^2]."""
+    xp = x
+    for _ in range(6):
+        yp, d1, d2 = path.y(xp), path.dy(xp), path.d2y(xp)
+        g = (xp - x) + (yp - y) * d1
+        h = 1.0 + d1 * d1 + (yp - y) * d2
+        if h <= 1e-9:
+            break
+        step = g / h
+        xp -= step
+        if abs(step) < 1e-9:
+            break
+    return xp
+
+
+def virtual_target(path: TrackPath, x: float, y: float, lead: float) -> tuple[float, float, float]:
+    """(x_vt, y_vt, cross-track) : the path point ahead of the projection at distance `lead`
+    from the follower (the projection itself when the follower is further than `lead` away)."""
+    xp = project(path, x, y)
+    yp = path.y(xp)
+    d1 = path.dy(xp)
+    cross = math.hypot(xp - x, yp - y)
+    side = (y - yp) - d1 * (x - xp)  # > 0: left of the path
+    cross = math.copysign(cross, side)
+    if abs(cross) >= lead:
+        return xp, yp, cross
+    # Along the tangent first, then Newton on |target - follower| = lead along the curve.
+    xt = xp + math.sqrt(lead * lead - cross * cross) / math.sqrt(1.0 + d1 * d1)
+    for _ in range(6):
+        yt = path.y(xt)
+        f = (xt - x) ** 2 + (yt - y) ** 2 - lead * lead
+        df = 2.0 * (xt - x) + 2.0 * (yt - y) * path.dy(xt)
+        if df <= 1e-9:
+            break
+        step = f / df
+        xt -= step
+        if abs(step) < 1e-9:
+            break
+    return xt, path.y(xt), cross
+
+
+def track_command(
+    path: TrackPath,
+    x: float,
+    y: float,
+    x_desired: float,
+    leader_speed: float,
+    r: float,
+    kv: float,
+    lead_distance: float,
+    min_ground_speed: float = 0.0,
+    max_ground_speed: float = math.inf,
+) -> GuidanceCommand:
+    """One tick: course toward the virtual target, ground speed from [19] and [46].
+
+    v_g,d = v_fx,d / sin(chi_d) [46] uses the path's own course at the projection (always
+    between psi_0 and the leader's course, so sin > 0), not the momentary pursuit direction.
+    """
+    xt, yt, cross = virtual_target(path, x, y, lead_distance)
+    course = math.atan2(xt - x, yt - y)  # psi: clockwise from +Y
+    error = x_desired - x
+    z = max(-50.0, min(50.0, -error / kv))
+    v_fx = leader_speed + (leader_speed / r) * (1.0 - math.exp(z))
+    xp = project(path, x, y)
+    path_course = math.atan2(1.0, path.dy(xp))
+    v_g = v_fx / math.sin(path_course)
+    v_g = min(max(v_g, min_ground_speed), max_ground_speed)
+    return GuidanceCommand(course, v_g, v_fx, error, cross, xt, yt, path_course)
+
+
+def airspeed_for_ground_velocity(
+    ground_speed: float, course_geo: float, wind_north: float, wind_east: float
+) -> float:
+    """The wind triangle [47]-[48]: V_a = |v_g - w| for the desired ground velocity.
+
+    V_a,d^2 = v_g^2 + |w|^2 - 2 v_g (w_n cos chi + w_e sin chi), chi geographic.
+    """
+    va2 = (
+        ground_speed**2
+        + wind_north**2
+        + wind_east**2
+        - 2.0
+        * ground_speed
+        * (wind_north * math.cos(course_geo) + wind_east * math.sin(course_geo))
+    )
+    return math.sqrt(max(va2, 0.0))
+
+
+def reanchored_k(x_slot_at_tf: float, x: float, y: float, y_final: float, eps_p: float) -> float:
+    """k' = (x_d(t_f) - x_c) / ln(|y_f - y_c| / eps_p): the closed-loop re-anchoring of
+    guidance.md section 10, so the path from here reaches the track line at the planned t_f."""
+    gap = abs(y_final - y)
+    if gap <= eps_p:
+        return math.inf
+    return max(x_slot_at_tf - x, 1e-6) / math.log(gap / eps_p)

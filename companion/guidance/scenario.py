@@ -1,0 +1,57 @@
+"""The inputs of the method as frozen values (what a config's [scenario], [formation],
+[follower], [guidance], [[obstacles]] and [wind] sections become)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from .obstacles import Obstacle
+
+
+@dataclass(frozen=True)
+class FollowerLimits:
+    min_turn_radius: float = 25.0
+    stall_speed: float = 8.0
+    max_speed: float = 30.0
+    initial_heading_deg: float | None = None  # geographic; None: the path's psi_0
+    initial_speed: float | None = None  # None: the speed the ideal path needs
+
+
+@dataclass(frozen=True)
+class GuidanceParams:
+    speed_advantage: float = 10.0  # r
+    kv: float = 1.0
+    position_tolerance: float = 0.01  # eps_p, m
+    heading_tolerance_deg: float = 0.01  # eps_psi
+    speed_tolerance: float = 0.01  # eps_v, m/s
+    lead_distance: float = 30.0  # virtual-target distance R, m
+    obstacle_test: str = "square"  # or "exact"
+    k: float | None = None  # override of Algorithm 1
+    heading_gain: float = 2.0  # 1/s, follower heading-hold bandwidth (kinematic model)
+    airspeed_gain: float = 1.0  # 1/s, follower airspeed-hold bandwidth
+    lee_k: float = 175.0  # m, Lee et al.'s guidance constant
+    lee_kp: float = 1.0  # 1/s, Lee et al.'s heading-rate gain
+    lee_speed: float | None = None  # m/s, Lee's constant speed; None: the leader's speed
+    replan: bool = False  # re-anchor the exponential each tick (guidance.md section 10)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    leader_x0: float = 30.0
+    leader_y0: float = 100.0
+    leader_speed: float = 12.0
+    leader_accel: float = 0.0
+    leader_course_deg: float = 90.0
+    forward_clearance: float = 25.0
+    lateral_clearance: float = 25.0
+    engagement_time: float | str = "min"  # seconds, or "min"
+    follower: FollowerLimits = field(default_factory=FollowerLimits)
+    guidance: GuidanceParams = field(default_factory=GuidanceParams)
+    obstacles: tuple[Obstacle, ...] = ()
+    wind_north: float = 0.0
+    wind_east: float = 0.0
+
+    @property
+    def y_final(self) -> float:
+        """y_f = y_l0 - l_c (guidance.md section 1)."""
+        return self.leader_y0 - self.lateral_clearance

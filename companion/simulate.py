@@ -1,0 +1,439 @@
+"""Offline closed-loop simulation: no network, no clock but the simulated one.
+
+Three followers:
+- `ideal`: the ideal dynamics [22]-[23], integrated in closed form (speed.error_after is the
+  exact solution), with the spatial path [1] followed exactly;
+- `kinematic`: sitl_stub's Beard-McLain fixed-wing model (the very model the stub flies over
+  MAVLink) steered by the per-tick law of guidance/law.py with wind, [39]-[50];
+- `lee`: the comparison method of Lee et al. (constant speed, heading from cross-track error,
+  proportional heading-rate loop), on the same airframe model.
+
+Arrival (closing distance < eps_p) is located inside the step, never on the sample grid.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sitl_stub.models.fixed_wing import (
+    CourseReference,
+    FixedWingCommand,
+    FixedWingParams,
+    FixedWingState,
+    step,
+)
+
+from .guidance.frame import EngagementFrame
+from .guidance.law import (
+    TrackPath,
+    airspeed_for_ground_velocity,
+    reanchored_k,
+    track_command,
+)
+from .guidance.path import curvature, lateral, slope
+from .guidance.plan import Plan
+from .guidance.roots import brent_root
+from .guidance.speed import along_track_speed, error_after, path_speed
+
+PHYSICS_DT = 0.01  # s; the stub's physics step too
+HOLD_AFTER_ARRIVAL = 10.0  # s of station keeping simulated after arrival
+
+
+@dataclass(frozen=True)
+class Trace:
+    """Time series in the engagement frame (un-mirrored), one row per sample."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    leader_x: np.ndarray
+    leader_y: np.ndarray
+    heading_deg: np.ndarray  # psi in the frame, clockwise from +Y
+    speed: np.ndarray  # follower ground speed
+    v_fx: np.ndarray
+    along_track_error: np.ndarray
+    curvature: np.ndarray
+    turn_rate_deg_s: np.ndarray
+    lateral_accel: np.ndarray
+    longitudinal_accel: np.ndarray
+    closing_distance: np.ndarray
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    model: str
+    guidance: str
+    k: float | None
+    engagement_time: float | None
+    reached: bool
+    engagement_time_actual: float | None
+    terminal_distance: float
+    max_curvature: float
+    max_turn_rate_deg_s: float
+    min_speed: float
+    max_speed: float
+    min_obstacle_clearance: float | None
+    trace: Trace
+    track_line_time: float | None = None  # first |y_f - y| < eps_p (Lee has no slot control)
+
+    @property
+    def engagement_time_error_s(self) -> float | None:
+        if self.engagement_time_actual is None or self.engagement_time is None:
+            return None
+        return self.engagement_time_actual - self.engagement_time
+
+    @property
+    def engagement_time_error_pct(self) -> float | None:
+        """e_t = 100 (t_f,actual - t_f) / t_f [50]."""
+        err = self.engagement_time_error_s
+        if err is None or not self.engagement_time:
+            return None
+        return 100.0 * err / self.engagement_time
+
+    def summary(self) -> dict:
+        def num(v):
+            return None if v is None or not math.isfinite(v) else float(v)
+
+        return {
+            "model": self.model,
+            "guidance": self.guidance,
+            "k": num(self.k),
+            "engagement_time": num(self.engagement_time),
+            "reached": self.reached,
+            "engagement_time_actual": num(self.engagement_time_actual),
+            "engagement_time_error_s": num(self.engagement_time_error_s),
+            "engagement_time_error_pct": num(self.engagement_time_error_pct),
+            "terminal_distance": num(self.terminal_distance),
+            "max_curvature": num(self.max_curvature),
+            "max_turn_rate_deg_s": num(self.max_turn_rate_deg_s),
+            "min_speed": num(self.min_speed),
+            "max_speed": num(self.max_speed),
+            "min_obstacle_clearance": num(self.min_obstacle_clearance),
+            "track_line_time": num(self.track_line_time),
+        }
+
+
+def _obstacle_clearance(plan: Plan, x: np.ndarray, y: np.ndarray) -> float | None:
+    obstacles = plan.scenario.obstacles
+    if not obstacles:
+        return None
+    return float(min(np.min(np.hypot(x - o.x, y - o.y)) - o.radius for o in obstacles))
+
+
+def _first_crossing(t: np.ndarray, d: np.ndarray, eps: float, refine) -> float | None:
+    """First time d < eps: bracketed on the samples, then solved inside that step."""
+    below = np.nonzero(d < eps)[0]
+    if below.size == 0:
+        return None
+    i = int(below[0])
+    if i == 0:
+        return float(t[0])
+    return refine(float(t[i - 1]), float(t[i]))
+
+
+# ----------------------------------------------------------------------------- ideal
+
+
+def simulate_ideal(
+    plan: Plan, sample_dt: float = 0.01, t_end: float | None = None
+) -> SimulationResult:
+    """The ideal follower of [22]-[23]: x from the exact error solution, y = y(x) from [1]."""
+    s, g = plan.scenario, plan.scenario.guidance
+    leader = plan.leader
+    eps, fc, y_f = g.position_tolerance, s.forward_clearance, plan.y_final
+    r, kv = g.speed_advantage, g.kv
+    k = plan.k if plan.k is not None else math.inf
+    e0 = s.leader_x0 - fc
+    t_plan = plan.engagement_time or 0.0
+    horizon = t_end if t_end is not None else t_plan + HOLD_AFTER_ARRIVAL
+
+    def state(t):
+        travel = leader.x(t) - leader.x0
+        e = error_after(e0, travel, r, kv)
+        x = leader.x(t) - fc - e
+        y = lateral(x, k, y_f) if math.isfinite(k) else np.full_like(np.asarray(x), y_f)
+        return e, x, y
+
+    def closing(t: float) -> float:
+        e, _, y = state(t)
+        return float(np.hypot(e, y_f - y))
+
+    n = int(math.ceil(horizon / sample_dt)) + 1
+    t = np.linspace(0.0, horizon, n)
+    e, x, y = state(t)
+    d = np.hypot(e, y_f - y)
+    arrival = _first_crossing(
+        t, d, eps, lambda a, b: brent_root(lambda tt: closing(tt) - eps, a, b, xtol=1e-13)
+    )
+    v_l = leader.velocity(t)
+    v_fx = along_track_speed(e, v_l, r, kv)
+    dydx = slope(x, k, y_f) if math.isfinite(k) else np.zeros_like(x)
+    speed = path_speed(v_fx, dydx)
+    kappa = curvature(x, k, y_f) if math.isfinite(k) else np.zeros_like(x)
+    # psi' = (y'/k) v_fx / (1 + y'^2): the path angle's rate as the follower runs along x.
+    turn = (dydx / k) * v_fx / (1.0 + dydx**2) if math.isfinite(k) else np.zeros_like(x)
+    heading = 90.0 - np.degrees(np.arctan(dydx))
+    trace = Trace(
+        t=t,
+        x=x,
+        y=y,
+        leader_x=leader.x(t),
+        leader_y=np.full_like(t, s.leader_y0),
+        heading_deg=heading,
+        speed=speed,
+        v_fx=v_fx,
+        along_track_error=e,
+        curvature=kappa,
+        turn_rate_deg_s=np.degrees(turn),
+        lateral_accel=speed * turn,
+        longitudinal_accel=np.gradient(speed, t),
+        closing_distance=d,
+    )
+    # Curvature is a property of the path over x in [0, x_end]: sample it densely there.
+    x_dense = np.linspace(0.0, float(x[-1]), 20001)
+    c_dense = curvature(x_dense, k, y_f) if math.isfinite(k) else np.zeros(1)
+    return SimulationResult(
+        model="ideal",
+        guidance="track",
+        k=plan.k,
+        engagement_time=plan.engagement_time,
+        reached=arrival is not None,
+        engagement_time_actual=arrival,
+        terminal_distance=float(d[-1]) if arrival is None else closing(arrival),
+        max_curvature=float(np.max(c_dense)),
+        max_turn_rate_deg_s=float(np.max(np.abs(np.degrees(turn)))),
+        min_speed=float(np.min(speed)),
+        max_speed=float(np.max(speed)),
+        min_obstacle_clearance=_obstacle_clearance(plan, x, y),
+        trace=trace,
+    )
+
+
+# ------------------------------------------------------------------------- kinematic
+
+
+def _params(plan: Plan, heading_gain: float | None = None) -> FixedWingParams:
+    f, g = plan.scenario.follower, plan.scenario.guidance
+    return FixedWingParams(
+        min_turn_radius=f.min_turn_radius,
+        stall_speed=f.stall_speed,
+        max_speed=f.max_speed,
+        heading_gain=heading_gain if heading_gain is not None else g.heading_gain,
+        airspeed_gain=g.airspeed_gain,
+    )
+
+
+def _crossing_in_step(p0: tuple[float, float], p1: tuple[float, float], eps: float) -> float:
+    """Fraction s in [0, 1] where |p0 + s (p1 - p0)| = eps (relative position linear in-step)."""
+    dx, dy = p1[0] - p0[0], p1[1] - p0[1]
+    a = dx * dx + dy * dy
+    b = 2.0 * (p0[0] * dx + p0[1] * dy)
+    c = p0[0] ** 2 + p0[1] ** 2 - eps * eps
+    if a <= 0.0:
+        return 1.0
+    disc = max(b * b - 4.0 * a * c, 0.0)
+    return min(max((-b - math.sqrt(disc)) / (2.0 * a), 0.0), 1.0)
+
+
+def simulate_kinematic(
+    plan: Plan,
+    rate_hz: float = 20.0,
+    t_end: float | None = None,
+    guidance: str = "track",
+) -> SimulationResult:
+    """Closed loop on the Beard-McLain model with wind [39]-[50].
+
+    The guidance runs at rate_hz with its command held between ticks (as over MAVLink); the
+    airframe integrates at PHYSICS_DT. `guidance="lee"` flies Lee et al.'s law instead.
+    """
+    s, g, f = plan.scenario, plan.scenario.guidance, plan.scenario.follower
+    leader = plan.leader
+    eps, fc, y_f = g.position_tolerance, s.forward_clearance, plan.y_final
+    lee = guidance == "lee"
+    wind_n, wind_e = (0.0, 0.0) if lee else (s.wind_north, s.wind_east)
+    frame = EngagementFrame(0.0, 0.0, math.radians(s.leader_course_deg))
+    params = _params(plan, g.lee_kp if lee else None)
+    k = plan.k if plan.k is not None else 1e9
+    path = TrackPath(k, y_f)
+    t_plan = plan.engagement_time if plan.engagement_time is not None else 100.0
+    horizon = t_end if t_end is not None else (2.0 * t_plan + 30.0 if lee else t_plan * 1.5 + 30.0)
+
+    lee_speed = g.lee_speed if g.lee_speed is not None else s.leader_speed
+    if lee:
+        psi0 = math.pi / 2.0 - math.atan(y_f / g.lee_k)
+        heading0 = frame.psi_to_geographic(psi0)
+        speed0 = lee_speed
+    else:
+        psi_path = math.pi / 2.0 - math.atan(y_f / k)
+        heading0 = (
+            math.radians(f.initial_heading_deg)
+            if f.initial_heading_deg is not None
+            else frame.psi_to_geographic(psi_path)
+        )
+        if f.initial_speed is not None:
+            speed0 = f.initial_speed
+        else:
+            cmd0 = track_command(
+                path,
+                0.0,
+                0.0,
+                leader.x0 - fc,
+                s.leader_speed,
+                g.speed_advantage,
+                g.kv,
+                g.lead_distance,
+            )
+            speed0 = airspeed_for_ground_velocity(
+                cmd0.ground_speed, frame.psi_to_geographic(cmd0.course), wind_n, wind_e
+            )
+    speed0 = min(max(speed0, f.stall_speed), f.max_speed)
+    state = FixedWingState(0.0, 0.0, -100.0, heading0, speed0)
+
+    tick = 1.0 / rate_hz
+    steps_per_tick = max(1, round(tick / PHYSICS_DT))
+    dt = tick / steps_per_tick
+    n_ticks = int(math.ceil(horizon / tick))
+    rows: list[tuple] = []
+    arrival = None
+    track_line_time = None
+    x_slot_tf = leader.x(t_plan) - fc
+
+    def frame_state(st: FixedWingState):
+        x, y = frame.to_frame(st.north, st.east)
+        vn, ve = st.ground_velocity(wind_n, wind_e)
+        vx, vy = frame.vector_to_frame(vn, ve)
+        return x, y, vx, vy
+
+    t = 0.0
+    x, y, vx, vy = frame_state(state)
+    command = None
+    va_cmd = speed0
+    vg_cmd = speed0
+    course_cmd_psi = math.atan2(vx, vy)
+    for i_tick in range(n_ticks):
+        t = i_tick * tick
+        x_d = leader.x(t) - fc
+        v_l = leader.velocity(t)
+        if lee:
+            gamma_c = math.atan((y_f - y) / g.lee_k)
+            course_cmd_psi = math.pi / 2.0 - gamma_c
+            command = FixedWingCommand(
+                frame.psi_to_geographic(course_cmd_psi), lee_speed, 100.0, CourseReference.HEADING
+            )
+            vg_cmd, va_cmd, v_fx_cmd, err = lee_speed, lee_speed, lee_speed, x_d - x
+        else:
+            active = path
+            if g.replan and arrival is None and abs(y_f - y) > eps and t < t_plan:
+                active = TrackPath(reanchored_k(x_slot_tf, x, y, y_f, eps), y_f, x, y)
+            cmd = track_command(active, x, y, x_d, v_l, g.speed_advantage, g.kv, g.lead_distance)
+            course_cmd_psi = cmd.course
+            course_geo = frame.psi_to_geographic(cmd.course)
+            vg_cmd = cmd.ground_speed
+            va_cmd = airspeed_for_ground_velocity(vg_cmd, course_geo, wind_n, wind_e)
+            v_fx_cmd, err = cmd.along_track_speed, cmd.along_track_error
+            command = FixedWingCommand(course_geo, va_cmd, 100.0, CourseReference.COURSE)
+        for j in range(steps_per_tick):
+            t0 = t + j * dt
+            prev = (leader.x(t0) - fc - x, y_f - y)
+            prev_y = y
+            state = step(state, command, params, dt, wind_n, wind_e)
+            x, y, vx, vy = frame_state(state)
+            t1 = t0 + dt
+            cur = (leader.x(t1) - fc - x, y_f - y)
+            if track_line_time is None and abs(y_f - y) < eps:
+                frac = (abs(y_f - prev_y) - eps) / max(abs(y_f - prev_y) - abs(y_f - y), 1e-300)
+                track_line_time = t0 + min(max(frac, 0.0), 1.0) * dt
+            if arrival is None and math.hypot(*cur) < eps:
+                arrival = t0 + _crossing_in_step(prev, cur, eps) * dt
+        rows.append(
+            (
+                t + tick,
+                x,
+                y,
+                leader.x(t + tick),
+                math.atan2(vx, vy),
+                math.hypot(vx, vy),
+                vx,
+                x_d - x,
+                math.degrees(state.turn_rate),
+                state.airspeed,
+                va_cmd,
+                vg_cmd,
+                course_cmd_psi,
+                v_fx_cmd,
+                err,
+            )
+        )
+        if arrival is not None and t + tick > arrival + HOLD_AFTER_ARRIVAL and t_end is None:
+            break
+
+    a = np.array(rows)
+    t_arr = np.concatenate([[0.0], a[:, 0]])
+    # The first row is the start state, before any command.
+    x0, y0, vx0, vy0 = frame_state(FixedWingState(0.0, 0.0, -100.0, heading0, speed0))
+
+    def col(i, first):
+        return np.concatenate([[first], a[:, i]])
+
+    xs, ys = col(1, 0.0), col(2, 0.0)
+    lx = col(3, leader.x0)
+    course = np.unwrap(col(4, math.atan2(vx0, vy0)))
+    vg = col(5, math.hypot(vx0, vy0))
+    vfx = col(6, vx0)
+    turn = col(8, 0.0)
+    course_rate = np.gradient(course, t_arr)
+    kappa = np.abs(course_rate) / np.maximum(vg, 1e-6)
+    d = np.hypot(lx - fc - xs, y_f - ys)
+    trace = Trace(
+        t=t_arr,
+        x=xs,
+        y=ys,
+        leader_x=lx,
+        leader_y=np.full_like(t_arr, s.leader_y0),
+        heading_deg=np.degrees(course),
+        speed=vg,
+        v_fx=vfx,
+        along_track_error=lx - fc - xs,
+        curvature=kappa,
+        turn_rate_deg_s=turn,
+        lateral_accel=vg * course_rate,
+        longitudinal_accel=np.gradient(vg, t_arr),
+        closing_distance=d,
+        extra={
+            "airspeed": col(9, speed0),
+            "airspeed_cmd": col(10, speed0),
+            "groundspeed_cmd": col(11, vg[0]),
+            "course_cmd_deg": np.degrees(col(12, course[0])),
+            "v_fx_cmd": col(13, vfx[0]),
+        },
+    )
+    return SimulationResult(
+        model="kinematic",
+        guidance=guidance,
+        k=g.lee_k if lee else plan.k,
+        engagement_time=None if lee else plan.engagement_time,
+        reached=arrival is not None,
+        engagement_time_actual=arrival,
+        terminal_distance=float(d[-1]) if arrival is None else eps,
+        max_curvature=float(np.max(kappa[1:])) if len(kappa) > 1 else 0.0,
+        max_turn_rate_deg_s=float(np.max(np.abs(turn))),
+        min_speed=float(np.min(vg)),
+        max_speed=float(np.max(vg)),
+        min_obstacle_clearance=_obstacle_clearance(plan, xs, ys),
+        trace=trace,
+        track_line_time=track_line_time,
+    )
+
+
+def simulate(
+    plan: Plan, model: str = "ideal", guidance: str = "track", rate_hz: float = 20.0
+) -> SimulationResult:
+    if guidance == "lee":
+        return simulate_kinematic(plan, rate_hz=rate_hz, guidance="lee")
+    if model == "ideal":
+        return simulate_ideal(plan)
+    return simulate_kinematic(plan, rate_hz=rate_hz)
