@@ -21,7 +21,7 @@ class IntervalSet:
 
     @staticmethod
     def of(pieces: Iterable[Interval]) -> IntervalSet:
-        spans = sorted((lo, hi) for lo, hi in pieces if hi >= lo)
+        spans = sorted((lo, hi) for lo, hi in pieces if hi >= lo and not math.isinf(lo))
         merged: list[Interval] = []
         for lo, hi in spans:
             if merged and lo <= merged[-1][1]:

@@ -51,11 +51,14 @@ def error_after(e0: float, leader_travel, r: float, kv: float):
     s = np.asarray(leader_travel, dtype=float)
     decay = s / (r * kv)
     z = e0 / kv
-    if z > 30.0:
-        # e^z - 1 ~ e^z: e = kv ln(1 + exp(z - decay)), stably.
-        return kv * np.logaddexp(0.0, z - decay)
-    if z < -30.0:
-        # 1 + (e^z - 1) e^-d = e^-d (e^z + expm1(d)): no log of a vanishing difference.
-        with np.errstate(divide="ignore"):
-            return kv * (np.logaddexp(z, np.log(np.expm1(decay))) - decay)
-    return kv * np.log1p(np.expm1(z) * np.exp(-decay))
+    if z >= 0.0:
+        if z > 30.0:
+            # e^z - 1 ~ e^z: e = kv ln(1 + exp(z - decay)), stably.
+            return kv * np.logaddexp(0.0, z - decay)
+        return kv * np.log1p(np.expm1(z) * np.exp(-decay))
+    # Follower ahead (z < 0): 1 + (e^z - 1) e^-d = e^-d (expm1(d) + e^z), a sum of positives,
+    # so nothing cancels while d is small; once d is large the first form is exact again.
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        near = -decay + np.logaddexp(np.log(np.expm1(np.minimum(decay, 30.0))), z)
+        far = np.log1p(np.expm1(z) * np.exp(-decay))
+    return kv * np.where(decay < 30.0, near, far)

@@ -1,0 +1,163 @@
+"""tlog recorder (MAVProxy format) and a JSON-lines event log beside it.
+
+Format: each record is an 8-byte big-endian unsigned microsecond UNIX timestamp
+followed by the raw MAVLink frame, exactly as MAVProxy writes it
+(``mavproxy.py``: ``struct.pack('>Q', usec) + m.get_msgbuf()``) and as pymavlink's
+``mavlogfile``/``mavmmaplog`` read it back.  Timestamps come from an injected wall
+clock so tests (and replays) control them.
+
+Durability: the file is buffered; it is flushed on a write when at least
+``flush_interval_s`` of wall-clock time has passed since the last flush, and
+``run_periodic_flush`` flushes pending data while the link is idle, so at most
+``flush_interval_s`` (default 0.5 s) of data is ever only in memory.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import struct
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, BinaryIO, TextIO
+
+__all__ = ["EventLog", "TlogRecorder", "events_path_for"]
+
+_TS = struct.Struct(">Q")
+
+
+def events_path_for(tlog_path: str | Path) -> Path:
+    """``flight.tlog`` -> ``flight.events.jsonl`` (same directory)."""
+    p = Path(tlog_path)
+    stem = p.name[: -len(".tlog")] if p.name.endswith(".tlog") else p.name
+    return p.with_name(stem + ".events.jsonl")
+
+
+class _Flushing:
+    def __init__(self, wall_clock: Callable[[], float], flush_interval_s: float) -> None:
+        if not flush_interval_s > 0:
+            raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s}")
+        self._clock = wall_clock
+        self.flush_interval_s = flush_interval_s
+        self._last_flush = wall_clock()
+        self._dirty = False
+        self.flushes = 0
+        self.closed = False
+
+    def _file(self) -> BinaryIO | TextIO:
+        raise NotImplementedError
+
+    def _after_write(self, now: float) -> None:
+        self._dirty = True
+        if now - self._last_flush >= self.flush_interval_s:
+            self.flush(now)
+
+    def flush(self, now: float | None = None) -> None:
+        if self.closed:
+            return
+        self._file().flush()
+        self._dirty = False
+        self.flushes += 1
+        self._last_flush = self._clock() if now is None else now
+
+    def flush_if_due(self) -> bool:
+        """Flush if data is pending and the interval has elapsed; True if flushed."""
+        if self._dirty and self._clock() - self._last_flush >= self.flush_interval_s:
+            self.flush()
+            return True
+        return False
+
+    async def run_periodic_flush(self) -> None:
+        """Background task: flush pending data within ``flush_interval_s`` while idle."""
+        while not self.closed:
+            await asyncio.sleep(self.flush_interval_s / 2)
+            if self._dirty:
+                self.flush_if_due()
+
+
+class TlogRecorder(_Flushing):
+    """Append every received and sent frame to a tlog."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        wall_clock: Callable[[], float] = time.time,
+        flush_interval_s: float = 0.5,
+    ) -> None:
+        super().__init__(wall_clock, flush_interval_s)
+        self.path = Path(path)
+        self._f: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self.records = 0
+
+    def _file(self) -> BinaryIO:
+        return self._f
+
+    def record(self, msgbuf: bytes | bytearray) -> None:
+        """Write one frame stamped with the wall clock now."""
+        if self.closed:
+            return
+        now = self._clock()
+        usec = int(now * 1e6) if math.isfinite(now) and now > 0 else 0
+        self._f.write(_TS.pack(usec) + bytes(msgbuf))
+        self.records += 1
+        self._after_write(now)
+
+    def close(self) -> None:
+        if not self.closed:
+            self._f.flush()
+            self._f.close()
+            self.closed = True
+
+
+class EventLog(_Flushing):
+    """JSON lines: ``{"t": <wall s>, "kind": ..., **fields}``, one per event."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        wall_clock: Callable[[], float] = time.time,
+        flush_interval_s: float = 0.5,
+    ) -> None:
+        super().__init__(wall_clock, flush_interval_s)
+        self.path = Path(path)
+        self._f: TextIO = open(self.path, "w", encoding="utf-8")  # noqa: SIM115
+        self.events = 0
+
+    @classmethod
+    def beside(cls, tlog_path: str | Path, **kw: Any) -> EventLog:
+        return cls(events_path_for(tlog_path), **kw)
+
+    def _file(self) -> TextIO:
+        return self._f
+
+    def log(self, kind: str, **fields: Any) -> None:
+        if self.closed:
+            return
+        now = self._clock()
+        # JSON has no NaN/inf: store them as null rather than writing invalid JSON
+        clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                 for k, v in fields.items()}
+        rec = {"t": now, "kind": kind, **clean}
+        self._f.write(json.dumps(rec, default=_jsonable, allow_nan=False) + "\n")
+        self.events += 1
+        self._after_write(now)
+
+    def close(self) -> None:
+        if not self.closed:
+            self._f.flush()
+            self._f.close()
+            self.closed = True
+
+
+def _jsonable(o: Any) -> Any:
+    if hasattr(o, "__dataclass_fields__"):
+        return {k: getattr(o, k) for k in o.__dataclass_fields__}
+    if isinstance(o, bytes | bytearray):
+        return o.hex()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return str(o)
