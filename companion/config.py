@@ -257,3 +257,7 @@ def reference_markdown() -> str:
             lines.append(f"| `{k.name}` | {default} | {k.unit} | {k.allowed} | {k.meaning} |")
         lines.append("")
     return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(reference_markdown())

@@ -26,13 +26,20 @@ from sitl_stub.models.fixed_wing import (
     step,
 )
 
-from .guidance.frame import EngagementFrame
-from .guidance.law import (
-    TrackPath,
-    airspeed_for_ground_velocity,
-    reanchored_k,
-    track_command,
+from .engagement import (
+    Engagement,
+    EngagementSettings,
+    FollowerFix,
+    FollowerMode,
+    FollowerWind,
+    LeaderFix,
+    Notice,
+    Setpoint,
+    Transition,
 )
+from .estimator import Fix
+from .guidance.frame import EngagementFrame
+from .guidance.law import TrackPath, airspeed_for_ground_velocity, track_command
 from .guidance.path import curvature, lateral, slope
 from .guidance.plan import Plan
 from .guidance.roots import brent_root
@@ -300,7 +307,11 @@ def simulate_kinematic(
     rows: list[tuple] = []
     arrival = None
     track_line_time = None
-    x_slot_tf = leader.x(t_plan) - fc
+
+    def leader_fix(t: float) -> Fix:
+        n, e = frame.to_local(leader.x(t), s.leader_y0)
+        vn, ve = frame.vector_to_local(leader.velocity(t), 0.0)
+        return Fix(t, n, e, -100.0, vn, ve)
 
     def frame_state(st: FixedWingState):
         x, y = frame.to_frame(st.north, st.east)
@@ -308,6 +319,18 @@ def simulate_kinematic(
         vx, vy = frame.vector_to_frame(vn, ve)
         return x, y, vx, vy
 
+    events: list = []
+    core = None
+    if not lee:
+        # The service's own engagement core, fed as the live service feeds it: the leader has
+        # been flying for a second before the start, the follower is already in GUIDED.
+        core = Engagement(
+            s, EngagementSettings(rate_hz=rate_hz, leader_timeout=5.0, follower_timeout=5.0)
+        )
+        for i in range(-int(rate_hz), 0):
+            core.handle(LeaderFix(leader_fix(i * tick)))
+        core.handle(FollowerMode(-tick, "GUIDED", True))
+        core.handle(FollowerWind(-tick, wind_n, wind_e))
     t = 0.0
     x, y, vx, vy = frame_state(state)
     command = None
@@ -317,7 +340,6 @@ def simulate_kinematic(
     for i_tick in range(n_ticks):
         t = i_tick * tick
         x_d = leader.x(t) - fc
-        v_l = leader.velocity(t)
         if lee:
             gamma_c = math.atan((y_f - y) / g.lee_k)
             course_cmd_psi = math.pi / 2.0 - gamma_c
@@ -326,16 +348,24 @@ def simulate_kinematic(
             )
             vg_cmd, va_cmd, v_fx_cmd, err = lee_speed, lee_speed, lee_speed, x_d - x
         else:
-            active = path
-            if g.replan and arrival is None and abs(y_f - y) > eps and t < t_plan:
-                active = TrackPath(reanchored_k(x_slot_tf, x, y, y_f, eps), y_f, x, y)
-            cmd = track_command(active, x, y, x_d, v_l, g.speed_advantage, g.kv, g.lead_distance)
-            course_cmd_psi = cmd.course
-            course_geo = frame.psi_to_geographic(cmd.course)
-            vg_cmd = cmd.ground_speed
-            va_cmd = airspeed_for_ground_velocity(vg_cmd, course_geo, wind_n, wind_e)
-            v_fx_cmd, err = cmd.along_track_speed, cmd.along_track_error
-            command = FixedWingCommand(course_geo, va_cmd, 100.0, CourseReference.COURSE)
+            follower_fix = Fix(
+                t, state.north, state.east, state.down, *state.ground_velocity(wind_n, wind_e)
+            )
+            outputs = core.handle(LeaderFix(leader_fix(t))) + core.handle(FollowerFix(follower_fix))
+            for out in outputs:
+                if isinstance(out, Setpoint):
+                    course_geo = math.radians(out.course_deg)
+                    course_cmd_psi = frame.geographic_to_psi(course_geo)
+                    vg_cmd, va_cmd = out.ground_speed, out.airspeed
+                    v_fx_cmd = vg_cmd * math.sin(course_cmd_psi)
+                    err = out.along_track_error
+                    command = FixedWingCommand(
+                        course_geo, va_cmd, out.altitude, CourseReference.COURSE
+                    )
+                elif isinstance(out, Transition | Notice):
+                    events.append(out)
+            if command is None:
+                raise RuntimeError(f"the engagement core did not engage: {events}")
         for j in range(steps_per_tick):
             t0 = t + j * dt
             prev = (leader.x(t0) - fc - x, y_f - y)

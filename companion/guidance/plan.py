@@ -121,6 +121,8 @@ def _stall_bound(s: Scenario, big_y: float) -> KBound:
     g = s.guidance
     x_d0 = s.leader_x0 - s.forward_clearance
     r, kv = g.speed_advantage, g.kv
+    if s.follower.stall_speed <= 0.0:
+        return KBound("stall", 0.0, math.inf, "no stall speed configured")
     q = (1.0 + r - math.exp(-x_d0 / kv)) * s.leader_speed / (r * s.follower.stall_speed)
     if q >= 1.0:
         return KBound("stall", 0.0, math.inf, "initial speed above stall for every k [37]")
@@ -325,6 +327,15 @@ def make_plan(s: Scenario) -> Plan:
             k, big_y, s.forward_clearance, s.leader_speed, g.speed_advantage, g.kv, f.stall_speed
         )
         t_end = t_f if t_f is not None else t_of_k(k)
+        lag = feas.arrival_lag(
+            s.leader_x0, k, big_y, s.forward_clearance, leader, g.speed_advantage, g.kv, eps
+        )
+        if lag < -1e-4:
+            warnings.append(
+                f"the follower starts {s.forward_clearance - s.leader_x0:.2f} m ahead of its slot "
+                f"and reaches the track line {-lag:.3g} s before its along-track error settles: "
+                "arrival may differ from t_f by that much (Algorithm 2)"
+            )
         speed = feas.speed_envelope(
             k, big_y, s.forward_clearance, leader, g.speed_advantage, g.kv, t_end
         )

@@ -6,7 +6,7 @@ from dataclasses import replace
 import pytest
 
 from companion.guidance.plan import make_plan
-from companion.guidance.scenario import FollowerLimits, GuidanceParams, Scenario
+from companion.guidance.scenario import FollowerLimits, GuidanceParams
 
 
 def test_case1_reference_values(case1):

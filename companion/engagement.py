@@ -1,0 +1,538 @@
+"""The engagement: a sans-I/O state machine, fed telemetry events, returning actions.
+
+Like h11's Connection: no sockets, no clocks. Every input carries its telemetry time on the
+master timeline (clock.py); every output is a value the caller turns into MAVLink. The same
+object serves live flight, tlog replay (fed the recorded states) and sped-up simulation.
+
+States (every transition is an Event with its reason):
+
+    WAITING --fresh telemetry, plan feasible--> READY --follower in GUIDED--> ENGAGING
+    ENGAGING --closing distance < eps_p--> IN_FORMATION (station keeping, same law)
+    any active state --leader silent > leader_timeout--> dead reckoning (still ENGAGING or
+        IN_FORMATION, the leader's last course and speed held); after failsafe_hold more
+        --> FAILSAFE (failsafe_action commanded, nothing more sent)
+    any --follower leaves GUIDED / stop / refused--> ENDED
+
+Defaults, and why (ArduPilot / PX4 / MAVSDK precedent):
+- leader_timeout 1 s: ArduPilot AP_Follow drops a target after 3 s (AP_FOLLOW_TIMEOUT_MS);
+  PX4 FollowTarget after 2.5 s; we start dead reckoning sooner and give up at 1 + 3 s, which
+  matches AP_Follow's total.
+- follower_timeout 1 s: MAVSDK reports a system lost after 3 s without HEARTBEAT; we stop
+  commanding faster because the setpoints depend on the follower's position.
+- rate 20 Hz: above ArduCopter's 3 s GUID_TIMEOUT by a wide margin and PX4 offboard's 2 Hz
+  minimum (COM_OF_LOSS_T 1 s), at the stream rate ArduPilot sends POSITION at (SRx_POSITION).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from enum import Enum
+
+from .estimator import Fix, LineEstimate, LineFit
+from .guidance.frame import EngagementFrame
+from .guidance.law import TrackPath, airspeed_for_ground_velocity, reanchored_k, track_command
+from .guidance.plan import Plan, make_plan
+from .guidance.scenario import Scenario
+
+
+class State(Enum):
+    WAITING = "waiting"
+    READY = "ready"
+    ENGAGING = "engaging"
+    IN_FORMATION = "in_formation"
+    FAILSAFE = "failsafe"
+    ENDED = "ended"
+
+
+ACTIVE = (State.ENGAGING, State.IN_FORMATION)
+
+
+@dataclass(frozen=True)
+class EngagementSettings:
+    rate_hz: float = 20.0
+    takeover: bool = False
+    leader_timeout: float = 1.0
+    failsafe_hold: float = 3.0
+    follower_timeout: float = 1.0
+    failsafe_action: str = "LOITER"
+    exit_action: str = "LOITER"
+    altitude: float | None = None  # m up from the local origin; None: the follower's at start
+    hold_after_arrival: float | None = None
+    min_leader_fixes: int = 5
+    altitude_gain: float = 0.5  # 1/s; ArduCopter's default position-z P gain is 1.0
+    max_climb: float = 3.0  # m/s; ArduCopter WPNAV_SPEED_UP default 2.5 m/s
+
+
+# ---------------------------------------------------------------------------- inputs
+
+
+@dataclass(frozen=True)
+class LeaderFix:
+    fix: Fix
+
+
+@dataclass(frozen=True)
+class FollowerFix:
+    fix: Fix
+
+
+@dataclass(frozen=True)
+class FollowerMode:
+    time: float
+    mode: str
+    armed: bool
+
+
+@dataclass(frozen=True)
+class FollowerWind:
+    time: float
+    north: float  # air-mass velocity, m/s
+    east: float
+
+
+@dataclass(frozen=True)
+class Tick:
+    """Time passes without telemetry (a watchdog); `time` is the clock's estimate."""
+
+    time: float
+
+
+@dataclass(frozen=True)
+class Stop:
+    time: float
+    reason: str
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """Desired motion of the follower, in both forms the output profiles need."""
+
+    time: float
+    v_north: float
+    v_east: float
+    v_down: float
+    course_deg: float  # over ground, geographic
+    ground_speed: float
+    airspeed: float  # from the wind triangle [47]-[48]
+    altitude: float  # m up from the local origin
+    along_track_error: float
+    cross_track_error: float
+    closing_distance: float
+
+
+@dataclass(frozen=True)
+class ModeCommand:
+    time: float
+    mode: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class Notice:
+    """Something to tell the operator (console, event log, GCS STATUSTEXT)."""
+
+    time: float
+    severity: str  # "info", "warning", "critical" (MAV_SEVERITY names)
+    text: str
+
+
+@dataclass(frozen=True)
+class Transition:
+    time: float
+    old: State
+    new: State
+    reason: str
+
+
+Output = Setpoint | ModeCommand | Notice | Transition
+
+
+@dataclass(frozen=True)
+class Status:
+    """For the live status line and the final summary."""
+
+    state: State
+    time: float
+    elapsed: float | None
+    time_to_go: float | None
+    closing_distance: float | None
+    follower_speed: float | None
+    leader_speed: float | None
+    leader_dead_reckoning: bool
+
+
+@dataclass
+class _Engaged:
+    t0: float
+    plan: Plan
+    frame: EngagementFrame
+    path: TrackPath
+    altitude: float
+    arrival: float | None = None
+    min_distance: float = math.inf
+    distance_at_tf: float | None = None
+    max_turn_rate: float = 0.0
+
+
+@dataclass
+class Engagement:
+    """Feed events with `handle`; act on what it returns."""
+
+    scenario: Scenario
+    settings: EngagementSettings = field(default_factory=EngagementSettings)
+
+    def __post_init__(self) -> None:
+        self.state = State.WAITING
+        self.leader = LineFit(window=2.0)
+        self.follower: Fix | None = None
+        self.mode: str | None = None
+        self.armed = False
+        self.wind = (0.0, 0.0)
+        self.engaged: _Engaged | None = None
+        self.preview: Plan | None = None
+        self.refusal: str | None = None
+        self.end_reason: str | None = None
+        self._last_setpoint = -math.inf
+        self._dead_reckoning = False
+        self._takeover_sent = False
+        self._now = 0.0
+        self.setpoints_sent = 0
+        self.rejected: dict[str, int] = {}
+
+    # ------------------------------------------------------------------ entry point
+
+    def handle(self, event) -> list[Output]:
+        out: list[Output] = []
+        if isinstance(event, LeaderFix):
+            if self._plausible("leader", event.fix, self.leader.latest):
+                self.leader.add(event.fix)
+                if self._dead_reckoning and self.state in ACTIVE:
+                    self._dead_reckoning = False
+                    out.append(Notice(event.fix.time, "info", "leader telemetry regained"))
+        elif isinstance(event, FollowerFix):
+            if not self._plausible("follower", event.fix, self.follower):
+                return out
+            if self.follower is not None and event.fix.time <= self.follower.time:
+                self._reject("follower_old")
+                return out
+            self.follower = event.fix
+            self._now = max(self._now, event.fix.time)
+            out += self._step(event.fix.time)
+        elif isinstance(event, FollowerMode):
+            out += self._on_mode(event)
+        elif isinstance(event, FollowerWind):
+            if math.isfinite(event.north) and math.isfinite(event.east):
+                self.wind = (event.north, event.east)
+        elif isinstance(event, Tick):
+            self._now = max(self._now, event.time)
+            out += self._watchdog(event.time)
+        elif isinstance(event, Stop):
+            out += self._stop(event.time, event.reason)
+        return out
+
+    # -------------------------------------------------------------------- internals
+
+    def _reject(self, why: str) -> None:
+        self.rejected[why] = self.rejected.get(why, 0) + 1
+
+    def _plausible(self, who: str, fix: Fix, previous: Fix | None) -> bool:
+        """Reject NaN/inf and jumps faster than an aircraft can fly (300 m/s)."""
+        values = (fix.time, fix.north, fix.east, fix.down, fix.v_north, fix.v_east)
+        if not all(math.isfinite(v) for v in values):
+            self._reject(f"{who}_not_finite")
+            return False
+        if previous is not None:
+            dt = fix.time - previous.time
+            if dt > 0:
+                jump = math.hypot(fix.north - previous.north, fix.east - previous.east)
+                if jump > 300.0 * dt + 5.0:
+                    self._reject(f"{who}_jump")
+                    return False
+        return True
+
+    def _go(self, new: State, time: float, reason: str) -> list[Output]:
+        old, self.state = self.state, new
+        return [Transition(time, old, new, reason)]
+
+    def _leader_age(self, now: float) -> float:
+        latest = self.leader.latest
+        return math.inf if latest is None else now - latest.time
+
+    def _scenario_now(self, now: float) -> tuple[Scenario, EngagementFrame, LineEstimate] | None:
+        """The planning problem if the engagement started now (guidance.md section 1)."""
+        est = self.leader.estimate(now)
+        if est is None or self.follower is None or est.speed < 0.5:
+            return None
+        f = self.follower
+        frame = EngagementFrame(f.north, f.east, est.course)
+        x_l, y_l = frame.to_frame(est.north, est.east)
+        s = replace(
+            self.scenario,
+            leader_x0=x_l,
+            leader_y0=y_l,
+            leader_speed=est.speed,
+            leader_accel=0.0,
+            leader_course_deg=math.degrees(est.course),
+        )
+        return s, frame, est
+
+    def _on_mode(self, ev: FollowerMode) -> list[Output]:
+        out: list[Output] = []
+        previous, self.mode, self.armed = self.mode, ev.mode, ev.armed
+        if self.state in ACTIVE and ev.mode != "GUIDED":
+            self.end_reason = f"follower left GUIDED (now {ev.mode}); not taking it back"
+            out.append(Notice(ev.time, "warning", self.end_reason))
+            out += self._go(State.ENDED, ev.time, self.end_reason)
+        elif self.state is State.READY and ev.mode == "GUIDED" and previous != "GUIDED":
+            out += self._engage(ev.time)
+        elif self.state is State.READY and ev.mode == "GUIDED" and self._takeover_sent:
+            out += self._engage(ev.time)
+        return out
+
+    def _engage(self, now: float) -> list[Output]:
+        made = self._scenario_now(now)
+        if made is None:
+            return []
+        s, frame, _ = made
+        plan = make_plan(s)
+        if not plan.feasible:
+            return self._refuse(now, plan)
+        altitude = self.settings.altitude
+        if altitude is None:
+            altitude = -self.follower.down
+        path = TrackPath(plan.k if plan.k is not None else 1e12, plan.y_final)
+        self.engaged = _Engaged(now, plan, frame, path, altitude)
+        out = self._go(
+            State.ENGAGING,
+            now,
+            (
+                f"engaging: t_f {plan.engagement_time:.2f} s, k {plan.k or math.inf:.2f} m, "
+                f"leader at ({s.leader_x0:.1f}, {s.leader_y0:.1f}) m, {s.leader_speed:.2f} m/s"
+            ),
+        )
+        out.append(Notice(now, "info", f"formation in {plan.engagement_time:.1f} s"))
+        return out + self._setpoint(now)
+
+    def _refuse(self, now: float, plan: Plan) -> list[Output]:
+        self.refusal = plan.refusal
+        self.preview = plan
+        self.end_reason = f"refused: {plan.refusal}"
+        return [Notice(now, "critical", self.end_reason)] + self._go(
+            State.ENDED, now, self.end_reason
+        )
+
+    def _step(self, now: float) -> list[Output]:
+        st = self.state
+        if st is State.WAITING:
+            if len(self.leader) >= self.settings.min_leader_fixes and self._leader_age(now) < (
+                self.settings.leader_timeout
+            ):
+                made = self._scenario_now(now)
+                if made is None:
+                    return []
+                plan = make_plan(made[0])
+                self.preview = plan
+                if not plan.feasible:
+                    return self._refuse(now, plan)
+                out = self._go(
+                    State.READY,
+                    now,
+                    (
+                        f"ready: plan feasible (t_f {plan.engagement_time:.2f} s, achievable "
+                        f"{plan.feasible_engagement_time.describe(' s')})"
+                    ),
+                )
+                if self.mode == "GUIDED" and not self.settings.takeover:
+                    return out + self._engage(now)
+                if self.settings.takeover:
+                    self._takeover_sent = True
+                    out.append(ModeCommand(now, "GUIDED", "takeover = true"))
+                    if self.mode == "GUIDED":
+                        out += self._engage(now)
+                return out
+            return []
+        if st in ACTIVE:
+            return self._watchdog(now) + (self._setpoint(now) if self.state in ACTIVE else [])
+        return []
+
+    def _watchdog(self, now: float) -> list[Output]:
+        out: list[Output] = []
+        if self.state in ACTIVE:
+            age = self._leader_age(now)
+            s = self.settings
+            if age > s.leader_timeout + s.failsafe_hold:
+                action = s.failsafe_action
+                reason = f"leader telemetry lost for {age:.1f} s"
+                out.append(Notice(now, "critical", f"{reason}: failsafe {action}"))
+                if action != "none":
+                    out.append(ModeCommand(now, action, reason))
+                self.end_reason = f"failsafe: {reason}"
+                out += self._go(State.FAILSAFE, now, self.end_reason)
+            elif age > s.leader_timeout and not self._dead_reckoning:
+                self._dead_reckoning = True
+                out.append(
+                    Notice(
+                        now,
+                        "warning",
+                        f"leader telemetry {age:.1f} s old: holding its last course and speed",
+                    )
+                )
+            if self.state in ACTIVE and self.follower is not None:
+                f_age = now - self.follower.time
+                if f_age > s.follower_timeout:
+                    self.end_reason = (
+                        f"follower telemetry lost for {f_age:.1f} s: stopped commanding"
+                    )
+                    out.append(Notice(now, "critical", self.end_reason))
+                    out += self._go(State.ENDED, now, self.end_reason)
+        return out
+
+    def _setpoint(self, now: float) -> list[Output]:
+        eng, f = self.engaged, self.follower
+        if eng is None or f is None or now - self._last_setpoint < 0.999 / self.settings.rate_hz:
+            return []
+        est = self.leader.estimate(now)
+        if est is None:
+            return []
+        s = eng.plan.scenario
+        g = s.guidance
+        frame = eng.frame
+        x, y = frame.to_frame(f.north, f.east)
+        x_l, _ = frame.to_frame(est.north, est.east)
+        v_l, _ = frame.vector_to_frame(est.v_north, est.v_east)
+        x_d = x_l - s.forward_clearance
+        y_f = eng.plan.y_final
+        path = eng.path
+        t_plan = eng.t0 + (eng.plan.engagement_time or 0.0)
+        if (
+            g.replan
+            and eng.arrival is None
+            and now < t_plan
+            and abs(y_f - y) > g.position_tolerance
+        ):
+            x_slot_tf = x_d + v_l * (t_plan - now)
+            path = TrackPath(reanchored_k(x_slot_tf, x, y, y_f, g.position_tolerance), y_f, x, y)
+        fl = s.follower
+        cmd = track_command(
+            path,
+            x,
+            y,
+            x_d,
+            max(v_l, 0.1),
+            g.speed_advantage,
+            g.kv,
+            g.lead_distance,
+            fl.stall_speed,
+            fl.max_speed,
+        )
+        vx, vy = cmd.ground_speed * math.sin(cmd.course), cmd.ground_speed * math.cos(cmd.course)
+        vn, ve = frame.vector_to_local(vx, vy)
+        course = frame.psi_to_geographic(cmd.course)
+        airspeed = airspeed_for_ground_velocity(cmd.ground_speed, course, *self.wind)
+        airspeed = min(max(airspeed, fl.stall_speed), fl.max_speed)
+        climb = self.settings.altitude_gain * (eng.altitude + f.down)
+        climb = max(-self.settings.max_climb, min(self.settings.max_climb, climb))
+        distance = math.hypot(x_d - x, y_f - y)
+        out: list[Output] = []
+        eng.min_distance = min(eng.min_distance, distance)
+        if eng.distance_at_tf is None and now >= t_plan:
+            eng.distance_at_tf = distance
+        if eng.arrival is None and distance < g.position_tolerance:
+            eng.arrival = now
+            err = now - t_plan
+            out += self._go(
+                State.IN_FORMATION,
+                now,
+                (
+                    f"in formation after {now - eng.t0:.3f} s "
+                    f"(planned {eng.plan.engagement_time:.3f} s, error {err:+.3f} s)"
+                ),
+            )
+            out.append(Notice(now, "info", f"in formation, e_t {err:+.2f} s"))
+        if (
+            self.state is State.IN_FORMATION
+            and self.settings.hold_after_arrival is not None
+            and now - eng.arrival >= self.settings.hold_after_arrival
+        ):
+            self.end_reason = "station kept for hold_after_arrival"
+            return out + self._go(State.ENDED, now, self.end_reason)
+        self._last_setpoint = now
+        self.setpoints_sent += 1
+        out.append(
+            Setpoint(
+                now,
+                vn,
+                ve,
+                -climb,
+                math.degrees(course) % 360.0,
+                cmd.ground_speed,
+                airspeed,
+                eng.altitude,
+                cmd.along_track_error,
+                cmd.cross_track_error,
+                distance,
+            )
+        )
+        return out
+
+    def _stop(self, now: float, reason: str) -> list[Output]:
+        out: list[Output] = []
+        if self.state in ACTIVE and self.settings.exit_action != "none":
+            out.append(ModeCommand(now, self.settings.exit_action, reason))
+        if self.state not in (State.ENDED, State.FAILSAFE):
+            self.end_reason = self.end_reason or reason
+            out += self._go(State.ENDED, now, reason)
+        return out
+
+    # ------------------------------------------------------------------- reporting
+
+    def status(self) -> Status:
+        eng, now = self.engaged, self._now
+        est = self.leader.estimate(now) if len(self.leader) else None
+        dist = None
+        if eng is not None and self.follower is not None and est is not None:
+            x, y = eng.frame.to_frame(self.follower.north, self.follower.east)
+            x_l, _ = eng.frame.to_frame(est.north, est.east)
+            dist = math.hypot(x_l - eng.plan.scenario.forward_clearance - x, eng.plan.y_final - y)
+        f = self.follower
+        return Status(
+            self.state,
+            now,
+            (now - eng.t0) if eng else None,
+            (eng.t0 + (eng.plan.engagement_time or 0) - now) if eng else None,
+            dist,
+            math.hypot(f.v_north, f.v_east) if f else None,
+            est.speed if est else None,
+            self._dead_reckoning,
+        )
+
+    def summary(self) -> dict:
+        """The keys of interfaces.md for `demo` (and `run`), from what the service saw."""
+        eng = self.engaged
+        plan = eng.plan if eng else self.preview
+        t_f = plan.engagement_time if plan else None
+        actual = (eng.arrival - eng.t0) if eng and eng.arrival is not None else None
+        err = (actual - t_f) if actual is not None and t_f else None
+        return {
+            "state": self.state.value,
+            "k": plan.k if plan else None,
+            "engagement_time": t_f,
+            "reached": actual is not None,
+            "engagement_time_actual": actual,
+            "engagement_time_error_s": err,
+            "engagement_time_error_pct": 100.0 * err / t_f if err is not None else None,
+            "terminal_distance": eng.min_distance
+            if eng and math.isfinite(eng.min_distance)
+            else None,
+            "distance_at_planned_time": eng.distance_at_tf if eng else None,
+            "max_curvature": plan.max_curvature if plan else None,
+            "setpoints_sent": self.setpoints_sent,
+            "refusal": self.refusal,
+            "end_reason": self.end_reason,
+            "rejected": dict(self.rejected),
+            "feasible_engagement_time": plan.feasible_engagement_time.to_json() if plan else None,
+        }

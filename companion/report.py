@@ -1,0 +1,710 @@
+"""Figures (PNG) of plans and simulated flights: the figures of the paper's cases.
+
+Everything is drawn in the engagement frame E (guidance.md section 1), un-mirrored: X along
+the leader's course, Y to the leader's left, heading psi clockwise from +Y (the leader's is
+90 deg). Equation numbers in brackets are the paper's.
+
+matplotlib is imported lazily, inside the functions, so that commands which do not plot
+(`companion plan`) never pay for it. Figures are built with the object-oriented API
+(`matplotlib.figure.Figure`, Agg canvas): nothing is registered with pyplot, so no window can
+open, no global figure list grows, and every figure is released when its function returns.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+    from .guidance.obstacles import Obstacle
+    from .guidance.plan import Plan
+    from .simulate import SimulationResult
+
+DPI = 110
+SIZE = (7.0, 4.5)  # inches; 770 x 495 pixels at DPI
+WIDE = (11.0, 4.5)  # two panels side by side
+
+LEADER = "tab:blue"
+FOLLOWER = "tab:red"
+DESIRED = "black"
+TRACK = "0.45"
+SLOT = "tab:green"
+OBSTACLE_FACE = "0.75"
+OBSTACLE_EDGE = "0.3"
+LIMIT = "tab:orange"
+# Run colours for comparisons: leader is black, so leave it out of the cycle.
+RUN_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown",
+               "tab:pink", "tab:olive", "tab:cyan")
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _figure(size: tuple[float, float] = SIZE, nrows: int = 1, ncols: int = 1,
+            **subplot_kw: Any) -> tuple[Figure, Any]:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size, dpi=DPI, layout="constrained")
+    axes = fig.subplots(nrows, ncols, squeeze=True, **subplot_kw)
+    for ax in np.atleast_1d(axes).ravel():
+        ax.grid(True, alpha=0.35)
+    return fig, axes
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    fig.savefig(path, dpi=DPI, format="png")
+    fig.clear()  # drop the artists now; the Figure itself goes with its last reference
+    return path
+
+
+def _title(ax: Axes, what: str, context: str = "") -> None:
+    """The figure's headline (what and which case) above, the run's details under it."""
+    ax.get_figure().suptitle(what, fontsize=10.5)
+    if context:
+        ax.set_title(context, fontsize=8.5)
+
+
+def _num(v: Any) -> float:
+    """None / inf / non-numbers -> nan (matplotlib leaves a gap there)."""
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return math.nan
+    return f if math.isfinite(f) else math.nan
+
+
+def _array(values: Iterable[Any]) -> np.ndarray:
+    return np.array([_num(v) for v in values], dtype=float)
+
+
+def _path_y(x: np.ndarray, k: float | None, y_final: float) -> np.ndarray:
+    """The planned path y(x) = y_f (1 - e^(-x/k)) [1], un-mirrored (no k: the track line)."""
+    if k is None or not math.isfinite(k) or k <= 0.0:
+        return np.full_like(x, y_final, dtype=float)
+    return y_final * (1.0 - np.exp(-x / k))
+
+
+def _path_curvature(x: np.ndarray, k: float | None, y_final: float) -> np.ndarray:
+    """C(x) of [9]."""
+    if k is None or not math.isfinite(k) or k <= 0.0:
+        return np.zeros_like(x, dtype=float)
+    u = abs(y_final) * np.exp(-x / k)
+    return k * u / (k * k + u * u) ** 1.5
+
+
+def _fmt(v: float | None, unit: str = "", digits: int = 2) -> str:
+    if v is None or not math.isfinite(v):
+        return "n/a"
+    return f"{v:.{digits}f}{unit}"
+
+
+def _run_context(plan: Plan, result: SimulationResult) -> str:
+    """One line naming the run: model, guidance, k, desired and actual t_f, wind."""
+    s = plan.scenario
+    parts = [f"{result.model} model"]
+    if result.guidance != "track":
+        parts[0] += f", {result.guidance} guidance"
+    if result.k is not None:
+        parts.append(f"k = {result.k:.2f} m")
+    if result.engagement_time is not None:
+        parts.append(f"t_f = {result.engagement_time:.6g} s")
+    if result.reached and result.engagement_time_actual is not None:
+        parts.append(f"arrived {result.engagement_time_actual:.3f} s")
+    else:
+        parts.append("slot not reached")
+    if result.model == "kinematic" and result.guidance == "track" and (s.wind_north or s.wind_east):
+        parts.append(f"wind N {s.wind_north:g}, E {s.wind_east:g} m/s")
+    return ", ".join(parts)
+
+
+def _slot_time(plan: Plan, result: SimulationResult) -> tuple[float | None, str]:
+    """The arrival time if the follower got there, else the desired t_f."""
+    if result.reached and result.engagement_time_actual is not None:
+        return result.engagement_time_actual, "slot at arrival"
+    if plan.engagement_time is not None:
+        return plan.engagement_time, "slot at t_f (not reached)"
+    return None, ""
+
+
+def _slot(plan: Plan, t: float) -> tuple[float, float]:
+    """The formation slot at time t: (x_l(t) - f_c, y_f)."""
+    return float(plan.leader.x(t)) - plan.scenario.forward_clearance, plan.y_final
+
+
+def _draw_obstacles(ax: Axes, obstacles: Sequence[Obstacle], numbered: bool | None = None,
+                    legend: bool = True) -> None:
+    """Circles and their bounding squares [51]; numbered when there are several."""
+    from matplotlib.patches import Circle, Rectangle
+
+    numbered = len(obstacles) > 1 if numbered is None else numbered
+    for i, o in enumerate(obstacles):
+        ax.add_patch(Circle(
+            (o.x, o.y), o.radius, facecolor=OBSTACLE_FACE, edgecolor=OBSTACLE_EDGE, alpha=0.8,
+            lw=1.0, zorder=2, label="obstacle" if (legend and i == 0) else None,
+        ))
+        ax.add_patch(Rectangle(
+            (o.x - o.radius, o.y - o.radius), 2 * o.radius, 2 * o.radius, fill=False,
+            edgecolor=OBSTACLE_EDGE, ls="--", lw=0.9, zorder=2,
+            label="bounding square" if (legend and i == 0) else None,
+        ))
+        if numbered:
+            ax.annotate(f"O{i + 1}", (o.x, o.y + o.radius), xytext=(0, 3),
+                        textcoords="offset points", ha="center", va="bottom", fontsize=8,
+                        color=OBSTACLE_EDGE)
+
+
+def _zoom_on_obstacles(ax: Axes, plan: Plan) -> None:
+    """Limit X to the obstacles' region (from the start to 1.3 x the farthest right edge)."""
+    obstacles = plan.scenario.obstacles
+    x_end = 1.3 * max(o.x + o.radius for o in obstacles)
+    ax.set_xlim(min(0.0, *(o.x - o.radius for o in obstacles)) - 0.02 * x_end, x_end)
+    ys = [0.0, plan.y_final, plan.scenario.leader_y0]
+    ys += [o.y - o.radius for o in obstacles] + [o.y + o.radius for o in obstacles]
+    pad = 0.06 * (max(ys) - min(ys) or 1.0)
+    ax.set_ylim(min(ys) - pad, max(ys) + pad)
+
+
+def _clearance_text(result: SimulationResult) -> str:
+    c = result.min_obstacle_clearance
+    if c is None:
+        return ""
+    return f"min clearance {c:.2f} m" + (" (COLLISION)" if c < 0.0 else "")
+
+
+def _curvature_scale(ax: Axes, c_lim: float) -> None:
+    """Log scale: the path's curvature (which decays exponentially) and the limit 1/R_min,
+    usually an order of magnitude above it, are both readable; three decades below the peak."""
+    peak = max([float(np.nanmax(ln.get_ydata())) for ln in ax.get_lines()
+                if np.size(ln.get_ydata()) > 2] + [0.0])
+    ax.set_yscale("log")
+    top = 2.0 * max(peak, c_lim)
+    bottom = 1e-3 * (peak if peak > 0.0 else c_lim)
+    ax.set_ylim(bottom, top)
+    ax.grid(True, which="minor", alpha=0.15)
+
+
+def _legend_outside(ax: Axes, below: bool = False) -> None:
+    """Legend right of (or below) the axes, where it cannot hide an obstacle."""
+    if below:
+        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncols=2,
+                  borderaxespad=0.0)
+    else:
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+
+
+def _track_line(ax: Axes, y_final: float) -> None:
+    ax.axhline(y_final, color=TRACK, ls="-.", lw=1.0, label=f"track line y = y_f = {y_final:g} m")
+
+
+def _mark_undefined(ax: Axes, x: np.ndarray, undefined: np.ndarray, label: str,
+                    where: float = 0.04) -> None:
+    """Red crosses at the bottom (or top) edge where a value is undefined (None / inf)."""
+    if not np.any(undefined):
+        return
+    ax.plot(x[undefined], np.full(int(np.sum(undefined)), where), ls="none", marker="x",
+            color="tab:red", ms=7, mew=1.6, label=label, transform=ax.get_xaxis_transform(),
+            clip_on=False)
+
+
+# ----------------------------------------------------------------------------- flights
+
+
+def _trajectories(ax: Axes, plan: Plan, result: SimulationResult) -> None:
+    tr = result.trace
+    x_end = float(max(np.max(tr.x), 1.0))
+    xs = np.linspace(0.0, x_end, 800)
+    ax.plot(tr.leader_x, tr.leader_y, color=LEADER, lw=1.8, label="leader")
+    ax.plot(tr.x, tr.y, color=FOLLOWER, lw=1.8, label="follower")
+    ax.plot(xs, _path_y(xs, result.k, plan.y_final), color=DESIRED, ls="--", lw=1.0,
+            label="planned path y(x) [1]")
+    _track_line(ax, plan.y_final)
+    ax.plot([tr.x[0]], [tr.y[0]], "o", color=FOLLOWER, ms=5)
+    ax.plot([tr.leader_x[0]], [tr.leader_y[0]], "o", color=LEADER, ms=5)
+    t_slot, label = _slot_time(plan, result)
+    if t_slot is not None:
+        xl = float(plan.leader.x(t_slot))
+        ax.plot([xl], [plan.scenario.leader_y0], "s", color=LEADER, ms=6, mfc="white",
+                label=f"leader at t = {t_slot:.2f} s")
+        ax.plot(*_slot(plan, t_slot), "*", color=SLOT, ms=13, mec="black", mew=0.6, zorder=5,
+                label=label)
+    _draw_obstacles(ax, plan.scenario.obstacles)
+    ax.set_xlabel("X (m), along the leader's course")
+    ax.set_ylabel("Y (m), to the leader's left")
+
+
+def write_flight_figures(out_dir: Path, plan: Plan, result: SimulationResult,
+                         prefix: str) -> list[Path]:
+    """The figures of one flight (Case 1, Case 2, Case 4), one per file, in this order:
+
+    {prefix}_trajectories, [{prefix}_obstacles: zoomed on them, only with obstacles],
+    _heading, _speed, _vfx_vs_error, _curvature, _acceleration (two panels), _closing_distance,
+    and for the kinematic model also _airspeed, _groundspeed, _course (desired vs actual).
+    """
+    from .guidance.speed import along_track_speed
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    s, tr = plan.scenario, result.trace
+    context = _run_context(plan, result)
+    paths: list[Path] = []
+
+    def name(what: str) -> Path:
+        return out_dir / f"{prefix}_{what}.png"
+
+    def arrival_line(ax: Axes) -> None:
+        if result.reached and result.engagement_time_actual is not None:
+            ax.axvline(result.engagement_time_actual, color=SLOT, ls=":", lw=1.2,
+                       label=f"arrival {result.engagement_time_actual:.2f} s")
+
+    # Trajectories (and, with obstacles, a view zoomed on them: the full flight is long).
+    fig, ax = _figure()
+    _trajectories(ax, plan, result)
+    _title(ax, f"{prefix}: leader and follower trajectories", context)
+    ax.legend(fontsize=8, loc="best")
+    paths.append(_save(fig, name("trajectories")))
+    if s.obstacles:
+        fig, ax = _figure((9.5, 4.5))
+        _trajectories(ax, plan, result)
+        _zoom_on_obstacles(ax, plan)
+        _title(ax, f"{prefix}: trajectories near the obstacles (axes not to scale)",
+               f"{context}; {_clearance_text(result)}")
+        _legend_outside(ax)
+        paths.append(_save(fig, name("obstacles")))
+
+    # Heading vs time.
+    fig, ax = _figure()
+    ax.plot(tr.t, tr.heading_deg, color=FOLLOWER, lw=1.6, label="follower heading ψ")
+    ax.axhline(90.0, color=LEADER, ls="--", lw=1.0, label="leader heading ψ_l = 90°")
+    arrival_line(ax)
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("heading ψ (deg, clockwise from +Y)")
+    _title(ax, f"{prefix}: follower heading", context)
+    ax.legend(fontsize=8)
+    paths.append(_save(fig, name("heading")))
+
+    # Speed vs time (the leader's too: it varies in Case 4).
+    fig, ax = _figure()
+    ax.plot(tr.t, tr.speed, color=FOLLOWER, lw=1.6, label="follower ground speed v_f")
+    ax.plot(tr.t, np.broadcast_to(plan.leader.velocity(tr.t), tr.t.shape), color=LEADER,
+            ls="--", lw=1.2, label="leader speed v_l")
+    ax.axhline(s.follower.stall_speed, color=LIMIT, ls=":", lw=1.2,
+               label=f"stall speed {s.follower.stall_speed:g} m/s")
+    if float(np.max(tr.speed)) > 0.8 * s.follower.max_speed:
+        ax.axhline(s.follower.max_speed, color=LIMIT, ls="-.", lw=1.2,
+                   label=f"max speed {s.follower.max_speed:g} m/s")
+    arrival_line(ax)
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("speed (m/s)")
+    _title(ax, f"{prefix}: follower speed", context)
+    ax.legend(fontsize=8)
+    paths.append(_save(fig, name("speed")))
+
+    # v_fx vs along-track error [19].
+    fig, ax = _figure()
+    g = s.guidance
+    v_l = np.broadcast_to(plan.leader.velocity(tr.t), tr.t.shape)
+    ax.plot(tr.along_track_error, tr.v_fx, color=FOLLOWER, lw=1.6, label="follower v_fx")
+    ax.plot(tr.along_track_error, along_track_speed(tr.along_track_error, v_l, g.speed_advantage,
+                                                    g.kv),
+            color=DESIRED, ls="--", lw=1.0, label="speed profile [19]")
+    ax.plot([tr.along_track_error[0]], [tr.v_fx[0]], "o", color=FOLLOWER, ms=5, label="start")
+    ax.axvline(0.0, color=TRACK, lw=0.8)
+    ax.set_xlabel("along-track error x_d − x (m)")
+    ax.set_ylabel("along-track speed v_fx (m/s)")
+    _title(ax, f"{prefix}: v_fx vs along-track error (r = {g.speed_advantage:g}, "
+               f"k_v = {g.kv:g})", context)
+    ax.legend(fontsize=8)
+    paths.append(_save(fig, name("vfx_vs_error")))
+
+    # Curvature along the path, with the turn limit 1/R_min [18].
+    fig, ax = _figure()
+    x_end = float(max(np.max(tr.x), 1.0))
+    xs = np.linspace(0.0, x_end, 2000)
+    c_lim = 1.0 / s.follower.min_turn_radius
+    if result.model != "ideal":
+        ax.plot(tr.x, tr.curvature, color=FOLLOWER, lw=1.2, label="flown |dχ/dt| / v_g")
+    ax.plot(xs, _path_curvature(xs, result.k, plan.y_final), color=DESIRED,
+            ls="-" if result.model == "ideal" else "--", lw=1.4, label="path curvature C(x) [9]")
+    ax.axhline(c_lim, color=LIMIT, ls="-.", lw=1.2,
+               label=f"1/R_min = {c_lim:.4f} 1/m (R_min = {s.follower.min_turn_radius:g} m)")
+    _curvature_scale(ax, c_lim)
+    ax.set_xlabel("X (m)")
+    ax.set_ylabel("curvature (1/m), log scale")
+    _title(ax, f"{prefix}: curvature along the path", context)
+    ax.legend(fontsize=8)
+    paths.append(_save(fig, name("curvature")))
+
+    # Lateral and longitudinal acceleration (two panels, shared time axis).
+    fig, (ax1, ax2) = _figure((7.0, 6.0), 2, 1, sharex=True)
+    ax1.plot(tr.t, tr.lateral_accel, color=FOLLOWER, lw=1.3)
+    ax1.set_ylabel("lateral accel. (m/s²)")
+    _title(ax1, f"{prefix}: lateral and longitudinal acceleration", context)
+    ax2.plot(tr.t, tr.longitudinal_accel, color="tab:purple", lw=1.3)
+    ax2.set_ylabel("longitudinal accel. (m/s²)")
+    ax2.set_xlabel("time t (s)")
+    for ax in (ax1, ax2):
+        arrival_line(ax)
+    if ax1.get_legend_handles_labels()[0]:
+        ax1.legend(fontsize=8)
+    paths.append(_save(fig, name("acceleration")))
+
+    # Closing distance, log scale, with eps_p.
+    fig, ax = _figure()
+    d = np.where(tr.closing_distance > 0.0, tr.closing_distance, np.nan)
+    ax.semilogy(tr.t, d, color=FOLLOWER, lw=1.5, label="closing distance to the slot")
+    ax.axhline(g.position_tolerance, color=LIMIT, ls="-.", lw=1.2,
+               label=f"ε_p = {g.position_tolerance:g} m")
+    arrival_line(ax)
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("closing distance (m)")
+    ax.grid(True, which="minor", alpha=0.15)
+    _title(ax, f"{prefix}: closing distance", context)
+    ax.legend(fontsize=8)
+    paths.append(_save(fig, name("closing_distance")))
+
+    if result.model == "kinematic" and tr.extra:
+        paths.extend(_kinematic_figures(out_dir, plan, result, prefix, context, arrival_line))
+    return paths
+
+
+def _kinematic_figures(out_dir: Path, plan: Plan, result: SimulationResult, prefix: str,
+                       context: str, arrival_line) -> list[Path]:
+    """The paper's Case 2 figures: airspeed, ground speed and course, desired vs actual."""
+    tr, ex, f = result.trace, result.trace.extra, plan.scenario.follower
+    paths: list[Path] = []
+    specs = [
+        ("airspeed", "airspeed V_a (m/s)", ex.get("airspeed_cmd"), ex.get("airspeed"),
+         "desired V_a,d [47]-[48]", "actual V_a"),
+        ("groundspeed", "ground speed v_g (m/s)", ex.get("groundspeed_cmd"), tr.speed,
+         "desired v_g,d [46]", "actual v_g"),
+    ]
+    for what, ylabel, desired, actual, l_des, l_act in specs:
+        if desired is None or actual is None:
+            continue
+        fig, ax = _figure()
+        ax.plot(tr.t, desired, color=DESIRED, ls="--", lw=1.2, label=l_des)
+        ax.plot(tr.t, actual, color=FOLLOWER, lw=1.5, label=l_act)
+        if what == "airspeed":
+            ax.axhline(f.stall_speed, color=LIMIT, ls=":", lw=1.2,
+                       label=f"stall speed {f.stall_speed:g} m/s")
+        arrival_line(ax)
+        ax.set_xlabel("time t (s)")
+        ax.set_ylabel(ylabel)
+        _title(ax, f"{prefix}: {what.replace('groundspeed', 'ground speed')}, desired and actual",
+               context)
+        ax.legend(fontsize=8)
+        paths.append(_save(fig, out_dir / f"{prefix}_{what}.png"))
+
+    course_cmd = ex.get("course_cmd_deg")
+    if course_cmd is not None:
+        actual = tr.heading_deg
+        # The command is an angle: show it on the same branch as the flown course.
+        desired = actual + (np.asarray(course_cmd) - actual + 180.0) % 360.0 - 180.0
+        fig, ax = _figure()
+        ax.plot(tr.t, desired, color=DESIRED, ls="--", lw=1.2, label="desired course χ_d")
+        ax.plot(tr.t, actual, color=FOLLOWER, lw=1.5, label="actual course χ")
+        ax.axhline(90.0, color=LEADER, ls=":", lw=1.0, label="leader course 90°")
+        arrival_line(ax)
+        ax.set_xlabel("time t (s)")
+        ax.set_ylabel("course χ (deg, clockwise from +Y)")
+        _title(ax, f"{prefix}: course, desired and actual", context)
+        ax.legend(fontsize=8)
+        paths.append(_save(fig, out_dir / f"{prefix}_course.png"))
+    return paths
+
+
+# -------------------------------------------------------------------------- comparisons
+
+
+def write_comparison_figure(out_dir: Path, plan: Plan,
+                            runs: list[tuple[str, Plan, SimulationResult]],
+                            name: str) -> list[Path]:
+    """Several runs overlaid (Case 1 at three t_f, the Lee comparison, Case 3 flights).
+
+    `plan` supplies the common geometry (leader, track line, obstacles); each run's own plan
+    and result give its planned path (k = result.k, so Lee's constant is drawn for Lee).
+    Files, in this order: {name}_trajectories, [{name}_obstacles: zoomed on them, only with
+    obstacles], {name}_curvature (along the path), {name}_speed, {name}_heading,
+    {name}_turn_rate.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    s = plan.scenario
+    colours = [RUN_COLOURS[i % len(RUN_COLOURS)] for i in range(len(runs))]
+    paths: list[Path] = []
+
+    def label(text: str, result: SimulationResult) -> str:
+        if result.reached and result.engagement_time_actual is not None:
+            return f"{text} (arrived {result.engagement_time_actual:.2f} s)"
+        return f"{text} (slot not reached)"
+
+    # Trajectories: all followers, their planned paths, one leader, obstacles, track line.
+    longest = max((r for _, _, r in runs), key=lambda r: float(r.trace.t[-1]), default=None)
+
+    def trajectories(ax: Axes, zoom: bool) -> None:
+        if longest is not None:
+            ax.plot(longest.trace.leader_x, longest.trace.leader_y, color="black", lw=1.6,
+                    label="leader")
+        for (text, run_plan, result), c in zip(runs, colours, strict=True):
+            tr = result.trace
+            run_label = label(text, result)
+            if zoom and result.min_obstacle_clearance is not None:
+                run_label += f", {_clearance_text(result)}"
+            ax.plot(tr.x, tr.y, color=c, lw=1.7, label=run_label)
+            xs = np.linspace(0.0, float(max(np.max(tr.x), 1.0)), 1500)
+            ax.plot(xs, _path_y(xs, result.k, run_plan.y_final), color=c, ls="--", lw=0.9,
+                    alpha=0.8)
+            t_slot, _ = _slot_time(run_plan, result)
+            if t_slot is not None and result.reached:
+                ax.plot(*_slot(run_plan, t_slot), "*", color=c, ms=12, mec="black", mew=0.5,
+                        zorder=5)
+        ax.plot([], [], color="0.3", ls="--", lw=0.9, label="planned paths y(x) [1] (dashed)")
+        if not zoom:
+            ax.plot([], [], "*", color="0.6", ms=10, mec="black", mew=0.5, ls="none",
+                    label="slot at arrival")
+        _track_line(ax, plan.y_final)
+        _draw_obstacles(ax, s.obstacles)
+        ax.set_xlabel("X (m), along the leader's course")
+        ax.set_ylabel("Y (m), to the leader's left")
+
+    context = (f"{len(runs)} runs; leader from ({s.leader_x0:g}, {s.leader_y0:g}) m "
+               f"at {s.leader_speed:g} m/s")
+    fig, ax = _figure((8.0, 5.0))
+    trajectories(ax, zoom=False)
+    _title(ax, f"{name}: trajectories", context)
+    ax.legend(fontsize=8, loc="best")
+    paths.append(_save(fig, out_dir / f"{name}_trajectories.png"))
+    if s.obstacles:
+        fig, ax = _figure((9.0, 6.5))
+        trajectories(ax, zoom=True)
+        _zoom_on_obstacles(ax, plan)
+        _title(ax, f"{name}: trajectories near the obstacles (axes not to scale)", context)
+        _legend_outside(ax, below=True)
+        paths.append(_save(fig, out_dir / f"{name}_obstacles.png"))
+
+    # Curvature along the path.
+    fig, ax = _figure()
+    for (text, run_plan, result), c in zip(runs, colours, strict=True):
+        tr = result.trace
+        if result.model == "ideal":
+            xs = np.linspace(0.0, float(max(np.max(tr.x), 1.0)), 2000)
+            ax.plot(xs, _path_curvature(xs, result.k, run_plan.y_final), color=c, lw=1.4,
+                    label=text)
+        else:
+            ax.plot(tr.x, tr.curvature, color=c, lw=1.2, label=text)
+    c_lim = 1.0 / s.follower.min_turn_radius
+    ax.axhline(c_lim, color=LIMIT, ls="-.", lw=1.2, label=f"1/R_min = {c_lim:.4f} 1/m")
+    _curvature_scale(ax, c_lim)
+    ax.set_xlabel("X (m)")
+    ax.set_ylabel("curvature (1/m), log scale")
+    _title(ax, f"{name}: curvature along the path")
+    ax.legend(fontsize=8)
+    paths.append(_save(fig, out_dir / f"{name}_curvature.png"))
+
+    # Speed, heading and turn rate vs time.
+    series = [
+        ("speed", "follower ground speed (m/s)", lambda tr: tr.speed),
+        ("heading", "follower heading ψ (deg, clockwise from +Y)", lambda tr: tr.heading_deg),
+        ("turn_rate", "follower turn rate (deg/s)", lambda tr: tr.turn_rate_deg_s),
+    ]
+    for what, ylabel, get in series:
+        fig, ax = _figure()
+        for (text, _run_plan, result), c in zip(runs, colours, strict=True):
+            tr = result.trace
+            ax.plot(tr.t, get(tr), color=c, lw=1.4, label=label(text, result))
+            if result.reached and result.engagement_time_actual is not None:
+                ax.axvline(result.engagement_time_actual, color=c, ls=":", lw=1.0)
+        if what == "speed" and longest is not None:
+            t = longest.trace.t
+            ax.plot(t, np.broadcast_to(plan.leader.velocity(t), t.shape), color="black", ls="--",
+                    lw=1.0, label="leader speed")
+        if what == "heading":
+            ax.axhline(90.0, color="black", ls="--", lw=1.0, label="leader heading 90°")
+        ax.set_xlabel("time t (s)")
+        ax.set_ylabel(ylabel)
+        _title(ax, f"{name}: {what.replace('_', ' ')} (dotted: arrival)")
+        ax.legend(fontsize=8)
+        paths.append(_save(fig, out_dir / f"{name}_{what}.png"))
+    return paths
+
+
+# ---------------------------------------------------------------------- limiting paths
+
+
+def write_limiting_paths_figure(out_dir: Path, plan: Plan, name: str) -> Path:
+    """The two limiting paths k_l, k_u [52] of every obstacle, drawn against it.
+
+    Solid: the square test (the paper's); dashed: the exact clearance test. The limits live in
+    the mirrored frame, but the path y_f (1 - e^(-x/k)) and the scenario's obstacles are the
+    un-mirrored ones, so they are drawn as they are.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    s = plan.scenario
+    obstacles = s.obstacles
+    square = plan.obstacle_limits_square or plan.obstacle_limits
+    exact = plan.obstacle_limits_exact
+    x_end = max([o.x + o.radius for o in obstacles] + [100.0]) * 1.3
+    xs = np.linspace(0.0, x_end, 1200)
+
+    fig, ax = _figure((10.5, 5.0))
+    colours = [RUN_COLOURS[i % len(RUN_COLOURS)] for i in range(len(obstacles))]
+    tag = (lambda i: f"O{i + 1}") if len(obstacles) > 1 else (lambda i: "obstacle")
+    notes: list[str] = []
+    for i, c in enumerate(colours):
+        sq = square[i] if i < len(square) else None
+        ex = exact[i] if i < len(exact) else None
+        if sq is None or not sq.hindrance:
+            notes.append(f"{tag(i)}: no hindrance ({sq.reason if sq else 'no limits'})")
+            continue
+        for side, k in (("k_l", sq.k_l), ("k_u", sq.k_u)):
+            if k is None:
+                notes.append(f"{tag(i)}: {side} unavailable")
+                continue
+            ax.plot(xs, _path_y(xs, k, plan.y_final), color=c, lw=1.6,
+                    label=f"{tag(i)} {side} = {k:.2f} m (square)")
+        if ex is not None and ex.hindrance:
+            for side, k in (("k_l", ex.k_l), ("k_u", ex.k_u)):
+                if k is not None:
+                    ax.plot(xs, _path_y(xs, k, plan.y_final), color=c, ls="--", lw=1.1,
+                            label=f"{tag(i)} {side} = {k:.2f} m (exact)")
+    if plan.k is not None and plan.feasible:
+        ax.plot(xs, _path_y(xs, plan.k, plan.y_final), color="black", ls=":", lw=1.4,
+                label=f"planned k = {plan.k:.2f} m")
+    _track_line(ax, plan.y_final)
+    _draw_obstacles(ax, obstacles, legend=False)
+    ax.plot(0.0, 0.0, "o", color="black", ms=5)
+    ax.set_xlim(0.0, x_end)
+    lo, hi = sorted((0.0, plan.y_final))
+    pad = 0.12 * max(abs(plan.y_final), 1.0)
+    ax.set_ylim(min(lo, *(o.y - o.radius for o in obstacles)) - pad if obstacles else lo - pad,
+                max(hi, *(o.y + o.radius for o in obstacles)) + pad if obstacles else hi + pad)
+    ax.set_xlabel("X (m), along the leader's course")
+    ax.set_ylabel("Y (m), to the leader's left")
+    t_sq = plan.feasible_engagement_time_square.describe(" s")
+    t_ex = plan.feasible_engagement_time_exact.describe(" s")
+    _title(ax, f"{name}: limiting paths per obstacle [52] (axes not to scale)",
+           f"achievable t_f ({s.guidance.obstacle_test} test): "
+           f"{plan.feasible_engagement_time.describe(' s')}")
+    footer = f"square test: t_f ∈ {t_sq}\nexact test:  t_f ∈ {t_ex}"
+    if notes:
+        footer += "\n" + "; ".join(notes)
+    ax.text(0.99, 0.02, footer, transform=ax.transAxes, ha="right", va="bottom", fontsize=7.5,
+            bbox=dict(boxstyle="round", facecolor="white", alpha=0.85, edgecolor="0.7"))
+    _legend_outside(ax)
+    return _save(fig, out_dir / f"{name}_limiting_paths.png")
+
+
+# -------------------------------------------------------------------------------- sweep
+
+
+def write_sweep_figure(out_dir: Path, k_values: Sequence[float],
+                       error_pct: Sequence[float | None], name: str) -> Path:
+    """The paper's Figure 15: engagement-time error e_t [50] (%) vs k; crosses: not reached."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    k = _array(k_values)
+    e = _array(error_pct)
+    if k.shape != e.shape:
+        raise ValueError(f"k_values ({k.size}) and error_pct ({e.size}) differ in length")
+    order = np.argsort(k)
+    k, e = k[order], e[order]
+    fig, ax = _figure()
+    ax.plot(k, e, "o-", color=FOLLOWER, lw=1.4, ms=4, label="e_t = 100 (t_f,actual − t_f)/t_f")
+    ax.axhline(0.0, color="0.3", lw=0.8)
+    _mark_undefined(ax, k, np.isnan(e), "slot not reached")
+    ax.set_xlabel("spatial guidance constant k (m)")
+    ax.set_ylabel("engagement-time error e_t (%)")
+    reached = e[~np.isnan(e)]
+    context = (f"{reached.size} of {e.size} runs reached the slot"
+               + (f"; |e_t| ≤ {np.max(np.abs(reached)):.3g} %" if reached.size else ""))
+    _title(ax, f"{name}: engagement-time error vs k", context)
+    ax.legend(fontsize=8)
+    return _save(fig, out_dir / f"{name}_sweep.png")
+
+
+# -------------------------------------------------------------------------- feasibility
+
+_PARAM_LABELS = {
+    "y_final": ("y_f", "m"), "y_f": ("y_f", "m"), "forward_clearance": ("f_c", "m"),
+    "f_c": ("f_c", "m"), "k": ("k", "m"), "kv": ("k_v", "m"), "k_v": ("k_v", "m"),
+    "leader_speed": ("v_l", "m/s"), "v_l": ("v_l", "m/s"), "v_stall": ("v_stall", "m/s"),
+    "stall_speed": ("v_stall", "m/s"), "r": ("r", ""), "position_tolerance": ("ε_p", "m"),
+}
+
+
+def _params_text(params: dict) -> str:
+    parts = []
+    for key, value in params.items():
+        sym, unit = _PARAM_LABELS.get(key, (key, ""))
+        if isinstance(value, float | int) and not isinstance(value, bool):
+            parts.append(f"{sym} = {value:g}{(' ' + unit) if unit else ''}")
+        else:
+            parts.append(f"{sym} = {value}")
+    return ", ".join(parts)
+
+
+def _curve(ax: Axes, x: Sequence[Any], y: Sequence[Any], colour: str, label: str,
+           undefined_label: str) -> None:
+    xa, ya = _array(x), _array(y)
+    n = min(xa.size, ya.size)
+    xa, ya = xa[:n], ya[:n]
+    ax.plot(xa, ya, "o-", color=colour, lw=1.5, ms=3.5, label=label)
+    _mark_undefined(ax, xa, np.isnan(ya) & ~np.isnan(xa), undefined_label, where=0.96)
+
+
+def write_feasibility_figures(out_dir: Path, curves: dict) -> list[Path]:
+    """The paper's Figures 7 and 8 (feasible leader initial positions [34]-[38]).
+
+    Figure 7: x_l0,max vs r (Algorithm 2) | follower maximum speed vs r.
+    Figure 8: x_l0,min vs r [37]-[38] | x_l0,min vs v_stall.
+    None / inf in a curve is a gap, marked with a cross at the top edge.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    params = dict(curves.get("params") or {})
+    ptext = _params_text(params)
+    r = curves.get("r", [])
+    paths: list[Path] = []
+
+    fig, (a, b) = _figure(WIDE, 1, 2)
+    _curve(a, r, curves.get("x_l0_max", []), "tab:blue", "x_l0,max (Algorithm 2)",
+           "no feasible x_l0")
+    a.set_xlabel("speed-advantage factor r")
+    a.set_ylabel("x_l0,max (m)")
+    a.set_title("(a) largest leader initial position x_l0,max vs r", fontsize=10)
+    a.legend(fontsize=8)
+    _curve(b, r, curves.get("follower_max_speed", []), FOLLOWER, "follower maximum speed",
+           "undefined")
+    b.set_xlabel("speed-advantage factor r")
+    b.set_ylabel("follower maximum speed (m/s)")
+    b.set_title("(b) follower maximum speed vs r", fontsize=10)
+    b.legend(fontsize=8)
+    fig.suptitle("Fig. 7: feasible leader initial positions, upper bound (Algorithm 2)"
+                 + (f"\n{ptext}" if ptext else ""), fontsize=10.5)
+    paths.append(_save(fig, out_dir / "fig7_leader_x0_max.png"))
+
+    fig, (a, b) = _figure(WIDE, 1, 2)
+    _curve(a, r, curves.get("x_l0_min_vs_r", []), "tab:blue", "x_l0,min (stall bound [38])",
+           "no feasible x_l0")
+    a.set_xlabel("speed-advantage factor r")
+    a.set_ylabel("x_l0,min (m)")
+    a.set_title("(a) smallest leader initial position x_l0,min vs r", fontsize=10)
+    a.legend(fontsize=8)
+    _curve(b, curves.get("v_stall", []), curves.get("x_l0_min_vs_v_stall", []), "tab:purple",
+           "x_l0,min (stall bound [38])", "no feasible x_l0")
+    b.set_xlabel("stall speed v_stall (m/s)")
+    b.set_ylabel("x_l0,min (m)")
+    b.set_title("(b) x_l0,min vs stall speed", fontsize=10)
+    b.legend(fontsize=8)
+    fig.suptitle("Fig. 8: feasible leader initial positions, lower bound (stall [35]-[38])"
+                 + (f"\n{ptext}" if ptext else ""), fontsize=10.5)
+    paths.append(_save(fig, out_dir / "fig8_leader_x0_min.png"))
+    return paths

@@ -1,0 +1,109 @@
+"""The commands and exit codes of interfaces.md, run as a user would (subprocess)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = sorted((ROOT / "configs" / "paper").glob("*.toml"))
+PLAN_KEYS = {
+    "y_final", "k", "k_min", "k_min_heading", "k_min_curvature", "engagement_time",
+    "engagement_time_min", "feasible_k", "feasible_engagement_time", "kv_min",
+    "initial_heading_deg", "max_curvature", "leader_x0_min", "leader_x0_max", "warnings",
+}
+SIM_KEYS = {
+    "model", "k", "engagement_time", "reached", "engagement_time_actual",
+    "engagement_time_error_s", "engagement_time_error_pct", "terminal_distance", "max_curvature",
+    "max_turn_rate_deg_s", "min_speed", "max_speed", "min_obstacle_clearance",
+}
+
+
+def companion(*args, timeout=120):
+    return subprocess.run(
+        [sys.executable, "-m", "companion", *map(str, args)], capture_output=True, text=True,
+        timeout=timeout, cwd=ROOT,
+    )
+
+
+def test_plan_json_has_every_key_of_interfaces_md():
+    p = companion("plan", ROOT / "configs/paper/case1-60.toml", "--json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert PLAN_KEYS <= out.keys()
+    assert out["k"] == pytest.approx(81.254, abs=5e-4)
+    assert out["feasible_engagement_time"][0][1] is None  # +inf is null
+
+
+def test_plan_infeasible_time_exits_3_and_lists_the_set():
+    p = companion("plan", ROOT / "configs/paper/case3-one-obstacle.toml", "--engagement-time", "100")
+    assert p.returncode == 3
+    assert "[42.186 s, 69.699 s] U [169.995 s, inf)" in p.stderr
+
+
+def test_plan_bad_engagement_time_argument_exits_2():
+    p = companion("plan", ROOT / "configs/paper/case1-60.toml", "--engagement-time", "soon")
+    assert p.returncode == 2
+
+
+@pytest.mark.parametrize(
+    "body, key",
+    [
+        ("[formation]\nengagment_time = 60.0\n", "formation.engagment_time"),
+        ("[guidance]\nkv = -1.0\n", "guidance.kv"),
+        ("[guidance]\nobstacle_test = \"round\"\n", "guidance.obstacle_test"),
+        ("[scenaro]\nleader_x0 = 1.0\n", "scenaro"),
+        ("[[obstacles]]\nx = 1.0\ny = 2.0\n", "obstacles[0].radius"),
+        ("[mavlink]\nrate_hz = \"fast\"\n", "mavlink.rate_hz"),
+        ("this is not toml", "CONFIG"),
+    ],
+)
+def test_invalid_config_exits_2_naming_the_key(tmp_path, body, key):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(body)
+    p = companion("plan", cfg)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and key in lines[0] and "Traceback" not in p.stderr
+
+
+def test_missing_config_file_exits_2(tmp_path):
+    p = companion("plan", tmp_path / "nope.toml")
+    assert p.returncode == 2 and "nope.toml" in p.stderr
+
+
+@pytest.mark.parametrize("config", PAPER, ids=lambda p: p.stem)
+def test_every_paper_config_plans_and_simulates(config):
+    p = companion("plan", config, "--json")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["feasible"]
+    s = companion("simulate", config, "--model", "ideal", "--json")
+    assert s.returncode == 0, s.stderr
+    out = json.loads(s.stdout)
+    assert SIM_KEYS <= out.keys() and out["reached"]
+
+
+def test_simulate_kinematic_case2_json():
+    s = companion("simulate", ROOT / "configs/paper/case2.toml", "--model", "kinematic", "--json")
+    assert s.returncode == 0, s.stderr
+    out = json.loads(s.stdout)
+    assert SIM_KEYS <= out.keys()
+    assert out["model"] == "kinematic" and out["reached"]
+    assert abs(out["engagement_time_error_pct"]) <= 0.2
+
+
+def test_simulate_lee_reports_side_by_side():
+    s = companion("simulate", ROOT / "configs/paper/lee-comparison.toml", "--guidance", "lee", "--json")
+    assert s.returncode == 0, s.stderr
+    out = json.loads(s.stdout)
+    assert len(out["comparison"]) == 3
+    assert {"reached", "engagement_time_actual", "max_turn_rate_deg_s", "min_obstacle_clearance"} <= (
+        out["comparison"][0].keys())
+
+
+def test_simulate_human_output_is_a_result_line():
+    s = companion("simulate", ROOT / "configs/paper/case1-100.toml")
+    assert s.returncode == 0
+    assert "reached formation at t = 100.000 s" in s.stdout
