@@ -175,7 +175,11 @@ class _Engaged:
     arrival: float | None = None
     min_distance: float = math.inf
     distance_at_tf: float | None = None
-    max_turn_rate: float = 0.0
+    max_turn_rate: float = 0.0  # deg/s, of the follower's course over ground
+    min_speed: float = math.inf
+    max_speed: float = 0.0
+    min_clearance: float = math.inf
+    last_course: tuple[float, float] | None = None  # (time, rad)
 
 
 @dataclass
@@ -438,6 +442,7 @@ class Engagement:
         climb = max(-self.settings.max_climb, min(self.settings.max_climb, climb))
         distance = math.hypot(x_d - x, y_f - y)
         out: list[Output] = []
+        self._track_flight(eng, f, x, y)
         eng.min_distance = min(eng.min_distance, distance)
         if eng.distance_at_tf is None and now >= t_plan:
             eng.distance_at_tf = distance
@@ -478,6 +483,21 @@ class Engagement:
             )
         )
         return out
+
+    def _track_flight(self, eng: _Engaged, f: Fix, x: float, y: float) -> None:
+        """Speeds, course rate and obstacle clearance actually flown (for the summary)."""
+        speed = math.hypot(f.v_north, f.v_east)
+        eng.min_speed = min(eng.min_speed, speed)
+        eng.max_speed = max(eng.max_speed, speed)
+        if speed > 1.0:
+            course = math.atan2(f.v_east, f.v_north)
+            if eng.last_course is not None and f.time > eng.last_course[0]:
+                d = (course - eng.last_course[1] + math.pi) % (2 * math.pi) - math.pi
+                rate = abs(math.degrees(d)) / (f.time - eng.last_course[0])
+                eng.max_turn_rate = max(eng.max_turn_rate, rate)
+            eng.last_course = (f.time, course)
+        for o in eng.plan.scenario.obstacles:
+            eng.min_clearance = min(eng.min_clearance, math.hypot(x - o.x, y - o.y) - o.radius)
 
     def _stop(self, now: float, reason: str) -> list[Output]:
         out: list[Output] = []
@@ -530,6 +550,12 @@ class Engagement:
             else None,
             "distance_at_planned_time": eng.distance_at_tf if eng else None,
             "max_curvature": plan.max_curvature if plan else None,
+            "max_turn_rate_deg_s": eng.max_turn_rate if eng else None,
+            "min_speed": eng.min_speed if eng and math.isfinite(eng.min_speed) else None,
+            "max_speed": eng.max_speed if eng else None,
+            "min_obstacle_clearance": (
+                eng.min_clearance if eng and math.isfinite(eng.min_clearance) else None
+            ),
             "setpoints_sent": self.setpoints_sent,
             "refusal": self.refusal,
             "end_reason": self.end_reason,

@@ -152,7 +152,7 @@ class LinkStats:
 class Recorder(Protocol):
     """What Link needs from a recorder (``recorder.TlogRecorder`` satisfies it)."""
 
-    def record(self, msgbuf: bytes) -> None: ...
+    def record(self, msgbuf: bytes, when: float | None = None) -> None: ...
 
 
 class Link:
@@ -362,7 +362,7 @@ class Link:
             return
         st.frames_received += 1
         if self._recorder is not None:
-            self._recorder.record(m.get_msgbuf())
+            self._recorder.record(m.get_msgbuf(), t)
         src = m.get_srcSystem()
         if src == self.source_system and m.get_srcComponent() == self.source_component:
             st.self_echo += 1  # our own frame reflected by a router/broadcast

@@ -95,15 +95,19 @@ class TlogRecorder(_Flushing):
     def _file(self) -> BinaryIO:
         return self._f
 
-    def record(self, msgbuf: bytes | bytearray) -> None:
-        """Write one frame stamped with the wall clock now."""
+    def record(self, msgbuf: bytes | bytearray, when: float | None = None) -> None:
+        """Write one frame stamped `when` (the link's receive time), else the wall clock now.
+
+        Stamping a received frame with the very time the service used for it is what lets
+        a replay feed the engagement core the same inputs, bit for bit.
+        """
         if self.closed:
             return
-        now = self._clock()
-        usec = int(now * 1e6) if math.isfinite(now) and now > 0 else 0
+        now = self._clock() if when is None else when
+        usec = round(now * 1e6) if math.isfinite(now) and now > 0 else 0
         self._f.write(_TS.pack(usec) + bytes(msgbuf))
         self.records += 1
-        self._after_write(now)
+        self._after_write(self._clock() if when is not None else now)
 
     def close(self) -> None:
         if not self.closed:

@@ -1,0 +1,475 @@
+"""The asyncio runner: MAVLink links <-> the engagement core, on the telemetry clock.
+
+Data flows one way: link -> typed telemetry (link.telemetry) -> local frame (geo) ->
+engagement core (engagement.py, pure) -> actions -> MAVLink (link.commands) -> link.
+This module owns every socket, task, signal and file; the core owns every decision.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import signal
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TextIO
+
+from .clock import TelemetryClock
+from .config import Config
+from .engagement import (
+    ACTIVE,
+    Engagement,
+    EngagementSettings,
+    FollowerFix,
+    FollowerMode,
+    FollowerWind,
+    LeaderFix,
+    ModeCommand,
+    Notice,
+    Setpoint,
+    State,
+    Stop,
+    Tick,
+    Transition,
+)
+from .estimator import Fix
+from .geo import LocalFrame
+from .link import commands as cmd
+from .link.connection import LinkSet, open_links
+from .link.recorder import EventLog, TlogRecorder
+from .link.telemetry import (
+    CommandAck,
+    PositionSample,
+    StatusText,
+    TelemetryDecoder,
+    VehicleStatus,
+    WindSample,
+)
+
+EXIT_OK, EXIT_ERROR, EXIT_INFEASIBLE = 0, 1, 3
+
+# MAVLink message ids we ask for (common.xml); interval requests as ArduPilot understands
+# them (MAV_CMD_SET_MESSAGE_INTERVAL, GCS_Common.cpp handle_command_set_message_interval).
+MSG_GLOBAL_POSITION_INT = 33
+MSG_WIND = 168
+WIND_INTERVAL_US = 1_000_000  # ArduPilot streams WIND in EXTRA3, 1-2 Hz by default
+
+# ArduPlane GUIDED slew commands are sent on change and refreshed at least this often
+# (telemetry seconds), like MAVProxy's guided-mode helpers resend targets.
+ARDUPLANE_REFRESH_S = 1.0
+ARDUPLANE_COURSE_STEP_DEG = 0.2
+ARDUPLANE_SPEED_STEP = 0.05
+ARDUPLANE_ALT_STEP = 0.5
+
+SEVERITY = {"info": 6, "warning": 4, "critical": 2}  # MAV_SEVERITY_*
+
+
+@dataclass
+class _PlaneOutput:
+    """What was last sent to an ArduPlane follower, to send only on change."""
+
+    course: float = math.nan
+    airspeed: float = math.nan
+    altitude: float = math.nan
+    sent_at: float = -math.inf
+
+
+@dataclass
+class ServiceReport:
+    exit_code: int
+    summary: dict[str, Any]
+    events: list[dict[str, Any]] = field(default_factory=list)
+
+
+class Service:
+    """One engagement over MAVLink. `await Service(cfg).run()` returns a ServiceReport."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        monotonic: Callable[[], float] = time.monotonic,
+        wall: Callable[[], float] = time.time,
+        status: TextIO | None = sys.stderr,
+        status_period_s: float = 0.5,
+        install_signals: bool = True,
+    ) -> None:
+        self.cfg = cfg
+        m = cfg.mavlink
+        self.settings = EngagementSettings(
+            rate_hz=m.rate_hz,
+            takeover=m.takeover,
+            leader_timeout=m.leader_timeout,
+            failsafe_hold=m.failsafe_hold,
+            follower_timeout=m.follower_timeout,
+            failsafe_action=m.failsafe_action,
+            exit_action=m.exit_action,
+            altitude=m.altitude,
+            hold_after_arrival=m.hold_after_arrival,
+        )
+        self.core = Engagement(cfg.scenario, self.settings)
+        self.clock = TelemetryClock()
+        self.decoder = TelemetryDecoder()
+        self._monotonic, self._wall = monotonic, wall
+        self._status, self._status_period = status, status_period_s
+        self._install_signals = install_signals
+        self.frame: LocalFrame | None = None
+        self.links: LinkSet | None = None
+        self.recorder: TlogRecorder | None = None
+        self.events: EventLog | None = None
+        self.sender: cmd.CommandSender | None = None
+        self.follower_type: int | None = None
+        self.counts = {
+            "leader_fixes": 0,
+            "follower_fixes": 0,
+            "setpoints": 0,
+            "commands": 0,
+            "acks_denied": 0,
+            "stale_dropped": 0,
+        }
+        self.event_list: list[dict[str, Any]] = []
+        self._plane = _PlaneOutput()
+        self._done = asyncio.Event()
+        self._tasks: list[asyncio.Task] = []
+        self._first_time: float | None = None
+        self._last_status = -math.inf
+        self._stop_reason: str | None = None
+        self._mode_tasks: list[asyncio.Task] = []
+
+    def _receive_clock(self) -> float:
+        """Receive times: wall clock to the microsecond, exactly as the tlog stores them, so
+        a replay of the tlog gives the engagement core identical inputs."""
+        return round(self._wall() * 1e6) / 1e6
+
+    # ---------------------------------------------------------------- lifecycle
+
+    async def run(self) -> ServiceReport:
+        m = self.cfg.mavlink
+        if m.record:
+            self.recorder = TlogRecorder(m.record, wall_clock=self._wall)
+            self.events = EventLog.beside(m.record, wall_clock=self._wall)
+        try:
+            self.links = await open_links(
+                m.leader,
+                m.follower,
+                leader_sysid=m.leader_sysid,
+                follower_sysid=m.follower_sysid,
+                companion_sysid=m.source_system or None,
+                clock=self._receive_clock,
+                recorder=self.recorder,
+            )
+        except (OSError, ValueError) as exc:
+            self._log("error", text=f"cannot open links: {exc}")
+            self._close_records()
+            return ServiceReport(EXIT_ERROR, {"error": str(exc)}, self.event_list)
+        self.sender = cmd.CommandSender(self.links.follower)
+        self._log("start", leader=m.leader, follower=m.follower, output=m.output,
+                  config=self.cfg.source, config_text=self._config_text())
+        loop = asyncio.get_running_loop()
+        if self._install_signals:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                with contextlib.suppress(NotImplementedError, RuntimeError):
+                    loop.add_signal_handler(sig, self.request_stop, f"signal {sig.name}")
+        try:
+            for link in self.links.distinct():
+                self._tasks.append(asyncio.create_task(self._receive(link)))
+            self._tasks.append(asyncio.create_task(self._watchdog()))
+            self._tasks.append(asyncio.create_task(self._request_streams()))
+            if self.recorder is not None:
+                self._tasks.append(asyncio.create_task(self.recorder.run_periodic_flush()))
+            if self.events is not None:
+                self._tasks.append(asyncio.create_task(self.events.run_periodic_flush()))
+            await self._done.wait()
+            await self._finish()
+        finally:
+            if self._install_signals:
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    with contextlib.suppress(NotImplementedError, RuntimeError):
+                        loop.remove_signal_handler(sig)
+            for task in self._tasks:
+                task.cancel()
+            for task in self._tasks:
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
+            self.links.close()
+            self._close_records()
+        summary = self.summary()
+        if self._status is not None:
+            self._status.write("\n")
+            self._status.flush()
+        code = EXIT_OK
+        if self.core.refusal is not None:
+            code = EXIT_INFEASIBLE
+        elif self.core.state is State.FAILSAFE or (
+            self.core.end_reason and "lost" in self.core.end_reason and self._stop_reason is None
+        ):
+            code = EXIT_ERROR
+        return ServiceReport(code, summary, self.event_list)
+
+    def _config_text(self) -> str | None:
+        try:
+            with open(self.cfg.source, encoding="utf-8") as fh:
+                return fh.read()
+        except OSError:
+            return None
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """SIGINT/SIGTERM or a caller: stop commanding, command exit_action, end."""
+        if self._stop_reason is None:
+            self._stop_reason = reason
+            now = self.clock.now(self._receive_clock())
+            self._dispatch(self.core.handle(Stop(now, reason)))
+            self._done.set()
+
+    async def _finish(self) -> None:
+        # Give mode commands (exit/failsafe action) a chance to be acknowledged.
+        pending = [t for t in self._mode_tasks if not t.done()]
+        if pending:
+            await asyncio.wait(pending, timeout=2.0)
+        self._log("end", summary=self.summary())
+
+    def _close_records(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
+        if self.events is not None:
+            self.events.close()
+
+    # ------------------------------------------------------------------ receive
+
+    async def _receive(self, link) -> None:
+        async for rx in link:
+            value = self.decoder.decode(rx.msg, rx.receive_time)
+            if value is None:
+                continue
+            self._on_telemetry(value)
+            if self._done.is_set():
+                return
+
+    def _on_telemetry(self, v) -> None:
+        m = self.cfg.mavlink
+        if isinstance(v, PositionSample):
+            if v.sysid == m.follower_sysid:
+                self._on_follower_position(v)
+            elif v.sysid == m.leader_sysid:
+                self._on_leader_position(v)
+        elif isinstance(v, VehicleStatus):
+            if v.sysid == m.follower_sysid and v.compid == 1:
+                self.follower_type = v.type
+                now = self.clock.now(v.receive_time)
+                self._dispatch(self.core.handle(FollowerMode(now, v.mode, v.armed)))
+        elif isinstance(v, WindSample):
+            if v.sysid == m.follower_sysid:
+                now = self.clock.now(v.receive_time)
+                self._dispatch(self.core.handle(FollowerWind(now, v.air_vn, v.air_ve)))
+        elif isinstance(v, CommandAck):
+            if self.sender is not None:
+                self.sender.handle_ack(v)
+            if v.result not in (0, 5):  # ACCEPTED, IN_PROGRESS
+                self.counts["acks_denied"] += 1
+                self._log("ack", command=v.command, result=v.result_name)
+        elif isinstance(v, StatusText) and v.sysid == m.follower_sysid:
+            self._log("statustext", sysid=v.sysid, text=getattr(v, "text", ""))
+
+    def _local_fix(self, v: PositionSample, t: float) -> Fix:
+        n, e, d = self.frame.to_ned(v.lat, v.lon, v.alt_msl)
+        return Fix(t, float(n), float(e), float(d), v.vn, v.ve, v.vd)
+
+    def _on_follower_position(self, v: PositionSample) -> None:
+        if self.frame is None:
+            self.frame = LocalFrame(v.lat, v.lon, v.alt_msl)
+            self._log("origin", lat=v.lat, lon=v.lon, alt=v.alt_msl)
+        self.clock.observe_master(v.time_boot_s, v.receive_time)
+        self.counts["follower_fixes"] += 1
+        if self._first_time is None:
+            self._first_time = v.time_boot_s
+        outputs = self.core.handle(FollowerFix(self._local_fix(v, v.time_boot_s)))
+        self._dispatch(outputs)
+        self._maybe_status(v.time_boot_s)
+        d = self.cfg.mavlink.duration
+        if d is not None and v.time_boot_s - self._first_time >= d:
+            self.request_stop(f"duration {d:g} s reached")
+
+    def _on_leader_position(self, v: PositionSample) -> None:
+        if self.frame is None or not self.clock.started:
+            self.counts["stale_dropped"] += 1
+            return
+        t = self.clock.to_master("leader", v.time_boot_s, v.receive_time)
+        self.counts["leader_fixes"] += 1
+        self._dispatch(self.core.handle(LeaderFix(self._local_fix(v, t))))
+
+    async def _watchdog(self) -> None:
+        """Time passes even when telemetry stops: the clock's estimate drives timeouts."""
+        while True:
+            await asyncio.sleep(0.02)
+            if self.clock.started:
+                self._dispatch(self.core.handle(Tick(self.clock.now(self._receive_clock()))))
+
+    async def _request_streams(self) -> None:
+        """Ask both vehicles for positions at rate_hz (and the follower for WIND); repeat
+        until positions arrive, as MAVProxy re-requests streams after a reconnect."""
+        m = self.cfg.mavlink
+        interval = int(1e6 / m.rate_hz)
+        for attempt in range(10):
+            self._send_follower(
+                cmd.set_message_interval(m.follower_sysid, 1, MSG_GLOBAL_POSITION_INT, interval)
+            )
+            self._send_follower(
+                cmd.set_message_interval(m.follower_sysid, 1, MSG_WIND, WIND_INTERVAL_US)
+            )
+            self.links.leader.send(
+                cmd.set_message_interval(m.leader_sysid, 1, MSG_GLOBAL_POSITION_INT, interval)
+            )
+            await asyncio.sleep(1.0)
+            if self.counts["follower_fixes"] and self.counts["leader_fixes"]:
+                if attempt:
+                    self._log("streams", text="positions arriving")
+                return
+            missing = [
+                n
+                for n, k in (("leader", "leader_fixes"), ("follower", "follower_fixes"))
+                if not self.counts[k]
+            ]
+            self._notice_console(
+                f"no position telemetry yet from {', '.join(missing)}; re-requesting"
+            )
+
+    # ------------------------------------------------------------------- actions
+
+    def _send_follower(self, msg) -> None:
+        self.links.follower.send(msg)
+
+    def _dispatch(self, outputs) -> None:
+        for out in outputs:
+            if isinstance(out, Setpoint):
+                self._send_setpoint(out)
+            elif isinstance(out, ModeCommand):
+                self._send_mode(out)
+            elif isinstance(out, Notice):
+                self._log("notice", severity=out.severity, text=out.text, time=out.time)
+                self._send_follower(
+                    cmd.statustext(f"companion: {out.text}"[:50], SEVERITY.get(out.severity, 6))
+                )
+                self._notice_console(out.text)
+            elif isinstance(out, Transition):
+                self._log(
+                    "transition",
+                    old=out.old.value,
+                    new=out.new.value,
+                    reason=out.reason,
+                    time=out.time,
+                )
+                if out.new in (State.ENDED, State.FAILSAFE):
+                    self._done.set()
+
+    def _send_setpoint(self, sp: Setpoint) -> None:
+        m = self.cfg.mavlink
+        if self.core.state not in ACTIVE:
+            return
+        self.counts["setpoints"] += 1
+        boot_ms = int(round(sp.time * 1000.0))
+        if m.output == "velocity":
+            self._send_follower(
+                cmd.velocity_ned(
+                    m.follower_sysid, 1, sp.v_north, sp.v_east, sp.v_down, time_boot_ms=boot_ms
+                )
+            )
+            return
+        # ArduPlane: course over ground, airspeed, altitude (GCS_MAVLink_Plane.cpp
+        # handle_command_int_guided_slew_commands), on change and refreshed.
+        p = self._plane
+        refresh = sp.time - p.sent_at >= ARDUPLANE_REFRESH_S
+        if (
+            refresh
+            or abs(((sp.course_deg - p.course + 180.0) % 360.0) - 180.0)
+            >= (ARDUPLANE_COURSE_STEP_DEG)
+            or math.isnan(p.course)
+        ):
+            self._send_follower(cmd.guided_change_heading(m.follower_sysid, 1, sp.course_deg))
+            p.course = sp.course_deg
+            self.counts["commands"] += 1
+        if (
+            refresh
+            or math.isnan(p.airspeed)
+            or abs(sp.airspeed - p.airspeed) >= ARDUPLANE_SPEED_STEP
+        ):
+            self._send_follower(cmd.guided_change_speed(m.follower_sysid, 1, sp.airspeed))
+            p.airspeed = sp.airspeed
+            self.counts["commands"] += 1
+        if refresh or math.isnan(p.altitude) or abs(sp.altitude - p.altitude) >= ARDUPLANE_ALT_STEP:
+            alt_msl = self.frame.alt0 + sp.altitude if self.frame else sp.altitude
+            self._send_follower(cmd.guided_change_altitude(m.follower_sysid, 1, alt_msl))
+            p.altitude = sp.altitude
+            self.counts["commands"] += 1
+        if refresh:
+            p.sent_at = sp.time
+
+    def _send_mode(self, mc: ModeCommand) -> None:
+        vtype = self.follower_type
+        if vtype is None:
+            self._notice_console(f"cannot command {mc.mode}: follower type unknown (no HEARTBEAT)")
+            return
+        try:
+            msg = cmd.do_set_mode(self.cfg.mavlink.follower_sysid, 1, mc.mode, vtype)
+        except ValueError as exc:
+            self._notice_console(str(exc))
+            return
+        self._log("mode_command", mode=mc.mode, reason=mc.reason)
+        self._mode_tasks.append(asyncio.create_task(self._await_mode_ack(msg, mc)))
+
+    async def _await_mode_ack(self, msg, mc: ModeCommand) -> None:
+        try:
+            ack = await self.sender.send(msg)
+        except cmd.CommandTimeout:
+            self._notice_console(f"{mc.mode}: no COMMAND_ACK from the follower")
+            self._log("mode_ack", mode=mc.mode, result="timeout")
+            return
+        self._log("mode_ack", mode=mc.mode, result=ack.result_name)
+        if ack.result != 0:
+            self._notice_console(f"follower refused {mc.mode}: {ack.result_name}")
+
+    # ------------------------------------------------------------------- display
+
+    def _log(self, kind: str, **fields) -> None:
+        rec = {"kind": kind, **fields}
+        self.event_list.append(rec)
+        if self.events is not None:
+            self.events.log(kind, **fields)
+
+    def _notice_console(self, text: str) -> None:
+        if self._status is not None:
+            self._status.write(f"\r\x1b[K{text}\n")
+            self._status.flush()
+
+    def _maybe_status(self, now_telemetry: float) -> None:
+        if self._status is None:
+            return
+        wall = self._monotonic()
+        if wall - self._last_status < self._status_period:
+            return
+        self._last_status = wall
+        st = self.core.status()
+
+        def f(v, fmt=".1f"):
+            return "-" if v is None else format(v, fmt)
+
+        dr = " DEAD-RECKONING leader" if st.leader_dead_reckoning else ""
+        line = (
+            f"{st.state.value:<12} t {f(st.elapsed)} s  to go {f(st.time_to_go)} s  "
+            f"closing {f(st.closing_distance, '.2f')} m  follower {f(st.follower_speed)} m/s  "
+            f"leader {f(st.leader_speed)} m/s{dr}"
+        )
+        end = "\r" if self._status.isatty() else "\n"
+        self._status.write(("\r\x1b[K" if end == "\r" else "") + line + end)
+        self._status.flush()
+
+    def summary(self) -> dict[str, Any]:
+        s = self.core.summary()
+        s["model"] = "mavlink"
+        s["output"] = self.cfg.mavlink.output
+        s["counts"] = dict(self.counts)
+        s["telemetry_rejected"] = dict(self.decoder.rejected)
+        s["time_rate"] = self.clock.rate()
+        return s
