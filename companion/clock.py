@@ -26,6 +26,7 @@ class TelemetryClock:
     def __init__(self, window: int = 64) -> None:
         self._master: deque[ClockSample] = deque(maxlen=window)
         self._offsets: dict[str, deque[float]] = {}
+        self._unix: dict[str, float] = {}  # source -> unix time minus boot time
         self._window = window
 
     @property
@@ -59,14 +60,22 @@ class TelemetryClock:
         last = self._master[-1]
         return last.telemetry + max(local - last.local, 0.0) * self.rate()
 
+    def observe_unix(self, source: str, boot: float, unix: float) -> None:
+        """A SYSTEM_TIME pair (boot time, UNIX time) of `source` ("master" for the follower)."""
+        self._unix[source] = unix - boot
+
     def to_master(self, source: str, telemetry: float, local: float) -> float:
         """Map a source's own timestamp onto the master timeline.
 
-        offset = min over recent samples of (master_now_at_receipt - source_time): the sample
-        with the least transport delay gives the tightest bound, as in NTP's clock filter.
+        With SYSTEM_TIME from both vehicles (GPS time on ArduPilot) the boot clocks are tied
+        through UNIX time exactly. Otherwise: offset = min over recent samples of
+        (master_now_at_receipt - source_time), the sample with the least transport delay
+        giving the tightest bound, as in NTP's clock filter.
         """
         if not self._master:
             return telemetry
+        if source in self._unix and "master" in self._unix:
+            return telemetry + self._unix[source] - self._unix["master"]
         offsets = self._offsets.setdefault(source, deque(maxlen=self._window))
         offsets.append(self.now(local) - telemetry)
         return telemetry + min(offsets)

@@ -68,9 +68,7 @@ class LocalFrame:
         self, north: FloatOrArray, east: FloatOrArray, down: FloatOrArray
     ) -> tuple[FloatOrArray, FloatOrArray, FloatOrArray]:
         """Local (north, east, down) metres -> geodetic (lat deg, lon deg, alt m)."""
-        lat, lon, alt = pymap3d.ned2geodetic(
-            north, east, down, self.lat0, self.lon0, self.alt0
-        )
+        lat, lon, alt = pymap3d.ned2geodetic(north, east, down, self.lat0, self.lon0, self.alt0)
         return _out(lat), _out(lon), _out(alt)
 
     # --- ENU -------------------------------------------------------------------------

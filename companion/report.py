@@ -40,15 +40,25 @@ OBSTACLE_FACE = "0.75"
 OBSTACLE_EDGE = "0.3"
 LIMIT = "tab:orange"
 # Run colours for comparisons: leader is black, so leave it out of the cycle.
-RUN_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown",
-               "tab:pink", "tab:olive", "tab:cyan")
+RUN_COLOURS = (
+    "tab:red",
+    "tab:blue",
+    "tab:green",
+    "tab:purple",
+    "tab:orange",
+    "tab:brown",
+    "tab:pink",
+    "tab:olive",
+    "tab:cyan",
+)
 
 
 # ----------------------------------------------------------------------------- helpers
 
 
-def _figure(size: tuple[float, float] = SIZE, nrows: int = 1, ncols: int = 1,
-            **subplot_kw: Any) -> tuple[Figure, Any]:
+def _figure(
+    size: tuple[float, float] = SIZE, nrows: int = 1, ncols: int = 1, **subplot_kw: Any
+) -> tuple[Figure, Any]:
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=size, dpi=DPI, layout="constrained")
@@ -138,26 +148,50 @@ def _slot(plan: Plan, t: float) -> tuple[float, float]:
     return float(plan.leader.x(t)) - plan.scenario.forward_clearance, plan.y_final
 
 
-def _draw_obstacles(ax: Axes, obstacles: Sequence[Obstacle], numbered: bool | None = None,
-                    legend: bool = True) -> None:
+def _draw_obstacles(
+    ax: Axes, obstacles: Sequence[Obstacle], numbered: bool | None = None, legend: bool = True
+) -> None:
     """Circles and their bounding squares [51]; numbered when there are several."""
     from matplotlib.patches import Circle, Rectangle
 
     numbered = len(obstacles) > 1 if numbered is None else numbered
     for i, o in enumerate(obstacles):
-        ax.add_patch(Circle(
-            (o.x, o.y), o.radius, facecolor=OBSTACLE_FACE, edgecolor=OBSTACLE_EDGE, alpha=0.8,
-            lw=1.0, zorder=2, label="obstacle" if (legend and i == 0) else None,
-        ))
-        ax.add_patch(Rectangle(
-            (o.x - o.radius, o.y - o.radius), 2 * o.radius, 2 * o.radius, fill=False,
-            edgecolor=OBSTACLE_EDGE, ls="--", lw=0.9, zorder=2,
-            label="bounding square" if (legend and i == 0) else None,
-        ))
+        ax.add_patch(
+            Circle(
+                (o.x, o.y),
+                o.radius,
+                facecolor=OBSTACLE_FACE,
+                edgecolor=OBSTACLE_EDGE,
+                alpha=0.8,
+                lw=1.0,
+                zorder=2,
+                label="obstacle" if (legend and i == 0) else None,
+            )
+        )
+        ax.add_patch(
+            Rectangle(
+                (o.x - o.radius, o.y - o.radius),
+                2 * o.radius,
+                2 * o.radius,
+                fill=False,
+                edgecolor=OBSTACLE_EDGE,
+                ls="--",
+                lw=0.9,
+                zorder=2,
+                label="bounding square" if (legend and i == 0) else None,
+            )
+        )
         if numbered:
-            ax.annotate(f"O{i + 1}", (o.x, o.y + o.radius), xytext=(0, 3),
-                        textcoords="offset points", ha="center", va="bottom", fontsize=8,
-                        color=OBSTACLE_EDGE)
+            ax.annotate(
+                f"O{i + 1}",
+                (o.x, o.y + o.radius),
+                xytext=(0, 3),
+                textcoords="offset points",
+                ha="center",
+                va="bottom",
+                fontsize=8,
+                color=OBSTACLE_EDGE,
+            )
 
 
 def _zoom_on_obstacles(ax: Axes, plan: Plan) -> None:
@@ -181,8 +215,10 @@ def _clearance_text(result: SimulationResult) -> str:
 def _curvature_scale(ax: Axes, c_lim: float) -> None:
     """Log scale: the path's curvature (which decays exponentially) and the limit 1/R_min,
     usually an order of magnitude above it, are both readable; three decades below the peak."""
-    peak = max([float(np.nanmax(ln.get_ydata())) for ln in ax.get_lines()
-                if np.size(ln.get_ydata()) > 2] + [0.0])
+    peak = max(
+        [float(np.nanmax(ln.get_ydata())) for ln in ax.get_lines() if np.size(ln.get_ydata()) > 2]
+        + [0.0]
+    )
     ax.set_yscale("log")
     top = 2.0 * max(peak, c_lim)
     bottom = 1e-3 * (peak if peak > 0.0 else c_lim)
@@ -193,8 +229,9 @@ def _curvature_scale(ax: Axes, c_lim: float) -> None:
 def _legend_outside(ax: Axes, below: bool = False) -> None:
     """Legend right of (or below) the axes, where it cannot hide an obstacle."""
     if below:
-        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncols=2,
-                  borderaxespad=0.0)
+        ax.legend(
+            fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncols=2, borderaxespad=0.0
+        )
     else:
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
 
@@ -203,14 +240,24 @@ def _track_line(ax: Axes, y_final: float) -> None:
     ax.axhline(y_final, color=TRACK, ls="-.", lw=1.0, label=f"track line y = y_f = {y_final:g} m")
 
 
-def _mark_undefined(ax: Axes, x: np.ndarray, undefined: np.ndarray, label: str,
-                    where: float = 0.04) -> None:
+def _mark_undefined(
+    ax: Axes, x: np.ndarray, undefined: np.ndarray, label: str, where: float = 0.04
+) -> None:
     """Red crosses at the bottom (or top) edge where a value is undefined (None / inf)."""
     if not np.any(undefined):
         return
-    ax.plot(x[undefined], np.full(int(np.sum(undefined)), where), ls="none", marker="x",
-            color="tab:red", ms=7, mew=1.6, label=label, transform=ax.get_xaxis_transform(),
-            clip_on=False)
+    ax.plot(
+        x[undefined],
+        np.full(int(np.sum(undefined)), where),
+        ls="none",
+        marker="x",
+        color="tab:red",
+        ms=7,
+        mew=1.6,
+        label=label,
+        transform=ax.get_xaxis_transform(),
+        clip_on=False,
+    )
 
 
 # ----------------------------------------------------------------------------- flights
@@ -222,25 +269,47 @@ def _trajectories(ax: Axes, plan: Plan, result: SimulationResult) -> None:
     xs = np.linspace(0.0, x_end, 800)
     ax.plot(tr.leader_x, tr.leader_y, color=LEADER, lw=1.8, label="leader")
     ax.plot(tr.x, tr.y, color=FOLLOWER, lw=1.8, label="follower")
-    ax.plot(xs, _path_y(xs, result.k, plan.y_final), color=DESIRED, ls="--", lw=1.0,
-            label="planned path y(x) [1]")
+    ax.plot(
+        xs,
+        _path_y(xs, result.k, plan.y_final),
+        color=DESIRED,
+        ls="--",
+        lw=1.0,
+        label="planned path y(x) [1]",
+    )
     _track_line(ax, plan.y_final)
     ax.plot([tr.x[0]], [tr.y[0]], "o", color=FOLLOWER, ms=5)
     ax.plot([tr.leader_x[0]], [tr.leader_y[0]], "o", color=LEADER, ms=5)
     t_slot, label = _slot_time(plan, result)
     if t_slot is not None:
         xl = float(plan.leader.x(t_slot))
-        ax.plot([xl], [plan.scenario.leader_y0], "s", color=LEADER, ms=6, mfc="white",
-                label=f"leader at t = {t_slot:.2f} s")
-        ax.plot(*_slot(plan, t_slot), "*", color=SLOT, ms=13, mec="black", mew=0.6, zorder=5,
-                label=label)
+        ax.plot(
+            [xl],
+            [plan.scenario.leader_y0],
+            "s",
+            color=LEADER,
+            ms=6,
+            mfc="white",
+            label=f"leader at t = {t_slot:.2f} s",
+        )
+        ax.plot(
+            *_slot(plan, t_slot),
+            "*",
+            color=SLOT,
+            ms=13,
+            mec="black",
+            mew=0.6,
+            zorder=5,
+            label=label,
+        )
     _draw_obstacles(ax, plan.scenario.obstacles)
     ax.set_xlabel("X (m), along the leader's course")
     ax.set_ylabel("Y (m), to the leader's left")
 
 
-def write_flight_figures(out_dir: Path, plan: Plan, result: SimulationResult,
-                         prefix: str) -> list[Path]:
+def write_flight_figures(
+    out_dir: Path, plan: Plan, result: SimulationResult, prefix: str
+) -> list[Path]:
     """The figures of one flight (Case 1, Case 2, Case 4), one per file, in this order:
 
     {prefix}_trajectories, [{prefix}_obstacles: zoomed on them, only with obstacles],
@@ -260,8 +329,13 @@ def write_flight_figures(out_dir: Path, plan: Plan, result: SimulationResult,
 
     def arrival_line(ax: Axes) -> None:
         if result.reached and result.engagement_time_actual is not None:
-            ax.axvline(result.engagement_time_actual, color=SLOT, ls=":", lw=1.2,
-                       label=f"arrival {result.engagement_time_actual:.2f} s")
+            ax.axvline(
+                result.engagement_time_actual,
+                color=SLOT,
+                ls=":",
+                lw=1.2,
+                label=f"arrival {result.engagement_time_actual:.2f} s",
+            )
 
     # Trajectories (and, with obstacles, a view zoomed on them: the full flight is long).
     fig, ax = _figure()
@@ -273,8 +347,11 @@ def write_flight_figures(out_dir: Path, plan: Plan, result: SimulationResult,
         fig, ax = _figure((9.5, 4.5))
         _trajectories(ax, plan, result)
         _zoom_on_obstacles(ax, plan)
-        _title(ax, f"{prefix}: trajectories near the obstacles (axes not to scale)",
-               f"{context}; {_clearance_text(result)}")
+        _title(
+            ax,
+            f"{prefix}: trajectories near the obstacles (axes not to scale)",
+            f"{context}; {_clearance_text(result)}",
+        )
         _legend_outside(ax)
         paths.append(_save(fig, name("obstacles")))
 
@@ -292,13 +369,29 @@ def write_flight_figures(out_dir: Path, plan: Plan, result: SimulationResult,
     # Speed vs time (the leader's too: it varies in Case 4).
     fig, ax = _figure()
     ax.plot(tr.t, tr.speed, color=FOLLOWER, lw=1.6, label="follower ground speed v_f")
-    ax.plot(tr.t, np.broadcast_to(plan.leader.velocity(tr.t), tr.t.shape), color=LEADER,
-            ls="--", lw=1.2, label="leader speed v_l")
-    ax.axhline(s.follower.stall_speed, color=LIMIT, ls=":", lw=1.2,
-               label=f"stall speed {s.follower.stall_speed:g} m/s")
+    ax.plot(
+        tr.t,
+        np.broadcast_to(plan.leader.velocity(tr.t), tr.t.shape),
+        color=LEADER,
+        ls="--",
+        lw=1.2,
+        label="leader speed v_l",
+    )
+    ax.axhline(
+        s.follower.stall_speed,
+        color=LIMIT,
+        ls=":",
+        lw=1.2,
+        label=f"stall speed {s.follower.stall_speed:g} m/s",
+    )
     if float(np.max(tr.speed)) > 0.8 * s.follower.max_speed:
-        ax.axhline(s.follower.max_speed, color=LIMIT, ls="-.", lw=1.2,
-                   label=f"max speed {s.follower.max_speed:g} m/s")
+        ax.axhline(
+            s.follower.max_speed,
+            color=LIMIT,
+            ls="-.",
+            lw=1.2,
+            label=f"max speed {s.follower.max_speed:g} m/s",
+        )
     arrival_line(ax)
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("speed (m/s)")
@@ -311,15 +404,23 @@ def write_flight_figures(out_dir: Path, plan: Plan, result: SimulationResult,
     g = s.guidance
     v_l = np.broadcast_to(plan.leader.velocity(tr.t), tr.t.shape)
     ax.plot(tr.along_track_error, tr.v_fx, color=FOLLOWER, lw=1.6, label="follower v_fx")
-    ax.plot(tr.along_track_error, along_track_speed(tr.along_track_error, v_l, g.speed_advantage,
-                                                    g.kv),
-            color=DESIRED, ls="--", lw=1.0, label="speed profile [19]")
+    ax.plot(
+        tr.along_track_error,
+        along_track_speed(tr.along_track_error, v_l, g.speed_advantage, g.kv),
+        color=DESIRED,
+        ls="--",
+        lw=1.0,
+        label="speed profile [19]",
+    )
     ax.plot([tr.along_track_error[0]], [tr.v_fx[0]], "o", color=FOLLOWER, ms=5, label="start")
     ax.axvline(0.0, color=TRACK, lw=0.8)
     ax.set_xlabel("along-track error x_d − x (m)")
     ax.set_ylabel("along-track speed v_fx (m/s)")
-    _title(ax, f"{prefix}: v_fx vs along-track error (r = {g.speed_advantage:g}, "
-               f"k_v = {g.kv:g})", context)
+    _title(
+        ax,
+        f"{prefix}: v_fx vs along-track error (r = {g.speed_advantage:g}, k_v = {g.kv:g})",
+        context,
+    )
     ax.legend(fontsize=8)
     paths.append(_save(fig, name("vfx_vs_error")))
 
@@ -330,10 +431,21 @@ def write_flight_figures(out_dir: Path, plan: Plan, result: SimulationResult,
     c_lim = 1.0 / s.follower.min_turn_radius
     if result.model != "ideal":
         ax.plot(tr.x, tr.curvature, color=FOLLOWER, lw=1.2, label="flown |dχ/dt| / v_g")
-    ax.plot(xs, _path_curvature(xs, result.k, plan.y_final), color=DESIRED,
-            ls="-" if result.model == "ideal" else "--", lw=1.4, label="path curvature C(x) [9]")
-    ax.axhline(c_lim, color=LIMIT, ls="-.", lw=1.2,
-               label=f"1/R_min = {c_lim:.4f} 1/m (R_min = {s.follower.min_turn_radius:g} m)")
+    ax.plot(
+        xs,
+        _path_curvature(xs, result.k, plan.y_final),
+        color=DESIRED,
+        ls="-" if result.model == "ideal" else "--",
+        lw=1.4,
+        label="path curvature C(x) [9]",
+    )
+    ax.axhline(
+        c_lim,
+        color=LIMIT,
+        ls="-.",
+        lw=1.2,
+        label=f"1/R_min = {c_lim:.4f} 1/m (R_min = {s.follower.min_turn_radius:g} m)",
+    )
     _curvature_scale(ax, c_lim)
     ax.set_xlabel("X (m)")
     ax.set_ylabel("curvature (1/m), log scale")
@@ -359,8 +471,13 @@ def write_flight_figures(out_dir: Path, plan: Plan, result: SimulationResult,
     fig, ax = _figure()
     d = np.where(tr.closing_distance > 0.0, tr.closing_distance, np.nan)
     ax.semilogy(tr.t, d, color=FOLLOWER, lw=1.5, label="closing distance to the slot")
-    ax.axhline(g.position_tolerance, color=LIMIT, ls="-.", lw=1.2,
-               label=f"ε_p = {g.position_tolerance:g} m")
+    ax.axhline(
+        g.position_tolerance,
+        color=LIMIT,
+        ls="-.",
+        lw=1.2,
+        label=f"ε_p = {g.position_tolerance:g} m",
+    )
     arrival_line(ax)
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("closing distance (m)")
@@ -374,16 +491,29 @@ def write_flight_figures(out_dir: Path, plan: Plan, result: SimulationResult,
     return paths
 
 
-def _kinematic_figures(out_dir: Path, plan: Plan, result: SimulationResult, prefix: str,
-                       context: str, arrival_line) -> list[Path]:
+def _kinematic_figures(
+    out_dir: Path, plan: Plan, result: SimulationResult, prefix: str, context: str, arrival_line
+) -> list[Path]:
     """The paper's Case 2 figures: airspeed, ground speed and course, desired vs actual."""
     tr, ex, f = result.trace, result.trace.extra, plan.scenario.follower
     paths: list[Path] = []
     specs = [
-        ("airspeed", "airspeed V_a (m/s)", ex.get("airspeed_cmd"), ex.get("airspeed"),
-         "desired V_a,d [47]-[48]", "actual V_a"),
-        ("groundspeed", "ground speed v_g (m/s)", ex.get("groundspeed_cmd"), tr.speed,
-         "desired v_g,d [46]", "actual v_g"),
+        (
+            "airspeed",
+            "airspeed V_a (m/s)",
+            ex.get("airspeed_cmd"),
+            ex.get("airspeed"),
+            "desired V_a,d [47]-[48]",
+            "actual V_a",
+        ),
+        (
+            "groundspeed",
+            "ground speed v_g (m/s)",
+            ex.get("groundspeed_cmd"),
+            tr.speed,
+            "desired v_g,d [46]",
+            "actual v_g",
+        ),
     ]
     for what, ylabel, desired, actual, l_des, l_act in specs:
         if desired is None or actual is None:
@@ -392,13 +522,21 @@ def _kinematic_figures(out_dir: Path, plan: Plan, result: SimulationResult, pref
         ax.plot(tr.t, desired, color=DESIRED, ls="--", lw=1.2, label=l_des)
         ax.plot(tr.t, actual, color=FOLLOWER, lw=1.5, label=l_act)
         if what == "airspeed":
-            ax.axhline(f.stall_speed, color=LIMIT, ls=":", lw=1.2,
-                       label=f"stall speed {f.stall_speed:g} m/s")
+            ax.axhline(
+                f.stall_speed,
+                color=LIMIT,
+                ls=":",
+                lw=1.2,
+                label=f"stall speed {f.stall_speed:g} m/s",
+            )
         arrival_line(ax)
         ax.set_xlabel("time t (s)")
         ax.set_ylabel(ylabel)
-        _title(ax, f"{prefix}: {what.replace('groundspeed', 'ground speed')}, desired and actual",
-               context)
+        _title(
+            ax,
+            f"{prefix}: {what.replace('groundspeed', 'ground speed')}, desired and actual",
+            context,
+        )
         ax.legend(fontsize=8)
         paths.append(_save(fig, out_dir / f"{prefix}_{what}.png"))
 
@@ -423,9 +561,9 @@ def _kinematic_figures(out_dir: Path, plan: Plan, result: SimulationResult, pref
 # -------------------------------------------------------------------------- comparisons
 
 
-def write_comparison_figure(out_dir: Path, plan: Plan,
-                            runs: list[tuple[str, Plan, SimulationResult]],
-                            name: str) -> list[Path]:
+def write_comparison_figure(
+    out_dir: Path, plan: Plan, runs: list[tuple[str, Plan, SimulationResult]], name: str
+) -> list[Path]:
     """Several runs overlaid (Case 1 at three t_f, the Lee comparison, Case 3 flights).
 
     `plan` supplies the common geometry (leader, track line, obstacles); each run's own plan
@@ -450,8 +588,13 @@ def write_comparison_figure(out_dir: Path, plan: Plan,
 
     def trajectories(ax: Axes, zoom: bool) -> None:
         if longest is not None:
-            ax.plot(longest.trace.leader_x, longest.trace.leader_y, color="black", lw=1.6,
-                    label="leader")
+            ax.plot(
+                longest.trace.leader_x,
+                longest.trace.leader_y,
+                color="black",
+                lw=1.6,
+                label="leader",
+            )
         for (text, run_plan, result), c in zip(runs, colours, strict=True):
             tr = result.trace
             run_label = label(text, result)
@@ -459,23 +602,36 @@ def write_comparison_figure(out_dir: Path, plan: Plan,
                 run_label += f", {_clearance_text(result)}"
             ax.plot(tr.x, tr.y, color=c, lw=1.7, label=run_label)
             xs = np.linspace(0.0, float(max(np.max(tr.x), 1.0)), 1500)
-            ax.plot(xs, _path_y(xs, result.k, run_plan.y_final), color=c, ls="--", lw=0.9,
-                    alpha=0.8)
+            ax.plot(
+                xs, _path_y(xs, result.k, run_plan.y_final), color=c, ls="--", lw=0.9, alpha=0.8
+            )
             t_slot, _ = _slot_time(run_plan, result)
             if t_slot is not None and result.reached:
-                ax.plot(*_slot(run_plan, t_slot), "*", color=c, ms=12, mec="black", mew=0.5,
-                        zorder=5)
+                ax.plot(
+                    *_slot(run_plan, t_slot), "*", color=c, ms=12, mec="black", mew=0.5, zorder=5
+                )
         ax.plot([], [], color="0.3", ls="--", lw=0.9, label="planned paths y(x) [1] (dashed)")
         if not zoom:
-            ax.plot([], [], "*", color="0.6", ms=10, mec="black", mew=0.5, ls="none",
-                    label="slot at arrival")
+            ax.plot(
+                [],
+                [],
+                "*",
+                color="0.6",
+                ms=10,
+                mec="black",
+                mew=0.5,
+                ls="none",
+                label="slot at arrival",
+            )
         _track_line(ax, plan.y_final)
         _draw_obstacles(ax, s.obstacles)
         ax.set_xlabel("X (m), along the leader's course")
         ax.set_ylabel("Y (m), to the leader's left")
 
-    context = (f"{len(runs)} runs; leader from ({s.leader_x0:g}, {s.leader_y0:g}) m "
-               f"at {s.leader_speed:g} m/s")
+    context = (
+        f"{len(runs)} runs; leader from ({s.leader_x0:g}, {s.leader_y0:g}) m "
+        f"at {s.leader_speed:g} m/s"
+    )
     fig, ax = _figure((8.0, 5.0))
     trajectories(ax, zoom=False)
     _title(ax, f"{name}: trajectories", context)
@@ -495,8 +651,9 @@ def write_comparison_figure(out_dir: Path, plan: Plan,
         tr = result.trace
         if result.model == "ideal":
             xs = np.linspace(0.0, float(max(np.max(tr.x), 1.0)), 2000)
-            ax.plot(xs, _path_curvature(xs, result.k, run_plan.y_final), color=c, lw=1.4,
-                    label=text)
+            ax.plot(
+                xs, _path_curvature(xs, result.k, run_plan.y_final), color=c, lw=1.4, label=text
+            )
         else:
             ax.plot(tr.x, tr.curvature, color=c, lw=1.2, label=text)
     c_lim = 1.0 / s.follower.min_turn_radius
@@ -523,8 +680,14 @@ def write_comparison_figure(out_dir: Path, plan: Plan,
                 ax.axvline(result.engagement_time_actual, color=c, ls=":", lw=1.0)
         if what == "speed" and longest is not None:
             t = longest.trace.t
-            ax.plot(t, np.broadcast_to(plan.leader.velocity(t), t.shape), color="black", ls="--",
-                    lw=1.0, label="leader speed")
+            ax.plot(
+                t,
+                np.broadcast_to(plan.leader.velocity(t), t.shape),
+                color="black",
+                ls="--",
+                lw=1.0,
+                label="leader speed",
+            )
         if what == "heading":
             ax.axhline(90.0, color="black", ls="--", lw=1.0, label="leader heading 90°")
         ax.set_xlabel("time t (s)")
@@ -568,36 +731,66 @@ def write_limiting_paths_figure(out_dir: Path, plan: Plan, name: str) -> Path:
             if k is None:
                 notes.append(f"{tag(i)}: {side} unavailable")
                 continue
-            ax.plot(xs, _path_y(xs, k, plan.y_final), color=c, lw=1.6,
-                    label=f"{tag(i)} {side} = {k:.2f} m (square)")
+            ax.plot(
+                xs,
+                _path_y(xs, k, plan.y_final),
+                color=c,
+                lw=1.6,
+                label=f"{tag(i)} {side} = {k:.2f} m (square)",
+            )
         if ex is not None and ex.hindrance:
             for side, k in (("k_l", ex.k_l), ("k_u", ex.k_u)):
                 if k is not None:
-                    ax.plot(xs, _path_y(xs, k, plan.y_final), color=c, ls="--", lw=1.1,
-                            label=f"{tag(i)} {side} = {k:.2f} m (exact)")
+                    ax.plot(
+                        xs,
+                        _path_y(xs, k, plan.y_final),
+                        color=c,
+                        ls="--",
+                        lw=1.1,
+                        label=f"{tag(i)} {side} = {k:.2f} m (exact)",
+                    )
     if plan.k is not None and plan.feasible:
-        ax.plot(xs, _path_y(xs, plan.k, plan.y_final), color="black", ls=":", lw=1.4,
-                label=f"planned k = {plan.k:.2f} m")
+        ax.plot(
+            xs,
+            _path_y(xs, plan.k, plan.y_final),
+            color="black",
+            ls=":",
+            lw=1.4,
+            label=f"planned k = {plan.k:.2f} m",
+        )
     _track_line(ax, plan.y_final)
     _draw_obstacles(ax, obstacles, legend=False)
     ax.plot(0.0, 0.0, "o", color="black", ms=5)
     ax.set_xlim(0.0, x_end)
     lo, hi = sorted((0.0, plan.y_final))
     pad = 0.12 * max(abs(plan.y_final), 1.0)
-    ax.set_ylim(min(lo, *(o.y - o.radius for o in obstacles)) - pad if obstacles else lo - pad,
-                max(hi, *(o.y + o.radius for o in obstacles)) + pad if obstacles else hi + pad)
+    ax.set_ylim(
+        min(lo, *(o.y - o.radius for o in obstacles)) - pad if obstacles else lo - pad,
+        max(hi, *(o.y + o.radius for o in obstacles)) + pad if obstacles else hi + pad,
+    )
     ax.set_xlabel("X (m), along the leader's course")
     ax.set_ylabel("Y (m), to the leader's left")
     t_sq = plan.feasible_engagement_time_square.describe(" s")
     t_ex = plan.feasible_engagement_time_exact.describe(" s")
-    _title(ax, f"{name}: limiting paths per obstacle [52] (axes not to scale)",
-           f"achievable t_f ({s.guidance.obstacle_test} test): "
-           f"{plan.feasible_engagement_time.describe(' s')}")
+    _title(
+        ax,
+        f"{name}: limiting paths per obstacle [52] (axes not to scale)",
+        f"achievable t_f ({s.guidance.obstacle_test} test): "
+        f"{plan.feasible_engagement_time.describe(' s')}",
+    )
     footer = f"square test: t_f ∈ {t_sq}\nexact test:  t_f ∈ {t_ex}"
     if notes:
         footer += "\n" + "; ".join(notes)
-    ax.text(0.99, 0.02, footer, transform=ax.transAxes, ha="right", va="bottom", fontsize=7.5,
-            bbox=dict(boxstyle="round", facecolor="white", alpha=0.85, edgecolor="0.7"))
+    ax.text(
+        0.99,
+        0.02,
+        footer,
+        transform=ax.transAxes,
+        ha="right",
+        va="bottom",
+        fontsize=7.5,
+        bbox=dict(boxstyle="round", facecolor="white", alpha=0.85, edgecolor="0.7"),
+    )
     _legend_outside(ax)
     return _save(fig, out_dir / f"{name}_limiting_paths.png")
 
@@ -605,8 +798,9 @@ def write_limiting_paths_figure(out_dir: Path, plan: Plan, name: str) -> Path:
 # -------------------------------------------------------------------------------- sweep
 
 
-def write_sweep_figure(out_dir: Path, k_values: Sequence[float],
-                       error_pct: Sequence[float | None], name: str) -> Path:
+def write_sweep_figure(
+    out_dir: Path, k_values: Sequence[float], error_pct: Sequence[float | None], name: str
+) -> Path:
     """The paper's Figure 15: engagement-time error e_t [50] (%) vs k; crosses: not reached."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -623,8 +817,9 @@ def write_sweep_figure(out_dir: Path, k_values: Sequence[float],
     ax.set_xlabel("spatial guidance constant k (m)")
     ax.set_ylabel("engagement-time error e_t (%)")
     reached = e[~np.isnan(e)]
-    context = (f"{reached.size} of {e.size} runs reached the slot"
-               + (f"; |e_t| ≤ {np.max(np.abs(reached)):.3g} %" if reached.size else ""))
+    context = f"{reached.size} of {e.size} runs reached the slot" + (
+        f"; |e_t| ≤ {np.max(np.abs(reached)):.3g} %" if reached.size else ""
+    )
     _title(ax, f"{name}: engagement-time error vs k", context)
     ax.legend(fontsize=8)
     return _save(fig, out_dir / f"{name}_sweep.png")
@@ -633,10 +828,19 @@ def write_sweep_figure(out_dir: Path, k_values: Sequence[float],
 # -------------------------------------------------------------------------- feasibility
 
 _PARAM_LABELS = {
-    "y_final": ("y_f", "m"), "y_f": ("y_f", "m"), "forward_clearance": ("f_c", "m"),
-    "f_c": ("f_c", "m"), "k": ("k", "m"), "kv": ("k_v", "m"), "k_v": ("k_v", "m"),
-    "leader_speed": ("v_l", "m/s"), "v_l": ("v_l", "m/s"), "v_stall": ("v_stall", "m/s"),
-    "stall_speed": ("v_stall", "m/s"), "r": ("r", ""), "position_tolerance": ("ε_p", "m"),
+    "y_final": ("y_f", "m"),
+    "y_f": ("y_f", "m"),
+    "forward_clearance": ("f_c", "m"),
+    "f_c": ("f_c", "m"),
+    "k": ("k", "m"),
+    "kv": ("k_v", "m"),
+    "k_v": ("k_v", "m"),
+    "leader_speed": ("v_l", "m/s"),
+    "v_l": ("v_l", "m/s"),
+    "v_stall": ("v_stall", "m/s"),
+    "stall_speed": ("v_stall", "m/s"),
+    "r": ("r", ""),
+    "position_tolerance": ("ε_p", "m"),
 }
 
 
@@ -651,8 +855,9 @@ def _params_text(params: dict) -> str:
     return ", ".join(parts)
 
 
-def _curve(ax: Axes, x: Sequence[Any], y: Sequence[Any], colour: str, label: str,
-           undefined_label: str) -> None:
+def _curve(
+    ax: Axes, x: Sequence[Any], y: Sequence[Any], colour: str, label: str, undefined_label: str
+) -> None:
     xa, ya = _array(x), _array(y)
     n = min(xa.size, ya.size)
     xa, ya = xa[:n], ya[:n]
@@ -675,36 +880,56 @@ def write_feasibility_figures(out_dir: Path, curves: dict) -> list[Path]:
     paths: list[Path] = []
 
     fig, (a, b) = _figure(WIDE, 1, 2)
-    _curve(a, r, curves.get("x_l0_max", []), "tab:blue", "x_l0,max (Algorithm 2)",
-           "no feasible x_l0")
+    _curve(
+        a, r, curves.get("x_l0_max", []), "tab:blue", "x_l0,max (Algorithm 2)", "no feasible x_l0"
+    )
     a.set_xlabel("speed-advantage factor r")
     a.set_ylabel("x_l0,max (m)")
     a.set_title("(a) largest leader initial position x_l0,max vs r", fontsize=10)
     a.legend(fontsize=8)
-    _curve(b, r, curves.get("follower_max_speed", []), FOLLOWER, "follower maximum speed",
-           "undefined")
+    _curve(
+        b, r, curves.get("follower_max_speed", []), FOLLOWER, "follower maximum speed", "undefined"
+    )
     b.set_xlabel("speed-advantage factor r")
     b.set_ylabel("follower maximum speed (m/s)")
     b.set_title("(b) follower maximum speed vs r", fontsize=10)
     b.legend(fontsize=8)
-    fig.suptitle("Fig. 7: feasible leader initial positions, upper bound (Algorithm 2)"
-                 + (f"\n{ptext}" if ptext else ""), fontsize=10.5)
+    fig.suptitle(
+        "Fig. 7: feasible leader initial positions, upper bound (Algorithm 2)"
+        + (f"\n{ptext}" if ptext else ""),
+        fontsize=10.5,
+    )
     paths.append(_save(fig, out_dir / "fig7_leader_x0_max.png"))
 
     fig, (a, b) = _figure(WIDE, 1, 2)
-    _curve(a, r, curves.get("x_l0_min_vs_r", []), "tab:blue", "x_l0,min (stall bound [38])",
-           "no feasible x_l0")
+    _curve(
+        a,
+        r,
+        curves.get("x_l0_min_vs_r", []),
+        "tab:blue",
+        "x_l0,min (stall bound [38])",
+        "no feasible x_l0",
+    )
     a.set_xlabel("speed-advantage factor r")
     a.set_ylabel("x_l0,min (m)")
     a.set_title("(a) smallest leader initial position x_l0,min vs r", fontsize=10)
     a.legend(fontsize=8)
-    _curve(b, curves.get("v_stall", []), curves.get("x_l0_min_vs_v_stall", []), "tab:purple",
-           "x_l0,min (stall bound [38])", "no feasible x_l0")
+    _curve(
+        b,
+        curves.get("v_stall", []),
+        curves.get("x_l0_min_vs_v_stall", []),
+        "tab:purple",
+        "x_l0,min (stall bound [38])",
+        "no feasible x_l0",
+    )
     b.set_xlabel("stall speed v_stall (m/s)")
     b.set_ylabel("x_l0,min (m)")
     b.set_title("(b) x_l0,min vs stall speed", fontsize=10)
     b.legend(fontsize=8)
-    fig.suptitle("Fig. 8: feasible leader initial positions, lower bound (stall [35]-[38])"
-                 + (f"\n{ptext}" if ptext else ""), fontsize=10.5)
+    fig.suptitle(
+        "Fig. 8: feasible leader initial positions, lower bound (stall [35]-[38])"
+        + (f"\n{ptext}" if ptext else ""),
+        fontsize=10.5,
+    )
     paths.append(_save(fig, out_dir / "fig8_leader_x0_min.png"))
     return paths

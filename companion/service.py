@@ -23,10 +23,6 @@ from .engagement import (
     ACTIVE,
     Engagement,
     EngagementSettings,
-    FollowerFix,
-    FollowerMode,
-    FollowerWind,
-    LeaderFix,
     ModeCommand,
     Notice,
     Setpoint,
@@ -35,7 +31,6 @@ from .engagement import (
     Tick,
     Transition,
 )
-from .estimator import Fix
 from .geo import LocalFrame
 from .link import commands as cmd
 from .link.connection import LinkSet, open_links
@@ -45,9 +40,9 @@ from .link.telemetry import (
     PositionSample,
     StatusText,
     TelemetryDecoder,
-    VehicleStatus,
-    WindSample,
 )
+from .outputs import PlaneCommands
+from .pipeline import Pipeline
 
 EXIT_OK, EXIT_ERROR, EXIT_INFEASIBLE = 0, 1, 3
 
@@ -55,26 +50,11 @@ EXIT_OK, EXIT_ERROR, EXIT_INFEASIBLE = 0, 1, 3
 # them (MAV_CMD_SET_MESSAGE_INTERVAL, GCS_Common.cpp handle_command_set_message_interval).
 MSG_GLOBAL_POSITION_INT = 33
 MSG_WIND = 168
+MSG_SYSTEM_TIME = 2
+SYSTEM_TIME_INTERVAL_US = 1_000_000  # ArduPilot sends it in EXTENDED_STATUS, about 1 Hz
 WIND_INTERVAL_US = 1_000_000  # ArduPilot streams WIND in EXTRA3, 1-2 Hz by default
 
-# ArduPlane GUIDED slew commands are sent on change and refreshed at least this often
-# (telemetry seconds), like MAVProxy's guided-mode helpers resend targets.
-ARDUPLANE_REFRESH_S = 1.0
-ARDUPLANE_COURSE_STEP_DEG = 0.2
-ARDUPLANE_SPEED_STEP = 0.05
-ARDUPLANE_ALT_STEP = 0.5
-
 SEVERITY = {"info": 6, "warning": 4, "critical": 2}  # MAV_SEVERITY_*
-
-
-@dataclass
-class _PlaneOutput:
-    """What was last sent to an ArduPlane follower, to send only on change."""
-
-    course: float = math.nan
-    airspeed: float = math.nan
-    altitude: float = math.nan
-    sent_at: float = -math.inf
 
 
 @dataclass
@@ -111,17 +91,16 @@ class Service:
             hold_after_arrival=m.hold_after_arrival,
         )
         self.core = Engagement(cfg.scenario, self.settings)
-        self.clock = TelemetryClock()
+        self.pipeline = Pipeline(self.core, cfg.mavlink.leader_sysid, cfg.mavlink.follower_sysid)
+        self._origin_logged = False
         self.decoder = TelemetryDecoder()
         self._monotonic, self._wall = monotonic, wall
         self._status, self._status_period = status, status_period_s
         self._install_signals = install_signals
-        self.frame: LocalFrame | None = None
         self.links: LinkSet | None = None
         self.recorder: TlogRecorder | None = None
         self.events: EventLog | None = None
         self.sender: cmd.CommandSender | None = None
-        self.follower_type: int | None = None
         self.counts = {
             "leader_fixes": 0,
             "follower_fixes": 0,
@@ -131,10 +110,9 @@ class Service:
             "stale_dropped": 0,
         }
         self.event_list: list[dict[str, Any]] = []
-        self._plane = _PlaneOutput()
+        self._plane = PlaneCommands()
         self._done = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
-        self._first_time: float | None = None
         self._last_status = -math.inf
         self._stop_reason: str | None = None
         self._mode_tasks: list[asyncio.Task] = []
@@ -166,8 +144,14 @@ class Service:
             self._close_records()
             return ServiceReport(EXIT_ERROR, {"error": str(exc)}, self.event_list)
         self.sender = cmd.CommandSender(self.links.follower)
-        self._log("start", leader=m.leader, follower=m.follower, output=m.output,
-                  config=self.cfg.source, config_text=self._config_text())
+        self._log(
+            "start",
+            leader=m.leader,
+            follower=m.follower,
+            output=m.output,
+            config=self.cfg.source,
+            config_text=self._config_text(),
+        )
         loop = asyncio.get_running_loop()
         if self._install_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -249,56 +233,32 @@ class Service:
                 return
 
     def _on_telemetry(self, v) -> None:
-        m = self.cfg.mavlink
-        if isinstance(v, PositionSample):
-            if v.sysid == m.follower_sysid:
-                self._on_follower_position(v)
-            elif v.sysid == m.leader_sysid:
-                self._on_leader_position(v)
-        elif isinstance(v, VehicleStatus):
-            if v.sysid == m.follower_sysid and v.compid == 1:
-                self.follower_type = v.type
-                now = self.clock.now(v.receive_time)
-                self._dispatch(self.core.handle(FollowerMode(now, v.mode, v.armed)))
-        elif isinstance(v, WindSample):
-            if v.sysid == m.follower_sysid:
-                now = self.clock.now(v.receive_time)
-                self._dispatch(self.core.handle(FollowerWind(now, v.air_vn, v.air_ve)))
+        self._dispatch(self.pipeline.feed(v))
+        if isinstance(v, PositionSample) and v.sysid == self.cfg.mavlink.follower_sysid:
+            if self.frame is not None and not self._origin_logged:
+                self._origin_logged = True
+                self._log("origin", lat=self.frame.lat0, lon=self.frame.lon0, alt=self.frame.alt0)
+            self._maybe_status()
+            d = self.cfg.mavlink.duration
+            p = self.pipeline
+            if d is not None and p.last_follower_time - p.first_time >= d:
+                self.request_stop(f"duration {d:g} s reached")
         elif isinstance(v, CommandAck):
             if self.sender is not None:
                 self.sender.handle_ack(v)
             if v.result not in (0, 5):  # ACCEPTED, IN_PROGRESS
                 self.counts["acks_denied"] += 1
                 self._log("ack", command=v.command, result=v.result_name)
-        elif isinstance(v, StatusText) and v.sysid == m.follower_sysid:
+        elif isinstance(v, StatusText) and v.sysid == self.cfg.mavlink.follower_sysid:
             self._log("statustext", sysid=v.sysid, text=getattr(v, "text", ""))
 
-    def _local_fix(self, v: PositionSample, t: float) -> Fix:
-        n, e, d = self.frame.to_ned(v.lat, v.lon, v.alt_msl)
-        return Fix(t, float(n), float(e), float(d), v.vn, v.ve, v.vd)
+    @property
+    def frame(self) -> LocalFrame | None:
+        return self.pipeline.frame
 
-    def _on_follower_position(self, v: PositionSample) -> None:
-        if self.frame is None:
-            self.frame = LocalFrame(v.lat, v.lon, v.alt_msl)
-            self._log("origin", lat=v.lat, lon=v.lon, alt=v.alt_msl)
-        self.clock.observe_master(v.time_boot_s, v.receive_time)
-        self.counts["follower_fixes"] += 1
-        if self._first_time is None:
-            self._first_time = v.time_boot_s
-        outputs = self.core.handle(FollowerFix(self._local_fix(v, v.time_boot_s)))
-        self._dispatch(outputs)
-        self._maybe_status(v.time_boot_s)
-        d = self.cfg.mavlink.duration
-        if d is not None and v.time_boot_s - self._first_time >= d:
-            self.request_stop(f"duration {d:g} s reached")
-
-    def _on_leader_position(self, v: PositionSample) -> None:
-        if self.frame is None or not self.clock.started:
-            self.counts["stale_dropped"] += 1
-            return
-        t = self.clock.to_master("leader", v.time_boot_s, v.receive_time)
-        self.counts["leader_fixes"] += 1
-        self._dispatch(self.core.handle(LeaderFix(self._local_fix(v, t))))
+    @property
+    def clock(self) -> TelemetryClock:
+        return self.pipeline.clock
 
     async def _watchdog(self) -> None:
         """Time passes even when telemetry stops: the clock's estimate drives timeouts."""
@@ -322,15 +282,21 @@ class Service:
             self.links.leader.send(
                 cmd.set_message_interval(m.leader_sysid, 1, MSG_GLOBAL_POSITION_INT, interval)
             )
+            for link, sysid in (
+                (self.links.follower, m.follower_sysid),
+                (self.links.leader, m.leader_sysid),
+            ):
+                link.send(
+                    cmd.set_message_interval(sysid, 1, MSG_SYSTEM_TIME, SYSTEM_TIME_INTERVAL_US)
+                )
             await asyncio.sleep(1.0)
-            if self.counts["follower_fixes"] and self.counts["leader_fixes"]:
+            c = self.pipeline.counts
+            if c.follower_fixes and c.leader_fixes:
                 if attempt:
                     self._log("streams", text="positions arriving")
                 return
             missing = [
-                n
-                for n, k in (("leader", "leader_fixes"), ("follower", "follower_fixes"))
-                if not self.counts[k]
+                n for n, k in (("leader", c.leader_fixes), ("follower", c.follower_fixes)) if not k
             ]
             self._notice_console(
                 f"no position telemetry yet from {', '.join(missing)}; re-requesting"
@@ -377,37 +343,18 @@ class Service:
                 )
             )
             return
-        # ArduPlane: course over ground, airspeed, altitude (GCS_MAVLink_Plane.cpp
-        # handle_command_int_guided_slew_commands), on change and refreshed.
-        p = self._plane
-        refresh = sp.time - p.sent_at >= ARDUPLANE_REFRESH_S
-        if (
-            refresh
-            or abs(((sp.course_deg - p.course + 180.0) % 360.0) - 180.0)
-            >= (ARDUPLANE_COURSE_STEP_DEG)
-            or math.isnan(p.course)
-        ):
-            self._send_follower(cmd.guided_change_heading(m.follower_sysid, 1, sp.course_deg))
-            p.course = sp.course_deg
+        for pc in self._plane.update(sp):
             self.counts["commands"] += 1
-        if (
-            refresh
-            or math.isnan(p.airspeed)
-            or abs(sp.airspeed - p.airspeed) >= ARDUPLANE_SPEED_STEP
-        ):
-            self._send_follower(cmd.guided_change_speed(m.follower_sysid, 1, sp.airspeed))
-            p.airspeed = sp.airspeed
-            self.counts["commands"] += 1
-        if refresh or math.isnan(p.altitude) or abs(sp.altitude - p.altitude) >= ARDUPLANE_ALT_STEP:
-            alt_msl = self.frame.alt0 + sp.altitude if self.frame else sp.altitude
-            self._send_follower(cmd.guided_change_altitude(m.follower_sysid, 1, alt_msl))
-            p.altitude = sp.altitude
-            self.counts["commands"] += 1
-        if refresh:
-            p.sent_at = sp.time
+            if pc.kind == "heading":
+                self._send_follower(cmd.guided_change_heading(m.follower_sysid, 1, pc.value))
+            elif pc.kind == "speed":
+                self._send_follower(cmd.guided_change_speed(m.follower_sysid, 1, pc.value))
+            else:
+                alt_msl = self.frame.alt0 + pc.value if self.frame else pc.value
+                self._send_follower(cmd.guided_change_altitude(m.follower_sysid, 1, alt_msl))
 
     def _send_mode(self, mc: ModeCommand) -> None:
-        vtype = self.follower_type
+        vtype = self.pipeline.follower_type
         if vtype is None:
             self._notice_console(f"cannot command {mc.mode}: follower type unknown (no HEARTBEAT)")
             return
@@ -443,7 +390,7 @@ class Service:
             self._status.write(f"\r\x1b[K{text}\n")
             self._status.flush()
 
-    def _maybe_status(self, now_telemetry: float) -> None:
+    def _maybe_status(self) -> None:
         if self._status is None:
             return
         wall = self._monotonic()
@@ -469,7 +416,7 @@ class Service:
         s = self.core.summary()
         s["model"] = "mavlink"
         s["output"] = self.cfg.mavlink.output
-        s["counts"] = dict(self.counts)
+        s["counts"] = dict(self.counts, **vars(self.pipeline.counts))
         s["telemetry_rejected"] = dict(self.decoder.rejected)
         s["time_rate"] = self.clock.rate()
         return s

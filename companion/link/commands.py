@@ -37,8 +37,10 @@ __all__ = [
 
 _M = mavlink2
 # POSITION_TARGET_TYPEMASK bits (common.xml); a set bit means "ignore".
-_IGNORE_POS = _M.POSITION_TARGET_TYPEMASK_X_IGNORE | _M.POSITION_TARGET_TYPEMASK_Y_IGNORE | (
-    _M.POSITION_TARGET_TYPEMASK_Z_IGNORE
+_IGNORE_POS = (
+    _M.POSITION_TARGET_TYPEMASK_X_IGNORE
+    | _M.POSITION_TARGET_TYPEMASK_Y_IGNORE
+    | (_M.POSITION_TARGET_TYPEMASK_Z_IGNORE)
 )
 _IGNORE_ACC = (
     _M.POSITION_TARGET_TYPEMASK_AX_IGNORE
@@ -201,8 +203,9 @@ def mode_number(mode: str, vehicle_type: int) -> int:
         raise ValueError(f"no ArduPilot mode table for MAV_TYPE {vehicle_type}")
     key = mode.strip().upper()
     if key not in mapping:
-        raise ValueError(f"unknown mode {mode!r} for MAV_TYPE {vehicle_type}; known: "
-                         f"{sorted(mapping)}")
+        raise ValueError(
+            f"unknown mode {mode!r} for MAV_TYPE {vehicle_type}; known: {sorted(mapping)}"
+        )
     return int(mapping[key])
 
 
@@ -368,5 +371,4 @@ class CommandSender:
 
     def _event(self, kind: str, key: tuple[int, int], attempt: int) -> None:
         if self._on_event is not None:
-            self._on_event(kind, {"target_system": key[0], "command": key[1],
-                                  "attempt": attempt})
+            self._on_event(kind, {"target_system": key[0], "command": key[1], "attempt": attempt})

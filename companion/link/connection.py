@@ -91,8 +91,9 @@ class Endpoint:
 
 
 def _bad(text: str, why: str) -> ValueError:
-    return ValueError(f"invalid MAVLink connection string {text!r}: {why}; accepted forms: "
-                      f"{ACCEPTED_FORMS}")
+    return ValueError(
+        f"invalid MAVLink connection string {text!r}: {why}; accepted forms: {ACCEPTED_FORMS}"
+    )
 
 
 def parse_endpoint(text: str) -> Endpoint:

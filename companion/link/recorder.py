@@ -143,8 +143,10 @@ class EventLog(_Flushing):
             return
         now = self._clock()
         # JSON has no NaN/inf: store them as null rather than writing invalid JSON
-        clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                 for k, v in fields.items()}
+        clean = {
+            k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in fields.items()
+        }
         rec = {"t": now, "kind": kind, **clean}
         self._f.write(json.dumps(rec, default=_jsonable, allow_nan=False) + "\n")
         self.events += 1

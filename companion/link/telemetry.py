@@ -112,6 +112,20 @@ class WindSample:
 
 
 @dataclass(frozen=True)
+class SystemTime:
+    """SYSTEM_TIME: the vehicle's UNIX time (GPS-disciplined on ArduPilot) at time_boot_s.
+
+    Two vehicles' SYSTEM_TIME put their boot clocks on one timeline without any link-latency
+    estimate; ArduPilot sends time_unix_usec = 0 until it has GPS time (rejected here).
+    """
+
+    sysid: int
+    time_boot_s: float
+    receive_time: float
+    unix_s: float
+
+
+@dataclass(frozen=True)
 class CommandAck:
     sysid: int
     compid: int
@@ -296,6 +310,14 @@ class TelemetryDecoder:
             mode=mode_name(msg.type, msg.autopilot, msg.base_mode, msg.custom_mode),
         )
 
+    def _system_time(self, msg: Any, t: float) -> SystemTime | None:
+        if msg.time_unix_usec <= 0:
+            self._reject("system_time_unset")
+            return None
+        return SystemTime(
+            msg.get_srcSystem(), msg.time_boot_ms / 1000.0, t, msg.time_unix_usec / 1e6
+        )
+
     def _wind(self, msg: Any, t: float) -> WindSample | None:
         d, s, sz = float(msg.direction), float(msg.speed), float(msg.speed_z)
         if not _finite(d, s, sz):
@@ -358,6 +380,7 @@ _DECODERS: dict[str, Any] = {
     "FOLLOW_TARGET": TelemetryDecoder._follow_target,
     "HEARTBEAT": TelemetryDecoder._heartbeat,
     "WIND": TelemetryDecoder._wind,
+    "SYSTEM_TIME": TelemetryDecoder._system_time,
     "COMMAND_ACK": TelemetryDecoder._command_ack,
     "STATUSTEXT": TelemetryDecoder._statustext,
 }

@@ -85,8 +85,10 @@ def _frame_len(buf: Any, q: int, n: int) -> tuple[int, int]:
         inc = buf[q + 2]
         if inc & ~_SIGNED:
             return -1, -1
-        return (buf[q + 1] + (25 if inc else 12),
-                buf[q + 7] | (buf[q + 8] << 8) | (buf[q + 9] << 16))
+        return (
+            buf[q + 1] + (25 if inc else 12),
+            buf[q + 7] | (buf[q + 8] << 8) | (buf[q + 9] << 16),
+        )
     if m == _V1:
         if q + 6 > n:
             return -2, -2

@@ -3,7 +3,8 @@
 The autopilot is modelled by its closed loops, not by aerodynamics:
 
     p_n' = V_a cos(psi) + w_n,   p_e' = V_a sin(psi) + w_e          (psi: heading from North, cw)
-    psi' = b_psi * wrap(psi_c - psi),  |psi'| <= V_a / R_min         (heading hold, coordinated-turn limit)
+    psi' = b_psi * wrap(psi_c - psi),  |psi'| <= V_a / R_min         (heading hold,
+                                                                      coordinated-turn limit)
     V_a' = b_Va * (V_a_c - V_a),        V_stall <= V_a <= V_max       (airspeed hold)
     h'   = b_h * (h_c - h),             |h'| <= max_climb_rate        (altitude hold)
 
@@ -93,7 +94,9 @@ def wrap_pi(angle: float) -> float:
     return a - math.pi
 
 
-def heading_for_course(course: float, airspeed: float, wind_north: float, wind_east: float) -> float:
+def heading_for_course(
+    course: float, airspeed: float, wind_north: float, wind_east: float
+) -> float:
     """Heading that makes good `course` over ground in the given wind (wind triangle).
 
     Ground velocity V_g (cos chi, sin chi) = V_a (cos psi, sin psi) + w; its component across

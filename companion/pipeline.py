@@ -1,0 +1,80 @@
+"""Typed telemetry -> engagement-core events, the one path both the live service and the
+replay take, so that a recorded flight re-run through it gives the same setpoints.
+
+Positions become local NED in one WGS84 frame anchored at the follower's first fix (geo.py);
+times go onto the follower's telemetry timeline (clock.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from .clock import TelemetryClock
+from .engagement import Engagement, FollowerFix, FollowerMode, FollowerWind, LeaderFix, Output
+from .estimator import Fix
+from .geo import LocalFrame
+from .link.telemetry import PositionSample, SystemTime, VehicleStatus, WindSample
+
+
+@dataclass
+class PipelineCounts:
+    leader_fixes: int = 0
+    follower_fixes: int = 0
+    dropped_before_origin: int = 0
+
+
+@dataclass
+class Pipeline:
+    core: Engagement
+    leader_sysid: int
+    follower_sysid: int
+    clock: TelemetryClock = field(default_factory=TelemetryClock)
+    frame: LocalFrame | None = None
+    follower_type: int | None = None
+    counts: PipelineCounts = field(default_factory=PipelineCounts)
+    first_time: float | None = None
+    last_follower_time: float | None = None
+
+    def feed(self, v) -> list[Output]:
+        """One decoded telemetry value in; the core's outputs back."""
+        if isinstance(v, PositionSample):
+            if v.sysid == self.follower_sysid:
+                return self._follower(v)
+            if v.sysid == self.leader_sysid:
+                return self._leader(v)
+        elif isinstance(v, VehicleStatus):
+            if v.sysid == self.follower_sysid and v.compid == 1:
+                self.follower_type = v.type
+                now = self.clock.now(v.receive_time)
+                return self.core.handle(FollowerMode(now, v.mode, v.armed))
+        elif isinstance(v, SystemTime):
+            if v.sysid == self.follower_sysid:
+                self.clock.observe_unix("master", v.time_boot_s, v.unix_s)
+            elif v.sysid == self.leader_sysid:
+                self.clock.observe_unix("leader", v.time_boot_s, v.unix_s)
+        elif isinstance(v, WindSample) and v.sysid == self.follower_sysid:
+            now = self.clock.now(v.receive_time)
+            return self.core.handle(FollowerWind(now, v.air_vn, v.air_ve))
+        return []
+
+    def _fix(self, v: PositionSample, t: float) -> Fix:
+        n, e, d = self.frame.to_ned(v.lat, v.lon, v.alt_msl)
+        return Fix(t, float(n), float(e), float(d), v.vn, v.ve, v.vd)
+
+    def _follower(self, v: PositionSample) -> list[Output]:
+        if self.frame is None:
+            self.frame = LocalFrame(v.lat, v.lon, v.alt_msl)
+        self.clock.observe_master(v.time_boot_s, v.receive_time)
+        self.counts.follower_fixes += 1
+        if self.first_time is None:
+            self.first_time = v.time_boot_s
+        self.last_follower_time = v.time_boot_s
+        return self.core.handle(FollowerFix(self._fix(v, v.time_boot_s)))
+
+    def _leader(self, v: PositionSample) -> list[Output]:
+        if self.frame is None or not self.clock.started:
+            self.counts.dropped_before_origin += 1
+            return []
+        t = self.clock.to_master("leader", v.time_boot_s, v.receive_time)
+        self.counts.leader_fixes += 1
+        return self.core.handle(LeaderFix(self._fix(v, t)))
