@@ -260,7 +260,7 @@ def _simulate_plots(out: Path, plan, result, args, rate: float) -> None:
     print(f"wrote {len(files)} figures to {out}", file=sys.stderr)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="companion",
         description="Time-constrained formation flight by track guidance (MAVLink companion).",
@@ -297,11 +297,53 @@ def build_parser() -> argparse.ArgumentParser:
     ss.add_argument("--no-sweep", action="store_true", help="skip the e_t-vs-k sweep when plotting")
     ss.set_defaults(func=cmd_simulate)
 
+    sr = sub.add_parser("run", help="the live service beside an autopilot (or the stub)")
+    sr.add_argument("config", help="TOML config with a [mavlink] section")
+    sr.add_argument("--engagement-time", type=_engagement_time_arg, metavar="S")
+    sr.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    sr.set_defaults(func=_lazy("companion.service_cli", "cmd_run"))
+
+    sd = sub.add_parser("demo", help="stub vehicles + the service on loopback (paper Case 2)")
+    sd.add_argument("config", nargs="?", help="companion config (default: configs/demo/case2.toml)")
+    sd.add_argument("--speedup", type=float, default=20.0, help="simulation speed-up (default 20)")
+    sd.add_argument("--json", action="store_true")
+    sd.add_argument("--out", metavar="DIR", default="demo-out", help="tlog, events, plots")
+    sd.set_defaults(func=_lazy("companion.service_cli", "cmd_demo"))
+
+    chosen = next((a for a in (argv or []) if not a.startswith("-")), None)
+    sp_r = sub.add_parser("replay", help="post-flight analysis and open-loop re-run of a tlog")
+    sm = sub.add_parser("montecarlo", help="Monte Carlo campaign over random engagements")
+    # Their modules load only when chosen: `companion plan` must not pay for them.
+    for name, parser in (("replay", sp_r), ("montecarlo", sm)):
+        if chosen == name:
+            _lazy_arguments(f"companion.{name}", parser)
     return p
 
 
+def _lazy(module: str, name: str):
+    """A command implemented in another module, imported only when it runs (start-up time:
+    `companion plan` must not pay for asyncio, pymavlink or matplotlib)."""
+
+    def run(args):
+        import importlib
+
+        return getattr(importlib.import_module(module), name)(args)
+
+    return run
+
+
+def _lazy_arguments(module: str, parser: argparse.ArgumentParser) -> None:
+    """Commands whose module defines `add_arguments(parser)` and `run(args) -> int`."""
+    import importlib
+
+    mod = importlib.import_module(module)
+    mod.add_arguments(parser)
+    parser.set_defaults(func=mod.run)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -180,6 +180,7 @@ class _Engaged:
     max_speed: float = 0.0
     min_clearance: float = math.inf
     last_course: tuple[float, float] | None = None  # (time, rad)
+    last_distance: tuple[float, float] | None = None  # (time, closing distance)
 
 
 @dataclass
@@ -192,6 +193,9 @@ class Engagement:
     def __post_init__(self) -> None:
         self.state = State.WAITING
         self.leader = LineFit(window=2.0)
+        # Arrival is judged on the follower's fitted track: GLOBAL_POSITION_INT is quantised to
+        # 1e-7 deg (~1 cm), and the first dip of a noisy distance under eps_p comes early.
+        self.follower_fit = LineFit(window=3.0)
         self.follower: Fix | None = None
         self.mode: str | None = None
         self.armed = False
@@ -224,6 +228,7 @@ class Engagement:
                 self._reject("follower_old")
                 return out
             self.follower = event.fix
+            self.follower_fit.add(event.fix)
             self._now = max(self._now, event.fix.time)
             out += self._step(event.fix.time)
         elif isinstance(event, FollowerMode):
@@ -441,23 +446,34 @@ class Engagement:
         climb = self.settings.altitude_gain * (eng.altitude + f.down)
         climb = max(-self.settings.max_climb, min(self.settings.max_climb, climb))
         distance = math.hypot(x_d - x, y_f - y)
+        smooth = self.follower_fit.estimate(now)
+        if smooth is not None and len(self.follower_fit) >= 5:
+            xs, ys = frame.to_frame(smooth.north, smooth.east)
+            distance = math.hypot(x_d - xs, y_f - ys)
         out: list[Output] = []
         self._track_flight(eng, f, x, y)
         eng.min_distance = min(eng.min_distance, distance)
         if eng.distance_at_tf is None and now >= t_plan:
             eng.distance_at_tf = distance
         if eng.arrival is None and distance < g.position_tolerance:
+            # The crossing lies inside the last tick: interpolate it (event detection inside
+            # the step, as the offline simulator does), not the tick grid.
             eng.arrival = now
-            err = now - t_plan
+            if eng.last_distance is not None and eng.last_distance[1] > distance:
+                t_prev, d_prev = eng.last_distance
+                frac = (d_prev - g.position_tolerance) / (d_prev - distance)
+                eng.arrival = t_prev + min(max(frac, 0.0), 1.0) * (now - t_prev)
+            err = eng.arrival - t_plan
             out += self._go(
                 State.IN_FORMATION,
                 now,
                 (
-                    f"in formation after {now - eng.t0:.3f} s "
+                    f"in formation after {eng.arrival - eng.t0:.3f} s "
                     f"(planned {eng.plan.engagement_time:.3f} s, error {err:+.3f} s)"
                 ),
             )
             out.append(Notice(now, "info", f"in formation, e_t {err:+.2f} s"))
+        eng.last_distance = (now, distance)
         if (
             self.state is State.IN_FORMATION
             and self.settings.hold_after_arrival is not None

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 from .engagement import Setpoint
 
 REFRESH_S = 1.0  # telemetry seconds
-COURSE_STEP_DEG = 0.2
-SPEED_STEP = 0.05  # m/s
+COURSE_STEP_DEG = 0.01  # 0.01 deg at 12 m/s is 2 mm/s of cross-track drift
+SPEED_STEP = 0.005  # m/s: [19] turns 0.01 m/s into ~1 cm of along-track error
 ALTITUDE_STEP = 0.5  # m
 
 

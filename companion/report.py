@@ -933,3 +933,94 @@ def write_feasibility_figures(out_dir: Path, curves: dict) -> list[Path]:
     )
     paths.append(_save(fig, out_dir / "fig8_leader_x0_min.png"))
     return paths
+
+
+def write_service_figures(out_dir: Path, plan, frame, rows: Sequence, prefix: str) -> list[Path]:
+    """Figures of a flight over MAVLink (companion demo / run): both tracks in the
+    engagement frame with the track line and the slot, closing distance, speeds, course,
+    and the setpoints sent, all against telemetry time since the engagement started."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    a = np.array([[getattr(r, f) for f in r.__dataclass_fields__] for r in rows])
+    names = list(rows[0].__dataclass_fields__)
+    col = {n: a[:, i] for i, n in enumerate(names)}
+    t0 = col["time"][0]
+    t = col["time"] - t0
+    fx, fy = frame.to_frame(col["follower_north"], col["follower_east"])
+    lx, ly = frame.to_frame(col["leader_north"], col["leader_east"])
+    s = plan.scenario
+    files: list[Path] = []
+
+    fig, ax = _figure()
+    ax.plot(lx, ly, color="tab:blue", label="leader")
+    ax.plot(fx, fy, color="tab:red", label="follower")
+    ax.axhline(plan.y_final, color="0.4", ls="--", lw=1, label="track line")
+    if plan.k is not None:
+        xs = np.linspace(0.0, max(float(np.max(fx)), 1.0), 400)
+        ax.plot(
+            xs,
+            plan.y_final * (1 - np.exp(-xs / plan.k)),
+            color="k",
+            ls=":",
+            lw=1,
+            label="planned path [1]",
+        )
+    i_tf = int(np.searchsorted(t, plan.engagement_time or 0.0))
+    if i_tf < len(t):
+        ax.plot(
+            [lx[i_tf] - s.forward_clearance],
+            [plan.y_final],
+            "ks",
+            mfc="none",
+            ms=9,
+            label="slot at planned t_f",
+        )
+    if s.obstacles:
+        _draw_obstacles(ax, s.obstacles)
+    ax.set_xlabel("x (m, along the leader's course)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"{prefix}: tracks in the engagement frame (axes not to scale)")
+    ax.legend(fontsize=8)
+    files.append(_save(fig, out_dir / f"{prefix}_tracks.png"))
+
+    fig, ax = _figure()
+    ax.semilogy(t, np.maximum(col["closing_distance"], 1e-4), color="tab:purple")
+    ax.axhline(s.guidance.position_tolerance, color="0.4", ls="--", lw=1, label="eps_p")
+    if plan.engagement_time:
+        ax.axvline(plan.engagement_time, color="k", ls=":", lw=1, label="planned t_f")
+    ax.set_xlabel("time since engagement (s)")
+    ax.set_ylabel("closing distance (m)")
+    ax.set_title(f"{prefix}: closing distance to the slot")
+    ax.legend(fontsize=8)
+    files.append(_save(fig, out_dir / f"{prefix}_closing_distance.png"))
+
+    fig, ax = _figure()
+    ax.plot(t, col["follower_speed"], color="tab:red", label="follower ground speed")
+    ax.plot(t, col["ground_speed"], color="tab:red", ls="--", lw=1, label="commanded [46]")
+    ax.plot(t, col["airspeed"], color="tab:orange", ls=":", lw=1, label="airspeed [47]-[48]")
+    ax.plot(t, col["leader_speed"], color="tab:blue", label="leader")
+    ax.set_xlabel("time since engagement (s)")
+    ax.set_ylabel("speed (m/s)")
+    ax.set_title(f"{prefix}: speeds")
+    ax.legend(fontsize=8)
+    files.append(_save(fig, out_dir / f"{prefix}_speeds.png"))
+
+    fig, ax = _figure()
+    ax.plot(t, col["follower_course_deg"], color="tab:red", label="follower course")
+    ax.plot(t, col["course_deg"], color="k", ls="--", lw=1, label="commanded course")
+    ax.set_xlabel("time since engagement (s)")
+    ax.set_ylabel("course over ground (deg from North)")
+    ax.set_title(f"{prefix}: course")
+    ax.legend(fontsize=8)
+    files.append(_save(fig, out_dir / f"{prefix}_course.png"))
+
+    fig, ax = _figure()
+    ax.plot(t, col["v_north"], label="v_north")
+    ax.plot(t, col["v_east"], label="v_east")
+    ax.plot(t, col["v_down"], label="v_down")
+    ax.set_xlabel("time since engagement (s)")
+    ax.set_ylabel("velocity setpoint (m/s)")
+    ax.set_title(f"{prefix}: setpoints sent (NED)")
+    ax.legend(fontsize=8)
+    files.append(_save(fig, out_dir / f"{prefix}_setpoints.png"))
+    return files

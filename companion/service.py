@@ -57,6 +57,30 @@ WIND_INTERVAL_US = 1_000_000  # ArduPilot streams WIND in EXTRA3, 1-2 Hz by defa
 SEVERITY = {"info": 6, "warning": 4, "critical": 2}  # MAV_SEVERITY_*
 
 
+TRACE_LIMIT = 200_000  # rows kept for the end-of-run figures (about 3 h at 20 Hz)
+
+
+@dataclass(frozen=True)
+class TraceRow:
+    """One tick as flown: follower and leader (local NED), and the setpoint sent."""
+
+    time: float
+    follower_north: float
+    follower_east: float
+    leader_north: float
+    leader_east: float
+    follower_speed: float
+    follower_course_deg: float
+    leader_speed: float
+    v_north: float
+    v_east: float
+    v_down: float
+    course_deg: float
+    ground_speed: float
+    airspeed: float
+    closing_distance: float
+
+
 @dataclass
 class ServiceReport:
     exit_code: int
@@ -110,6 +134,7 @@ class Service:
             "stale_dropped": 0,
         }
         self.event_list: list[dict[str, Any]] = []
+        self.trace: list[TraceRow] = []
         self._plane = PlaneCommands()
         self._done = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
@@ -335,6 +360,7 @@ class Service:
         if self.core.state not in ACTIVE:
             return
         self.counts["setpoints"] += 1
+        self._trace_setpoint(sp)
         boot_ms = int(round(sp.time * 1000.0))
         if m.output == "velocity":
             self._send_follower(
@@ -352,6 +378,31 @@ class Service:
             else:
                 alt_msl = self.frame.alt0 + pc.value if self.frame else pc.value
                 self._send_follower(cmd.guided_change_altitude(m.follower_sysid, 1, alt_msl))
+
+    def _trace_setpoint(self, sp: Setpoint) -> None:
+        f = self.core.follower
+        est = self.core.leader.estimate(sp.time)
+        if f is None or est is None or len(self.trace) >= TRACE_LIMIT:
+            return
+        self.trace.append(
+            TraceRow(
+                sp.time,
+                f.north,
+                f.east,
+                est.north,
+                est.east,
+                math.hypot(f.v_north, f.v_east),
+                math.degrees(math.atan2(f.v_east, f.v_north)) % 360.0,
+                est.speed,
+                sp.v_north,
+                sp.v_east,
+                sp.v_down,
+                sp.course_deg,
+                sp.ground_speed,
+                sp.airspeed,
+                sp.closing_distance,
+            )
+        )
 
     def _send_mode(self, mc: ModeCommand) -> None:
         vtype = self.pipeline.follower_type
