@@ -64,6 +64,10 @@ class TelemetryClock:
         """A SYSTEM_TIME pair (boot time, UNIX time) of `source` ("master" for the follower)."""
         self._unix[source] = unix - boot
 
+    def tied(self, source: str) -> bool:
+        """True when `source` and the master are tied through SYSTEM_TIME."""
+        return source in self._unix and "master" in self._unix
+
     def to_master(self, source: str, telemetry: float, local: float) -> float:
         """Map a source's own timestamp onto the master timeline.
 

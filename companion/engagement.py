@@ -337,6 +337,10 @@ class Engagement:
     def _step(self, now: float) -> list[Output]:
         st = self.state
         if st is State.WAITING:
+            # Fresh telemetry means the follower's HEARTBEAT too: its mode decides what starts
+            # the engagement, and its type which mode numbers to send.
+            if self.mode is None:
+                return []
             if len(self.leader) >= self.settings.min_leader_fixes and self._leader_age(now) < (
                 self.settings.leader_timeout
             ):

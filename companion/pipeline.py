@@ -21,6 +21,12 @@ class PipelineCounts:
     leader_fixes: int = 0
     follower_fixes: int = 0
     dropped_before_origin: int = 0
+    waiting_for_clock: int = 0
+
+
+# SYSTEM_TIME comes at 1 Hz once requested (ArduPilot EXTENDED_STATUS); a vehicle without GPS
+# time sends none that is usable, and the latency filter of clock.py takes over after this.
+CLOCK_TIE_WAIT_S = 3.0
 
 
 @dataclass
@@ -74,6 +80,13 @@ class Pipeline:
     def _leader(self, v: PositionSample) -> list[Output]:
         if self.frame is None or not self.clock.started:
             self.counts.dropped_before_origin += 1
+            return []
+        if not self.clock.tied("leader") and (
+            self.last_follower_time - self.first_time < CLOCK_TIE_WAIT_S
+        ):
+            # Mixing fixes timed by the latency filter with fixes timed through SYSTEM_TIME
+            # would bend the leader's fitted line: wait a little for SYSTEM_TIME first.
+            self.counts.waiting_for_clock += 1
             return []
         t = self.clock.to_master("leader", v.time_boot_s, v.receive_time)
         self.counts.leader_fixes += 1

@@ -253,9 +253,8 @@ class Service:
             value = self.decoder.decode(rx.msg, rx.receive_time)
             if value is None:
                 continue
+            # Keep reading after the end: the exit/failsafe mode command's ACK is still due.
             self._on_telemetry(value)
-            if self._done.is_set():
-                return
 
     def _on_telemetry(self, v) -> None:
         self._dispatch(self.pipeline.feed(v))
@@ -352,8 +351,34 @@ class Service:
                     reason=out.reason,
                     time=out.time,
                 )
+                if out.new is State.ENGAGING and self.core.engaged is not None:
+                    self._log_engagement()
                 if out.new in (State.ENDED, State.FAILSAFE):
                     self._done.set()
+
+    def _log_engagement(self) -> None:
+        """Everything needed to check the flight from the tlog alone (tests, replay)."""
+        eng = self.core.engaged
+        sc = eng.plan.scenario
+        self._log(
+            "engagement",
+            t0=eng.t0,
+            engagement_time=eng.plan.engagement_time,
+            k=eng.plan.k,
+            y_final=eng.plan.y_final,
+            leader_course_deg=sc.leader_course_deg,
+            leader_x0=sc.leader_x0,
+            leader_y0=sc.leader_y0,
+            leader_speed=sc.leader_speed,
+            forward_clearance=sc.forward_clearance,
+            lateral_clearance=sc.lateral_clearance,
+            origin_north=eng.frame.origin_north,
+            origin_east=eng.frame.origin_east,
+            frame_lat0=self.frame.lat0,
+            frame_lon0=self.frame.lon0,
+            frame_alt0=self.frame.alt0,
+            position_tolerance=sc.guidance.position_tolerance,
+        )
 
     def _send_setpoint(self, sp: Setpoint) -> None:
         m = self.cfg.mavlink

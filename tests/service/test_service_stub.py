@@ -1,0 +1,160 @@
+"""Issue 4 acceptance: the service over MAVLink against the stub, on loopback."""
+
+import json
+import math
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.geo import LocalFrame
+from companion.link.tlog import TlogReader
+
+from .harness import (
+    DEMO,
+    DEMO_PLANE,
+    ROOT,
+    demo_config,
+    events,
+    fly,
+    send_to_vehicle,
+    tlog_messages,
+)
+
+
+def _slot_distance_from_tlog(tlog: Path, evs: list[dict], follower=2, leader=1) -> float:
+    """The follower's distance to the slot at t0 + t_f, from the recorded positions alone."""
+    eng = next(e for e in evs if e["kind"] == "engagement")
+    t_plan = eng["t0"] + eng["engagement_time"]
+    pos = {leader: [], follower: []}
+    unix = {}
+    with TlogReader(tlog, types=["GLOBAL_POSITION_INT", "SYSTEM_TIME"]) as reader:
+        for _, m in reader:
+            sid = m.get_srcSystem()
+            if m.get_srcComponent() != 1 or sid not in pos:
+                continue
+            if m.get_type() == "SYSTEM_TIME":
+                unix[sid] = m.time_unix_usec / 1e6 - m.time_boot_ms / 1e3
+            else:
+                pos[sid].append((m.time_boot_ms / 1e3, m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3))
+    frame = LocalFrame(eng["frame_lat0"], eng["frame_lon0"], eng["frame_alt0"])
+
+    def at(sid, t):
+        a = np.array(pos[sid])
+        n, e, _ = frame.to_ned(a[:, 1], a[:, 2], a[:, 3])
+        return np.interp(t, a[:, 0], n), np.interp(t, a[:, 0], e)
+
+    # The leader's boot clock onto the follower's through SYSTEM_TIME, as the service does.
+    t_leader = t_plan + unix[follower] - unix[leader]
+    ln, le = at(leader, t_leader)
+    fn, fe = at(follower, t_plan)
+    chi = math.radians(eng["leader_course_deg"])
+    fc, lc = eng["forward_clearance"], eng["lateral_clearance"]
+    # f_c behind the leader and l_c to its right; right of course chi is (-sin chi, cos chi).
+    sn = ln - fc * math.cos(chi) - lc * math.sin(chi)
+    se = le - fc * math.sin(chi) + lc * math.cos(chi)
+    return math.hypot(fn - sn, fe - se)
+
+
+@pytest.mark.parametrize("config", [DEMO, DEMO_PLANE], ids=["velocity", "arduplane"])
+def test_demo_case2_over_mavlink(tmp_path, config):
+    """Both output profiles: formation reached, |e_t| <= 0.5 %, within 0.5 m of the slot at
+    the planned time (from the tlog), under a minute at 20x, exit 0."""
+    p = subprocess.run(
+        [sys.executable, "-m", "companion", "demo", str(config), "--json", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )
+    assert p.returncode == 0, p.stderr[-2000:]
+    out = json.loads(p.stdout)
+    assert out["reached"]
+    assert abs(out["engagement_time_error_pct"]) <= 0.5
+    assert out["wall_time_s"] < 60.0
+    assert out["setpoints_sent"] > 1000
+    evs = [json.loads(x) for x in (tmp_path / "demo.events.jsonl").read_text().splitlines()]
+    d = _slot_distance_from_tlog(tmp_path / "demo.tlog", evs)
+    assert d <= 0.5
+    # Every transition is logged with its reason.
+    kinds = [(e["old"], e["new"]) for e in evs if e["kind"] == "transition"]
+    assert ("waiting", "ready") in kinds and ("ready", "engaging") in kinds
+    assert ("engaging", "in_formation") in kinds
+    assert all(e["reason"] for e in evs if e["kind"] == "transition")
+    figures = {Path(f).name for f in out["figures"]}
+    assert {"demo_tracks.png", "demo_closing_distance.png", "demo_setpoints.png"} <= figures
+
+
+def test_leader_link_cut_runs_the_failsafe_sequence(tmp_path):
+    cfg, stub = demo_config(tmp_path, leader_timeout=1.0, failsafe_hold=3.0,
+                            failsafe_action="LOITER")
+
+    def silence_leader(world):
+        # Stop the leader's position stream as a GCS would: SET_MESSAGE_INTERVAL -1.
+        send_to_vehicle(world, 1, lambda mav: mav.command_long_encode(
+            1, 1, 511, 0, 33, -1, 0, 0, 0, 0, 0))
+
+    report, service, world = fly(tmp_path, cfg, stub, [(40.0, silence_leader)])
+    assert service.core.state.value == "failsafe"
+    assert report.exit_code == 1
+    assert world.vehicle(2).mode == "LOITER"
+    evs = events(tmp_path)
+    last_leader = max(m.time_boot_ms / 1e3 for _, m in tlog_messages(tmp_path, ["GLOBAL_POSITION_INT"])
+                      if m.get_srcSystem() == 1)
+    dr = next(e for e in evs if e["kind"] == "notice" and "holding its last course" in e["text"])
+    fs = next(e for e in evs if e["kind"] == "transition" and e["new"] == "failsafe")
+    assert dr["time"] - last_leader == pytest.approx(1.0, abs=0.15)
+    assert fs["time"] - last_leader == pytest.approx(4.0, abs=0.15)
+    acks = [e for e in evs if e["kind"] == "mode_ack" and e["mode"] == "LOITER"]
+    assert acks and acks[0]["result"] == "MAV_RESULT_ACCEPTED"
+
+
+def test_mode_change_by_another_client_stops_commanding(tmp_path):
+    cfg, stub = demo_config(tmp_path)
+
+    def loiter(world):
+        send_to_vehicle(world, 2, lambda mav: mav.command_long_encode(
+            2, 1, 176, 0, 1, 5, 0, 0, 0, 0, 0))  # DO_SET_MODE LOITER (Copter 5)
+
+    report, service, world = fly(tmp_path, cfg, stub, [(30.0, loiter)])
+    assert service.core.state.value == "ended"
+    assert "left GUIDED" in service.core.end_reason
+    assert world.vehicle(2).mode == "LOITER"
+    msgs = tlog_messages(tmp_path, ["HEARTBEAT", "SET_POSITION_TARGET_LOCAL_NED", "GLOBAL_POSITION_INT"])
+    # The service learns the mode from the follower's HEARTBEAT. The tlog stores frames as they
+    # are read, so a setpoint computed from a fix read just before that HEARTBEAT may follow it
+    # in the file: count setpoints by the fix time they were computed from (time_boot_ms).
+    seen_loiter, fix_before, setpoints_after = False, None, 0
+    last_fix = None
+    for _, m in msgs:
+        kind = m.get_type()
+        if kind == "GLOBAL_POSITION_INT" and m.get_srcSystem() == 2:
+            last_fix = m.time_boot_ms
+        elif kind == "HEARTBEAT" and m.get_srcSystem() == 2 and m.get_srcComponent() == 1:
+            if not seen_loiter and m.custom_mode == 5:
+                seen_loiter, fix_before = True, last_fix
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED" and seen_loiter:
+            setpoints_after += m.time_boot_ms > fix_before
+    assert seen_loiter
+    assert setpoints_after <= 1  # "no setpoint is sent after the next tick"
+    # and it never takes the follower back
+    assert not [e for e in events(tmp_path) if e["kind"] == "mode_command" and e["mode"] == "GUIDED"][1:]
+
+
+def test_infeasible_engagement_time_is_refused_and_nothing_commanded(tmp_path):
+    cfg, stub = demo_config(tmp_path)
+    from dataclasses import replace
+
+    cfg = replace(cfg, scenario=replace(cfg.scenario, engagement_time=20.0))
+    report, service, world = fly(tmp_path, cfg, stub)
+    assert report.exit_code == 3
+    assert "outside the achievable set" in service.core.refusal
+    assert re.search(r"\[\d+\.\d+ s, inf\)", service.core.refusal)  # the achievable set
+    sent = [m for _, m in tlog_messages(tmp_path, ["SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG",
+                                                   "COMMAND_INT", "STATUSTEXT"])
+            if m.get_srcComponent() == 191]
+    assert not [m for m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert not [m for m in sent if m.get_type() == "COMMAND_INT"]
+    assert not [m for m in sent if m.get_type() == "COMMAND_LONG" and m.command == 176]
+    assert any("refused" in m.text for m in sent if m.get_type() == "STATUSTEXT")
+    assert world.vehicle(2).mode == "AUTO"
