@@ -110,7 +110,10 @@ class TlogReader:
         *,
         msg_ids: Iterable[int] | None = None,
         types: Iterable[str] | None = None,
+        wrap_decoder: Any = None,
     ) -> None:
+        """`wrap_decoder(mav) -> decoder`: replace the payload decoder (an object with pymavlink's
+        `decode(msgbuf)`), e.g. a faster one for a few message types; it gets the default."""
         self.path = Path(path)
         wanted: set[int] = set()
         if msg_ids is not None:
@@ -123,6 +126,8 @@ class TlogReader:
         self.stats = TlogStats()
         self._mav = mavlink2.MAVLink(None)
         self._mav.robust_parsing = False
+        if wrap_decoder is not None:
+            self._mav = wrap_decoder(self._mav)
         self._fh = open(self.path, "rb")  # noqa: SIM115 - closed in close()
         self._size = os.fstat(self._fh.fileno()).st_size
         self._mm: mmap.mmap | None = None

@@ -1,0 +1,119 @@
+"""Figures of a campaign (PNG, the Figure API of companion.report): histograms of e_t and of
+the terminal error, scatter of e_t against k and against wind speed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..report import FOLLOWER, LIMIT, _figure, _save, _title
+from .campaign import Result
+
+
+def _context(result: Result) -> str:
+    a = result.arrays
+    return (
+        f"{result.model} model, N = {result.n}, seed {result.seed}: "
+        f"{int(a['feasible'].sum())} feasible, {int(a['reached'].sum())} reached"
+    )
+
+
+def _hist(
+    out: Path, values: np.ndarray, label: str, what: str, name: str, ctx: str, log: bool = False
+) -> Path:
+    fig, ax = _figure()
+    v = values[np.isfinite(values)]
+    if v.size:
+        if log:
+            v = v[v > 0]
+            bins = np.geomspace(v.min(), v.max() * (1 + 1e-12), 41) if v.size else 40
+            ax.set_xscale("log")
+        else:
+            bins = 40
+        ax.hist(v, bins=bins, color=FOLLOWER, alpha=0.8, edgecolor="white", lw=0.4)
+        med = float(np.median(v))
+        ax.axvline(med, color="0.2", lw=1.0, ls="--", label=f"median {med:.4g}")
+        ax.legend(fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no runs", transform=ax.transAxes, ha="center")
+    ax.set_xlabel(label)
+    ax.set_ylabel("runs")
+    _title(ax, what, ctx)
+    return _save(fig, out / f"{name}.png")
+
+
+def _scatter(
+    out: Path,
+    x: np.ndarray,
+    y: np.ndarray,
+    failed: np.ndarray,
+    xlabel: str,
+    what: str,
+    name: str,
+    ctx: str,
+) -> Path:
+    fig, ax = _figure()
+    ok = np.isfinite(x) & np.isfinite(y)
+    good = ok & ~failed
+    bad = ok & failed
+    ax.scatter(x[good], y[good], s=6, color=FOLLOWER, alpha=0.6, lw=0, label="no failure")
+    if np.any(bad):
+        ax.scatter(
+            x[bad], y[bad], s=10, color=LIMIT, marker="x", lw=0.8, label="stall / turn-rate failure"
+        )
+    ax.axhline(0.0, color="0.3", lw=0.8)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("engagement-time error e_t (%)")
+    _title(ax, what, ctx)
+    ax.legend(fontsize=8)
+    return _save(fig, out / f"{name}.png")
+
+
+def write_figures(out_dir: str | Path, result: Result) -> list[Path]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    a, s = result.arrays, result.samples
+    ctx = _context(result)
+    e_t = np.where(a["reached"].astype(bool), a["engagement_time_error_pct"], np.nan)
+    failed = a["fail_stall"] | a["fail_turn_rate"]
+    wind = np.hypot(s["wind_north"], s["wind_east"])
+    return [
+        _hist(
+            out,
+            e_t,
+            "engagement-time error e_t = 100 (t_f,actual − t_f)/t_f (%)",
+            "Monte Carlo: engagement-time error e_t [50]",
+            "mc_et_hist",
+            ctx,
+        ),
+        _hist(
+            out,
+            np.where(a["feasible"].astype(bool), a["terminal_error"], np.nan),
+            "closing distance at the planned t_f (m)",
+            "Monte Carlo: terminal error at t_f",
+            "mc_terminal_error_hist",
+            ctx,
+            log=True,
+        ),
+        _scatter(
+            out,
+            a["k"],
+            e_t,
+            failed,
+            "spatial guidance constant k (m)",
+            "Monte Carlo: e_t vs k",
+            "mc_et_vs_k",
+            ctx,
+        ),
+        _scatter(
+            out,
+            wind,
+            e_t,
+            failed,
+            "wind speed (m/s)",
+            "Monte Carlo: e_t vs wind speed",
+            "mc_et_vs_wind",
+            ctx,
+        ),
+    ]

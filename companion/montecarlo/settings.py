@@ -1,0 +1,337 @@
+"""The `[montecarlo]` section of a config, and the random draw of a campaign's engagements.
+
+The section sits beside the usual scenario sections in one TOML file. Every *range key* takes
+either one number (held fixed) or a pair `[lo, hi]` (uniform in between); a key left out keeps
+the value of the rest of the config. The other keys set the campaign's defaults (the command
+line overrides them) and the failure thresholds. `load_campaign` reads the file, validates the
+section in the style of companion.config (ConfigError naming key, value and what is allowed)
+and hands everything else to `config.from_dict`, which validates it as for any other command.
+
+Determinism: one `numpy.random.default_rng(seed)` draws a (N x len(RANGE_KEYS)) block of
+uniforms in C order, one row per engagement, always for every range key (fixed ones too). Row i
+is therefore the same whatever N, the model or the number of workers, and workers receive the
+drawn values, never a generator.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..config import Config, ConfigError, from_dict
+
+
+@dataclass(frozen=True)
+class RangeKey:
+    name: str
+    unit: str
+    lo: float
+    hi: float
+    lo_open: bool
+    meaning: str
+
+    @property
+    def allowed(self) -> str:
+        lo = f"> {self.lo:g}" if self.lo_open else f">= {self.lo:g}"
+        return f"a number or a pair [lo, hi] with lo <= hi, each {lo} and <= {self.hi:g}"
+
+    def ok(self, v: float) -> bool:
+        return (v > self.lo if self.lo_open else v >= self.lo) and v <= self.hi
+
+
+# The order is part of the seed's meaning: append new keys at the end.
+RANGE_KEYS: tuple[RangeKey, ...] = (
+    RangeKey("leader_x0", "m", -1e6, 1e6, False, "leader's initial along-track position x_l0"),
+    RangeKey("leader_y0", "m", -1e6, 1e6, False, "leader's lateral position y_l0"),
+    RangeKey("leader_speed", "m/s", 0.0, 200.0, True, "leader ground speed v_l"),
+    RangeKey("forward_clearance", "m", -1e4, 1e4, False, "f_c of the slot"),
+    RangeKey("lateral_clearance", "m", -1e4, 1e4, False, "l_c of the slot"),
+    RangeKey("engagement_time", "s", 0.0, 1e6, True, 'desired t_f (a fixed value may be "min")'),
+    RangeKey("wind_speed", "m/s", 0.0, 100.0, False, "wind speed (air-mass velocity magnitude)"),
+    RangeKey(
+        "wind_toward_deg",
+        "deg",
+        -360.0,
+        360.0,
+        False,
+        "direction the air mass moves toward, clockwise from North (as [wind] north/east)",
+    ),
+    RangeKey(
+        "initial_heading_deg",
+        "deg",
+        -360.0,
+        360.0,
+        False,
+        "follower's initial heading, clockwise from North (kinematic model)",
+    ),
+    RangeKey(
+        "initial_speed", "m/s", 0.0, 300.0, True, "follower's initial airspeed (kinematic model)"
+    ),
+)
+_RANGE = {k.name: k for k in RANGE_KEYS}
+
+MODELS = ("ideal", "kinematic")
+
+
+@dataclass(frozen=True)
+class OtherKey:
+    name: str
+    kind: str  # "int", "float", "float?", "str"
+    default: Any
+    unit: str
+    allowed: str
+    meaning: str
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    choices: tuple[str, ...] | None = None
+
+
+OTHER_KEYS: tuple[OtherKey, ...] = (
+    OtherKey(
+        "samples",
+        "int",
+        1000,
+        "-",
+        "an integer >= 1",
+        "engagements when --n is not given",
+        1,
+        10**8,
+    ),
+    OtherKey(
+        "seed",
+        "int",
+        0,
+        "-",
+        "an integer >= 0",
+        "random seed when --seed is not given",
+        0,
+        2**63 - 1,
+    ),
+    OtherKey(
+        "model",
+        "str",
+        "ideal",
+        "-",
+        'one of "ideal", "kinematic"',
+        "follower model when --model is not given",
+        choices=MODELS,
+    ),
+    OtherKey(
+        "workers",
+        "int",
+        0,
+        "-",
+        "an integer >= 0",
+        "processes for the kinematic model; 0: one per core (os.cpu_count())",
+        0,
+        1024,
+    ),
+    OtherKey(
+        "rate_hz",
+        "float?",
+        None,
+        "Hz",
+        ">= 1 and <= 100",
+        "guidance rate of the kinematic model; default: mavlink.rate_hz",
+        1.0,
+        100.0,
+    ),
+    OtherKey(
+        "min_stall_margin",
+        "float",
+        0.5,
+        "m/s",
+        ">= 0 and <= 100",
+        "a run 'stalls' when min airspeed - stall_speed falls below this",
+        0.0,
+        100.0,
+    ),
+    OtherKey(
+        "max_turn_rate_deg_s",
+        "float?",
+        None,
+        "deg/s",
+        "> 0 and <= 3600",
+        "a run fails 'turn_rate' above this; default: max_speed / min_turn_radius",
+        0.0,
+        3600.0,
+        lo_open=True,
+    ),
+)
+_OTHER = {k.name: k for k in OTHER_KEYS}
+
+
+@dataclass(frozen=True)
+class Campaign:
+    """The validated section: ranges (lo, hi) or None (= the config's own value)."""
+
+    ranges: dict[str, tuple[float, float] | None] = field(default_factory=dict)
+    engagement_time_min: bool = False  # engagement_time = "min" given in [montecarlo]
+    samples: int = 1000
+    seed: int = 0
+    model: str = "ideal"
+    workers: int = 0
+    rate_hz: float | None = None
+    min_stall_margin: float = 0.5
+    max_turn_rate_deg_s: float | None = None
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(float(v))
+
+
+def _check_other(spec: OtherKey, value: Any) -> Any:
+    where = f"montecarlo.{spec.name}"
+    if spec.kind == "str":
+        if not isinstance(value, str) or (spec.choices and value not in spec.choices):
+            raise ConfigError(where, value, spec.allowed)
+        return value
+    if not _number(value) or (spec.kind == "int" and not isinstance(value, int)):
+        raise ConfigError(where, value, spec.allowed)
+    v = float(value)
+    if spec.lo is not None and (v < spec.lo or (spec.lo_open and v <= spec.lo)):
+        raise ConfigError(where, value, spec.allowed)
+    if spec.hi is not None and v > spec.hi:
+        raise ConfigError(where, value, spec.allowed)
+    return int(value) if spec.kind == "int" else v
+
+
+def _check_range(spec: RangeKey, value: Any) -> tuple[float, float]:
+    where = f"montecarlo.{spec.name}"
+    if _number(value):
+        lo = hi = float(value)
+    elif isinstance(value, list) and len(value) == 2 and all(_number(v) for v in value):
+        lo, hi = float(value[0]), float(value[1])
+    else:
+        raise ConfigError(where, value, spec.allowed)
+    if not (spec.ok(lo) and spec.ok(hi) and lo <= hi):
+        raise ConfigError(where, value, spec.allowed)
+    return lo, hi
+
+
+def parse_section(table: Any) -> Campaign:
+    """Validate the `[montecarlo]` table (ConfigError on the first bad key)."""
+    if not isinstance(table, dict):
+        raise ConfigError("montecarlo", table, "a table")
+    ranges: dict[str, tuple[float, float] | None] = {k.name: None for k in RANGE_KEYS}
+    other: dict[str, Any] = {}
+    et_min = False
+    for key, value in table.items():
+        if key in _RANGE:
+            if key == "engagement_time" and value == "min":
+                et_min = True
+                continue
+            ranges[key] = _check_range(_RANGE[key], value)
+        elif key in _OTHER:
+            other[key] = _check_other(_OTHER[key], value)
+        else:
+            known = ", ".join([k.name for k in RANGE_KEYS] + [k.name for k in OTHER_KEYS])
+            raise ConfigError(f"montecarlo.{key}", value, f"unknown key; montecarlo takes: {known}")
+    return Campaign(ranges=ranges, engagement_time_min=et_min, **other)
+
+
+def load_campaign(path: str | Path) -> tuple[Config, Campaign]:
+    """Read CONFIG: the [montecarlo] section here, every other section by companion.config."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError("CONFIG", str(p), f"a readable TOML file ({exc.strerror})") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("CONFIG", str(p), f"valid TOML ({exc})") from None
+    campaign = parse_section(raw.pop("montecarlo", {}))
+    cfg = from_dict(raw, source=str(p))
+    f = cfg.scenario.follower
+    speeds = campaign.ranges.get("initial_speed")
+    if speeds is not None and speeds[1] > f.max_speed:
+        raise ConfigError(
+            "montecarlo.initial_speed", list(speeds), f"<= follower.max_speed = {f.max_speed:g}"
+        )
+    return cfg, campaign
+
+
+def base_values(cfg: Config) -> dict[str, float]:
+    """The config's own value of every range key (nan: unset, i.e. the model's default)."""
+    s = cfg.scenario
+    f = s.follower
+    return {
+        "leader_x0": s.leader_x0,
+        "leader_y0": s.leader_y0,
+        "leader_speed": s.leader_speed,
+        "forward_clearance": s.forward_clearance,
+        "lateral_clearance": s.lateral_clearance,
+        "engagement_time": math.nan if s.engagement_time == "min" else float(s.engagement_time),
+        "wind_speed": math.hypot(s.wind_north, s.wind_east),
+        "wind_toward_deg": math.degrees(math.atan2(s.wind_east, s.wind_north)),
+        "initial_heading_deg": (
+            math.nan if f.initial_heading_deg is None else float(f.initial_heading_deg)
+        ),
+        "initial_speed": math.nan if f.initial_speed is None else float(f.initial_speed),
+    }
+
+
+def draw(cfg: Config, campaign: Campaign, n: int, seed: int) -> dict[str, Any]:
+    """N engagements: a dict of float arrays, one per range key, plus wind_north/east.
+
+    engagement_time is nan for "min"; initial_heading_deg / initial_speed nan for "the
+    model's default".
+    """
+    import numpy as np
+
+    u = np.random.default_rng(seed).random((n, len(RANGE_KEYS)))
+    base = base_values(cfg)
+    out: dict[str, Any] = {}
+    for j, key in enumerate(RANGE_KEYS):
+        span = campaign.ranges.get(key.name)
+        if key.name == "engagement_time" and campaign.engagement_time_min:
+            out[key.name] = np.full(n, np.nan)
+        elif span is None:
+            out[key.name] = np.full(n, base[key.name])
+        else:
+            lo, hi = span
+            out[key.name] = lo + (hi - lo) * u[:, j]
+    s = cfg.scenario
+    if campaign.ranges.get("wind_speed") is None and campaign.ranges.get("wind_toward_deg") is None:
+        out["wind_north"] = np.full(n, s.wind_north)
+        out["wind_east"] = np.full(n, s.wind_east)
+    else:
+        d = np.radians(out["wind_toward_deg"])
+        out["wind_north"] = out["wind_speed"] * np.cos(d)
+        out["wind_east"] = out["wind_speed"] * np.sin(d)
+    return out
+
+
+def sample_scenario(cfg: Config, samples: dict[str, Any], i: int):
+    """The scalar Scenario of engagement i (for make_plan / simulate_*)."""
+    from dataclasses import replace
+
+    s = cfg.scenario
+
+    def v(key: str) -> float:
+        return float(samples[key][i])
+
+    t_f = v("engagement_time")
+    heading, speed = v("initial_heading_deg"), v("initial_speed")
+    follower = replace(
+        s.follower,
+        initial_heading_deg=None if math.isnan(heading) else heading,
+        initial_speed=None if math.isnan(speed) else speed,
+    )
+    return replace(
+        s,
+        leader_x0=v("leader_x0"),
+        leader_y0=v("leader_y0"),
+        leader_speed=v("leader_speed"),
+        forward_clearance=v("forward_clearance"),
+        lateral_clearance=v("lateral_clearance"),
+        engagement_time="min" if math.isnan(t_f) else t_f,
+        follower=follower,
+        wind_north=v("wind_north"),
+        wind_east=v("wind_east"),
+    )
