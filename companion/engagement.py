@@ -64,6 +64,22 @@ class EngagementSettings:
     max_climb: float = 3.0  # m/s; ArduCopter WPNAV_SPEED_UP default 2.5 m/s
 
 
+def settings_from_config(cfg) -> EngagementSettings:
+    """The core's settings from a Config's [mavlink] section (one place: service and replay)."""
+    m = cfg.mavlink
+    return EngagementSettings(
+        rate_hz=m.rate_hz,
+        takeover=m.takeover,
+        leader_timeout=m.leader_timeout,
+        failsafe_hold=m.failsafe_hold,
+        follower_timeout=m.follower_timeout,
+        failsafe_action=m.failsafe_action,
+        exit_action=m.exit_action,
+        altitude=m.altitude,
+        hold_after_arrival=m.hold_after_arrival,
+    )
+
+
 # ---------------------------------------------------------------------------- inputs
 
 
@@ -250,8 +266,15 @@ class Engagement:
 
     def _plausible(self, who: str, fix: Fix, previous: Fix | None) -> bool:
         """Reject NaN/inf and jumps faster than an aircraft can fly (300 m/s)."""
-        values = (fix.time, fix.north, fix.east, fix.down, fix.v_north, fix.v_east)
-        if not all(math.isfinite(v) for v in values):
+        isfinite = math.isfinite
+        if not (
+            isfinite(fix.time)
+            and isfinite(fix.north)
+            and isfinite(fix.east)
+            and isfinite(fix.down)
+            and isfinite(fix.v_north)
+            and isfinite(fix.v_east)
+        ):
             self._reject(f"{who}_not_finite")
             return False
         if previous is not None:
@@ -450,8 +473,11 @@ class Engagement:
         climb = self.settings.altitude_gain * (eng.altitude + f.down)
         climb = max(-self.settings.max_climb, min(self.settings.max_climb, climb))
         distance = math.hypot(x_d - x, y_f - y)
-        smooth = self.follower_fit.estimate(now)
-        if smooth is not None and len(self.follower_fit) >= 5:
+        # The fitted track matters only near the arrival test: skip the fit elsewhere.
+        smooth = None
+        if distance < 10.0 * g.position_tolerance + 1.0 and len(self.follower_fit) >= 5:
+            smooth = self.follower_fit.estimate(now)
+        if smooth is not None:
             xs, ys = frame.to_frame(smooth.north, smooth.east)
             distance = math.hypot(x_d - xs, y_f - ys)
         out: list[Output] = []

@@ -47,11 +47,41 @@ class LineEstimate:
 
 
 class LineFit:
-    """Fixes within `window` seconds of the newest; a line fitted on demand."""
+    """Fixes within `window` seconds of the newest; a line fitted on demand.
+
+    The least-squares sums are kept running (about a reference time, rebuilt exactly every
+    REBASE changes so rounding cannot accumulate), so adding an in-order fix and estimating
+    are O(1): this runs on every telemetry sample of the guidance tick.
+    """
+
+    REBASE = 256
 
     def __init__(self, window: float = 2.0, max_fixes: int = 400) -> None:
         self.window = window
         self._fixes: deque[Fix] = deque(maxlen=max_fixes)
+        self._ref = 0.0
+        self._changes = 0
+        self._zero()
+
+    def _zero(self) -> None:
+        self._st = self._stt = self._sn = self._se = self._sd = self._stn = self._ste = 0.0
+
+    def _acc(self, f: Fix, sign: float) -> None:
+        t = f.time - self._ref
+        self._st += sign * t
+        self._stt += sign * t * t
+        self._sn += sign * f.north
+        self._se += sign * f.east
+        self._sd += sign * f.down
+        self._stn += sign * t * f.north
+        self._ste += sign * t * f.east
+
+    def _rebuild(self) -> None:
+        self._ref = self._fixes[-1].time if self._fixes else 0.0
+        self._zero()
+        for f in self._fixes:
+            self._acc(f, 1.0)
+        self._changes = 0
 
     def __len__(self) -> int:
         return len(self._fixes)
@@ -62,27 +92,38 @@ class LineFit:
 
     def add(self, fix: Fix) -> bool:
         """Insert in time order; a duplicate or a fix older than the window is dropped."""
-        if self._fixes:
-            newest = self._fixes[-1].time
+        fixes = self._fixes
+        if fixes:
+            newest = fixes[-1].time
             if fix.time < newest - self.window:
                 return False
-            if any(abs(f.time - fix.time) < 1e-9 for f in self._fixes):
-                return False
-            if fix.time < newest:
-                items = sorted([*self._fixes, fix], key=lambda f: f.time)
-                self._fixes.clear()
-                self._fixes.extend(items)
-            else:
-                self._fixes.append(fix)
+            if fix.time > newest + 1e-9:  # the usual case: in order
+                if len(fixes) == fixes.maxlen:
+                    self._acc(fixes[0], -1.0)
+                fixes.append(fix)
+                self._acc(fix, 1.0)
+                self._changes += 1
+            else:  # late, reordered or duplicated: rare, so the slow path is fine
+                if any(abs(f.time - fix.time) < 1e-9 for f in fixes):
+                    return False
+                items = sorted([*fixes, fix], key=lambda f: f.time)
+                fixes.clear()
+                fixes.extend(items)
+                self._changes = self.REBASE
         else:
-            self._fixes.append(fix)
-        cut = self._fixes[-1].time - self.window
-        while self._fixes and self._fixes[0].time < cut:
-            self._fixes.popleft()
+            fixes.append(fix)
+            self._rebuild()
+        cut = fixes[-1].time - self.window
+        while fixes and fixes[0].time < cut:
+            self._acc(fixes.popleft(), -1.0)
+            self._changes += 1
+        if self._changes >= self.REBASE:
+            self._rebuild()
         return True
 
     def clear(self) -> None:
         self._fixes.clear()
+        self._rebuild()
 
     def estimate(self, at: float) -> LineEstimate | None:
         """Position and velocity at `at` from the fitted line (extrapolated past the newest fix:
@@ -102,21 +143,28 @@ class LineFit:
                 last.v_east,
                 last.time,
             )
-        t0 = last.time
-        st = sn = se = sd = stt = stn = ste = 0.0
-        for f in self._fixes:
-            t = f.time - t0
-            st += t
-            stt += t * t
-            sn += f.north
-            se += f.east
-            sd += f.down
-            stn += t * f.north
-            ste += t * f.east
+        # The sums are about self._ref; shift them to t0 = newest fix: t' = t - d.
+        d = last.time - self._ref
+        st = self._st - n * d
+        stt = self._stt - 2.0 * d * self._st + n * d * d
+        stn = self._stn - d * self._sn
+        ste = self._ste - d * self._se
+        sn, se = self._sn, self._se
         det = n * stt - st * st
+        if det <= 0.0:
+            dt = at - last.time
+            return LineEstimate(
+                at,
+                last.north + last.v_north * dt,
+                last.east + last.v_east * dt,
+                last.down,
+                last.v_north,
+                last.v_east,
+                last.time,
+            )
         vn = (n * stn - st * sn) / det
         ve = (n * ste - st * se) / det
         n0 = (sn - vn * st) / n
         e0 = (se - ve * st) / n
-        dt = at - t0
-        return LineEstimate(at, n0 + vn * dt, e0 + ve * dt, sd / n, vn, ve, last.time)
+        dt = at - last.time
+        return LineEstimate(at, n0 + vn * dt, e0 + ve * dt, self._sd / n, vn, ve, last.time)

@@ -22,7 +22,6 @@ from .config import Config
 from .engagement import (
     ACTIVE,
     Engagement,
-    EngagementSettings,
     ModeCommand,
     Notice,
     Setpoint,
@@ -30,11 +29,13 @@ from .engagement import (
     Stop,
     Tick,
     Transition,
+    settings_from_config,
 )
 from .geo import LocalFrame
 from .link import commands as cmd
 from .link.connection import LinkSet, open_links
 from .link.recorder import EventLog, TlogRecorder
+from .link.signing import parse_key
 from .link.telemetry import (
     CommandAck,
     PositionSample,
@@ -100,20 +101,10 @@ class Service:
         status: TextIO | None = sys.stderr,
         status_period_s: float = 0.5,
         install_signals: bool = True,
+        trace: bool = False,
     ) -> None:
         self.cfg = cfg
-        m = cfg.mavlink
-        self.settings = EngagementSettings(
-            rate_hz=m.rate_hz,
-            takeover=m.takeover,
-            leader_timeout=m.leader_timeout,
-            failsafe_hold=m.failsafe_hold,
-            follower_timeout=m.follower_timeout,
-            failsafe_action=m.failsafe_action,
-            exit_action=m.exit_action,
-            altitude=m.altitude,
-            hold_after_arrival=m.hold_after_arrival,
-        )
+        self.settings = settings_from_config(cfg)
         self.core = Engagement(cfg.scenario, self.settings)
         self.pipeline = Pipeline(self.core, cfg.mavlink.leader_sysid, cfg.mavlink.follower_sysid)
         self._origin_logged = False
@@ -134,7 +125,10 @@ class Service:
             "stale_dropped": 0,
         }
         self.event_list: list[dict[str, Any]] = []
+        # Per-tick rows for end-of-run figures (the demo); off for `run`, which may fly for
+        # hours and must not grow in memory.
         self.trace: list[TraceRow] = []
+        self._tracing = trace
         self._plane = PlaneCommands()
         self._done = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
@@ -163,6 +157,8 @@ class Service:
                 companion_sysid=m.source_system or None,
                 clock=self._receive_clock,
                 recorder=self.recorder,
+                signing_key=parse_key(m.signing_key) if m.signing_key else None,
+                require_signing=m.require_signing,
             )
         except (OSError, ValueError) as exc:
             self._log("error", text=f"cannot open links: {exc}")
@@ -405,9 +401,11 @@ class Service:
                 self._send_follower(cmd.guided_change_altitude(m.follower_sysid, 1, alt_msl))
 
     def _trace_setpoint(self, sp: Setpoint) -> None:
+        if not self._tracing:
+            return
         f = self.core.follower
         est = self.core.leader.estimate(sp.time)
-        if f is None or est is None or len(self.trace) >= TRACE_LIMIT:
+        if not self._tracing or f is None or est is None or len(self.trace) >= TRACE_LIMIT:
             return
         self.trace.append(
             TraceRow(
@@ -493,6 +491,16 @@ class Service:
         s["model"] = "mavlink"
         s["output"] = self.cfg.mavlink.output
         s["counts"] = dict(self.counts, **vars(self.pipeline.counts))
+        if self.links is not None:
+            s["links"] = {
+                name: {
+                    "bad_data": link.stats.bad_data,
+                    "accepted": link.stats.accepted,
+                    "filtered_sysid": dict(link.stats.filtered_sysid),
+                    **link.signing_counters(),
+                }
+                for name, link in (("follower", self.links.follower), ("leader", self.links.leader))
+            }
         s["telemetry_rejected"] = dict(self.decoder.rejected)
         s["time_rate"] = self.clock.rate()
         return s

@@ -205,7 +205,7 @@ def cmd_demo(args) -> int:
         env=dict(os.environ, PYTHONUNBUFFERED="1"),
     )
     try:
-        service = Service(svc_cfg, status=None if args.json else sys.stderr)
+        service = Service(svc_cfg, status=None if args.json else sys.stderr, trace=True)
 
         async def bounded():
             try:

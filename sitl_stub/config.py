@@ -73,6 +73,8 @@ class VehicleConfig:
     max_speed: float = 30.0
     loiter_radius: float = 60.0  # WP_LOITER_RAD (ArduPlane default 60 m)
     guided_timeout: float = 3.0  # GUID_TIMEOUT (ArduCopter default 3 s)
+    signing_key: str | None = None  # 64 hex digits or passphrase:WORDS; signs outgoing frames
+    require_signing: bool = False  # drop unsigned / wrongly signed frames (needs the key)
 
 
 @dataclass(frozen=True)
@@ -191,6 +193,21 @@ def _vehicle(i: int, raw: Any) -> VehicleConfig:
             kw[key] = _number(f"{p}.{key}", raw[key], lo, hi)
     if "turns" in raw:
         kw["turns"] = _turns(f"{p}.turns", raw["turns"])
+    if "signing_key" in raw:
+        from sitl_stub.signing import key_bytes
+
+        try:
+            key_bytes(str(raw["signing_key"]))
+        except ValueError:
+            raise ConfigError(f"{p}.signing_key", "<hidden>",
+                              "64 hex digits or passphrase:WORDS") from None
+        kw["signing_key"] = str(raw["signing_key"])
+    if "require_signing" in raw:
+        if not isinstance(raw["require_signing"], bool):
+            raise ConfigError(f"{p}.require_signing", raw["require_signing"], "true or false")
+        if raw["require_signing"] and "signing_key" not in raw:
+            raise ConfigError(f"{p}.require_signing", True, "needs signing_key")
+        kw["require_signing"] = raw["require_signing"]
     if "armed" in raw:
         if not isinstance(raw["armed"], bool):
             raise ConfigError(f"{p}.armed", raw["armed"], "true or false")

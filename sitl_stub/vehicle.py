@@ -49,6 +49,8 @@ from sitl_stub.navigation import (
     velocity_command,
 )
 from sitl_stub.params import COMMON, GUID_TIMEOUT, Params
+from sitl_stub.signing import configure as configure_signing
+from sitl_stub.signing import key_bytes
 from sitl_stub.telemetry import Telemetry
 
 if TYPE_CHECKING:
@@ -136,6 +138,9 @@ class Vehicle(Telemetry, Commands):
         self._enter_mode(self.mode, initial=True)
 
         self.mav = mavlink.MAVLink(None, srcSystem=cfg.sysid, srcComponent=COMPONENT)
+        self._signing_key = key_bytes(cfg.signing_key) if cfg.signing_key else None
+        if self._signing_key is not None:
+            configure_signing(self.mav, self._signing_key, cfg.require_signing)
         rates = streams.default_rates(world.position_rate_hz)
         self.default_intervals = {m: 1.0 / hz for m, hz in rates.items()}
         self.intervals: dict[int, float] = dict(self.default_intervals)  # s; absent: disabled
@@ -164,6 +169,8 @@ class Vehicle(Telemetry, Commands):
     def _parser(self) -> mavlink.MAVLink:
         parser = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPONENT)
         parser.robust_parsing = True
+        if self._signing_key is not None:
+            configure_signing(parser, self._signing_key, self.cfg.require_signing)
         return parser
 
     def model_params(self) -> FixedWingParams:

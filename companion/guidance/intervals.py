@@ -41,6 +41,11 @@ class IntervalSet:
     def __contains__(self, value: float) -> bool:
         return any(lo <= value <= hi for lo, hi in self.intervals)
 
+    def contains(self, value: float, rel_tol: float = 1e-9) -> bool:
+        """Membership up to rounding at a closed end (the ends come from root finding)."""
+        tol = rel_tol * max(1.0, abs(value))
+        return any(lo - tol <= value <= hi + tol for lo, hi in self.intervals)
+
     def intersect(self, other: IntervalSet) -> IntervalSet:
         out: list[Interval] = []
         for a_lo, a_hi in self.intervals:

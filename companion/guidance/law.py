@@ -15,6 +15,12 @@ import math
 from dataclasses import dataclass
 
 
+def _exp(z: float) -> float:
+    """exp clamped below overflow: a follower kilometres behind the start still gets a finite
+    (steep) path instead of an exception."""
+    return math.exp(min(z, 700.0))
+
+
 @dataclass(frozen=True)
 class TrackPath:
     """The exponential path in the engagement frame, anchored at (x0, y0) [1].
@@ -29,10 +35,10 @@ class TrackPath:
     y0: float = 0.0
 
     def y(self, x: float) -> float:
-        return self.y_final - (self.y_final - self.y0) * math.exp(-(x - self.x0) / self.k)
+        return self.y_final - (self.y_final - self.y0) * _exp(-(x - self.x0) / self.k)
 
     def dy(self, x: float) -> float:
-        return (self.y_final - self.y0) / self.k * math.exp(-(x - self.x0) / self.k)
+        return (self.y_final - self.y0) / self.k * _exp(-(x - self.x0) / self.k)
 
     def d2y(self, x: float) -> float:
         return -self.dy(x) / self.k
@@ -53,10 +59,16 @@ class GuidanceCommand:
 
 
 def project(path: TrackPath, x: float, y: float) -> float:
-    """x of the path point nearest (x, y): Newton on d/dx_p [(x_p - x)^2 + (y(x_p) - y)^2]."""
+    """x of the path point nearest (x, y): Newton on d/dx_p [(x_p - x)^2 + (y(x_p) - y)^2].
+
+    One exp per step: y, y' and y'' of the exponential share it.
+    """
+    yf, a, k, x0 = path.y_final, path.y_final - path.y0, path.k, path.x0
     xp = x
     for _ in range(6):
-        yp, d1, d2 = path.y(xp), path.dy(xp), path.d2y(xp)
+        ex = a * _exp(-(xp - x0) / k)
+        yp, d1 = yf - ex, ex / k
+        d2 = -d1 / k
         g = (xp - x) + (yp - y) * d1
         h = 1.0 + d1 * d1 + (yp - y) * d2
         if h <= 1e-9:
@@ -68,9 +80,12 @@ def project(path: TrackPath, x: float, y: float) -> float:
     return xp
 
 
-def virtual_target(path: TrackPath, x: float, y: float, lead: float) -> tuple[float, float, float]:
-    """(x_vt, y_vt, cross-track) : the path point ahead of the projection at distance `lead`
-    from the follower (the projection itself when the follower is further than `lead` away)."""
+def virtual_target(
+    path: TrackPath, x: float, y: float, lead: float
+) -> tuple[float, float, float, float, float]:
+    """(x_vt, y_vt, cross-track, x_p, y'(x_p)): the path point ahead of the projection x_p at
+    distance `lead` from the follower (the projection itself when the follower is further than
+    `lead` away), with the projection and the path's slope there."""
     xp = project(path, x, y)
     yp = path.y(xp)
     d1 = path.dy(xp)
@@ -78,7 +93,7 @@ def virtual_target(path: TrackPath, x: float, y: float, lead: float) -> tuple[fl
     side = (y - yp) - d1 * (x - xp)  # > 0: left of the path
     cross = math.copysign(cross, side)
     if abs(cross) >= lead:
-        return xp, yp, cross
+        return xp, yp, cross, xp, d1
     # Along the tangent first, then Newton on |target - follower| = lead along the curve.
     xt = xp + math.sqrt(lead * lead - cross * cross) / math.sqrt(1.0 + d1 * d1)
     for _ in range(6):
@@ -91,7 +106,7 @@ def virtual_target(path: TrackPath, x: float, y: float, lead: float) -> tuple[fl
         xt -= step
         if abs(step) < 1e-9:
             break
-    return xt, path.y(xt), cross
+    return xt, path.y(xt), cross, xp, d1
 
 
 def track_command(
@@ -111,13 +126,12 @@ def track_command(
     v_g,d = v_fx,d / sin(chi_d) [46] uses the path's own course at the projection (always
     between psi_0 and the leader's course, so sin > 0), not the momentary pursuit direction.
     """
-    xt, yt, cross = virtual_target(path, x, y, lead_distance)
+    xt, yt, cross, _, slope_p = virtual_target(path, x, y, lead_distance)
     course = math.atan2(xt - x, yt - y)  # psi: clockwise from +Y
     error = x_desired - x
     z = max(-50.0, min(50.0, -error / kv))
     v_fx = leader_speed + (leader_speed / r) * (1.0 - math.exp(z))
-    xp = project(path, x, y)
-    path_course = math.atan2(1.0, path.dy(xp))
+    path_course = math.atan2(1.0, slope_p)
     v_g = v_fx / math.sin(path_course)
     v_g = min(max(v_g, min_ground_speed), max_ground_speed)
     return GuidanceCommand(course, v_g, v_fx, error, cross, xt, yt, path_course)

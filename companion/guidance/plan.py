@@ -123,7 +123,10 @@ def _stall_bound(s: Scenario, big_y: float) -> KBound:
     r, kv = g.speed_advantage, g.kv
     if s.follower.stall_speed <= 0.0:
         return KBound("stall", 0.0, math.inf, "no stall speed configured")
-    q = (1.0 + r - math.exp(-x_d0 / kv)) * s.leader_speed / (r * s.follower.stall_speed)
+    z = -x_d0 / kv
+    if z > 700.0:  # far ahead of the slot: [19] asks for an enormous negative speed
+        return KBound("stall", math.inf, math.inf, "initial speed below stall for every k [37]")
+    q = (1.0 + r - math.exp(z)) * s.leader_speed / (r * s.follower.stall_speed)
     if q >= 1.0:
         return KBound("stall", 0.0, math.inf, "initial speed above stall for every k [37]")
     if q <= 0.0:
@@ -293,7 +296,7 @@ def make_plan(s: Scenario) -> Plan:
     elif g.k is not None:
         k = g.k
         t_f = t_of_k(k)
-        if k not in feasible_k:
+        if not feasible_k.contains(k):
             feasible = False
             refusal = (
                 f"k = {k:g} m is outside the feasible set {feasible_k.describe(' m')}; "
@@ -301,7 +304,7 @@ def make_plan(s: Scenario) -> Plan:
             )
     else:
         t_f = feasible_t.lower if s.engagement_time == "min" else float(s.engagement_time)
-        if t_f not in feasible_t:
+        if not feasible_t.contains(t_f):
             feasible = False
             refusal = (
                 f"engagement_time {t_f:g} s is outside the achievable set "

@@ -36,6 +36,7 @@ from collections.abc import AsyncIterator, Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
+from . import signing
 from ._mav import MAVLinkMessage, mavlink2, mavutil
 
 __all__ = [
@@ -123,6 +124,9 @@ def parse_endpoint(text: str) -> Endpoint:
     return Endpoint(kind=kind, text=text, host=host, port=int(port_s))
 
 
+UDP_KINDS = ("udpin", "udpout", "udp", "udpbcast")
+
+
 class LinkClosed(ConnectionError):
     """Raised by ``Link.recv`` once the link is closed and its queue is drained."""
 
@@ -179,6 +183,9 @@ class Link:
         recorder: Recorder | None = None,
         queue_size: int = 4096,
         max_reads_per_wakeup: int = 256,
+        signing_key: bytes | None = None,
+        require_signing: bool = False,
+        signing_link_id: int = 0,
     ) -> None:
         self.endpoint = endpoint if isinstance(endpoint, Endpoint) else parse_endpoint(endpoint)
         if not 1 <= source_system <= 255:
@@ -205,6 +212,13 @@ class Link:
         # MAVLink 2 encoder/parser for this link (see _mav.py).
         self.mav = mavlink2.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self.mav.robust_parsing = True
+        self.signing = signing_key is not None
+        if signing_key is not None:
+            signing.configure(
+                self.mav, signing_key, require=require_signing, link_id=signing_link_id
+            )
+        elif require_signing:
+            raise ValueError("require_signing needs a signing_key")
 
     # --- lifecycle -----------------------------------------------------------------
     async def start(self, *, heartbeat_period_s: float | None = 1.0) -> Link:
@@ -239,6 +253,10 @@ class Link:
 
     async def __aexit__(self, *exc: object) -> None:
         self.close()
+
+    def signing_counters(self) -> dict[str, int]:
+        """Frames accepted with a good signature, rejected for a bad one or for none."""
+        return signing.counters(self.mav)
 
     def close(self) -> None:
         """Stop heartbeats, unregister the reader, close the port. Idempotent."""
@@ -339,6 +357,13 @@ class Link:
             if msgs:
                 for m in msgs:
                     self._dispatch(m, t)
+            if kind in UDP_KINDS and self.mav.buf_len():
+                # A datagram holds whole frames: what is left is a damaged one. Parse the next
+                # datagram from a clean state, or one bad length byte would eat a good frame.
+                self.stats.bad_data += 1
+                self.mav.buf = bytearray()
+                self.mav.buf_index = 0
+                self.mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
             if kind == "tcpin" and conn.fd != self._fd:
                 break  # accepted a client: re-register below
         if kind == "tcpin" and not self._closed:
@@ -447,6 +472,8 @@ async def open_links(
     clock: Callable[[], float] = time.monotonic,
     recorder: Recorder | None = None,
     heartbeat_period_s: float | None = 1.0,
+    signing_key: bytes | None = None,
+    require_signing: bool = False,
 ) -> LinkSet:
     """Open one shared link when the strings are identical, else one per vehicle.
 
@@ -457,14 +484,19 @@ async def open_links(
     ep_l, ep_f = parse_endpoint(leader), parse_endpoint(follower)
     sysid = follower_sysid if companion_sysid is None else companion_sysid
     common: dict[str, Any] = dict(
-        source_system=sysid, source_component=companion_compid, clock=clock, recorder=recorder
+        source_system=sysid,
+        source_component=companion_compid,
+        clock=clock,
+        recorder=recorder,
+        signing_key=signing_key,
+        require_signing=require_signing,
     )
     if ep_l.text.strip() == ep_f.text.strip():
         link = Link(ep_f, accept_sysids={leader_sysid, follower_sysid}, **common)
         await link.start(heartbeat_period_s=heartbeat_period_s)
         return LinkSet(leader=link, follower=link, shared=True)
-    fl = Link(ep_f, accept_sysids={follower_sysid}, **common)
-    ll = Link(ep_l, accept_sysids={leader_sysid}, **common)
+    fl = Link(ep_f, accept_sysids={follower_sysid}, signing_link_id=0, **common)
+    ll = Link(ep_l, accept_sysids={leader_sysid}, signing_link_id=1, **common)
     await fl.start(heartbeat_period_s=heartbeat_period_s)
     try:
         await ll.start(heartbeat_period_s=heartbeat_period_s)
