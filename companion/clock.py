@@ -43,6 +43,11 @@ class TelemetryClock:
                 return
         self._master.append(ClockSample(telemetry, local))
 
+    @property
+    def last_local(self) -> float:
+        """Local time of the newest master sample (-inf before any)."""
+        return self._master[-1].local if self._master else float("-inf")
+
     def rate(self) -> float:
         """Telemetry seconds per local second (1 in flight, the speed-up against the stub)."""
         if len(self._master) < 2:

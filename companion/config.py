@@ -264,18 +264,22 @@ def from_dict(raw: dict[str, Any], source: str = "<dict>") -> Config:
     return Config(scenario=scenario, mavlink=mavlink, source=source)
 
 
-def load(path: str | Path) -> Config:
-    """Read and validate a TOML config; ConfigError (exit 2) on any problem."""
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The parsed TOML document; ConfigError naming the file when unreadable or invalid."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError("CONFIG", str(p), f"a readable TOML file ({exc.strerror})") from None
     try:
-        raw = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("CONFIG", str(p), f"valid TOML ({exc})") from None
-    return from_dict(raw, source=str(p))
+
+
+def load(path: str | Path) -> Config:
+    """Read and validate a TOML config; ConfigError (exit 2) on any problem."""
+    return from_dict(read_toml(path), source=str(path))
 
 
 def reference_markdown() -> str:
@@ -301,7 +305,10 @@ def reference_markdown() -> str:
                 default = str(k.default).lower()
             lines.append(f"| `{k.name}` | {default} | {k.unit} | {k.allowed} | {k.meaning} |")
         lines.append("")
-    return "\n".join(lines)
+    # [montecarlo] has range keys of its own; its table lives with its validator.
+    from .montecarlo.settings import reference_markdown as montecarlo_reference
+
+    return "\n".join(lines) + "\n" + montecarlo_reference()
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from enum import Enum
+from typing import NamedTuple
 
 from .estimator import Fix, LineEstimate, LineFit
 from .guidance.frame import EngagementFrame
@@ -123,9 +124,9 @@ class Stop:
 # --------------------------------------------------------------------------- outputs
 
 
-@dataclass(frozen=True)
-class Setpoint:
-    """Desired motion of the follower, in both forms the output profiles need."""
+class Setpoint(NamedTuple):
+    """Desired motion of the follower, in both forms the output profiles need (a named tuple:
+    one per tick, and cheaper to build than a frozen dataclass)."""
 
     time: float
     v_north: float

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 
 @dataclass(frozen=True)
@@ -26,8 +27,10 @@ class Fix:
     v_down: float = 0.0
 
 
-@dataclass(frozen=True)
-class LineEstimate:
+class LineEstimate(NamedTuple):
+    """A named tuple, not a frozen dataclass: built on every guidance tick, and a tuple is
+    three times cheaper to make (an immutable value all the same)."""
+
     time: float  # the estimate is for this instant
     north: float
     east: float
@@ -44,6 +47,13 @@ class LineEstimate:
     def course(self) -> float:
         """rad, clockwise from North."""
         return math.atan2(self.v_east, self.v_north)
+
+
+def _from_fix(last: Fix, at: float) -> LineEstimate:
+    """Too few fixes for a line: extrapolate the newest with its own velocity."""
+    dt = at - last.time
+    return LineEstimate(at, last.north + last.v_north * dt, last.east + last.v_east * dt,
+                        last.down, last.v_north, last.v_east, last.time)
 
 
 class LineFit:
@@ -133,16 +143,7 @@ class LineFit:
             return None
         last = self._fixes[-1]
         if n < 3 or last.time - self._fixes[0].time < 0.2:
-            dt = at - last.time
-            return LineEstimate(
-                at,
-                last.north + last.v_north * dt,
-                last.east + last.v_east * dt,
-                last.down,
-                last.v_north,
-                last.v_east,
-                last.time,
-            )
+            return _from_fix(last, at)
         # The sums are about self._ref; shift them to t0 = newest fix: t' = t - d.
         d = last.time - self._ref
         st = self._st - n * d
@@ -152,16 +153,7 @@ class LineFit:
         sn, se = self._sn, self._se
         det = n * stt - st * st
         if det <= 0.0:
-            dt = at - last.time
-            return LineEstimate(
-                at,
-                last.north + last.v_north * dt,
-                last.east + last.v_east * dt,
-                last.down,
-                last.v_north,
-                last.v_east,
-                last.time,
-            )
+            return _from_fix(last, at)
         vn = (n * stn - st * sn) / det
         ve = (n * ste - st * se) / det
         n0 = (sn - vn * st) / n

@@ -58,6 +58,7 @@ WIND_INTERVAL_US = 1_000_000  # ArduPilot streams WIND in EXTRA3, 1-2 Hz by defa
 SEVERITY = {"info": 6, "warning": 4, "critical": 2}  # MAV_SEVERITY_*
 
 
+WATCHDOG_MIN_WALL_S = 0.3
 TRACE_LIMIT = 200_000  # rows kept for the end-of-run figures (about 3 h at 20 Hz)
 
 
@@ -284,8 +285,15 @@ class Service:
         """Time passes even when telemetry stops: the clock's estimate drives timeouts."""
         while True:
             await asyncio.sleep(0.02)
-            if self.clock.started:
-                self._dispatch(self.core.handle(Tick(self.clock.now(self._receive_clock()))))
+            if not self.clock.started:
+                continue
+            local = self._receive_clock()
+            # Telemetry time is extrapolated from the wall clock at the learnt rate (20x against
+            # the stub): a process starved of CPU for 0.1 s would "see" 2 s pass. Only a silence
+            # that is also long in wall time is a lost link, not a scheduling hiccup.
+            if local - self.clock.last_local < WATCHDOG_MIN_WALL_S:
+                continue
+            self._dispatch(self.core.handle(Tick(self.clock.now(local))))
 
     async def _request_streams(self) -> None:
         """Ask both vehicles for positions at rate_hz (and the follower for WIND); repeat

@@ -32,7 +32,9 @@ def test_every_key_has_unit_range_and_meaning():
 
 def test_readme_reference_is_generated_from_keys():
     readme = (ROOT / "README.md").read_text()
-    assert reference_markdown() in readme, "regenerate: python -m companion.config >> README"
+    start, end = "<!-- config-reference:start -->\n", "<!-- config-reference:end -->"
+    section = readme[readme.index(start) + len(start):readme.index(end)]
+    assert section == reference_markdown(), "regenerate it: python -m companion.config"
 
 
 def test_empty_config_is_valid_and_all_defaults():

@@ -45,11 +45,18 @@ def time_to_reach(
     def gap(t: float) -> float:
         return float(follower_x(t, leader, forward_clearance, r, kv)) - x_target
 
+    g0 = gap(0.0)
+    if not math.isfinite(g0):
+        return math.inf
+    if g0 >= 0.0:  # x* within rounding of the start (|y_f| barely above eps_p)
+        return 0.0
     hi = 1.0
     while gap(hi) < 0.0:
         hi *= 2.0
         if hi > 1e7:
             return math.inf
+    if not math.isfinite(gap(hi)):
+        return math.inf
     return brent_root(gap, 0.0, hi, xtol=1e-12)
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 
 def _exp(z: float) -> float:
@@ -44,9 +45,8 @@ class TrackPath:
         return -self.dy(x) / self.k
 
 
-@dataclass(frozen=True)
-class GuidanceCommand:
-    """Desired motion over ground in the engagement frame."""
+class GuidanceCommand(NamedTuple):
+    """Desired motion over ground in the engagement frame (a named tuple: one per tick)."""
 
     course: float  # psi, rad clockwise from +Y (the leader's course is pi/2)
     ground_speed: float  # m/s, [46]

@@ -84,6 +84,17 @@ def _mirrored(obstacles: tuple[Obstacle, ...], sign: float) -> tuple[Obstacle, .
     return tuple(Obstacle(o.x, sign * o.y, o.radius) for o in obstacles)
 
 
+def _nan_is_infeasible(f):
+    """A constraint function that treats an undefined value (NaN: a start position whose
+    speed profile leaves the float range) as violated, so root brackets stay honest."""
+
+    def g(k: float) -> float:
+        v = f(k)
+        return v if v == v else 1e30  # finite: Brent interpolates between bracket values
+
+    return g
+
+
 def _catch_up_bound(s: Scenario, big_y: float, k_min: float) -> KBound:
     """Smallest k for which the follower reaches x* before the leader reaches x* + f_c [31], [34]
     (Algorithm 2 read the other way: x_l0 <= x_l0,max(k))."""
@@ -104,6 +115,7 @@ def _catch_up_bound(s: Scenario, big_y: float, k_min: float) -> KBound:
             - 1e-4
         )
 
+    lag = _nan_is_infeasible(lag)
     if lag(k_min) <= 0.0:
         return KBound("catch_up", k_min, math.inf, "the follower catches up before t_f [31]")
     hi = k_min * 2.0
@@ -156,6 +168,7 @@ def _max_speed_bound(s: Scenario, big_y: float, k_lo: float) -> KBound:
         )
         return env.max_speed - s.follower.max_speed
 
+    excess = _nan_is_infeasible(excess)
     if excess(k_lo) <= 0.0:
         return KBound("max_speed", k_lo, math.inf, "follower speed <= max_speed for every k")
     hi = k_lo * 2.0

@@ -16,12 +16,11 @@ drawn values, never a generator.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..config import Config, ConfigError, from_dict
+from ..config import Config, ConfigError, from_dict, read_toml
 
 
 @dataclass(frozen=True)
@@ -237,14 +236,7 @@ def parse_section(table: Any) -> Campaign:
 def load_campaign(path: str | Path) -> tuple[Config, Campaign]:
     """Read CONFIG: the [montecarlo] section here, every other section by companion.config."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError("CONFIG", str(p), f"a readable TOML file ({exc.strerror})") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("CONFIG", str(p), f"valid TOML ({exc})") from None
+    raw = read_toml(p)
     campaign = parse_section(raw.pop("montecarlo", {}))
     cfg = from_dict(raw, source=str(p))
     f = cfg.scenario.follower
@@ -335,3 +327,23 @@ def sample_scenario(cfg: Config, samples: dict[str, Any], i: int):
         wind_north=v("wind_north"),
         wind_east=v("wind_east"),
     )
+
+
+def reference_markdown() -> str:
+    """README's `[montecarlo]` reference, from the same tables the validator reads."""
+    lines = [
+        "#### `[montecarlo]` (`companion montecarlo` only)",
+        "",
+        "Range keys take one number (held fixed) or `[lo, hi]` (uniform); left out, the value "
+        "of the rest of the config is used.",
+        "",
+        "| key | default | unit | allowed | meaning |",
+        "|---|---|---|---|---|",
+    ]
+    for k in RANGE_KEYS:
+        lines.append(f"| `{k.name}` | the config's | {k.unit} | {k.allowed} | {k.meaning} |")
+    for k in OTHER_KEYS:
+        default = "unset" if k.default is None else repr(k.default).replace("'", '"')
+        lines.append(f"| `{k.name}` | {default} | {k.unit} | {k.allowed} | {k.meaning} |")
+    lines.append("")
+    return "\n".join(lines)

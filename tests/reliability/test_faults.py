@@ -20,6 +20,7 @@ def test_loss_and_delay_still_reach_formation(tmp_path):
     f = Faults(loss=0.2, delay_s=0.1, jitter_s=0.05)
     report, service, _, proxies = fly_proxied(tmp_path, f, f)
     s = report.summary
+    print(f"loss+delay: e_t {s['engagement_time_error_pct']:+.3f} %")
     assert s["reached"], s["end_reason"]
     assert abs(s["engagement_time_error_pct"]) <= 1.0
     for p in proxies.values():
@@ -49,6 +50,8 @@ def test_corruption_never_crashes_and_no_setpoint_from_a_bad_frame(tmp_path):
     # computed from the latest intact fix).
     t0 = next(e["t0"] for e in _events(tmp_path) if e["kind"] == "engagement")
     assert setpoints and set(setpoints) - {round(t0 * 1000)} <= fixes
+    print(f"corruption: bad frames {s['links']['follower']['bad_data']}"
+          f" + {s['links']['leader']['bad_data']}, e_t {s['engagement_time_error_pct']:+.3f} %")
     assert s["reached"]
 
 
@@ -64,6 +67,7 @@ def test_leader_cut_for_3_s_then_restored(tmp_path):
     assert any("holding its last course" in t for t in notices)
     assert any("regained" in t for t in notices)
     assert not [e for e in evs if e["kind"] == "transition" and e["new"] == "failsafe"]
+    print(f"leader cut 3 s: e_t {report.summary['engagement_time_error_pct']:+.3f} %")
     assert report.summary["reached"]
     assert abs(report.summary["engagement_time_error_pct"]) <= 1.0
 

@@ -62,7 +62,8 @@ def test_engagement_core_never_raises(events, takeover):
     core.handle(FollowerMode(0.0, "GUIDED", True))
     for ev in events:
         for out in core.handle(ev):
-            for v in vars(out).values():
+            fields = out._asdict() if hasattr(out, "_asdict") else vars(out)
+            for v in fields.values():
                 if isinstance(v, float):
                     assert not math.isnan(v), out  # nothing NaN is ever commanded
     core.summary()

@@ -110,7 +110,7 @@ def test_soak_station_keeping_30_simulated_minutes_with_loss(tmp_path):
     <= 10 MB, no errors. About 95 s wall."""
     lp, fp = free_udp_ports(2)
     plp, pfp = free_udp_ports(2)
-    svc = _service_config(tmp_path, lp, fp, duration=1800.0)
+    svc = _service_config(tmp_path, lp, fp, duration=1800.0, hold_after_arrival=None)
     proxy = [sys.executable, "-m", "companion.testing.faultproxy", "--loss", "0.05",
              "--seed", "5", "--time-scale", str(1 / SPEEDUP), "--max-duration", "200"]
     cmds = [
@@ -139,3 +139,33 @@ def test_soak_station_keeping_30_simulated_minutes_with_loss(tmp_path):
     growth_mb = (warm[-1] - warm[0]) / 1024
     print(f"RSS {warm[0] / 1024:.1f} MB -> {warm[-1] / 1024:.1f} MB, growth {growth_mb:.2f} MB")
     assert growth_mb <= 10.0
+
+
+def test_sigint_stops_commanding_commands_exit_action_and_flushes(tmp_path):
+    """SIGINT mid-engagement: exit_action (LOITER) is commanded and ACKed, records flushed,
+    exit 0."""
+    lp, fp = free_udp_ports(2)
+    svc = _service_config(tmp_path, lp, fp, exit_action="LOITER")
+    service = [sys.executable, "-m", "companion", "run", str(svc), "--json"]
+    with processes(_stub_cmd(tmp_path, svc, lp, fp, 400.0), service, tmp=tmp_path) as (_, run):
+        ev = tmp_path / "flight.events.jsonl"
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            if ev.exists() and '"new": "engaging"' in ev.read_text():
+                break
+            time.sleep(0.05)
+        time.sleep(1.0)
+        run.send_signal(signal.SIGINT)
+        run.wait(20)
+    assert run.returncode == 0
+    events = [json.loads(x) for x in ev.read_text().splitlines()]
+    kinds = [e["kind"] for e in events]
+    assert "end" in kinds  # flushed to the last record
+    assert any(e["kind"] == "mode_command" and e["mode"] == "LOITER" for e in events)
+    assert any(e["kind"] == "mode_ack" and e["result"] == "MAV_RESULT_ACCEPTED" for e in events)
+    end = next(e for e in events if e["kind"] == "transition" and e["new"] == "ended")
+    assert "SIGINT" in end["reason"]
+    # After the stop, no setpoint computed from a later fix left the service.
+    with TlogReader(tmp_path / "flight.tlog", types=["SET_POSITION_TARGET_LOCAL_NED"]) as r:
+        last_sp = max(m.time_boot_ms for _, m in r if m.get_srcComponent() == 191)
+    assert last_sp / 1000.0 <= end["time"] + 0.051
