@@ -28,6 +28,18 @@ def _out(x: object) -> FloatOrArray:
     return float(arr) if arr.ndim == 0 else arr
 
 
+_WGS84_A = 6378137.0
+_WGS84_E2 = 6.69437999014e-3  # first eccentricity squared, f = 1/298.257223563
+
+
+def _ecef(lat: float, lon: float, alt: float) -> tuple[float, float, float]:
+    la, lo = math.radians(lat), math.radians(lon)
+    sla, cla = math.sin(la), math.cos(la)
+    n = _WGS84_A / math.sqrt(1.0 - _WGS84_E2 * sla * sla)
+    return ((n + alt) * cla * math.cos(lo), (n + alt) * cla * math.sin(lo),
+            (n * (1.0 - _WGS84_E2) + alt) * sla)
+
+
 @dataclass(frozen=True)
 class LocalFrame:
     """Local tangent plane at (lat0 deg, lon0 deg, alt0 m above the WGS84 ellipsoid).
@@ -61,8 +73,32 @@ class LocalFrame:
         self, lat: FloatOrArray, lon: FloatOrArray, alt: FloatOrArray
     ) -> tuple[FloatOrArray, FloatOrArray, FloatOrArray]:
         """Geodetic (deg, deg, m) -> local (north, east, down) metres."""
+        if isinstance(lat, float) and isinstance(lon, float) and isinstance(alt, float):
+            return self._to_ned_scalar(lat, lon, alt)
         n, e, d = pymap3d.geodetic2ned(lat, lon, alt, self.lat0, self.lon0, self.alt0)
         return _out(n), _out(e), _out(d)
+
+    def _to_ned_scalar(self, lat: float, lon: float, alt: float) -> tuple[float, float, float]:
+        """The same exact WGS84 transform (geodetic -> ECEF -> NED) in plain floats, with the
+        origin's terms cached: pymap3d's numpy path costs ~40 us a sample on the telemetry hot
+        path, this ~3 us. Tests hold it to pymap3d within 1e-6 m."""
+        x0, y0, z0, slat, clat, slon, clon = self._origin_terms()
+        x, y, z = _ecef(lat, lon, alt)
+        dx, dy, dz = x - x0, y - y0, z - z0
+        t = clon * dx + slon * dy
+        east = -slon * dx + clon * dy
+        north = -slat * t + clat * dz
+        up = clat * t + slat * dz
+        return north, east, -up
+
+    def _origin_terms(self) -> tuple[float, ...]:
+        cached = self.__dict__.get("_terms")
+        if cached is None:
+            la, lo = math.radians(self.lat0), math.radians(self.lon0)
+            cached = (*_ecef(self.lat0, self.lon0, self.alt0), math.sin(la), math.cos(la),
+                      math.sin(lo), math.cos(lo))
+            object.__setattr__(self, "_terms", cached)
+        return cached
 
     def from_ned(
         self, north: FloatOrArray, east: FloatOrArray, down: FloatOrArray

@@ -59,6 +59,7 @@ SEVERITY = {"info": 6, "warning": 4, "critical": 2}  # MAV_SEVERITY_*
 
 
 WATCHDOG_MIN_WALL_S = 0.3
+WATCHDOG_PERIOD_S = 0.1  # telemetry drives the ticks; the watchdog only notices silence
 TRACE_LIMIT = 200_000  # rows kept for the end-of-run figures (about 3 h at 20 Hz)
 
 
@@ -160,6 +161,7 @@ class Service:
                 recorder=self.recorder,
                 signing_key=parse_key(m.signing_key) if m.signing_key else None,
                 require_signing=m.require_signing,
+                queue_size=0,
             )
         except (OSError, ValueError) as exc:
             self._log("error", text=f"cannot open links: {exc}")
@@ -181,7 +183,9 @@ class Service:
                     loop.add_signal_handler(sig, self.request_stop, f"signal {sig.name}")
         try:
             for link in self.links.distinct():
-                self._tasks.append(asyncio.create_task(self._receive(link)))
+                # Called from the link's reader as each frame is parsed: no queue and no extra
+                # event-loop pass between a datagram and the setpoint it causes.
+                link.add_listener(self._on_received)
             self._tasks.append(asyncio.create_task(self._watchdog()))
             self._tasks.append(asyncio.create_task(self._request_streams()))
             if self.recorder is not None:
@@ -245,13 +249,16 @@ class Service:
 
     # ------------------------------------------------------------------ receive
 
-    async def _receive(self, link) -> None:
-        async for rx in link:
+    def _on_received(self, rx) -> None:
+        """Every frame from the vehicles, also after the end: the exit/failsafe mode
+        command's ACK is still due then."""
+        try:
             value = self.decoder.decode(rx.msg, rx.receive_time)
-            if value is None:
-                continue
-            # Keep reading after the end: the exit/failsafe mode command's ACK is still due.
-            self._on_telemetry(value)
+            if value is not None:
+                self._on_telemetry(value)
+        except Exception as exc:  # noqa: BLE001 - one bad frame must not stop the service
+            self.counts["handler_errors"] = self.counts.get("handler_errors", 0) + 1
+            self._log("error", text=f"{type(exc).__name__}: {exc}")
 
     def _on_telemetry(self, v) -> None:
         self._dispatch(self.pipeline.feed(v))
@@ -284,7 +291,7 @@ class Service:
     async def _watchdog(self) -> None:
         """Time passes even when telemetry stops: the clock's estimate drives timeouts."""
         while True:
-            await asyncio.sleep(0.02)
+            await asyncio.sleep(WATCHDOG_PERIOD_S)
             if not self.clock.started:
                 continue
             local = self._receive_clock()

@@ -398,9 +398,10 @@ class Link:
             return
         st.accepted += 1
         rx = Received(m, t)
-        if len(self._queue) == self._queue.maxlen:
-            st.dropped_queue_full += 1  # deque drops the oldest: newest data wins
-        self._queue.append(rx)
+        if self._queue.maxlen:  # queue_size=0: listeners only (the service's low-latency path)
+            if len(self._queue) == self._queue.maxlen:
+                st.dropped_queue_full += 1  # deque drops the oldest: newest data wins
+            self._queue.append(rx)
         for cb in self._listeners:
             cb(rx)
         self._wake()
@@ -474,6 +475,7 @@ async def open_links(
     heartbeat_period_s: float | None = 1.0,
     signing_key: bytes | None = None,
     require_signing: bool = False,
+    queue_size: int = 4096,
 ) -> LinkSet:
     """Open one shared link when the strings are identical, else one per vehicle.
 
@@ -490,6 +492,7 @@ async def open_links(
         recorder=recorder,
         signing_key=signing_key,
         require_signing=require_signing,
+        queue_size=queue_size,
     )
     if ep_l.text.strip() == ep_f.text.strip():
         link = Link(ep_f, accept_sysids={leader_sysid, follower_sysid}, **common)

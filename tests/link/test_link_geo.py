@@ -48,3 +48,22 @@ def test_vectorised_roundtrip() -> None:
 def test_roundtrip_property(lat0: float, lon0: float, n: float, e: float, d: float) -> None:
     f = LocalFrame(lat0, lon0, 100.0)
     assert f.to_ned(*f.from_ned(n, e, d)) == pytest.approx((n, e, d), abs=1e-6)
+
+
+def test_scalar_fast_path_agrees_with_pymap3d():
+    """The plain-float transform used per telemetry sample is pymap3d's, to 1e-6 m."""
+    import random
+
+    import pymap3d
+
+    from companion.geo import LocalFrame
+
+    rng = random.Random(3)
+    frame = LocalFrame(-35.3632621, 149.1652374, 584.0)
+    for _ in range(2000):
+        lat = frame.lat0 + rng.uniform(-0.2, 0.2)
+        lon = frame.lon0 + rng.uniform(-0.2, 0.2)
+        alt = frame.alt0 + rng.uniform(-500.0, 3000.0)
+        fast = frame.to_ned(lat, lon, alt)
+        ref = pymap3d.geodetic2ned(lat, lon, alt, frame.lat0, frame.lon0, frame.alt0)
+        assert max(abs(a - b) for a, b in zip(fast, ref, strict=True)) < 1e-6
