@@ -36,7 +36,6 @@ import argparse
 import os
 import platform
 import signal
-import socket
 import statistics
 import struct
 import subprocess
@@ -46,6 +45,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from companion.service_cli import free_udp_ports
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO_CONFIG = ROOT / "configs" / "demo" / "case2.toml"
@@ -71,19 +72,6 @@ def machine() -> str:
         f"{os.cpu_count()} CPUs, {platform.processor() or 'cpu n/a'}, "
         f"Python {platform.python_version()} ({platform.python_implementation()}){load}"
     )
-
-
-def free_udp_ports(n: int) -> list[int]:
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def cpu_seconds(pid: int) -> float:
