@@ -35,6 +35,16 @@ def _engagement_time_arg(text: str) -> float | str:
     return v
 
 
+def _time_list(text: str) -> list[float]:
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: comma-separated seconds expected") from None
+    if not values or any(not math.isfinite(v) or v <= 0 for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: positive seconds expected")
+    return values
+
+
 def plan_json(plan) -> dict[str, Any]:
     """The `plan` JSON object: the keys of interfaces.md, then extras."""
 
@@ -208,6 +218,30 @@ def cmd_simulate(args) -> int:
     result = simulate(plan, model=args.model, guidance=args.guidance, rate_hz=rate)
     summary = result.summary()
     comparison = None
+    runs = []
+    if args.compare_times:
+        from .guidance.plan import make_plan
+
+        for t_f in args.compare_times:
+            p_t = make_plan(
+                replace(
+                    plan.scenario,
+                    engagement_time=t_f,
+                    guidance=replace(plan.scenario.guidance, k=None),
+                )
+            )
+            if not p_t.feasible:
+                print(f"companion simulate: {p_t.refusal}", file=sys.stderr)
+                return EXIT_INFEASIBLE
+            runs.append(
+                (
+                    f"t_f = {t_f:g} s",
+                    p_t,
+                    simulate(p_t, model=args.model, guidance="track", rate_hz=rate),
+                )
+            )
+        comparison = [dict(r.summary(), label=label) for label, _, r in runs]
+        summary["comparison"] = comparison
     if args.guidance == "lee":
         from .analysis import lee_comparison
 
@@ -217,6 +251,10 @@ def cmd_simulate(args) -> int:
     summary["plan"] = plan_json(plan)
     if args.plot:
         _simulate_plots(Path(args.plot), plan, result, args, rate)
+        if runs:
+            from . import report
+
+            report.write_comparison_figure(Path(args.plot), plan, runs, "engagement_times")
     if args.json:
         print(json.dumps(summary))
     else:
@@ -295,6 +333,13 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     ss.add_argument("--json", action="store_true")
     ss.add_argument("--plot", metavar="DIR", help="write the paper's figures as PNG")
     ss.add_argument("--no-sweep", action="store_true", help="skip the e_t-vs-k sweep when plotting")
+    ss.add_argument(
+        "--compare-times",
+        type=_time_list,
+        metavar="T1,T2,...",
+        help="also fly these engagement times and overlay them (the paper's Case 1 figures)",
+    )
+
     ss.set_defaults(func=cmd_simulate)
 
     sr = sub.add_parser("run", help="the live service beside an autopilot (or the stub)")

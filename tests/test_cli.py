@@ -107,3 +107,16 @@ def test_simulate_human_output_is_a_result_line():
     s = companion("simulate", ROOT / "configs/paper/case1-100.toml")
     assert s.returncode == 0
     assert "reached formation at t = 100.000 s" in s.stdout
+
+
+def test_simulate_compare_times_overlays_the_three_case1_runs(tmp_path):
+    s = companion("simulate", ROOT / "configs/paper/case1-60.toml", "--compare-times", "60,100,150",
+                  "--plot", tmp_path, "--json")
+    assert s.returncode == 0, s.stderr
+    rows = json.loads(s.stdout)["comparison"]
+    assert [r["label"] for r in rows] == ["t_f = 60 s", "t_f = 100 s", "t_f = 150 s"]
+    for r, t_f in zip(rows, (60.0, 100.0, 150.0), strict=True):
+        assert abs(r["engagement_time_actual"] - t_f) < 1e-6
+    assert (tmp_path / "engagement_times_trajectories.png").stat().st_size > 10_000
+    assert companion("simulate", ROOT / "configs/paper/case1-60.toml", "--compare-times",
+                     "10").returncode == 3
