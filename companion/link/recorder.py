@@ -36,9 +36,15 @@ def events_path_for(tlog_path: str | Path) -> Path:
 
 
 class _Flushing:
-    def __init__(self, wall_clock: Callable[[], float], flush_interval_s: float) -> None:
+    """A record file flushed at least every `flush_interval_s` of wall time (tlog, events)."""
+
+    def __init__(self, path: str | Path, binary: bool, wall_clock: Callable[[], float],
+                 flush_interval_s: float) -> None:
         if not flush_interval_s > 0:
             raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s}")
+        self.path = Path(path)
+        # closed in close()
+        self._f: Any = open(self.path, "wb") if binary else open(self.path, "w", encoding="utf-8")  # noqa: SIM115
         self._clock = wall_clock
         self.flush_interval_s = flush_interval_s
         self._last_flush = wall_clock()
@@ -47,7 +53,13 @@ class _Flushing:
         self.closed = False
 
     def _file(self) -> BinaryIO | TextIO:
-        raise NotImplementedError
+        return self._f
+
+    def close(self) -> None:
+        if not self.closed:
+            self._f.flush()
+            self._f.close()
+            self.closed = True
 
     def _after_write(self, now: float) -> None:
         self._dirty = True
@@ -87,13 +99,8 @@ class TlogRecorder(_Flushing):
         wall_clock: Callable[[], float] = time.time,
         flush_interval_s: float = 0.5,
     ) -> None:
-        super().__init__(wall_clock, flush_interval_s)
-        self.path = Path(path)
-        self._f: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        super().__init__(path, True, wall_clock, flush_interval_s)
         self.records = 0
-
-    def _file(self) -> BinaryIO:
-        return self._f
 
     def record(self, msgbuf: bytes | bytearray, when: float | None = None) -> None:
         """Write one frame stamped `when` (the link's receive time), else the wall clock now.
@@ -109,12 +116,6 @@ class TlogRecorder(_Flushing):
         self.records += 1
         self._after_write(self._clock() if when is not None else now)
 
-    def close(self) -> None:
-        if not self.closed:
-            self._f.flush()
-            self._f.close()
-            self.closed = True
-
 
 class EventLog(_Flushing):
     """JSON lines: ``{"t": <wall s>, "kind": ..., **fields}``, one per event."""
@@ -126,17 +127,12 @@ class EventLog(_Flushing):
         wall_clock: Callable[[], float] = time.time,
         flush_interval_s: float = 0.5,
     ) -> None:
-        super().__init__(wall_clock, flush_interval_s)
-        self.path = Path(path)
-        self._f: TextIO = open(self.path, "w", encoding="utf-8")  # noqa: SIM115
+        super().__init__(path, False, wall_clock, flush_interval_s)
         self.events = 0
 
     @classmethod
     def beside(cls, tlog_path: str | Path, **kw: Any) -> EventLog:
         return cls(events_path_for(tlog_path), **kw)
-
-    def _file(self) -> TextIO:
-        return self._f
 
     def log(self, kind: str, **fields: Any) -> None:
         if self.closed:
@@ -151,12 +147,6 @@ class EventLog(_Flushing):
         self._f.write(json.dumps(rec, default=_jsonable, allow_nan=False) + "\n")
         self.events += 1
         self._after_write(now)
-
-    def close(self) -> None:
-        if not self.closed:
-            self._f.flush()
-            self._f.close()
-            self.closed = True
 
 
 def _jsonable(o: Any) -> Any:
