@@ -48,6 +48,15 @@ class State(Enum):
 
 ACTIVE = (State.ENGAGING, State.IN_FORMATION)
 
+# Plausibility bounds on telemetry (what no small UAV reports). 300 m/s is beyond any airframe
+# this tool drives; 1,000 km is far beyond any telemetry radio's range from the local origin;
+# time_boot_ms is a uint32 of milliseconds (49.7 days), so |t| beyond 1e7 s is no boot time.
+MAX_SPEED = 300.0  # m/s
+MAX_RANGE = 1.0e6  # m from the local origin
+MAX_TELEMETRY_TIME = 1.0e7  # s
+MAX_WIND = 60.0  # m/s; ArduPilot's EKF wind states are limited well below this
+JUMP_SLACK = 5.0  # m: GPS glitches and quantisation between two fixes
+
 
 @dataclass(frozen=True)
 class EngagementSettings:
@@ -251,7 +260,7 @@ class Engagement:
         elif isinstance(event, FollowerMode):
             out += self._on_mode(event)
         elif isinstance(event, FollowerWind):
-            if math.isfinite(event.north) and math.isfinite(event.east):
+            if self._plausible_wind(event):
                 self.wind = (event.north, event.east)
         elif isinstance(event, Tick):
             self._now = max(self._now, event.time)
@@ -266,7 +275,10 @@ class Engagement:
         self.rejected[why] = self.rejected.get(why, 0) + 1
 
     def _plausible(self, who: str, fix: Fix, previous: Fix | None) -> bool:
-        """Reject NaN/inf and jumps faster than an aircraft can fly (300 m/s)."""
+        """Reject what no aircraft reports: NaN/inf, positions beyond telemetry range, speeds
+        and jumps faster than an aircraft flies. The jump test runs against the newest fix
+        whichever way the time difference points: a late, duplicated or back-dated datagram is
+        checked like any other, so no arbitrary position reaches the leader's line fit."""
         isfinite = math.isfinite
         if not (
             isfinite(fix.time)
@@ -275,16 +287,36 @@ class Engagement:
             and isfinite(fix.down)
             and isfinite(fix.v_north)
             and isfinite(fix.v_east)
+            and isfinite(fix.v_down)
         ):
             self._reject(f"{who}_not_finite")
             return False
+        if (
+            abs(fix.time) > MAX_TELEMETRY_TIME
+            or max(abs(fix.north), abs(fix.east), abs(fix.down)) > MAX_RANGE
+        ):
+            self._reject(f"{who}_out_of_range")
+            return False
+        if math.hypot(fix.v_north, fix.v_east, fix.v_down) > MAX_SPEED:
+            self._reject(f"{who}_speed")
+            return False
         if previous is not None:
-            dt = fix.time - previous.time
-            if dt > 0:
-                jump = math.hypot(fix.north - previous.north, fix.east - previous.east)
-                if jump > 300.0 * dt + 5.0:
-                    self._reject(f"{who}_jump")
-                    return False
+            dt = abs(fix.time - previous.time)
+            jump = math.hypot(fix.north - previous.north, fix.east - previous.east)
+            if jump > MAX_SPEED * dt + JUMP_SLACK:
+                self._reject(f"{who}_jump")
+                return False
+        return True
+
+    def _plausible_wind(self, ev: FollowerWind) -> bool:
+        """Wind gets the same treatment as positions: finite and within what a small UAV can
+        report and still fly in (ArduPilot's WIND message carries its EKF estimate)."""
+        if not (math.isfinite(ev.north) and math.isfinite(ev.east) and math.isfinite(ev.time)):
+            self._reject("wind_not_finite")
+            return False
+        if math.hypot(ev.north, ev.east) > MAX_WIND:
+            self._reject("wind_implausible")
+            return False
         return True
 
     def _go(self, new: State, time: float, reason: str) -> list[Output]:
@@ -298,7 +330,7 @@ class Engagement:
     def _scenario_now(self, now: float) -> tuple[Scenario, EngagementFrame, LineEstimate] | None:
         """The planning problem if the engagement started now (guidance.md section 1)."""
         est = self.leader.estimate(now)
-        if est is None or self.follower is None or est.speed < 0.5:
+        if est is None or self.follower is None or not 0.5 <= est.speed <= MAX_SPEED:
             return None
         f = self.follower
         frame = EngagementFrame(f.north, f.east, est.course)

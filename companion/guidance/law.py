@@ -144,15 +144,10 @@ def airspeed_for_ground_velocity(
 
     V_a,d^2 = v_g^2 + |w|^2 - 2 v_g (w_n cos chi + w_e sin chi), chi geographic.
     """
-    va2 = (
-        ground_speed**2
-        + wind_north**2
-        + wind_east**2
-        - 2.0
-        * ground_speed
-        * (wind_north * math.cos(course_geo) + wind_east * math.sin(course_geo))
-    )
-    return math.sqrt(max(va2, 0.0))
+    # |v_g - w| in components: algebraically [48], but it cannot overflow for any finite wind.
+    vg_n = ground_speed * math.cos(course_geo)
+    vg_e = ground_speed * math.sin(course_geo)
+    return math.hypot(vg_n - wind_north, vg_e - wind_east)
 
 
 def reanchored_k(x_slot_at_tf: float, x: float, y: float, y_final: float, eps_p: float) -> float:

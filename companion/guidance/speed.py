@@ -31,10 +31,13 @@ def kv_min(
 
     Returns inf when eps_v r >= v_l (no k_v meets the terminal speed tolerance).
     """
-    arg = 1.0 - speed_tolerance * r / leader_speed
-    if arg <= 0.0:
+    if not leader_speed > 0.0:
         return math.inf
-    return -position_tolerance / math.log(arg)
+    ratio = speed_tolerance * r / leader_speed
+    if not 0.0 < ratio < 1.0:
+        return math.inf
+    # log1p: for a fast leader the ratio is tiny and log(1 - ratio) would round to exactly 0.
+    return -position_tolerance / math.log1p(-ratio)
 
 
 def error_after(e0: float, leader_travel, r: float, kv: float):

@@ -5,7 +5,7 @@ import math
 import random
 import string
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from companion.config import ConfigError, from_dict
@@ -53,6 +53,16 @@ event = st.one_of(
                                  HealthCheck.too_slow])
 @given(st.lists(event, min_size=EVENTS_PER_EXAMPLE, max_size=EVENTS_PER_EXAMPLE),
        st.booleans())
+# Found by CI-seeded runs of this test alone (issue 10): a huge wind overflowed the wind
+# triangle, and back-dated leader fixes skipped the jump test, so the line fit gave make_plan a
+# leader speed for which log(1 - eps_v r / v_l) was exactly 0.
+@example(events=[FollowerWind(1.0, 0.1, 1e200), FollowerFix(_fix(1.0, 0.0, 0.0, 0.0, 10.0)),
+                 FollowerFix(_fix(1.05, 0.0, 0.5, 0.0, 10.0))], takeover=False)
+@example(events=[LeaderFix(_fix(0.25, 100.0, 3.6e16, 0.0, 12.0)),
+                 LeaderFix(_fix(0.25 - 1e-12, 100.0, -3.6e16, 0.0, 12.0)),
+                 LeaderFix(_fix(0.1, 100.0, 1.6e16, 0.0, 12.0)),
+                 FollowerMode(0.3, "LOITER", True), FollowerMode(0.31, "GUIDED", True),
+                 FollowerFix(_fix(0.3, 0.0, 0.0, 0.0, 10.0))], takeover=True)
 def test_engagement_core_never_raises(events, takeover):
     core = Engagement(Scenario(engagement_time="min"),
                       EngagementSettings(takeover=takeover, min_leader_fixes=3))
