@@ -97,6 +97,7 @@ KEYS: tuple[Key, ...] = (
     _k("guidance", "lead_distance", "float", 30.0, "m", "virtual-target distance R ([39]-[50], paper: 30 m)", 0.0, 1e4, lo_open=True),
     _k("guidance", "obstacle_test", "str", "square", "-", "square: the paper's bounding square [52]; exact: circle clearance", choices=("square", "exact")),
     _k("guidance", "k", "float?", None, "m", "override Algorithm 1's k (the engagement time then follows from [32])", 0.0, 1e7, lo_open=True),
+    _k("guidance", "arrival_hold", "float", 1.0, "s", "formation counts as reached once position, course and speed stay within tolerance this long (a pass through the slot is no arrival)", 0.0, 60.0),
     _k("guidance", "replan", "bool", False, "-", "re-anchor the exponential at the follower each tick (guidance.md section 10)"),
     _k("guidance", "heading_gain", "float", 2.0, "1/s", "follower heading-hold bandwidth b_psi in the kinematic model", 0.0, 100.0, lo_open=True),
     _k("guidance", "airspeed_gain", "float", 1.0, "1/s", "follower airspeed-hold bandwidth b_Va in the kinematic model", 0.0, 100.0, lo_open=True),
@@ -129,6 +130,7 @@ KEYS: tuple[Key, ...] = (
     _k("mavlink", "signing_key", "str?", None, "-", "MAVLink 2 signing key: 64 hex digits, a key file, or passphrase:WORDS (MAVProxy's); outgoing frames are signed", allowed="64 hex digits, a key file path, or passphrase:WORDS"),
     _k("mavlink", "require_signing", "bool", False, "-", "drop (and count) unsigned or wrongly signed frames from the vehicles; needs signing_key"),
     _k("mavlink", "duration", "float?", None, "s", "stop after this much telemetry time (default: run until stopped)", 0.0, 1e7, lo_open=True),
+    _k("mavlink", "max_telemetry_lag", "float", 0.5, "s", "one-way telemetry lag (TIMESYNC round trip / 2, in telemetry seconds) past which commanding stops: failsafe_action", 0.0, 60.0, lo_open=True),
     _k("mavlink", "hold_after_arrival", "float?", None, "s", "end this long after formation is reached (default: keep station)", 0.0, 1e7),
 )
 # fmt: on
@@ -158,6 +160,7 @@ class MavlinkConfig:
     require_signing: bool = False
     duration: float | None = None
     hold_after_arrival: float | None = None
+    max_telemetry_lag: float = 0.5
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,38 @@ from .guidance.frame import EngagementFrame
 from .guidance.law import TrackPath, airspeed_for_ground_velocity, reanchored_k, track_command
 from .guidance.plan import Plan, make_plan
 from .guidance.scenario import Scenario
+from .guidance.turn_in import MIN_TURN_DEG, TurnIn, predict_turn, wrap
+
+
+def earliest_after(times, t: float) -> float | None:
+    """The earliest member of an interval set at or after t (else the latest before it)."""
+    after = [max(lo, t) for lo, hi in times.intervals if hi >= t]
+    if after:
+        return min(after)
+    best = times.nearest(t)
+    return None if math.isnan(best) else best
+
+
+def _held_velocity(fixes: list[Fix]) -> tuple[float, float] | None:
+    """Least-squares ground velocity (north, east) through fixes; None for fewer than three
+    or no time spread."""
+    n = len(fixes)
+    if n < 3:
+        return None
+    t0 = fixes[0].time
+    st = stt = sn = se = stn = ste = 0.0
+    for fx in fixes:
+        t = fx.time - t0
+        st += t
+        stt += t * t
+        sn += fx.north
+        se += fx.east
+        stn += t * fx.north
+        ste += t * fx.east
+    det = n * stt - st * st
+    if det <= 1e-12:
+        return None
+    return (n * stn - st * sn) / det, (n * ste - st * se) / det
 
 
 class State(Enum):
@@ -72,6 +104,7 @@ class EngagementSettings:
     min_leader_fixes: int = 5
     altitude_gain: float = 0.5  # 1/s; ArduCopter's default position-z P gain is 1.0
     max_climb: float = 3.0  # m/s; ArduCopter WPNAV_SPEED_UP default 2.5 m/s
+    max_telemetry_lag: float = math.inf  # s of telemetry time; beyond it nothing is commanded
 
 
 def settings_from_config(cfg) -> EngagementSettings:
@@ -87,6 +120,7 @@ def settings_from_config(cfg) -> EngagementSettings:
         exit_action=m.exit_action,
         altitude=m.altitude,
         hold_after_arrival=m.hold_after_arrival,
+        max_telemetry_lag=m.max_telemetry_lag,
     )
 
 
@@ -115,6 +149,16 @@ class FollowerWind:
     time: float
     north: float  # air-mass velocity, m/s
     east: float
+
+
+@dataclass(frozen=True)
+class LinkLag:
+    """How old the telemetry of one link is on arrival (telemetry seconds), measured by the
+    I/O layer (TIMESYNC round trips); the core decides what that lag allows."""
+
+    time: float
+    link: str  # "leader" or "follower"
+    lag: float
 
 
 @dataclass(frozen=True)
@@ -193,11 +237,19 @@ class Status:
 
 @dataclass
 class _Engaged:
-    t0: float
+    t0: float  # the engagement's start instant; the arrival is due at t0 + engagement_time
     plan: Plan
     frame: EngagementFrame
     path: TrackPath
     altitude: float
+    engagement_time: float  # s from t0: the planned path's t_f plus any turn-in
+    turn: TurnIn | None = None  # flown first, from t0 to t0 + turn.duration
+    path_start: float = 0.0  # when the path (plan, frame) takes over from the turn
+    turn_duration: float = 0.0
+    candidate: float | None = None  # first crossing of eps_p, not yet held
+    hold_fixes: list[Fix] = field(default_factory=list)
+    candidate_min: float = math.inf
+    passes: int = 0  # crossings of the slot that did not hold
     arrival: float | None = None
     min_distance: float = math.inf
     distance_at_tf: float | None = None
@@ -236,6 +288,10 @@ class Engagement:
         self._now = 0.0
         self.setpoints_sent = 0
         self.rejected: dict[str, int] = {}
+        self.lag: dict[str, float] = {}
+        self.max_lag: dict[str, float] = {}
+        self._lag_warned = False
+        self.start_notes: list[str] = []
 
     # ------------------------------------------------------------------ entry point
 
@@ -265,6 +321,8 @@ class Engagement:
         elif isinstance(event, Tick):
             self._now = max(self._now, event.time)
             out += self._watchdog(event.time)
+        elif isinstance(event, LinkLag):
+            out += self._on_lag(event)
         elif isinstance(event, Stop):
             out += self._stop(event.time, event.reason)
         return out
@@ -319,6 +377,44 @@ class Engagement:
             return False
         return True
 
+    def _lag_exceeded(self) -> tuple[str, float] | None:
+        limit = self.settings.max_telemetry_lag
+        for link, lag in self.lag.items():
+            if lag > limit:
+                return link, lag
+        return None
+
+    def _on_lag(self, ev: LinkLag) -> list[Output]:
+        """With seconds of lag the closed loop cannot be stable (it acts on where the vehicles
+        were): past max_telemetry_lag, stop commanding rather than fly blind."""
+        if not math.isfinite(ev.lag) or ev.lag < 0.0:
+            self._reject("lag_not_finite")
+            return []
+        self.lag[ev.link] = ev.lag
+        self.max_lag[ev.link] = max(self.max_lag.get(ev.link, 0.0), ev.lag)
+        over = self._lag_exceeded()
+        if over is None:
+            if self._lag_warned and self.state in (State.WAITING, State.READY):
+                self._lag_warned = False
+                return [Notice(ev.time, "info", "telemetry lag back within max_telemetry_lag")]
+            return []
+        link, lag = over
+        reason = (
+            f"telemetry lag {lag:.2f} s on the {link} link exceeds max_telemetry_lag "
+            f"{self.settings.max_telemetry_lag:g} s"
+        )
+        if self.state in ACTIVE:
+            action = self.settings.failsafe_action
+            out: list[Output] = [Notice(ev.time, "critical", f"{reason}: failsafe {action}")]
+            if action != "none":
+                out.append(ModeCommand(ev.time, action, reason))
+            self.end_reason = f"failsafe: {reason}"
+            return out + self._go(State.FAILSAFE, ev.time, self.end_reason)
+        if not self._lag_warned and self.state in (State.WAITING, State.READY):
+            self._lag_warned = True
+            return [Notice(ev.time, "warning", f"{reason}: not starting")]
+        return []
+
     def _go(self, new: State, time: float, reason: str) -> list[Output]:
         old, self.state = self.state, new
         return [Transition(time, old, new, reason)]
@@ -327,13 +423,19 @@ class Engagement:
         latest = self.leader.latest
         return math.inf if latest is None else now - latest.time
 
-    def _scenario_now(self, now: float) -> tuple[Scenario, EngagementFrame, LineEstimate] | None:
-        """The planning problem if the engagement started now (guidance.md section 1)."""
+    def _scenario_now(
+        self,
+        now: float,
+        at: tuple[float, float] | None = None,
+        engagement_time: float | str | None = None,
+    ) -> tuple[Scenario, EngagementFrame, LineEstimate] | None:
+        """The planning problem if the path started at time `now` with the follower at `at`
+        (north, east; default: where it is), guidance.md section 1."""
         est = self.leader.estimate(now)
         if est is None or self.follower is None or not 0.5 <= est.speed <= MAX_SPEED:
             return None
-        f = self.follower
-        frame = EngagementFrame(f.north, f.east, est.course)
+        north, east = at if at is not None else (self.follower.north, self.follower.east)
+        frame = EngagementFrame(north, east, est.course)
         x_l, y_l = frame.to_frame(est.north, est.east)
         s = replace(
             self.scenario,
@@ -343,7 +445,59 @@ class Engagement:
             leader_accel=0.0,
             leader_course_deg=math.degrees(est.course),
         )
+        if engagement_time is not None:
+            s = replace(s, engagement_time=engagement_time)
         return s, frame, est
+
+    def _plan_with_turn(self, now: float):
+        """Plan on what the follower is doing: from its measured course and speed, with the
+        turn onto the path's initial heading (turn_in.py) flown first and the path planned
+        from the turn's end for the time left to the same arrival instant. Returns
+        (plan, frame, turn or None, note) or None when there is nothing to plan on."""
+        made = self._scenario_now(now)
+        if made is None:
+            return None
+        s, frame, _ = made
+        plan = make_plan(s)
+        f = self.follower
+        speed = math.hypot(f.v_north, f.v_east)
+        if speed < 1.0:
+            return plan, frame, None, "follower nearly stationary: planned from its position"
+        course0 = math.atan2(f.v_east, f.v_north)
+        note = (
+            f"planned from the follower's measured course {math.degrees(course0) % 360:.1f} deg "
+            f"and {speed:.1f} m/s"
+        )
+        if not plan.feasible or plan.initial_heading_deg is None:
+            return plan, frame, None, note
+        requested = self.scenario.engagement_time
+        t_f0 = plan.engagement_time
+        radius = self.scenario.follower.min_turn_radius
+        turn = None
+        for _ in range(4):  # psi_0 depends on k, k on the time left after the turn
+            target = math.radians(plan.initial_heading_deg)
+            if abs(math.degrees(wrap(target - course0))) <= MIN_TURN_DEG:
+                break
+            turn = predict_turn(course0, target, speed, radius)
+            left = "min" if requested == "min" else t_f0 - turn.duration
+            if left != "min" and left <= 0.0:
+                break
+            made = self._scenario_now(
+                now + turn.duration, (f.north + turn.d_north, f.east + turn.d_east), left
+            )
+            if made is None:
+                return None
+            s, frame, _ = made
+            plan = make_plan(s)
+            if not plan.feasible or plan.initial_heading_deg is None:
+                break
+            new_target = math.radians(plan.initial_heading_deg)
+            if abs(wrap(new_target - target)) < math.radians(0.01):
+                turn = predict_turn(course0, new_target, speed, radius)
+                break
+        if turn is not None:
+            note += f": {turn.duration:.1f} s turn of {turn.angle_deg:+.1f} deg onto the path first"
+        return plan, frame, turn, note
 
     def _on_mode(self, ev: FollowerMode) -> list[Output]:
         out: list[Output] = []
@@ -359,28 +513,68 @@ class Engagement:
         return out
 
     def _engage(self, now: float) -> list[Output]:
-        made = self._scenario_now(now)
+        if self._lag_exceeded() is not None:
+            return []
+        made = self._plan_with_turn(now)
         if made is None:
             return []
-        s, frame, _ = made
-        plan = make_plan(s)
+        plan, frame, turn, note = made
         if not plan.feasible:
+            if turn is not None:
+                plan = replace(
+                    plan,
+                    refusal=f"{plan.refusal} (after a {turn.duration:.1f} s turn onto the path)",
+                )
             return self._refuse(now, plan)
+        s = plan.scenario
         altitude = self.settings.altitude
         if altitude is None:
             altitude = -self.follower.down
         path = TrackPath(plan.k if plan.k is not None else 1e12, plan.y_final)
-        self.engaged = _Engaged(now, plan, frame, path, altitude)
+        t_turn = turn.duration if turn is not None else 0.0
+        t_f = t_turn + (plan.engagement_time or 0.0)
+        self.engaged = _Engaged(
+            now, plan, frame, path, altitude, t_f, turn=turn, path_start=now + t_turn,
+            turn_duration=t_turn,
+        )
+        self.start_notes.append(note)
         out = self._go(
             State.ENGAGING,
             now,
             (
-                f"engaging: t_f {plan.engagement_time:.2f} s, k {plan.k or math.inf:.2f} m, "
+                f"engaging: t_f {t_f:.2f} s, k {plan.k or math.inf:.2f} m, "
                 f"leader at ({s.leader_x0:.1f}, {s.leader_y0:.1f}) m, {s.leader_speed:.2f} m/s"
             ),
         )
-        out.append(Notice(now, "info", f"formation in {plan.engagement_time:.1f} s"))
+        out.append(Notice(now, "info", note))
+        out.append(Notice(now, "info", f"formation in {t_f:.1f} s"))
         return out + self._setpoint(now)
+
+    def _end_turn(self, eng: _Engaged, now: float) -> list[Output]:
+        """The turn is flown: plan again from where the follower really is (the autopilot's
+        turn is no perfect arc, and the wind drifts it) for the time left to the same arrival
+        instant. If that instant is no longer achievable, fly the nearest achievable one."""
+        eng.turn = None
+        left = eng.t0 + eng.engagement_time - now
+        made = self._scenario_now(now, engagement_time=left)
+        if made is None:
+            return []
+        s, frame, _ = made
+        plan = make_plan(s)
+        out: list[Output] = []
+        if not plan.feasible:
+            fallback = earliest_after(plan.feasible_engagement_time, left)
+            if fallback is None:
+                return out  # keep the plan made at the start
+            plan = make_plan(replace(s, engagement_time=fallback))
+            if not plan.feasible:
+                return out
+            slip = fallback - left
+            eng.engagement_time += slip
+            out.append(Notice(now, "warning", f"after the turn-in, arrival moves {slip:+.2f} s"))
+        eng.plan, eng.frame, eng.path_start = plan, frame, now
+        eng.path = TrackPath(plan.k if plan.k is not None else 1e12, plan.y_final)
+        return out
 
     def _refuse(self, now: float, plan: Plan) -> list[Output]:
         self.refusal = plan.refusal
@@ -467,25 +661,30 @@ class Engagement:
         est = self.leader.estimate(now)
         if est is None:
             return []
+        out: list[Output] = []
+        if eng.turn is not None and now >= eng.path_start:
+            out += self._end_turn(eng, now)
         s = eng.plan.scenario
         g = s.guidance
+        fl = s.follower
         frame = eng.frame
         x, y = frame.to_frame(f.north, f.east)
         x_l, _ = frame.to_frame(est.north, est.east)
         v_l, _ = frame.vector_to_frame(est.v_north, est.v_east)
         x_d = x_l - s.forward_clearance
         y_f = eng.plan.y_final
+        t_plan = eng.t0 + eng.engagement_time
         path = eng.path
-        t_plan = eng.t0 + (eng.plan.engagement_time or 0.0)
         if (
             g.replan
+            and eng.turn is None
             and eng.arrival is None
             and now < t_plan
             and abs(y_f - y) > g.position_tolerance
         ):
             x_slot_tf = x_d + v_l * (t_plan - now)
-            path = TrackPath(reanchored_k(x_slot_tf, x, y, y_f, g.position_tolerance), y_f, x, y)
-        fl = s.follower
+            k = reanchored_k(x_slot_tf, x, y, y_f, g.position_tolerance)
+            path = TrackPath(k, y_f, x, y)
         cmd = track_command(
             path,
             x,
@@ -498,10 +697,14 @@ class Engagement:
             fl.stall_speed,
             fl.max_speed,
         )
-        vx, vy = cmd.ground_speed * math.sin(cmd.course), cmd.ground_speed * math.cos(cmd.course)
-        vn, ve = frame.vector_to_local(vx, vy)
-        course = frame.psi_to_geographic(cmd.course)
-        airspeed = airspeed_for_ground_velocity(cmd.ground_speed, course, *self.wind)
+        # Turning onto the path's initial heading first (turn_in.py): hold that course, at
+        # the speed the law asks for, so the speed is continuous when the path takes over.
+        course = eng.turn.course1 if eng.turn is not None else frame.psi_to_geographic(cmd.course)
+        ground_speed = cmd.ground_speed
+        along, cross = cmd.along_track_error, cmd.cross_track_error
+        vn = ground_speed * math.cos(course)
+        ve = ground_speed * math.sin(course)
+        airspeed = airspeed_for_ground_velocity(ground_speed, course, *self.wind)
         airspeed = min(max(airspeed, fl.stall_speed), fl.max_speed)
         climb = self.settings.altitude_gain * (eng.altitude + f.down)
         climb = max(-self.settings.max_climb, min(self.settings.max_climb, climb))
@@ -513,29 +716,12 @@ class Engagement:
         if smooth is not None:
             xs, ys = frame.to_frame(smooth.north, smooth.east)
             distance = math.hypot(x_d - xs, y_f - ys)
-        out: list[Output] = []
         self._track_flight(eng, f, x, y)
         eng.min_distance = min(eng.min_distance, distance)
         if eng.distance_at_tf is None and now >= t_plan:
             eng.distance_at_tf = distance
-        if eng.arrival is None and distance < g.position_tolerance:
-            # The crossing lies inside the last tick: interpolate it (event detection inside
-            # the step, as the offline simulator does), not the tick grid.
-            eng.arrival = now
-            if eng.last_distance is not None and eng.last_distance[1] > distance:
-                t_prev, d_prev = eng.last_distance
-                frac = (d_prev - g.position_tolerance) / (d_prev - distance)
-                eng.arrival = t_prev + min(max(frac, 0.0), 1.0) * (now - t_prev)
-            err = eng.arrival - t_plan
-            out += self._go(
-                State.IN_FORMATION,
-                now,
-                (
-                    f"in formation after {eng.arrival - eng.t0:.3f} s "
-                    f"(planned {eng.plan.engagement_time:.3f} s, error {err:+.3f} s)"
-                ),
-            )
-            out.append(Notice(now, "info", f"in formation, e_t {err:+.2f} s"))
+        if eng.arrival is None and eng.turn is None:
+            out += self._arrival_test(eng, now, f, est, distance)
         eng.last_distance = (now, distance)
         if (
             self.state is State.IN_FORMATION
@@ -553,14 +739,78 @@ class Engagement:
                 ve,
                 -climb,
                 math.degrees(course) % 360.0,
-                cmd.ground_speed,
+                ground_speed,
                 airspeed,
                 eng.altitude,
-                cmd.along_track_error,
-                cmd.cross_track_error,
+                along,
+                cross,
                 distance,
             )
         )
+        return out
+
+    def _arrival_test(
+        self, eng: _Engaged, now: float, f: Fix, est: LineEstimate, distance: float
+    ) -> list[Output]:
+        """Formation is reached when position, course and speed are all within tolerance
+        (eps_p, eps_psi, eps_v: how the paper defines reaching the track line, [6]-[7] and
+        [20]-[21]) and stay so for arrival_hold; a pass through the slot is no arrival.
+
+        The arrival instant is the first crossing of eps_p, interpolated inside the tick (the
+        offline simulator's event detection). While held, the distance may not exceed
+        2 eps_p (telemetry quantisation: 1e-7 deg is about 1 cm); course and ground speed are
+        taken over the hold window from a line through the follower's fixes (one fix's
+        velocity is quantised to 1 cm/s), against the leader's fitted course and speed.
+        """
+        g = eng.plan.scenario.guidance
+        eps = g.position_tolerance
+        out: list[Output] = []
+        if eng.candidate is None:
+            if distance >= eps:
+                return out
+            eng.candidate = now
+            if eng.last_distance is not None and eng.last_distance[1] > distance:
+                t_prev, d_prev = eng.last_distance
+                frac = (d_prev - eps) / (d_prev - distance)
+                eng.candidate = t_prev + min(max(frac, 0.0), 1.0) * (now - t_prev)
+            eng.hold_fixes = [f]
+            eng.candidate_min = distance
+            if g.arrival_hold > 0.0:
+                return out
+        else:
+            eng.hold_fixes.append(f)
+            eng.candidate_min = min(eng.candidate_min, distance)
+        if distance > 2.0 * eps:
+            eng.passes += 1
+            text = (
+                f"passed {eng.candidate_min:.2f} m from the slot at "
+                f"{eng.candidate - eng.t0:.2f} s without holding formation: not an arrival"
+            )
+            eng.candidate, eng.hold_fixes = None, []
+            return [Notice(now, "warning", text)]
+        if now - eng.candidate < g.arrival_hold:
+            return out
+        held = _held_velocity(eng.hold_fixes)
+        if held is not None:
+            vn, ve = held
+            d_course = abs(math.degrees(wrap(math.atan2(ve, vn) - est.course)))
+            d_speed = abs(math.hypot(vn, ve) - est.speed)
+            if d_course > g.heading_tolerance_deg or d_speed > g.speed_tolerance:
+                # Position held, course or speed not yet: slide the window on.
+                eng.hold_fixes.pop(0)
+                eng.candidate = eng.hold_fixes[0].time if eng.hold_fixes else None
+                return out
+        eng.arrival = eng.candidate
+        err = eng.arrival - (eng.t0 + eng.engagement_time)
+        out += self._go(
+            State.IN_FORMATION,
+            now,
+            (
+                f"in formation after {eng.arrival - eng.t0:.3f} s "
+                f"(planned {eng.engagement_time:.3f} s, error {err:+.3f} s)"
+            ),
+        )
+        out.append(Notice(now, "info", f"in formation, e_t {err:+.2f} s"))
         return out
 
     def _track_flight(self, eng: _Engaged, f: Fix, x: float, y: float) -> None:
@@ -602,7 +852,7 @@ class Engagement:
             self.state,
             now,
             (now - eng.t0) if eng else None,
-            (eng.t0 + (eng.plan.engagement_time or 0) - now) if eng else None,
+            (eng.t0 + eng.engagement_time - now) if eng else None,
             dist,
             math.hypot(f.v_north, f.v_east) if f else None,
             est.speed if est else None,
@@ -613,7 +863,7 @@ class Engagement:
         """The keys of interfaces.md for `demo` (and `run`), from what the service saw."""
         eng = self.engaged
         plan = eng.plan if eng else self.preview
-        t_f = plan.engagement_time if plan else None
+        t_f = eng.engagement_time if eng else (plan.engagement_time if plan else None)
         actual = (eng.arrival - eng.t0) if eng and eng.arrival is not None else None
         err = (actual - t_f) if actual is not None and t_f else None
         return {
@@ -640,4 +890,8 @@ class Engagement:
             "end_reason": self.end_reason,
             "rejected": dict(self.rejected),
             "feasible_engagement_time": plan.feasible_engagement_time.to_json() if plan else None,
+            "turn_in_s": eng.turn_duration if eng else None,
+            "passes_through_slot": eng.passes if eng else 0,
+            "start": self.start_notes[0] if self.start_notes else None,
+            "telemetry_lag_s": {k: round(v, 4) for k, v in self.max_lag.items()},
         }

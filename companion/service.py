@@ -22,6 +22,7 @@ from .config import Config
 from .engagement import (
     ACTIVE,
     Engagement,
+    LinkLag,
     ModeCommand,
     Notice,
     Setpoint,
@@ -33,7 +34,8 @@ from .engagement import (
 )
 from .geo import LocalFrame
 from .link import commands as cmd
-from .link.connection import LinkSet, open_links
+from .link._mav import mavlink2
+from .link.connection import LinkClosed, LinkSet, open_links
 from .link.recorder import EventLog, TlogRecorder
 from .link.signing import parse_key
 from .link.telemetry import (
@@ -44,6 +46,7 @@ from .link.telemetry import (
 )
 from .outputs import PlaneCommands
 from .pipeline import Pipeline
+from .streams import LagMeter, RateTable, Request, StreamKeeper, StreamNotice, StreamTarget
 
 EXIT_OK, EXIT_ERROR, EXIT_INFEASIBLE = 0, 1, 3
 
@@ -60,6 +63,15 @@ SEVERITY = {"info": 6, "warning": 4, "critical": 2}  # MAV_SEVERITY_*
 
 WATCHDOG_MIN_WALL_S = 0.3
 WATCHDOG_PERIOD_S = 0.1  # telemetry drives the ticks; the watchdog only notices silence
+# Link health: streams checked once a telemetry second; TIMESYNC every 0.25 s of wall time (the
+# lag it measures is wall time: at 20x a 0.25 s cadence is 5 telemetry seconds).
+STREAM_CHECK_S = 1.0
+TIMESYNC_PERIOD_S = 0.25
+# The stub's (or a SITL's) clock must keep up with the asked speed-up: measured after this much
+# wall time, below this fraction the run is stopped (its telemetry would arrive late).
+RATE_CHECK_WALL_S = 2.0
+RATE_MIN_FRACTION = 0.9
+STATUS_PERIOD_PLAIN_S = 5.0  # status lines into a log (not a terminal): one every 5 s
 TRACE_LIMIT = 200_000  # rows kept for the end-of-run figures (about 3 h at 20 Hz)
 
 
@@ -104,6 +116,8 @@ class Service:
         status_period_s: float = 0.5,
         install_signals: bool = True,
         trace: bool = False,
+        errors: TextIO | None = sys.stderr,
+        expected_time_rate: float | None = None,
     ) -> None:
         self.cfg = cfg
         self.settings = settings_from_config(cfg)
@@ -137,6 +151,30 @@ class Service:
         self._last_status = -math.inf
         self._stop_reason: str | None = None
         self._mode_tasks: list[asyncio.Task] = []
+        self._errors = errors
+        self.failure: str | None = None
+        self._expected_rate = expected_time_rate
+        self._heard: set[int] = set()
+        m = cfg.mavlink
+        self.streams = StreamKeeper(
+            (
+                StreamTarget("leader", m.leader_sysid, MSG_GLOBAL_POSITION_INT,
+                             "GLOBAL_POSITION_INT", m.rate_hz),
+                StreamTarget("leader", m.leader_sysid, MSG_SYSTEM_TIME, "SYSTEM_TIME",
+                             1e6 / SYSTEM_TIME_INTERVAL_US),
+                StreamTarget("follower", m.follower_sysid, MSG_GLOBAL_POSITION_INT,
+                             "GLOBAL_POSITION_INT", m.rate_hz),
+                StreamTarget("follower", m.follower_sysid, MSG_SYSTEM_TIME, "SYSTEM_TIME",
+                             1e6 / SYSTEM_TIME_INTERVAL_US),
+                StreamTarget("follower", m.follower_sysid, MSG_WIND, "WIND",
+                             1e6 / WIND_INTERVAL_US),
+            )
+        )  # fmt: skip
+        self.rates = RateTable()
+        self.lag_meters = {"leader": LagMeter(), "follower": LagMeter()}
+        self._names = {m.leader_sysid: "leader", m.follower_sysid: "follower"}
+        if m.leader_sysid == m.follower_sysid:
+            self._names[m.leader_sysid] = "leader+follower"
 
     def _receive_clock(self) -> float:
         """Receive times: wall clock to the microsecond, exactly as the tlog stores them, so
@@ -168,6 +206,9 @@ class Service:
             self._close_records()
             return ServiceReport(EXIT_ERROR, {"error": str(exc)}, self.event_list)
         self.sender = cmd.CommandSender(self.links.follower)
+        self.leader_sender = (
+            self.sender if self.links.shared else cmd.CommandSender(self.links.leader)
+        )
         self._log(
             "start",
             leader=m.leader,
@@ -186,12 +227,14 @@ class Service:
                 # Called from the link's reader as each frame is parsed: no queue and no extra
                 # event-loop pass between a datagram and the setpoint it causes.
                 link.add_listener(self._on_received)
-            self._tasks.append(asyncio.create_task(self._watchdog()))
-            self._tasks.append(asyncio.create_task(self._request_streams()))
+                link.add_failure_listener(lambda why: self._fail("link", why))
+            self._spawn(self._watchdog(), "watchdog")
+            self._spawn(self._keep_streams(), "streams")
+            self._spawn(self._measure_lag(), "timesync")
             if self.recorder is not None:
-                self._tasks.append(asyncio.create_task(self.recorder.run_periodic_flush()))
+                self._spawn(self.recorder.run_periodic_flush(), "tlog flush")
             if self.events is not None:
-                self._tasks.append(asyncio.create_task(self.events.run_periodic_flush()))
+                self._spawn(self.events.run_periodic_flush(), "event log flush")
             await self._done.wait()
             await self._finish()
         finally:
@@ -211,7 +254,9 @@ class Service:
             self._status.write("\n")
             self._status.flush()
         code = EXIT_OK
-        if self.core.refusal is not None:
+        if self.failure is not None:
+            code = EXIT_ERROR
+        elif self.core.refusal is not None:
             code = EXIT_INFEASIBLE
         elif self.core.state is State.FAILSAFE or (
             self.core.end_reason and "lost" in self.core.end_reason and self._stop_reason is None
@@ -239,7 +284,52 @@ class Service:
         pending = [t for t in self._mode_tasks if not t.done()]
         if pending:
             await asyncio.wait(pending, timeout=2.0)
-        self._log("end", summary=self.summary())
+        try:
+            self._log("end", summary=self.summary())
+        except Exception as exc:  # the event log itself failed: still say so
+            self._fail("event log", f"{type(exc).__name__}: {exc}")
+
+    # -------------------------------------------------------------- supervision
+
+    def _spawn(self, coro, name: str) -> asyncio.Task:
+        task = asyncio.create_task(coro, name=name)
+        task.add_done_callback(self._task_done)
+        self._tasks.append(task)
+        return task
+
+    def _task_done(self, task: asyncio.Task) -> None:
+        """Every background task runs until the service ends: one that raises, or returns
+        early, would leave the service without its watchdog (no lost-link failsafe) or its
+        records, with nobody told. Stop loudly instead."""
+        if task.cancelled():
+            return
+        exc = task.exception()
+        if exc is not None:
+            self._fail(task.get_name(), f"{type(exc).__name__}: {exc}")
+        elif not self._done.is_set():
+            self._fail(task.get_name(), "ended unexpectedly")
+
+    def _fail(self, where: str, why: str) -> None:
+        """An internal failure: the exit action commanded if engaged, an error event, one
+        stderr line naming the cause, records flushed (in run's finally), exit 1."""
+        if self.failure is not None:
+            return
+        self.failure = f"{where}: {why}"
+        if self._errors is not None:
+            with contextlib.suppress(Exception):
+                self._errors.write(f"companion: error: {self.failure}\n")
+                self._errors.flush()
+        with contextlib.suppress(Exception):
+            self._log("error", where=where, text=why)
+        if self._stop_reason is None:
+            self._stop_reason = f"internal error ({where})"
+            try:
+                now = self.clock.now(self._receive_clock())
+                self._dispatch(self.core.handle(Stop(now, f"internal error in {where}: {why}")))
+            except Exception as exc:  # noqa: BLE001 - already failing; the cause is named above
+                with contextlib.suppress(Exception):
+                    self._log("error", where="exit action", text=f"{type(exc).__name__}: {exc}")
+        self._done.set()
 
     def _close_records(self) -> None:
         if self.recorder is not None:
@@ -251,14 +341,25 @@ class Service:
 
     def _on_received(self, rx) -> None:
         """Every frame from the vehicles, also after the end: the exit/failsafe mode
-        command's ACK is still due then."""
+        command's ACK is still due then. The decoder and the core are fuzzed never to raise:
+        an exception here is a bug, and it stops the service loudly (never hidden)."""
         try:
-            value = self.decoder.decode(rx.msg, rx.receive_time)
+            msg = rx.msg
+            sysid = msg.get_srcSystem()
+            self._heard.add(sysid)
+            mtype = msg.get_type()
+            if self.clock.started:
+                now = self.clock.now(rx.receive_time)
+                self.rates.observe(sysid, mtype, now)
+                self.streams.observe(sysid, mtype, now)
+            if mtype == "TIMESYNC":
+                self._on_timesync(msg, sysid)
+                return
+            value = self.decoder.decode(msg, rx.receive_time)
             if value is not None:
                 self._on_telemetry(value)
-        except Exception as exc:  # noqa: BLE001 - one bad frame must not stop the service
-            self.counts["handler_errors"] = self.counts.get("handler_errors", 0) + 1
-            self._log("error", text=f"{type(exc).__name__}: {exc}")
+        except Exception as exc:
+            self._fail("receive", f"{type(exc).__name__}: {exc}")
 
     def _on_telemetry(self, v) -> None:
         self._dispatch(self.pipeline.feed(v))
@@ -272,7 +373,9 @@ class Service:
             if d is not None and p.last_follower_time - p.first_time >= d:
                 self.request_stop(f"duration {d:g} s reached")
         elif isinstance(v, CommandAck):
-            if self.sender is not None:
+            if v.sysid == self.cfg.mavlink.leader_sysid and self.leader_sender is not None:
+                self.leader_sender.handle_ack(v)
+            elif self.sender is not None:
                 self.sender.handle_ack(v)
             if v.result not in (0, 5):  # ACCEPTED, IN_PROGRESS
                 self.counts["acks_denied"] += 1
@@ -302,40 +405,125 @@ class Service:
                 continue
             self._dispatch(self.core.handle(Tick(self.clock.now(local))))
 
-    async def _request_streams(self) -> None:
-        """Ask both vehicles for positions at rate_hz (and the follower for WIND); repeat
-        until positions arrive, as MAVProxy re-requests streams after a reconnect."""
+    async def _keep_streams(self) -> None:
+        """Ask each vehicle for its streams once it has been heard (pymavlink's udpin drops
+        writes to a peer it has not heard), check the COMMAND_ACK, measure what arrives, and
+        ask again when a rate falls (streams.py says why it does on ArduPilot)."""
+        last_check = -math.inf
+        warned_silent = False
+        started = self._monotonic()
+        while True:
+            await asyncio.sleep(0.05)
+            self._check_time_rate(started)
+            if not warned_silent and self._monotonic() - started > 3.0:
+                missing = [
+                    who for who, sysid in (("leader", self.cfg.mavlink.leader_sysid),
+                                           ("follower", self.cfg.mavlink.follower_sysid))
+                    if sysid not in self._heard
+                ]  # fmt: skip
+                if missing:
+                    warned_silent = True
+                    self._notice_console(f"nothing heard yet from the {', '.join(missing)}")
+            now = self.clock.now(self._receive_clock()) if self.clock.started else 0.0
+            first = any(t.sysid in self._heard for t in self.streams.targets)
+            if now - last_check < STREAM_CHECK_S and not (first and last_check == -math.inf):
+                continue
+            last_check = now
+            for action in self.streams.due(now, frozenset(self._heard)):
+                if isinstance(action, Request):
+                    self._log("stream_request", who=action.target.who, message=action.target.name,
+                              rate_hz=action.target.rate_hz, reason=action.reason)
+                    self._spawn_request(action.target)
+                elif isinstance(action, StreamNotice):
+                    self._stream_notice(action)
+
+    def _spawn_request(self, target: StreamTarget) -> None:
+        task = asyncio.create_task(self._request_stream(target), name=f"stream {target.name}")
+        task.add_done_callback(self._request_done)
+        self._mode_tasks.append(task)
+
+    def _request_done(self, task: asyncio.Task) -> None:
+        if not task.cancelled() and task.exception() is not None:
+            exc = task.exception()
+            self._fail(task.get_name(), f"{type(exc).__name__}: {exc}")
+
+    async def _request_stream(self, target: StreamTarget) -> None:
+        leader = target.who == "leader"
+        sender = self.leader_sender if leader else self.sender
+        msg = cmd.set_message_interval(target.sysid, 1, target.msgid, target.interval_us)
+        try:
+            ack = await sender.send(msg)
+            result = ack.result_name.removeprefix("MAV_RESULT_")
+        except cmd.CommandTimeout:
+            result = "TIMEOUT"
+        except LinkClosed:
+            return
+        self._log("stream_ack", who=target.who, message=target.name, result=result)
+        for notice in self.streams.acked(target, result):
+            self._stream_notice(notice)
+
+    def _stream_notice(self, n: StreamNotice) -> None:
+        self._log("stream", who=n.target.who, message=n.target.name, severity=n.severity,
+                  text=n.text)
+        self._send_follower(cmd.statustext(f"companion: {n.text}"[:50], SEVERITY[n.severity]))
+        self._notice_console(n.text)
+
+    def _check_time_rate(self, started: float) -> None:
+        """`--speedup` asks the simulator for N telemetry seconds per wall second; a stub that
+        cannot keep up (CPU-bound) delivers telemetry late and the loop cannot hold. Say so
+        and stop rather than fly on it."""
+        if self._expected_rate is None or self._stop_reason is not None:
+            return
+        if self._monotonic() - started < RATE_CHECK_WALL_S or not self.clock.started:
+            return
+        rate = self.clock.rate()
+        if rate < RATE_MIN_FRACTION * self._expected_rate:
+            reason = (
+                f"the simulator runs at {rate:.0f}x, below the {self._expected_rate:g}x asked "
+                f"(it cannot keep up on this machine): ask for less"
+            )
+            self._log("error", where="speed-up", text=reason)
+            if self._errors is not None:
+                self._errors.write(f"companion: {reason}\n")
+            self.failure = f"speed-up: {reason}"
+            self.request_stop(reason)
+
+    async def _measure_lag(self) -> None:
+        """TIMESYNC round trips to each vehicle (streams.LagMeter); the lag goes to the core,
+        which stops commanding past max_telemetry_lag."""
         m = self.cfg.mavlink
-        interval = int(1e6 / m.rate_hz)
-        for attempt in range(10):
-            self._send_follower(
-                cmd.set_message_interval(m.follower_sysid, 1, MSG_GLOBAL_POSITION_INT, interval)
-            )
-            self._send_follower(
-                cmd.set_message_interval(m.follower_sysid, 1, MSG_WIND, WIND_INTERVAL_US)
-            )
-            self.links.leader.send(
-                cmd.set_message_interval(m.leader_sysid, 1, MSG_GLOBAL_POSITION_INT, interval)
-            )
-            for link, sysid in (
-                (self.links.follower, m.follower_sysid),
-                (self.links.leader, m.leader_sysid),
-            ):
-                link.send(
-                    cmd.set_message_interval(sysid, 1, MSG_SYSTEM_TIME, SYSTEM_TIME_INTERVAL_US)
-                )
-            await asyncio.sleep(1.0)
-            c = self.pipeline.counts
-            if c.follower_fixes and c.leader_fixes:
-                if attempt:
-                    self._log("streams", text="positions arriving")
-                return
-            missing = [
-                n for n, k in (("leader", c.leader_fixes), ("follower", c.follower_fixes)) if not k
-            ]
-            self._notice_console(
-                f"no position telemetry yet from {', '.join(missing)}; re-requesting"
-            )
+        use_target = "target_system" in mavlink2.MAVLink_timesync_message.fieldnames
+        while True:
+            await asyncio.sleep(TIMESYNC_PERIOD_S)
+            local = self._monotonic()
+            ts1 = int(local * 1e9)
+            for who, sysid, link in (("leader", m.leader_sysid, self.links.leader),
+                                     ("follower", m.follower_sysid, self.links.follower)):
+                if sysid not in self._heard:
+                    continue
+                self.lag_meters[who].sent(ts1, local)
+                self.lag_meters[who].forget_older_than(local - 30.0)
+                if use_target:
+                    msg = mavlink2.MAVLink_timesync_message(0, ts1, sysid, 1)
+                else:
+                    msg = mavlink2.MAVLink_timesync_message(0, ts1)
+                with contextlib.suppress(LinkClosed):
+                    link.send(msg)
+
+    def _on_timesync(self, msg, sysid: int) -> None:
+        if msg.tc1 == 0:
+            return  # a request from someone else; the vehicles answer those
+        m = self.cfg.mavlink
+        for who, sid in (("leader", m.leader_sysid), ("follower", m.follower_sysid)):
+            if sid != sysid:
+                continue
+            meter = self.lag_meters[who]
+            if meter.reply(int(msg.ts1), self._monotonic()) is None:
+                continue
+            lag = meter.lag(self.clock.rate())
+            if lag is not None and self.clock.started:
+                now = self.clock.now(self._receive_clock())
+                self._dispatch(self.core.handle(LinkLag(now, who, lag)))
 
     # ------------------------------------------------------------------- actions
 
@@ -474,16 +662,25 @@ class Service:
         if self.events is not None:
             self.events.log(kind, **fields)
 
+    def _is_tty(self) -> bool:
+        try:
+            return bool(self._status.isatty())
+        except (AttributeError, ValueError):
+            return False
+
     def _notice_console(self, text: str) -> None:
         if self._status is not None:
-            self._status.write(f"\r\x1b[K{text}\n")
+            # Terminal control only on a terminal: a log file gets plain lines.
+            self._status.write(("\r\x1b[K" if self._is_tty() else "") + f"{text}\n")
             self._status.flush()
 
     def _maybe_status(self) -> None:
         if self._status is None:
             return
         wall = self._monotonic()
-        if wall - self._last_status < self._status_period:
+        tty = self._is_tty()
+        period = self._status_period if tty else max(self._status_period, STATUS_PERIOD_PLAIN_S)
+        if wall - self._last_status < period:
             return
         self._last_status = wall
         st = self.core.status()
@@ -492,13 +689,18 @@ class Service:
             return "-" if v is None else format(v, fmt)
 
         dr = " DEAD-RECKONING leader" if st.leader_dead_reckoning else ""
+        now = self.clock.now(self._receive_clock())
+        pos = "GLOBAL_POSITION_INT"
+        rl, rf = self.streams.rate("leader", pos, now), self.streams.rate("follower", pos, now)
+        lag = self.core.lag
         line = (
             f"{st.state.value:<12} t {f(st.elapsed)} s  to go {f(st.time_to_go)} s  "
             f"closing {f(st.closing_distance, '.2f')} m  follower {f(st.follower_speed)} m/s  "
-            f"leader {f(st.leader_speed)} m/s{dr}"
+            f"leader {f(st.leader_speed)} m/s  pos L/F {f(rl, '.0f')}/{f(rf, '.0f')} Hz  "
+            f"lag L/F {f(lag.get('leader'), '.2f')}/{f(lag.get('follower'), '.2f')} s{dr}"
         )
-        end = "\r" if self._status.isatty() else "\n"
-        self._status.write(("\r\x1b[K" if end == "\r" else "") + line + end)
+        end = "\r" if tty else "\n"
+        self._status.write(("\r\x1b[K" if tty else "") + line + end)
         self._status.flush()
 
     def summary(self) -> dict[str, Any]:
@@ -518,4 +720,19 @@ class Service:
             }
         s["telemetry_rejected"] = dict(self.decoder.rejected)
         s["time_rate"] = self.clock.rate()
+        now = self.clock.now(self._receive_clock()) if self.clock.started else 0.0
+        s["streams"] = self.streams.report(now)
+        s["message_rates_hz"] = self.rates.report(now, self._names)
+        s["telemetry_lag"] = {
+            who: {
+                "lag_s": self.core.lag.get(who),
+                "max_lag_s": self.core.max_lag.get(who),
+                "max_round_trip_wall_s": round(meter.max_rtt, 6),
+                "timesync_replies": meter.replies,
+            }
+            for who, meter in self.lag_meters.items()
+        }
+        s["max_telemetry_lag"] = self.cfg.mavlink.max_telemetry_lag
+        if self.failure is not None:
+            s["error"] = self.failure
         return s

@@ -209,6 +209,8 @@ class Link:
         self._closed = False
         self._heartbeat_task: asyncio.Task[None] | None = None
         self._listeners: list[Callable[[Received], None]] = []
+        self._failure_listeners: list[Callable[[str], None]] = []
+        self.failure: str | None = None
         # MAVLink 2 encoder/parser for this link (see _mav.py).
         self.mav = mavlink2.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self.mav.robust_parsing = True
@@ -284,6 +286,22 @@ class Link:
         """
         self._listeners.append(callback)
 
+    def add_failure_listener(self, callback: Callable[[str], None]) -> None:
+        """Call ``callback(reason)`` once if the link fails on its own: the peer closed a
+        stream, the port errored, a listener or the recorder raised in the reader, or the
+        heartbeat task died. Without a failure listener such an error is raised as before."""
+        self._failure_listeners.append(callback)
+
+    def _fail(self, reason: str, exc: BaseException | None = None) -> None:
+        if self.failure is None:
+            self.failure = reason
+        if not self._failure_listeners:
+            if exc is not None:
+                raise exc
+            return
+        for cb in self._failure_listeners:
+            cb(reason)
+
     async def recv(self, timeout: float | None = None) -> Received:
         """Next accepted message. Raises TimeoutError, or LinkClosed once closed+drained."""
         while not self._queue:
@@ -340,12 +358,12 @@ class Link:
             except OSError as e:
                 if e.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
                     break
-                self._on_disconnect()
+                self._on_disconnect(f"{type(e).__name__}: {e}")
                 return
             if not data:
                 if i == 0 and kind in ("tcp", "tcpin") and conn.fd == self._fd:
                     # readable but empty on the first read: the peer closed the stream
-                    self._on_disconnect()
+                    self._on_disconnect("the peer closed the connection")
                     return
                 break
             t = self._clock()
@@ -355,8 +373,12 @@ class Link:
                 self.stats.bad_data += 1
                 continue
             if msgs:
-                for m in msgs:
-                    self._dispatch(m, t)
+                try:
+                    for m in msgs:
+                        self._dispatch(m, t)
+                except Exception as exc:  # a listener or the recorder: never swallowed
+                    self._fail(f"link {self.endpoint.text}: {type(exc).__name__}: {exc}", exc)
+                    return
             if kind in UDP_KINDS and self.mav.buf_len():
                 # A datagram holds whole frames: what is left is a damaged one. Parse the next
                 # datagram from a clean state, or one bad length byte would eat a good frame.
@@ -369,7 +391,7 @@ class Link:
         if kind == "tcpin" and not self._closed:
             self._register_reader()
 
-    def _on_disconnect(self) -> None:
+    def _on_disconnect(self, why: str) -> None:
         self.stats.disconnects += 1
         if self.endpoint.kind == "tcpin" and self._conn.port is not None:
             # go back to listening for the next client (mavtcpin keeps the listen socket)
@@ -380,6 +402,7 @@ class Link:
             self._register_reader()
             return
         self.close()
+        self._fail(f"link {self.endpoint.text} closed: {why}")
 
     def _dispatch(self, m: MAVLinkMessage, t: float) -> None:
         st = self.stats
@@ -440,10 +463,14 @@ class Link:
         )
 
     async def _heartbeat_loop(self, period_s: float) -> None:
-        while not self._closed:
-            with contextlib.suppress(LinkClosed):
-                self.send(self.heartbeat_message())
-            await asyncio.sleep(period_s)
+        try:
+            while not self._closed:
+                with contextlib.suppress(LinkClosed):
+                    self.send(self.heartbeat_message())
+                await asyncio.sleep(period_s)
+        except Exception as exc:
+            # Without our HEARTBEAT a GCS or MAVProxy drops the companion: say so, loudly.
+            self._fail(f"link {self.endpoint.text} heartbeat: {type(exc).__name__}: {exc}", exc)
 
 
 @dataclass(frozen=True)

@@ -90,9 +90,10 @@ def test_leader_link_cut_runs_the_failsafe_sequence(tmp_path):
                             failsafe_action="LOITER")
 
     def silence_leader(world):
-        # Stop the leader's position stream as a GCS would: SET_MESSAGE_INTERVAL -1.
-        send_to_vehicle(world, 1, lambda mav: mav.command_long_encode(
-            1, 1, 511, 0, 33, -1, 0, 0, 0, 0, 0))
+        # The leader's radio goes out of range: its stub link stops sending (an attribute
+        # assignment, safe across the stub's thread). A stream disabled by a GCS is another
+        # matter: the companion asks for it again (test below).
+        world.vehicle(1).link._peer = None
 
     report, service, world = fly(tmp_path, cfg, stub, [(40.0, silence_leader)])
     assert service.core.state.value == "failsafe"
@@ -107,6 +108,34 @@ def test_leader_link_cut_runs_the_failsafe_sequence(tmp_path):
     assert fs["time"] - last_leader == pytest.approx(4.0, abs=0.15)
     acks = [e for e in evs if e["kind"] == "mode_ack" and e["mode"] == "LOITER"]
     assert acks and acks[0]["result"] == "MAV_RESULT_ACCEPTED"
+
+
+def test_a_stream_disabled_by_another_client_is_asked_for_again(tmp_path):
+    """Issue 10: an interval asked once does not hold (another client, or MAVProxy's
+    REQUEST_DATA_STREAM on ArduPilot, resets it): the measured rate falls, the companion asks
+    again, and the engagement carries on to formation."""
+    cfg, stub = demo_config(tmp_path)
+
+    def disable_leader_positions(world):
+        send_to_vehicle(world, 1, lambda mav: mav.command_long_encode(
+            1, 1, 511, 0, 33, -1, 0, 0, 0, 0, 0))
+
+    report, service, world = fly(tmp_path, cfg, stub, [(40.0, disable_leader_positions)])
+    assert report.exit_code == 0 and report.summary["reached"], report.summary["end_reason"]
+    evs = events(tmp_path)
+    again = [e for e in evs if e["kind"] == "stream_request" and e["who"] == "leader"
+             and e["message"] == "GLOBAL_POSITION_INT" and e["reason"].startswith("measured")]
+    assert again, "the fallen rate was not noticed"
+    acks = [e for e in evs if e["kind"] == "stream_ack" and e["who"] == "leader"
+            and e["message"] == "GLOBAL_POSITION_INT"]
+    assert len(acks) >= 2 and all(a["result"] == "ACCEPTED" for a in acks)
+    # The gap in the recorded leader positions is closed again within a few seconds.
+    times = sorted(m.time_boot_ms / 1e3 for _, m in tlog_messages(tmp_path, ["GLOBAL_POSITION_INT"])
+                   if m.get_srcSystem() == 1)
+    gaps = np.diff(times)
+    assert gaps.max() < 6.0
+    streams = report.summary["streams"]["leader"]["GLOBAL_POSITION_INT"]
+    assert streams["low_episodes"] >= 1 and streams["requests"] >= 2
 
 
 def test_mode_change_by_another_client_stops_commanding(tmp_path):
