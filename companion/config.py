@@ -130,7 +130,7 @@ KEYS: tuple[Key, ...] = (
     _k("mavlink", "signing_key", "str?", None, "-", "MAVLink 2 signing key: 64 hex digits, a key file, or passphrase:WORDS (MAVProxy's); outgoing frames are signed", allowed="64 hex digits, a key file path, or passphrase:WORDS"),
     _k("mavlink", "require_signing", "bool", False, "-", "drop (and count) unsigned or wrongly signed frames from the vehicles; needs signing_key"),
     _k("mavlink", "duration", "float?", None, "s", "stop after this much telemetry time (default: run until stopped)", 0.0, 1e7, lo_open=True),
-    _k("mavlink", "max_telemetry_lag", "float", 0.5, "s", "one-way telemetry lag (TIMESYNC round trip / 2, in telemetry seconds) past which commanding stops: failsafe_action", 0.0, 60.0, lo_open=True),
+    _k("mavlink", "max_telemetry_lag", "float", 1.0, "s", "one-way telemetry lag (TIMESYNC round trip / 2, in telemetry seconds) past which commanding stops: failsafe_action", 0.0, 60.0, lo_open=True),
     _k("mavlink", "hold_after_arrival", "float?", None, "s", "end this long after formation is reached (default: keep station)", 0.0, 1e7),
 )
 # fmt: on
@@ -160,7 +160,7 @@ class MavlinkConfig:
     require_signing: bool = False
     duration: float | None = None
     hold_after_arrival: float | None = None
-    max_telemetry_lag: float = 0.5
+    max_telemetry_lag: float = 1.0
 
 
 @dataclass(frozen=True)

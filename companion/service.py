@@ -319,8 +319,7 @@ class Service:
             with contextlib.suppress(Exception):
                 self._errors.write(f"companion: error: {self.failure}\n")
                 self._errors.flush()
-        with contextlib.suppress(Exception):
-            self._log("error", where=where, text=why)
+        self._log("error", where=where, text=why)
         if self._stop_reason is None:
             self._stop_reason = f"internal error ({where})"
             try:
@@ -659,8 +658,13 @@ class Service:
     def _log(self, kind: str, **fields) -> None:
         rec = {"kind": kind, **fields}
         self.event_list.append(rec)
-        if self.events is not None:
-            self.events.log(kind, **fields)
+        if self.events is not None and not self.events.closed:
+            try:
+                self.events.log(kind, **fields)
+            except Exception as exc:
+                # A failing event log stops the service, but never blocks what called it (the
+                # exit action is logged before it is sent).
+                self._fail("event log", f"{type(exc).__name__}: {exc}")
 
     def _is_tty(self) -> bool:
         try:

@@ -157,7 +157,8 @@ class StreamKeeper:
             rate = s.meter.rate(now)
             if rate is None:
                 continue
-            if rate >= LOW_FRACTION * t.rate_hz:
+            # One sample of counting quantisation allowed: a 1 Hz stream shows 3 or 4 in 4 s.
+            if rate * t.window >= LOW_FRACTION * t.rate_hz * t.window - 1.0:
                 if s.failed_in_a_row and s.warned:
                     out.append(
                         StreamNotice(t, "info", f"{t.who} {t.name} back at {rate:.1f} Hz")

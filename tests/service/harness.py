@@ -33,11 +33,16 @@ def demo_config(tmp: Path, path: Path = DEMO, **mavlink) -> tuple[Config, str]:
 
 
 def fly(tmp: Path, cfg: Config, stub_toml: str, actions: list[Action] = (),
-        wall_limit: float = 60.0):
-    """Run stub + service until the service ends; `actions` run at telemetry times."""
+        wall_limit: float = 60.0, prepare: Callable[[Service], None] | None = None,
+        **service_kw):
+    """Run stub + service until the service ends; `actions` run at telemetry times;
+    `prepare(service)` runs before the service starts (to inject faults)."""
     (tmp / "stub.toml").write_text(stub_toml)
     world = World.from_config(tmp / "stub.toml")
-    service = Service(cfg, status=None, install_signals=False)
+    service_kw.setdefault("status", None)
+    service = Service(cfg, install_signals=False, **service_kw)
+    if prepare is not None:
+        prepare(service)
 
     async def scripted():
         for at, act in sorted(actions, key=lambda a: a[0]):
