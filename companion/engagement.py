@@ -247,7 +247,7 @@ class _Engaged:
     path_start: float = 0.0  # when the path (plan, frame) takes over from the turn
     turn_duration: float = 0.0
     candidate: float | None = None  # first crossing of eps_p, not yet held
-    hold_fixes: list[Fix] = field(default_factory=list)
+    hold_fixes: list[tuple[Fix, float]] = field(default_factory=list)  # (fix, distance)
     candidate_min: float = math.inf
     passes: int = 0  # crossings of the slot that did not hold
     arrival: float | None = None
@@ -533,6 +533,9 @@ class Engagement:
         path = TrackPath(plan.k if plan.k is not None else 1e12, plan.y_final)
         t_turn = turn.duration if turn is not None else 0.0
         t_f = t_turn + (plan.engagement_time or 0.0)
+        if turn is not None and self.scenario.engagement_time != "min":
+            # The absolute instant asked for is what is kept (the iteration leaves ~1e-4 s).
+            t_f = float(self.scenario.engagement_time)
         self.engaged = _Engaged(
             now, plan, frame, path, altitude, t_f, turn=turn, path_start=now + t_turn,
             turn_duration=t_turn,
@@ -618,6 +621,9 @@ class Engagement:
                         out += self._engage(now)
                 return out
             return []
+        if st is State.READY and self.mode == "GUIDED":
+            # The start was held (telemetry lag, no leader estimate): try again.
+            return self._engage(now)
         if st in ACTIVE:
             return self._watchdog(now) + (self._setpoint(now) if self.state in ACTIVE else [])
         return []
@@ -773,12 +779,12 @@ class Engagement:
                 t_prev, d_prev = eng.last_distance
                 frac = (d_prev - eps) / (d_prev - distance)
                 eng.candidate = t_prev + min(max(frac, 0.0), 1.0) * (now - t_prev)
-            eng.hold_fixes = [f]
+            eng.hold_fixes = [(f, distance)]
             eng.candidate_min = distance
             if g.arrival_hold > 0.0:
                 return out
         else:
-            eng.hold_fixes.append(f)
+            eng.hold_fixes.append((f, distance))
             eng.candidate_min = min(eng.candidate_min, distance)
         if distance > 2.0 * eps:
             eng.passes += 1
@@ -790,15 +796,19 @@ class Engagement:
             return [Notice(now, "warning", text)]
         if now - eng.candidate < g.arrival_hold:
             return out
-        held = _held_velocity(eng.hold_fixes)
+        held = _held_velocity([fx for fx, _ in eng.hold_fixes])
         if held is not None:
             vn, ve = held
             d_course = abs(math.degrees(wrap(math.atan2(ve, vn) - est.course)))
             d_speed = abs(math.hypot(vn, ve) - est.speed)
             if d_course > g.heading_tolerance_deg or d_speed > g.speed_tolerance:
-                # Position held, course or speed not yet: slide the window on.
-                eng.hold_fixes.pop(0)
-                eng.candidate = eng.hold_fixes[0].time if eng.hold_fixes else None
+                # Position held, course or speed not yet: slide the window on, to the next
+                # instant that is itself within eps_p.
+                fixes = eng.hold_fixes[1:]
+                while fixes and fixes[0][1] >= eps:
+                    fixes.pop(0)
+                eng.hold_fixes = fixes
+                eng.candidate = fixes[0][0].time if fixes else None
                 return out
         eng.arrival = eng.candidate
         err = eng.arrival - (eng.t0 + eng.engagement_time)

@@ -1,0 +1,147 @@
+"""Issue 10, never act on stale data: formation is position, course and speed within tolerance
+and held (not a crossing); past max_telemetry_lag nothing more is commanded; the plan is made on
+what the follower is doing. The core driven directly with synthetic telemetry."""
+
+import math
+
+import pytest
+
+from companion.engagement import (
+    Engagement,
+    EngagementSettings,
+    FollowerFix,
+    FollowerMode,
+    LeaderFix,
+    LinkLag,
+    ModeCommand,
+    Notice,
+    Setpoint,
+    State,
+)
+from companion.estimator import Fix
+from companion.guidance.scenario import GuidanceParams, Scenario
+from companion.guidance.turn_in import predict_turn
+
+DT = 0.05
+G = GuidanceParams(position_tolerance=0.25, heading_tolerance_deg=0.25, speed_tolerance=0.25)
+
+
+def slot(t):
+    """Leader flies east at 12 m/s along north = 100; the slot is 25 m behind, 25 m right."""
+    return 75.0, 5.0 + 12.0 * t
+
+
+def _start(**settings) -> Engagement:
+    core = Engagement(Scenario(engagement_time=100.0, guidance=G), EngagementSettings(**settings))
+    for i in range(10):
+        t = i * DT
+        core.handle(LeaderFix(Fix(t, 100.0, 30.0 + 12.0 * t, -100.0, 0.0, 12.0)))
+    core.handle(FollowerMode(0.45, "GUIDED", True))
+    return core
+
+
+def _fly(core, offset, t_end, t0=0.5):
+    """Follower fixes at slot(t) + (offset(t), 0), reaching there from the origin by t0 + 1."""
+    out = []
+    n = int(round((t_end - t0) / DT))
+    for i in range(n + 1):
+        t = t0 + i * DT
+        core.handle(LeaderFix(Fix(t, 100.0, 30.0 + 12.0 * t, -100.0, 0.0, 12.0)))
+        sn, se = slot(t)
+        target = (sn + offset(t), se)
+        w = min((t - t0) / 1.0, 1.0)  # first second: from the origin onto the offset track
+        north, east = w * target[0], w * target[1]
+        out += core.handle(FollowerFix(Fix(t, north, east, -100.0, 0.0, 12.0)))
+    return out
+
+
+def test_a_pass_through_the_slot_is_not_an_arrival():
+    core = _start()
+    out = _fly(core, lambda t: -10.0 if t < 5.0 else -10.0 + 4.0 * (t - 5.0), 12.0)
+    assert core.state is State.ENGAGING
+    assert core.engaged.arrival is None and core.engaged.passes == 1
+    assert any(isinstance(o, Notice) and "without holding formation" in o.text for o in out)
+    assert core.summary()["reached"] is False
+
+
+TAU = 11.0  # s: the exponential's tail as flown (k / v_l = 135 m / 12 m/s in Case 2)
+
+
+def settle(t):
+    return -10.0 * math.exp(-(t - 1.5) / TAU) if t > 1.5 else -10.0
+
+
+CROSSING = 1.5 + TAU * math.log(10.0 / 0.25)  # 10 e^(-(t - 1.5) / tau) = eps_p
+
+
+def test_an_arrival_that_holds_counts_from_its_first_crossing():
+    core = _start()
+    out = _fly(core, settle, CROSSING + 5.0)
+    assert core.state is State.IN_FORMATION
+    # The fitted track (3 s line) lags the exponential a little: within a tenth of a second.
+    assert core.engaged.arrival == pytest.approx(CROSSING, abs=0.1)
+    entered = [o for o in out if getattr(o, "new", None) is State.IN_FORMATION]
+    assert entered and entered[0].time >= core.engaged.arrival + G.arrival_hold - 1e-9
+
+
+def test_course_off_delays_the_arrival_until_it_holds():
+    """Within the position tolerance but drifting across the track at 5 cm/s for 4 s (course
+    off by about 0.33 deg > eps_psi): not formation until the drift stops."""
+    drift_end = CROSSING + 4.0
+
+    def drifting(t):
+        return settle(t) + 0.05 * min(max(t - CROSSING, 0.0), 4.0)
+
+    core = _start()
+    _fly(core, drifting, drift_end + 5.0)
+    assert core.state is State.IN_FORMATION
+    assert core.engaged.arrival > drift_end - G.arrival_hold - 0.2
+    assert core.engaged.passes == 0
+    plain = _start()
+    _fly(plain, settle, drift_end + 5.0)
+    assert plain.engaged.arrival == pytest.approx(CROSSING, abs=0.1)
+
+
+def test_lag_past_the_limit_while_engaged_commands_the_failsafe():
+    core = _start(max_telemetry_lag=0.5)
+    _fly(core, lambda t: -10.0, 3.0)
+    assert core.state is State.ENGAGING
+    assert core.handle(LinkLag(3.0, "leader", 0.3)) == []
+    out = core.handle(LinkLag(3.05, "leader", 2.4))
+    assert core.state is State.FAILSAFE
+    assert [o.mode for o in out if isinstance(o, ModeCommand)] == ["LOITER"]
+    assert "telemetry lag 2.40 s on the leader link" in core.end_reason
+    assert not [o for o in _fly(core, lambda t: -10.0, 4.0, t0=3.1) if isinstance(o, Setpoint)]
+
+
+def test_lag_before_the_start_holds_the_start():
+    core = _start(max_telemetry_lag=0.5)
+    out = core.handle(LinkLag(0.4, "follower", 3.0))
+    assert any(isinstance(o, Notice) and "not starting" in o.text for o in out)
+    _fly(core, lambda t: -10.0, 1.0)
+    assert core.state in (State.WAITING, State.READY) and core.engaged is None
+    core.handle(LinkLag(1.1, "follower", 0.01))
+    _fly(core, lambda t: -10.0, 2.0, t0=1.15)
+    assert core.state is State.ENGAGING
+
+
+def test_the_plan_flies_the_turn_onto_the_path_first_and_keeps_the_arrival_instant():
+    """A follower found flying the wrong way (circling in GUIDED) is planned with the turn."""
+    core = Engagement(Scenario(engagement_time=100.0, guidance=G))
+    for i in range(10):
+        t = i * DT
+        core.handle(LeaderFix(Fix(t, 100.0, 30.0 + 12.0 * t, -100.0, 0.0, 12.0)))
+    core.handle(FollowerMode(0.45, "GUIDED", True))
+    # Flying west (270 deg) at 12 m/s, away from the leader.
+    out = core.handle(FollowerFix(Fix(0.5, 0.0, 0.0, -100.0, 0.0, -12.0)))
+    eng = core.engaged
+    assert eng is not None and eng.turn is not None
+    turn = predict_turn(math.radians(270.0), eng.turn.course1, 12.0, 25.0)
+    assert eng.turn.duration == pytest.approx(turn.duration)
+    assert eng.turn.duration > 2.0  # well over 90 deg at R 25 m, 12 m/s
+    assert eng.engagement_time == pytest.approx(100.0)  # the absolute instant is kept
+    assert eng.plan.engagement_time == pytest.approx(100.0 - eng.turn.duration, abs=1e-3)
+    notes = [o.text for o in out if isinstance(o, Notice)]
+    assert any("measured course 270.0 deg" in n and "turn" in n for n in notes)
+    sp = [o for o in out if isinstance(o, Setpoint)][0]
+    assert sp.course_deg == pytest.approx(math.degrees(eng.turn.course1) % 360.0)
