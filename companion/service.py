@@ -154,6 +154,7 @@ class Service:
         self._errors = errors
         self.failure: str | None = None
         self._expected_rate = expected_time_rate
+        self._rate_warned = False
         self._heard: set[int] = set()
         m = cfg.mavlink
         self.streams = StreamKeeper(
@@ -468,24 +469,24 @@ class Service:
         self._notice_console(n.text)
 
     def _check_time_rate(self, started: float) -> None:
-        """`--speedup` asks the simulator for N telemetry seconds per wall second; a stub that
-        cannot keep up (CPU-bound) delivers telemetry late and the loop cannot hold. Say so
-        and stop rather than fly on it."""
-        if self._expected_rate is None or self._stop_reason is not None:
+        """`--speedup` asks the simulator for N telemetry seconds per wall second; one that
+        cannot keep up (CPU-bound) is not itself a fault (everything here runs on telemetry
+        time), but it is not what was asked, and the lag it brings is: warn once, and let the
+        lag limit (max_telemetry_lag) decide whether commanding can go on."""
+        if self._expected_rate is None or self._rate_warned:
             return
         if self._monotonic() - started < RATE_CHECK_WALL_S or not self.clock.started:
             return
         rate = self.clock.rate()
         if rate < RATE_MIN_FRACTION * self._expected_rate:
-            reason = (
+            self._rate_warned = True
+            text = (
                 f"the simulator runs at {rate:.0f}x, below the {self._expected_rate:g}x asked "
-                f"(it cannot keep up on this machine): ask for less"
+                "(it cannot keep up on this machine)"
             )
-            self._log("error", where="speed-up", text=reason)
-            if self._errors is not None:
-                self._errors.write(f"companion: {reason}\n")
-            self.failure = f"speed-up: {reason}"
-            self.request_stop(reason)
+            self._log("notice", severity="warning", text=text, time=self.clock.now(
+                self._receive_clock()))
+            self._notice_console(text)
 
     async def _measure_lag(self) -> None:
         """TIMESYNC round trips to each vehicle (streams.LagMeter); the lag goes to the core,

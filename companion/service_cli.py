@@ -205,7 +205,12 @@ def cmd_demo(args) -> int:
         env=dict(os.environ, PYTHONUNBUFFERED="1"),
     )
     try:
-        service = Service(svc_cfg, status=None if args.json else sys.stderr, trace=True)
+        service = Service(
+            svc_cfg,
+            status=None if args.json else sys.stderr,
+            trace=True,
+            expected_time_rate=args.speedup,
+        )
 
         async def bounded():
             try:

@@ -1,7 +1,6 @@
 """Issue 4 acceptance: the service over MAVLink against the stub, on loopback."""
 
 import json
-import math
 import re
 import subprocess
 import sys
@@ -9,9 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from companion.geo import LocalFrame
-from companion.link.tlog import TlogReader
 
 from .harness import (
     DEMO,
@@ -21,42 +17,9 @@ from .harness import (
     events,
     fly,
     send_to_vehicle,
+    slot_distance_from_tlog,
     tlog_messages,
 )
-
-
-def _slot_distance_from_tlog(tlog: Path, evs: list[dict], follower=2, leader=1) -> float:
-    """The follower's distance to the slot at t0 + t_f, from the recorded positions alone."""
-    eng = next(e for e in evs if e["kind"] == "engagement")
-    t_plan = eng["t0"] + eng["engagement_time"]
-    pos = {leader: [], follower: []}
-    unix = {}
-    with TlogReader(tlog, types=["GLOBAL_POSITION_INT", "SYSTEM_TIME"]) as reader:
-        for _, m in reader:
-            sid = m.get_srcSystem()
-            if m.get_srcComponent() != 1 or sid not in pos:
-                continue
-            if m.get_type() == "SYSTEM_TIME":
-                unix[sid] = m.time_unix_usec / 1e6 - m.time_boot_ms / 1e3
-            else:
-                pos[sid].append((m.time_boot_ms / 1e3, m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3))
-    frame = LocalFrame(eng["frame_lat0"], eng["frame_lon0"], eng["frame_alt0"])
-
-    def at(sid, t):
-        a = np.array(pos[sid])
-        n, e, _ = frame.to_ned(a[:, 1], a[:, 2], a[:, 3])
-        return np.interp(t, a[:, 0], n), np.interp(t, a[:, 0], e)
-
-    # The leader's boot clock onto the follower's through SYSTEM_TIME, as the service does.
-    t_leader = t_plan + unix[follower] - unix[leader]
-    ln, le = at(leader, t_leader)
-    fn, fe = at(follower, t_plan)
-    chi = math.radians(eng["leader_course_deg"])
-    fc, lc = eng["forward_clearance"], eng["lateral_clearance"]
-    # f_c behind the leader and l_c to its right; right of course chi is (-sin chi, cos chi).
-    sn = ln - fc * math.cos(chi) - lc * math.sin(chi)
-    se = le - fc * math.sin(chi) + lc * math.cos(chi)
-    return math.hypot(fn - sn, fe - se)
 
 
 @pytest.mark.parametrize("config", [DEMO, DEMO_PLANE], ids=["velocity", "arduplane"])
@@ -74,7 +37,7 @@ def test_demo_case2_over_mavlink(tmp_path, config):
     assert out["wall_time_s"] < 60.0
     assert out["setpoints_sent"] > 1000
     evs = [json.loads(x) for x in (tmp_path / "demo.events.jsonl").read_text().splitlines()]
-    d = _slot_distance_from_tlog(tmp_path / "demo.tlog", evs)
+    d = slot_distance_from_tlog(tmp_path / "demo.tlog", evs)
     assert d <= 0.5
     # Every transition is logged with its reason.
     kinds = [(e["old"], e["new"]) for e in evs if e["kind"] == "transition"]
