@@ -55,7 +55,9 @@ def fly_proxied(tmp: Path, leader: Faults | None = None, follower: Faults | None
                     if service._done.is_set():
                         return
                     await asyncio.sleep(0.002)
-                act(proxies, world)
+                res = act(proxies, world)
+                if asyncio.iscoroutine(res):
+                    await res
 
         async def main():
             script = asyncio.create_task(scripted())

@@ -43,9 +43,42 @@ FORGERS: list[subprocess.Popen] = []
 
 def _forge(address, sysid, kind, key):
     """Start the forger as another process; never block the service's event loop on it."""
-    FORGERS.append(subprocess.Popen(
+    p = subprocess.Popen(
         [sys.executable, "-c", FORGER, address[0], str(address[1]), str(sysid), kind, key],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    FORGERS.append(p)
+    return p
+
+
+def _forge_then_finish(link, sysid, kind, key, counter):
+    """An action: forge at the service's `link` port, then wait (bounded) until the forger has
+    finished and the link has counted its frames, and until formation is reached; then stop
+    the flight. Conditions, not times: the flight cannot end before the forgery is seen."""
+
+    async def act(proxies, world):
+        import asyncio
+
+        service = act.service
+        p = _forge(proxies[link].target_address, sysid, kind, key)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + 60.0
+        while p.poll() is None or counter(service) < 20:
+            assert loop.time() < deadline, ("forged frames not seen", counter(service))
+            await asyncio.sleep(0.01)
+        while service.core.engaged is None or service.core.engaged.arrival is None:
+            assert loop.time() < deadline and not service._done.is_set(), "not reached"
+            await asyncio.sleep(0.01)
+        service.request_stop("test: forgery seen and formation reached")
+
+    return act
+
+
+def _hooked(store, act):
+    def hook(service):
+        act.service = service
+        _watch(store)(service)
+
+    return hook
 
 
 def _forgers_done():
@@ -55,9 +88,12 @@ def _forgers_done():
         assert p.returncode == 0, err
 
 
-def _signed_config():
+def _signed_config(hold_after_arrival=None):
     cfg = load(DEMO)
-    return replace(cfg, mavlink=replace(cfg.mavlink, signing_key=KEY, require_signing=True))
+    # By default no hold_after_arrival: the forgery tests end the flight themselves, once they
+    # have seen what they wait for.
+    return replace(cfg, mavlink=replace(cfg.mavlink, signing_key=KEY, require_signing=True,
+                                        hold_after_arrival=hold_after_arrival))
 
 
 STUB_SIGNING = {1: {"signing_key": KEY, "require_signing": True},
@@ -80,12 +116,12 @@ def _watch(store):
 def test_forged_unsigned_leader_position_changes_nothing(tmp_path):
     events = []
 
-    def forge(proxies, world):
-        # Straight at the service's leader port, from another process, unsigned.
-        _forge(proxies["leader"].target_address, 1, "position", "-")
-
+    # Straight at the service's leader port, from another process, unsigned.
+    forge = _forge_then_finish("leader", 1, "position", "-",
+                               lambda s: s.links.leader.signing_counters()["rejected"])
     report, service, _, _ = fly_proxied(tmp_path, cfg=_signed_config(), stub_extra=STUB_SIGNING,
-                                        actions=[(30.0, forge)], service_hook=_watch(events))
+                                        actions=[(30.0, forge)],
+                                        service_hook=_hooked(events, forge))
     _forgers_done()
     s = report.summary
     leader = [e.fix for e in events if isinstance(e, LeaderFix)]
@@ -105,12 +141,12 @@ def test_forged_unsigned_leader_position_changes_nothing(tmp_path):
 def test_third_system_with_the_wrong_key_cannot_take_the_follower(tmp_path):
     events = []
 
-    def forge(proxies, world):
-        # A HEARTBEAT claiming the follower's sysid is now LOITER, signed with another key.
-        _forge(proxies["follower"].target_address, 2, "heartbeat", WRONG[len("passphrase:"):])
-
+    # A HEARTBEAT claiming the follower's sysid is now LOITER, signed with another key.
+    forge = _forge_then_finish("follower", 2, "heartbeat", WRONG[len("passphrase:"):],
+                               lambda s: s.links.follower.signing_counters()["bad_signature"])
     report, service, _, _ = fly_proxied(tmp_path, cfg=_signed_config(), stub_extra=STUB_SIGNING,
-                                        actions=[(30.0, forge)], service_hook=_watch(events))
+                                        actions=[(30.0, forge)],
+                                        service_hook=_hooked(events, forge))
     _forgers_done()
     s = report.summary
     modes = {e.mode for e in events if isinstance(e, FollowerMode)}
@@ -123,7 +159,7 @@ def test_third_system_with_the_wrong_key_cannot_take_the_follower(tmp_path):
 def test_outgoing_frames_are_signed(tmp_path):
     from companion.link.tlog import TlogReader
 
-    report, service, world, _ = fly_proxied(tmp_path, cfg=_signed_config(),
+    report, service, world, _ = fly_proxied(tmp_path, cfg=_signed_config(10.0),
                                             stub_extra=STUB_SIGNING)
     assert report.summary["reached"]
     with TlogReader(tmp_path / "flight.tlog", types=["SET_POSITION_TARGET_LOCAL_NED"]) as r:
