@@ -19,6 +19,19 @@ from .config import Config, ConfigError, load
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_INFEASIBLE = 0, 1, 2, 3
 
 
+class UsageError(Exception):
+    """A bad command line: one line for stderr (exit 2), naming the option, value, allowed."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's usage errors: one line on stderr (no usage block), so
+    that "one line naming the option, the value and what is allowed" holds for every option
+    (subparsers are made of this class too: add_subparsers uses type(self))."""
+
+    def error(self, message: str):  # type: ignore[override]
+        raise UsageError(f"{self.prog}: {message} (see {self.prog} --help)")
+
+
 def _num(v: float | None) -> float | None:
     return None if v is None or not math.isfinite(v) else float(v)
 
@@ -33,6 +46,42 @@ def _engagement_time_arg(text: str) -> float | str:
     if not math.isfinite(v) or v <= 0:
         raise argparse.ArgumentTypeError(f"{text!r}: must be > 0 s")
     return v
+
+
+def _rate_arg(text: str) -> float:
+    """--rate: the bounds of mavlink.rate_hz (a tick must be longer than nothing, and the
+    kinematic model steps at most at 100 Hz = 1 / PHYSICS_DT)."""
+    from .config import KEYS
+
+    key = next(k for k in KEYS if k.path == "mavlink.rate_hz")
+    allowed = f"allowed {key.allowed} {key.unit} (as {key.path})"
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number; {allowed}") from None
+    if not math.isfinite(v) or v < key.lo or v > key.hi:
+        raise argparse.ArgumentTypeError(f"{text!r}: {allowed}")
+    return v
+
+
+def check_output_dirs(args: argparse.Namespace) -> None:
+    """--out and --plot name directories (created when missing): refuse, before any work, a
+    path that is an existing file or lies under one (mkdir would raise FileExistsError or
+    NotADirectoryError). Shared by plan, simulate, demo, replay and montecarlo."""
+    for attr in ("plot", "out"):
+        value = getattr(args, attr, None)
+        if not value:
+            continue
+        path = Path(value)
+        for p in (path, *path.parents):
+            if p.exists():
+                if not p.is_dir():
+                    what = "is an existing file" if p == path else f"lies under the file {p}"
+                    raise UsageError(
+                        f"companion {args.command}: --{attr} {value}: {what}; --{attr} names a "
+                        "directory (created if missing)"
+                    )
+                break
 
 
 def _time_list(text: str) -> list[float]:
@@ -215,13 +264,11 @@ def cmd_simulate(args) -> int:
             )
         return EXIT_INFEASIBLE
     rate = args.rate if args.rate is not None else cfg.mavlink.rate_hz
-    result = simulate(plan, model=args.model, guidance=args.guidance, rate_hz=rate)
-    summary = result.summary()
-    comparison = None
-    runs = []
+    compare_plans = []
     if args.compare_times:
         from .guidance.plan import make_plan
 
+        # All of them planned before anything is flown: a refusal costs no simulation.
         for t_f in args.compare_times:
             p_t = make_plan(
                 replace(
@@ -231,8 +278,30 @@ def cmd_simulate(args) -> int:
                 )
             )
             if not p_t.feasible:
-                print(f"companion simulate: {p_t.refusal}", file=sys.stderr)
+                print(f"companion simulate: --compare-times {t_f:g}: {p_t.refusal}",
+                      file=sys.stderr)  # fmt: skip
+                if args.json:
+                    print(
+                        json.dumps(
+                            {
+                                "model": args.model,
+                                "reached": False,
+                                "engagement_time": t_f,
+                                "refusal": p_t.refusal,
+                                "feasible_engagement_time": (
+                                    p_t.feasible_engagement_time.to_json()
+                                ),
+                            }
+                        )
+                    )
                 return EXIT_INFEASIBLE
+            compare_plans.append((t_f, p_t))
+    result = simulate(plan, model=args.model, guidance=args.guidance, rate_hz=rate)
+    summary = result.summary()
+    comparison = None
+    runs = []
+    if compare_plans:
+        for t_f, p_t in compare_plans:
             runs.append(
                 (
                     f"t_f = {t_f:g} s",
@@ -299,7 +368,7 @@ def _simulate_plots(out: Path, plan, result, args, rate: float) -> None:
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="companion",
         description="Time-constrained formation flight by track guidance (MAVLink companion).",
     )
@@ -328,7 +397,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     )
     ss.add_argument("--engagement-time", type=_engagement_time_arg, metavar="S")
     ss.add_argument(
-        "--rate", type=float, metavar="HZ", help="guidance rate (default mavlink.rate_hz)"
+        "--rate",
+        type=_rate_arg,
+        metavar="HZ",
+        help="guidance rate of the kinematic model, 1..100 Hz (default mavlink.rate_hz)",
     )
     ss.add_argument("--json", action="store_true")
     ss.add_argument("--plot", metavar="DIR", help="write the paper's figures as PNG")
@@ -386,19 +458,39 @@ def _lazy_arguments(module: str, parser: argparse.ArgumentParser) -> None:
     parser.set_defaults(func=mod.run)
 
 
+def _fail(text: str, code: int, as_json: bool) -> int:
+    """One line on stderr; with --json also the one JSON object stdout promises."""
+    print(text, file=sys.stderr)
+    if as_json:
+        print(json.dumps({"error": text, "exit_code": code}))
+    return code
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser = build_parser(argv)
-    args = parser.parse_args(argv)
+    # Before parsing succeeds there is no args.json: the flag as typed decides.
+    as_json = "--json" in argv
+    try:
+        parser = build_parser(argv)
+        args = parser.parse_args(argv)
+        check_output_dirs(args)
+    except UsageError as exc:
+        return _fail(str(exc), EXIT_USAGE, as_json)
     try:
         return int(args.func(args) or 0)
+    except UsageError as exc:
+        return _fail(str(exc), EXIT_USAGE, as_json)
     except ConfigError as exc:
-        print(f"companion {args.command}: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return _fail(f"companion {args.command}: {exc}", EXIT_USAGE, as_json)
     except KeyboardInterrupt:
         return EXIT_OK
     except BrokenPipeError:
         return EXIT_OK
+    except Exception as exc:
+        # A bug: the traceback stays on stderr (exit 1); --json still gets its one object.
+        if as_json:
+            print(json.dumps({"error": f"{type(exc).__name__}: {exc}", "exit_code": EXIT_ERROR}))
+        raise
 
 
 if __name__ == "__main__":

@@ -127,7 +127,10 @@ def run(args: argparse.Namespace) -> int:
             return _run_live(args)
         return _run_replay(args)
     except ReplayError as exc:
-        print(f"companion replay: {exc}", file=sys.stderr)
+        text = f"companion replay: {exc}"
+        print(text, file=sys.stderr)
+        if args.json:  # the one JSON object --json promises, on every exit
+            print(json.dumps({"error": text, "exit_code": exc.code}))
         return exc.code
 
 
