@@ -76,7 +76,7 @@ def test_invalid_montecarlo_key_exits_2_naming_it(tmp_path, case2_raw, key, valu
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], p.stderr
-    assert p.stdout == ""
+    assert json.loads(p.stdout) == {"error": lines[0], "exit_code": 2}  # --json: one object
 
 
 def test_invalid_other_section_still_validated(tmp_path, case2_raw):
