@@ -210,13 +210,15 @@ def cmd_plan(args) -> int:
         from .report import write_feasibility_figures, write_limiting_paths_figure
 
         out = Path(args.plot)
+        files: list[Path] = []
         if plan.k is not None:
             r_grid, v_grid = default_feasibility_grid()
-            write_feasibility_figures(
+            files += write_feasibility_figures(
                 out, feasibility_curves(plan.scenario, plan.k, r_grid, v_grid)
             )
         if plan.scenario.obstacles:
-            write_limiting_paths_figure(out, plan, "limiting_paths")
+            files.append(write_limiting_paths_figure(out, plan, "plan"))
+        print(f"wrote {len(files)} figures to {out}", file=sys.stderr)
     if not plan.feasible:
         print(f"companion plan: {plan.refusal}", file=sys.stderr)
         return EXIT_INFEASIBLE
@@ -248,6 +250,11 @@ def result_line(summary: dict[str, Any]) -> str:
 def cmd_simulate(args) -> int:
     from .simulate import simulate
 
+    if args.compare_times and args.guidance == "lee":
+        raise UsageError(
+            "companion simulate: --compare-times flies the proposed method at those times; "
+            "--guidance lee already flies its own comparison: use one of them"
+        )
     cfg, plan = _load_plan(args)
     if not plan.feasible:
         print(f"companion simulate: {plan.refusal}", file=sys.stderr)
@@ -319,11 +326,7 @@ def cmd_simulate(args) -> int:
         summary["comparison"] = comparison
     summary["plan"] = plan_json(plan)
     if args.plot:
-        _simulate_plots(Path(args.plot), plan, result, args, rate)
-        if runs:
-            from . import report
-
-            report.write_comparison_figure(Path(args.plot), plan, runs, "engagement_times")
+        _simulate_plots(Path(args.plot), plan, result, args, rate, runs)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -337,19 +340,18 @@ def cmd_simulate(args) -> int:
     return EXIT_OK
 
 
-def _simulate_plots(out: Path, plan, result, args, rate: float) -> None:
+def _simulate_plots(out: Path, plan, result, args, rate: float, runs: list) -> None:
+    """Every figure of `simulate --plot`, each written once and all of them counted; `runs`
+    are the comparison runs already flown (Lee et al.'s or --compare-times)."""
     from . import report
 
     files = report.write_flight_figures(out, plan, result, args.model)
     if plan.scenario.obstacles:
-        files.append(report.write_limiting_paths_figure(out, plan, "limiting_paths"))
-    if args.guidance == "lee":
-        from .analysis import lee_comparison
-
-        files += report.write_comparison_figure(
-            out, plan, lee_comparison(plan, args.model), "lee_comparison"
-        )
-    elif args.model == "kinematic" and not args.no_sweep:
+        files.append(report.write_limiting_paths_figure(out, plan, args.model))
+    if runs:
+        name = "lee_comparison" if args.guidance == "lee" else "engagement_times"
+        files += report.write_comparison_figure(out, plan, runs, name)
+    if args.guidance != "lee" and args.model == "kinematic" and not args.no_sweep:
         import numpy as np
         from tqdm import tqdm
 
