@@ -117,12 +117,62 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--live", metavar="URL",
                    help="stream the recorded frames with their timing to a pymavlink "
                         "connection string (e.g. udpout:127.0.0.1:14550) instead")  # fmt: skip
-    p.add_argument("--rate", type=_positive, default=1.0, metavar="X",
-                   help="--live time scale (2 = twice as fast; default 1)")  # fmt: skip
+    p.add_argument("--rate", type=_positive, metavar="X",
+                   help="--live time scale (2 = twice as fast; default 1); only with --live")
+
+
+# pymavlink connection strings --live can stream to (mavutil.mavlink_connection's prefixes
+# for network links); anything else would be taken for a log file or a serial port.
+LIVE_SCHEMES = ("udpout", "udpin", "udp", "udpbcast", "tcp", "tcpin")
+
+
+def _check_live_url(url: str) -> None:
+    """SCHEME:HOST:PORT with a known scheme and a port 0..65535, or an existing serial device
+    (a character device): pymavlink's own errors for anything else are raw Python messages."""
+    allowed = (f"allowed {', '.join(s + ':HOST:PORT' for s in LIVE_SCHEMES)} "
+               "or a serial device")  # fmt: skip
+    parts = url.split(":")
+    if parts[0] in LIVE_SCHEMES:
+        if len(parts) != 3 or not parts[1]:
+            raise ReplayError(EXIT_USAGE, f"--live {url}: {allowed}")
+        if not parts[2].isdigit() or not 0 <= int(parts[2]) <= 65535:
+            raise ReplayError(EXIT_USAGE, f"--live {url}: the port must be 0..65535; {allowed}")
+        return
+    import stat
+
+    dev = url.split(",")[0]  # pymavlink's DEVICE,BAUD
+    try:
+        is_char = stat.S_ISCHR(Path(dev).stat().st_mode)
+    except OSError:
+        is_char = False
+    if not is_char:
+        raise ReplayError(EXIT_USAGE, f"--live {url}: {allowed}")
+
+
+def _check_usage(args: argparse.Namespace) -> None:
+    """Options that would otherwise be silently ignored."""
+    if args.live:
+        _check_live_url(args.live)
+        ignored = [("--out", args.out), ("--config", args.config), ("--start", args.start),
+                   ("--leader-sysid", args.leader_sysid),
+                   ("--follower-sysid", args.follower_sysid)]  # fmt: skip
+        for option, value in ignored:
+            if value is not None:
+                raise ReplayError(
+                    EXIT_USAGE,
+                    f"{option} {value}: not used with --live (which only streams the frames); "
+                    "allowed with --live: --rate, --json",
+                )
+    elif args.rate is not None:
+        raise ReplayError(
+            EXIT_USAGE, f"--rate {args.rate:g}: the time scale of --live; pass --live URL or "
+            "drop --rate"
+        )
 
 
 def run(args: argparse.Namespace) -> int:
     try:
+        _check_usage(args)
         if args.live:
             return _run_live(args)
         return _run_replay(args)
@@ -409,6 +459,9 @@ class _Scan:
         self.autopilot_sysids: set[int] = set()
         self.companion: set[tuple[int, int]] = set()
         self.sp_targets: dict[int, int] = {}
+        # setpoints of a companion component under another sysid than the one re-run (for
+        # the sysid warning: swapped --leader-sysid/--follower-sysid filter the log's own)
+        self.other_sp_targets: dict[int, int] = {}
         self.first_ts: int | None = None
         self.last_ts: int | None = None
         self.decoded = 0
@@ -486,6 +539,7 @@ def _scan(path: Path, plan: dict[str, Any], progress: Any) -> _Scan:
     n = 0
     first_ts = last_ts = None
     ring_from = -1  # GLOBAL_POSITION_INTs older than this are not kept for the warm-up
+    tried: tuple[int, int, int] | None = None  # what the last failed sysid detection saw
     own_comp = COMPANION_COMPID
     tick = 1 << 15
     mask = tick - 1
@@ -545,6 +599,10 @@ def _scan(path: Path, plan: dict[str, Any], progress: Any) -> _Scan:
                     on_setpoint = False
                 else:
                     continue
+            elif comp == COMPANION_COMPID and typ in ("SET_POSITION_TARGET_LOCAL_NED",
+                                                      "COMMAND_INT"):  # fmt: skip
+                t_ = msg.target_system
+                sc.other_sp_targets[t_] = sc.other_sp_targets.get(t_, 0) + 1
             elif typ == "SYSTEM_TIME":
                 if msg.time_unix_usec > 0 and src not in sc.unix_offset:
                     sc.unix_offset[src] = msg.time_unix_usec / 1e6 - msg.time_boot_ms / 1000.0
@@ -563,14 +621,25 @@ def _scan(path: Path, plan: dict[str, Any], progress: Any) -> _Scan:
                             and m_.follower_sysid in tracks):  # fmt: skip
                         leader, follower = m_.leader_sysid, m_.follower_sysid
                         sc.sysid_source = "config"
-                    else:
-                        sc.detected_at_start = _detect(sc, leader, follower)
-                        leader, follower = sc.detected_at_start
-                        sc.sysid_source = "detected"
+                    elif (seen := (len(tracks), len(sc.sp_targets), len(sc.guided))) != tried:
+                        # The engagement may start before the log has shown enough (at the
+                        # first record, no track at all): try again whenever it shows more;
+                        # never resolved, the end of the log decides (and names the systems).
+                        tried = seen
+                        try:
+                            found = _detect(sc, leader, follower)
+                        except ReplayError:
+                            found = None
+                        if found is not None:
+                            sc.detected_at_start = found
+                            leader, follower = found
+                            sc.sysid_source = "detected"
             if (
                 not feeding
                 and trigger_at is not None
                 and ts >= trigger_at
+                and follower is not None
+                and leader is not None
                 and follower in sc.first_fix  # nothing happens before the origin fix
             ):
                 rerun = _Rerun(cfg, leader, follower, synthetic_mode=start_off is not None)
@@ -618,12 +687,12 @@ _STATEFUL = ("HEARTBEAT", "SYSTEM_TIME", "WIND")  # the core/clock keep only the
 
 
 def _is_guided(msg: Any) -> bool:
+    """mode_name is total over a HEARTBEAT's integer fields (an unknown type or mode number
+    gives "Mode(n)"/"UNKNOWN"), and TlogReader already drops frames that do not decode, so
+    nothing is expected to raise here: an exception is a decoder bug and propagates."""
     from .link.telemetry import mode_name
 
-    try:
-        return mode_name(msg.type, msg.autopilot, msg.base_mode, msg.custom_mode) == "GUIDED"
-    except Exception:
-        return False
+    return mode_name(msg.type, msg.autopilot, msg.base_mode, msg.custom_mode) == "GUIDED"
 
 
 def _warm_up(rerun: _Rerun, ring: Any, hist: dict, first_fix: Any, stops: list) -> None:
@@ -800,6 +869,7 @@ def _run_replay(args) -> int:
         result["live_setpoints_sent"] = live.get("setpoints_sent")
         a, b = result["engagement_time_actual"], live.get("engagement_time_actual")
         result["arrival_difference_s"] = (a - b) if a is not None and b is not None else None
+    warnings += _no_setpoints_warning(sc, rerun, result, leader, follower)
     result["warnings"] = warnings + result.pop("_warnings", [])
     if args.out:
         out = Path(args.out)
@@ -812,6 +882,37 @@ def _run_replay(args) -> int:
     else:
         print(_report_text(path, result))
     return EXIT_OK
+
+
+def _no_setpoints_warning(sc: _Scan, rerun: _Rerun | None, result: dict[str, Any],
+                          leader: int, follower: int) -> list[str]:  # fmt: skip
+    """A re-run that computed no setpoints although the log's companion sent some (to another
+    system, or the live run counted them), or that never engaged nor ended, most likely has
+    the wrong sysids (swapped ones plan from the wrong vehicle and are refused): say so, and
+    where the log's own setpoints went."""
+    from .engagement import State
+
+    if rerun is None or result.get("setpoints_computed"):
+        return []
+    targets = dict(sc.other_sp_targets)
+    for t, n in sc.sp_targets.items():
+        targets[t] = targets.get(t, 0) + n
+    elsewhere = {t: n for t, n in targets.items() if t != follower}
+    live_sent = result.get("live_setpoints_sent") or 0
+    ended = rerun.core.state in (State.ENDED, State.FAILSAFE)
+    if ended and not elsewhere and not live_sent:
+        return []  # nothing was sent live either: a refused or stopped engagement
+    hint = ""
+    if elsewhere:
+        listed = ", ".join(f"{n} to sysid {t}" for t, n in sorted(elsewhere.items()))
+        hint = f"; the log's setpoints went {listed}, not to the follower"
+    elif live_sent:
+        hint = f"; the live run sent {live_sent}"
+    return [
+        f"the re-run computed no setpoints (engagement core {rerun.core.state.value}) with "
+        f"leader sysid {leader}, follower sysid {follower}{hint}: check --leader-sysid and "
+        "--follower-sysid"
+    ]
 
 
 def _clean(o: Any) -> Any:
@@ -1209,6 +1310,7 @@ def _run_live(args) -> int:
     path = Path(args.tlog)
     if not path.is_file():
         raise ReplayError(EXIT_USAGE, f"TLOG {path}: no such file")
+    rate = args.rate if args.rate is not None else 1.0
     reader = _open_reader(path, None, fast=False)
     try:
         conn = mavutil.mavlink_connection(args.live, source_system=GCS_SYSID)
@@ -1223,7 +1325,7 @@ def _run_live(args) -> int:
             for ts, msg in reader:
                 if first is None:
                     first = ts
-                due = t_start + max(ts - first, 0) / 1e6 / args.rate
+                due = t_start + max(ts - first, 0) / 1e6 / rate
                 delay = due - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
@@ -1234,7 +1336,7 @@ def _run_live(args) -> int:
     st = reader.stats
     summary = {
         "live": args.live,
-        "rate": args.rate,
+        "rate": rate,
         "messages": int(st.records),
         "sent": sent,
         "bad_frames": int(st.bad_frames),
@@ -1246,6 +1348,6 @@ def _run_live(args) -> int:
     else:
         print(
             f"sent {sent:,} of {st.records:,} messages to {args.live} in "
-            f"{summary['wall_s']:.1f} s (x{args.rate:g}); bad frames {st.bad_frames}"
+            f"{summary['wall_s']:.1f} s (x{rate:g}); bad frames {st.bad_frames}"
         )
     return EXIT_OK

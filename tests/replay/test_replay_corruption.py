@@ -139,7 +139,7 @@ def test_not_a_tlog_exits_2(tmp_path, capsys, content, needle):
     p = tmp_path / "x.tlog"
     p.write_bytes(content)
     rc, res, err = run_replay(capsys, str(p))
-    assert rc == 2 and res is None
+    assert rc == 2 and res["exit_code"] == 2  # --json: the one object, the error in it
     assert needle in err and len(err.strip().splitlines()) == 1
 
 

@@ -41,7 +41,7 @@ def test_sysids_detected_by_guided_mode(tmp_path, capsys):
 def test_sysids_ambiguous_exit_3(tmp_path, capsys):
     p = write_tlog(tmp_path / "b.tlog", build_records(30, sysids=(1, 2, 3), guided=()))
     rc, res, err = run_replay(capsys, str(p))
-    assert rc == 3 and res is None
+    assert rc == 3 and res["exit_code"] == 3  # --json: the one object, the error in it
     assert "--leader-sysid" in err and "1, 2, 3" in err
 
 
