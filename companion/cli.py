@@ -359,8 +359,14 @@ def _simulate_plots(out: Path, plan, result, args, rate: float, runs: list) -> N
 
         k0 = plan.k
         ks = np.linspace(max(plan.k_min, 0.5 * k0), 1.6 * k0, 17)
+        from .outputs import progress_enabled
+
         with tqdm(
-            total=len(ks), desc="e_t sweep over k", unit="run", file=sys.stderr, disable=args.json
+            total=len(ks),
+            desc="e_t sweep over k",
+            unit="run",
+            file=sys.stderr,
+            disable=not progress_enabled(sys.stderr, quiet=args.json),
         ) as bar:
             rows = sweep_k(plan.scenario, ks, rate_hz=rate, progress=bar.update)
         files.append(

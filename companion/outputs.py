@@ -1,4 +1,5 @@
-"""What each output profile sends for a Setpoint: pure, shared by the service and replay.
+"""What each output profile sends for a Setpoint: pure, shared by the service and replay;
+and how console status reaches a terminal or a log (StatusWriter, progress_enabled).
 
 `velocity`: one SET_POSITION_TARGET_LOCAL_NED velocity setpoint per tick (ArduCopter GUIDED,
 PX4 offboard): ArduCopter drops a velocity target after 3 s (GUID_TIMEOUT), PX4 leaves
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from .engagement import Setpoint
 
@@ -59,3 +61,64 @@ class PlaneCommands:
         if refresh:
             self.sent_at = sp.time
         return out
+
+
+# ------------------------------------------------------------------------ console status
+
+
+def _isatty(stream: Any) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):  # no isatty, or a closed file
+        return False
+
+
+class StatusWriter:
+    """The one-line console status: redrawn in place ("\\r\\x1b[K", no newline) on a
+    terminal, at most every period_s; on anything else (a log file, a pipe, CI) plain lines
+    without control bytes, at most one every plain_period_s so that a log stays readable.
+    Notices are whole lines on both. Time comes from the caller (`now`, any monotonic
+    seconds): the writer keeps no clock of its own.
+
+        w = StatusWriter(sys.stderr)
+        if w.due(now):
+            w.update(line, now)
+        w.notice("arrived")       # a line of its own; the status is redrawn by the next update
+        w.close()                 # ends a status line left on the terminal with a newline
+    """
+
+    def __init__(self, stream: Any, period_s: float = 0.5, plain_period_s: float = 5.0) -> None:
+        self.stream = stream
+        self.tty = _isatty(stream)
+        self.period_s = period_s if self.tty else plain_period_s
+        self._last = -math.inf
+        self._drawn = False  # a status line is on the terminal, without its newline
+
+    def due(self, now: float) -> bool:
+        return now - self._last >= self.period_s
+
+    def update(self, line: str, now: float) -> None:
+        self._last = now
+        if self.tty:
+            self._write("\r\x1b[K" + line)
+            self._drawn = True
+        else:
+            self._write(line + "\n")
+
+    def notice(self, text: str) -> None:
+        self._write(("\r\x1b[K" if self.tty else "") + text + "\n")
+        self._drawn = False
+
+    def close(self) -> None:
+        if self._drawn:
+            self._write("\n")
+            self._drawn = False
+
+    def _write(self, text: str) -> None:
+        self.stream.write(text)
+        self.stream.flush()
+
+
+def progress_enabled(stream: Any, quiet: bool) -> bool:
+    """Progress bars (tqdm) only on a terminal: on a pipe or a log they are control bytes."""
+    return not quiet and _isatty(stream)
