@@ -1,4 +1,4 @@
-"""Command line of interfaces.md: argument parsing and output only.
+"""The commands of companion/README.md (the interface reference): argument parsing and output.
 
 Exit status: 0 success; 2 bad usage or invalid configuration; 3 a well-formed request that
 cannot be met (the achievable set is printed); 1 anything else.
@@ -95,7 +95,7 @@ def _time_list(text: str) -> list[float]:
 
 
 def plan_json(plan) -> dict[str, Any]:
-    """The `plan` JSON object: the keys of interfaces.md, then extras."""
+    """The `plan` JSON object: the keys of companion/README.md, then extras."""
 
     def limits(lims):
         return [

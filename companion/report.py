@@ -1,6 +1,6 @@
 """Figures (PNG) of plans and simulated flights: the figures of the paper's cases.
 
-Everything is drawn in the engagement frame E (guidance.md section 1), un-mirrored: X along
+Everything is drawn in the engagement frame E (guidance/README.md section 1), un-mirrored: X along
 the leader's course, Y to the leader's left, heading psi clockwise from +Y (the leader's is
 90 deg). Equation numbers in brackets are the paper's.
 

@@ -1,4 +1,4 @@
-"""The commands and exit codes of interfaces.md, run as a user would (subprocess)."""
+"""The commands and exit codes of companion/README.md, run as a user would (subprocess)."""
 
 import json
 import subprocess
