@@ -818,6 +818,9 @@ def _run_replay(args) -> int:
     if sc.first_ts is None:
         raise ReplayError(EXIT_USAGE, f"TLOG {path}: no MAVLink record in the file")
     rerun = sc.rerun
+    for s, what in ((args.leader_sysid, "leader"), (args.follower_sysid, "follower")):
+        if s is not None and s not in sc.tracks:  # before detection: the cause, not a symptom
+            raise ReplayError(EXIT_UNMET, _absent(s, what, sc))
     if rerun is not None:
         leader, follower = rerun.leader, rerun.follower
         if args.leader_sysid is not None and args.follower_sysid is not None:
@@ -835,11 +838,7 @@ def _run_replay(args) -> int:
         )
     for s, what in ((leader, "leader"), (follower, "follower")):
         if s not in sc.tracks:
-            raise ReplayError(
-                EXIT_UNMET,
-                f"no GLOBAL_POSITION_INT from the {what} (sysid {s}) in the log; systems with "
-                f"positions: {', '.join(map(str, sorted(sc.tracks))) or 'none'}",
-            )
+            raise ReplayError(EXIT_UNMET, _absent(s, what, sc))
     if sc.detected_at_start is not None:
         try:
             final = _detect(sc, args.leader_sysid, args.follower_sysid)
@@ -882,6 +881,11 @@ def _run_replay(args) -> int:
     else:
         print(_report_text(path, result))
     return EXIT_OK
+
+
+def _absent(sysid: int, what: str, sc: _Scan) -> str:
+    return (f"no GLOBAL_POSITION_INT from the {what} (sysid {sysid}) in the log; systems with "
+            f"positions: {', '.join(map(str, sorted(sc.tracks))) or 'none'}")  # fmt: skip
 
 
 def _no_setpoints_warning(sc: _Scan, rerun: _Rerun | None, result: dict[str, Any],

@@ -14,12 +14,14 @@ from companion import replay
 from .conftest import build_records, run_replay, write_tlog
 
 
-def test_absent_leader_sysid_names_the_systems_present(demo_flight, capsys):
-    rc, res, err = run_replay(capsys, str(demo_flight["tlog"]), "--leader-sysid", "7")
+@pytest.mark.parametrize("option, what", [("--leader-sysid", "leader"),
+                                          ("--follower-sysid", "follower")])
+def test_absent_sysid_names_the_systems_present(demo_flight, capsys, option, what):
+    rc, res, err = run_replay(capsys, str(demo_flight["tlog"]), option, "7")
     assert rc == 3
     line = err.strip()
     assert len(line.splitlines()) == 1
-    assert "sysid 7" in line and "1, 2" in line and "none" not in line
+    assert f"{what} (sysid 7)" in line and "positions: 1, 2" in line and "none" not in line
     assert res["exit_code"] == 3 and res["error"] == line
 
 
