@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .guidance.formation import FollowerSpec, FormationSettings
 from .guidance.obstacles import Obstacle
 from .guidance.scenario import FollowerLimits, GuidanceParams, Scenario
 
@@ -81,7 +82,12 @@ KEYS: tuple[Key, ...] = (
     # [formation]
     _k("formation", "forward_clearance", "float", 25.0, "m", "f_c: the slot is this far behind the leader", -1e4, 1e4),
     _k("formation", "lateral_clearance", "float", 25.0, "m", "l_c: the slot is this far to the leader's right", -1e4, 1e4),
-    _k("formation", "engagement_time", "float|min", "min", "s", 'desired t_f; "min" means t_f,min [33]', 0.0, 1e6, lo_open=True, allowed='a number > 0, or "min"'),
+    _k("formation", "engagement_time", "float|min", "min", "s", 'desired t_f; "min" means t_f,min [33] (with [[followers]]: shared by all, "min" = min of T and S, guidance.md section 11)', 0.0, 1e6, lo_open=True, allowed='a number > 0, or "min"'),
+    # [formation] keys of several followers (guidance.md section 11); ignored without [[followers]]
+    _k("formation", "min_separation", "float", 15.0, "m", "d_min: least distance between any two vehicles of the formation (leader included), at all times", 0.0, 1e4, lo_open=True),
+    _k("formation", "separation_abort", "float?", None, "m", "below this every follower gets failsafe_action; default: min_separation / 2", 0.0, 1e4, lo_open=True, allowed="a number > 0 and <= min_separation"),
+    _k("formation", "assign", "str", "fixed", "-", "fixed: each follower takes its own slot; auto: followers matched to slots by linear assignment, then separation-checked", choices=("fixed", "auto")),
+    _k("formation", "on_follower_loss", "str", "continue", "-", "a follower lost or leaving GUIDED stops alone (continue) or every follower gets failsafe_action (abort_all)", choices=("continue", "abort_all")),
     # [follower]
     _k("follower", "min_turn_radius", "float", 25.0, "m", "R_min: C_UAV = 1/R_min bounds k [18]", 0.0, 1e5, lo_open=True),
     _k("follower", "stall_speed", "float", 8.0, "m/s", "v_stall: lower speed bound [35]-[38]", 0.0, 200.0),
@@ -107,6 +113,19 @@ KEYS: tuple[Key, ...] = (
     _k("obstacles", "x", "float", None, "m", "obstacle centre, engagement frame", -1e6, 1e6, allowed="a number (required)"),
     _k("obstacles", "y", "float", None, "m", "obstacle centre, engagement frame", -1e6, 1e6, allowed="a number (required)"),
     _k("obstacles", "radius", "float", None, "m", "obstacle radius", 0.0, 1e5, lo_open=True, allowed="a number > 0 (required)"),
+    # [[followers]]: one table per follower of a formation (guidance.md section 11)
+    _k("followers", "sysid", "int", None, "-", "the follower's MAVLink system id (unique, not the leader's); names it in messages", 1, 255, allowed="an integer 1..255 (required)"),
+    _k("followers", "connection", "str?", None, "-", "the follower's pymavlink connection string; default: mavlink.follower (a shared link)", allowed="a pymavlink connection string"),
+    _k("followers", "forward_clearance", "float", None, "m", "f_c of this follower's slot: this far behind the leader", -1e4, 1e4, allowed="a number (required)"),
+    _k("followers", "lateral_clearance", "float", None, "m", "l_c of this follower's slot: this far to the leader's right (negative: left)", -1e4, 1e4, allowed="a number (required)"),
+    _k("followers", "output", "str?", None, "-", "output profile; default: mavlink.output", choices=("velocity", "arduplane")),
+    _k("followers", "min_turn_radius", "float?", None, "m", "R_min of this follower; default: follower.min_turn_radius", 0.0, 1e5, lo_open=True),
+    _k("followers", "stall_speed", "float?", None, "m/s", "v_stall of this follower; default: follower.stall_speed", 0.0, 200.0),
+    _k("followers", "max_speed", "float?", None, "m/s", "maximum speed of this follower; default: follower.max_speed", 0.0, 300.0, lo_open=True),
+    _k("followers", "initial_heading_deg", "float?", None, "deg", "initial heading, clockwise from North; default: follower.initial_heading_deg", -360.0, 360.0),
+    _k("followers", "initial_speed", "float?", None, "m/s", "initial airspeed; default: follower.initial_speed", 0.0, 300.0, lo_open=True),
+    _k("followers", "x0", "float?", None, "m", "offline (plan/simulate): the follower's start along the leader's course, in the frame of [scenario]; default 0 for the first, required for the others", -1e6, 1e6),
+    _k("followers", "y0", "float?", None, "m", "offline (plan/simulate): the follower's start to the left of the leader's course, frame of [scenario]; default 0 for the first, required for the others", -1e6, 1e6),
     # [wind]
     _k("wind", "north", "float", 0.0, "m/s", "wind toward the north (air-mass velocity)", -100.0, 100.0),
     _k("wind", "east", "float", 0.0, "m/s", "wind toward the east (air-mass velocity)", -100.0, 100.0),
@@ -133,8 +152,15 @@ KEYS: tuple[Key, ...] = (
 )
 # fmt: on
 
-SECTIONS = ("scenario", "formation", "follower", "guidance", "obstacles", "wind", "mavlink")
+SECTIONS = (
+    "scenario", "formation", "follower", "guidance", "obstacles", "followers", "wind", "mavlink"
+)
 _BY_PATH = {k.path: k for k in KEYS}
+# Keys of the tables a formation adds; the [formation] table's own slot keys stay the Scenario's.
+_FORMATION_KEYS = ("min_separation", "separation_abort", "assign", "on_follower_loss")
+_REQUIRED = {"obstacles.x", "obstacles.y", "obstacles.radius", "followers.sysid",
+             "followers.forward_clearance", "followers.lateral_clearance"}
+_LIMIT_KEYS = ("min_turn_radius", "stall_speed", "max_speed", "initial_heading_deg", "initial_speed")
 
 
 @dataclass(frozen=True)
@@ -161,10 +187,44 @@ class MavlinkConfig:
 
 
 @dataclass(frozen=True)
+class FollowerConfig:
+    """One `[[followers]]` table: the deployment (sysid, link, output) and the guidance spec.
+
+    x0/y0 are None where the table leaves them out: offline commands require them for every
+    follower but the first (formation_cli says so, exit 2); the service takes starts from
+    telemetry instead.
+    """
+
+    sysid: int
+    connection: str
+    output: str
+    forward_clearance: float
+    lateral_clearance: float
+    limits: FollowerLimits
+    x0: float | None = None
+    y0: float | None = None
+
+    def spec(self) -> FollowerSpec:
+        """The guidance's view (guidance/formation.py), a missing start taken as the origin."""
+        return FollowerSpec(
+            self.sysid,
+            self.forward_clearance,
+            self.lateral_clearance,
+            self.limits,
+            0.0 if self.x0 is None else self.x0,
+            0.0 if self.y0 is None else self.y0,
+        )
+
+
+@dataclass(frozen=True)
 class Config:
     scenario: Scenario
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     source: str = "<defaults>"
+    # Several followers (guidance.md section 11): empty for a one-follower config, whose path
+    # through every command is then exactly the one-follower one.
+    followers: tuple[FollowerConfig, ...] = ()
+    formation: FormationSettings = field(default_factory=FormationSettings)
 
 
 def _check(key: Key, value: Any, where: str) -> Any:
@@ -214,6 +274,7 @@ def from_dict(raw: dict[str, Any], source: str = "<dict>") -> Config:
         if name not in SECTIONS:
             raise ConfigError(name, raw[name], "unknown section; sections: " + ", ".join(SECTIONS))
     sc, fm, fo = _section(raw, "scenario"), _section(raw, "formation"), _section(raw, "follower")
+    fm_multi = {key: fm.pop(key) for key in _FORMATION_KEYS if key in fm}
     gu, wi, mv = _section(raw, "guidance"), _section(raw, "wind"), _section(raw, "mavlink")
     obstacles_raw = raw.get("obstacles", [])
     if not isinstance(obstacles_raw, list):
@@ -252,6 +313,7 @@ def from_dict(raw: dict[str, Any], source: str = "<dict>") -> Config:
         wind_east=wi.get("east", 0.0),
     )
     mavlink = MavlinkConfig(**mv)
+    followers, formation = _formation(raw, fm, fm_multi, follower, guidance, mavlink)
     if mavlink.signing_key is not None:
         from .link.signing import parse_key
 
@@ -261,7 +323,90 @@ def from_dict(raw: dict[str, Any], source: str = "<dict>") -> Config:
             raise ConfigError("mavlink.signing_key", "<hidden>", str(exc)) from None
     elif mavlink.require_signing:
         raise ConfigError("mavlink.require_signing", True, "needs mavlink.signing_key")
-    return Config(scenario=scenario, mavlink=mavlink, source=source)
+    return Config(
+        scenario=scenario, mavlink=mavlink, source=source, followers=followers, formation=formation
+    )
+
+
+def _formation(
+    raw: dict, fm: dict, fm_multi: dict, follower: FollowerLimits, guidance: GuidanceParams,
+    mavlink: MavlinkConfig,
+) -> tuple[tuple[FollowerConfig, ...], FormationSettings]:
+    """`[[followers]]` and the formation keys of `[formation]` (interfaces.md "Several
+    followers"). Without `[[followers]]` the result is empty and nothing else changes."""
+    min_sep = fm_multi.get("min_separation", 15.0)
+    abort = fm_multi.get("separation_abort")
+    if abort is not None and abort > min_sep:
+        raise ConfigError(
+            "formation.separation_abort", abort, f"a number > 0 and <= min_separation = {min_sep:g}"
+        )
+    settings = FormationSettings(
+        engagement_time=fm.get("engagement_time", "min"),
+        min_separation=min_sep,
+        separation_abort=abort,
+        assign=fm_multi.get("assign", "fixed"),
+        on_follower_loss=fm_multi.get("on_follower_loss", "continue"),
+    )
+    if "followers" not in raw:
+        return (), settings
+    tables = raw["followers"]
+    if not isinstance(tables, list) or not tables:
+        raise ConfigError("followers", tables, "an array of tables ([[followers]]), at least one")
+    for key in ("forward_clearance", "lateral_clearance"):
+        if key in fm:
+            raise ConfigError(
+                f"formation.{key}", fm[key], "set per follower in [[followers]] when they are given"
+            )
+    if guidance.k is not None:
+        raise ConfigError(
+            "guidance.k", guidance.k,
+            "not with [[followers]]: each follower's k follows from the shared engagement time",
+        )
+    out: list[FollowerConfig] = []
+    seen: dict[int, int] = {}
+    for i, table in enumerate(tables):
+        where = f"followers[{i}]"
+        if not isinstance(table, dict):
+            raise ConfigError(where, table, "a table with sysid, forward_clearance, lateral_clearance")
+        vals = {}
+        for key, value in table.items():
+            spec = _BY_PATH.get(f"followers.{key}")
+            if spec is None:
+                known = ", ".join(k.name for k in KEYS if k.section == "followers")
+                raise ConfigError(f"{where}.{key}", value, f"unknown key; followers take: {known}")
+            vals[key] = _check(spec, value, f"{where}.{key}")
+        for key in ("sysid", "forward_clearance", "lateral_clearance"):
+            if key not in vals:
+                raise ConfigError(f"{where}.{key}", None, "required")
+        sysid = vals["sysid"]
+        if sysid in seen:
+            raise ConfigError(
+                f"{where}.sysid", sysid, f"unique; followers[{seen[sysid]}] has it already"
+            )
+        if sysid == mavlink.leader_sysid:
+            raise ConfigError(f"{where}.sysid", sysid, "not the leader's (mavlink.leader_sysid)")
+        seen[sysid] = i
+        limits = FollowerLimits(
+            **{k: vals[k] if vals.get(k) is not None else getattr(follower, k) for k in _LIMIT_KEYS}
+        )
+        if limits.max_speed <= limits.stall_speed:
+            raise ConfigError(
+                f"{where}.max_speed", limits.max_speed,
+                f"must exceed stall_speed = {limits.stall_speed:g}",
+            )
+        out.append(
+            FollowerConfig(
+                sysid=sysid,
+                connection=vals.get("connection") or mavlink.follower,
+                output=vals.get("output") or mavlink.output,
+                forward_clearance=vals["forward_clearance"],
+                lateral_clearance=vals["lateral_clearance"],
+                limits=limits,
+                x0=vals.get("x0"),
+                y0=vals.get("y0"),
+            )
+        )
+    return tuple(out), settings
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
@@ -286,7 +431,7 @@ def reference_markdown() -> str:
     """The README's configuration reference, generated from KEYS."""
     lines = []
     for section in SECTIONS:
-        header = f"[[{section}]]" if section == "obstacles" else f"[{section}]"
+        header = f"[[{section}]]" if section in ("obstacles", "followers") else f"[{section}]"
         lines += [
             f"#### `{header}`",
             "",
@@ -298,7 +443,7 @@ def reference_markdown() -> str:
                 continue
             default = (
                 "required"
-                if k.default is None and section == "obstacles"
+                if k.default is None and k.path in _REQUIRED
                 else ("unset" if k.default is None else repr(k.default).replace("'", '"'))
             )
             if isinstance(k.default, bool):

@@ -4,6 +4,7 @@ import dataclasses
 from pathlib import Path
 
 from companion.config import KEYS, MavlinkConfig, from_dict, reference_markdown
+from companion.guidance.formation import FormationSettings
 from companion.guidance.scenario import FollowerLimits, GuidanceParams, Scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,6 +23,8 @@ def test_key_defaults_equal_the_dataclass_defaults():
         cls = owners.get(key.section)
         if cls is None:
             continue
+        if key.section == "formation" and key.name not in _defaults(Scenario):
+            cls = FormationSettings  # the keys of several followers (guidance.md section 11)
         assert _defaults(cls)[key.name] == key.default, key.path
 
 

@@ -1,0 +1,204 @@
+"""Separation of a formation's vehicles over sampled trajectories (guidance.md section 11).
+
+A pure function of positions at common time samples: which pair came closest, when, where and
+how close, and when each pair first breached the limit. It serves the planner (over the
+planned ideal trajectories), the offline simulation (over the simulated tracks) and the live
+monitor (over one telemetry instant: a single sample per vehicle).
+
+Like Skybrush Studio's safety check (studio-blender, sbstudio/model/safety_check.py:
+`SafetyCheckResult.closest_pair` and `min_distance`), the answer names the closest pair; unlike
+it, every pair's own minimum and first breach are kept, so that a refusal can name the
+binding pair and a flight report can list them all.
+
+Positions are planar (x, y) in one common frame, metres; altitude is outside the method.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Track:
+    """One vehicle's positions at the common sample times (arrays of equal length)."""
+
+    name: str
+    x: np.ndarray
+    y: np.ndarray
+
+
+@dataclass(frozen=True)
+class PairSeparation:
+    """A pair's closest approach: distance (m), time (s), place (midpoint, m), first breach."""
+
+    a: str
+    b: str
+    distance: float
+    time: float
+    x: float
+    y: float
+    first_breach: float | None  # first sample time below the limit; None if never
+
+    @property
+    def pair(self) -> tuple[str, str]:
+        return (self.a, self.b)
+
+    def describe(self) -> str:
+        return (
+            f"{self.a} and {self.b} come within {self.distance:.2f} m at t = {self.time:.2f} s "
+            f"near ({self.x:.1f}, {self.y:.1f}) m"
+        )
+
+
+@dataclass(frozen=True)
+class SeparationReport:
+    """Every pair's closest approach against the limit `min_separation`."""
+
+    pairs: tuple[PairSeparation, ...]
+    min_separation: float
+
+    @property
+    def closest(self) -> PairSeparation | None:
+        return min(self.pairs, key=lambda p: p.distance) if self.pairs else None
+
+    @property
+    def distance(self) -> float:
+        """The smallest separation of any pair (inf with fewer than two vehicles)."""
+        c = self.closest
+        return math.inf if c is None else c.distance
+
+    @property
+    def ok(self) -> bool:
+        return self.distance >= self.min_separation
+
+    @property
+    def breaches(self) -> tuple[PairSeparation, ...]:
+        """The pairs below the limit, closest first."""
+        return tuple(
+            sorted(
+                (p for p in self.pairs if p.distance < self.min_separation),
+                key=lambda p: p.distance,
+            )
+        )
+
+    def to_json(self) -> dict:
+        c = self.closest
+        return {
+            "distance": None if c is None else c.distance,
+            "pair": None if c is None else [c.a, c.b],
+            "time": None if c is None else c.time,
+            "place": None if c is None else [c.x, c.y],
+            "limit": self.min_separation,
+            "ok": self.ok,
+            "pairs": [
+                {
+                    "pair": [p.a, p.b],
+                    "distance": p.distance,
+                    "time": p.time,
+                    "place": [p.x, p.y],
+                    "first_breach": p.first_breach,
+                }
+                for p in self.pairs
+            ],
+        }
+
+
+def pair_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index arrays (i, j), i < j, of every unordered pair of n vehicles."""
+    i, j = np.triu_indices(n, k=1)
+    return i, j
+
+
+def pair_distances(tracks: Sequence[Track]) -> np.ndarray:
+    """Distance of every pair (rows in pair_indices order) at every sample: shape (pairs, n)."""
+    x = np.vstack([np.asarray(tr.x, dtype=float) for tr in tracks])
+    y = np.vstack([np.asarray(tr.y, dtype=float) for tr in tracks])
+    i, j = pair_indices(len(tracks))
+    return np.hypot(x[i] - x[j], y[i] - y[j])
+
+
+def _refine(t: np.ndarray, d2: np.ndarray, k: int) -> tuple[float, float, float]:
+    """Minimum of a sampled smooth d^2 near sample k by the parabola through k-1, k, k+1.
+
+    Returns (time, d^2, fraction of the way from sample k toward the vertex's side). The vertex
+    is kept inside [t[k-1], t[k+1]] and never above the sampled minimum: sampled distances
+    bound the true minimum from above, the parabola only tightens that bound.
+    """
+    n = len(t)
+    if n < 3 or k == 0 or k == n - 1:
+        return float(t[k]), float(d2[k]), 0.0
+    t0, t1, t2 = t[k - 1], t[k], t[k + 1]
+    f0, f1, f2 = d2[k - 1], d2[k], d2[k + 1]
+    denom = (t1 - t0) * (f1 - f2) - (t1 - t2) * (f1 - f0)
+    if denom == 0.0:
+        return float(t1), float(f1), 0.0
+    tv = t1 - 0.5 * ((t1 - t0) ** 2 * (f1 - f2) - (t1 - t2) ** 2 * (f1 - f0)) / denom
+    tv = min(max(tv, t0), t2)
+    # Lagrange value of the parabola at tv.
+    fv = (
+        f0 * (tv - t1) * (tv - t2) / ((t0 - t1) * (t0 - t2))
+        + f1 * (tv - t0) * (tv - t2) / ((t1 - t0) * (t1 - t2))
+        + f2 * (tv - t0) * (tv - t1) / ((t2 - t0) * (t2 - t1))
+    )
+    return float(tv), float(min(max(fv, 0.0), f1)), float(tv - t1)
+
+
+def separation(
+    t: np.ndarray, tracks: Sequence[Track], min_separation: float, refine: bool = True
+) -> SeparationReport:
+    """Closest approach of every pair of `tracks` sampled at times `t` (guidance.md section 11).
+
+    d_ij = min_t |p_i(t) - p_j(t)|. With `refine`, each pair's minimum is sharpened by a
+    parabola through the three samples around it (d^2 is smooth in t for smooth tracks), so a
+    coarse grid does not overstate the separation; the place is interpolated at that time.
+    With one sample (a live telemetry instant) it is simply the distances at that instant.
+    """
+    t = np.asarray(t, dtype=float)
+    names = [tr.name for tr in tracks]
+    if len(set(names)) != len(names):
+        raise ValueError(f"track names must be unique: {names}")
+    if len(tracks) < 2:
+        return SeparationReport((), min_separation)
+    x = np.vstack([np.asarray(tr.x, dtype=float) for tr in tracks])
+    y = np.vstack([np.asarray(tr.y, dtype=float) for tr in tracks])
+    if x.shape[1] != t.shape[0] or y.shape != x.shape:
+        raise ValueError("every track needs one position per sample time")
+    ii, jj = pair_indices(len(tracks))
+    dx, dy = x[ii] - x[jj], y[ii] - y[jj]
+    d2 = dx * dx + dy * dy
+    kmin = np.argmin(d2, axis=1)
+    below = d2 < min_separation * min_separation
+    pairs = []
+    for p, (i, j) in enumerate(zip(ii, jj, strict=True)):
+        k = int(kmin[p])
+        if refine:
+            tm, dm2, _ = _refine(t, d2[p], k)
+        else:
+            tm, dm2 = float(t[k]), float(d2[p, k])
+        mx = (
+            float(np.interp(tm, t, 0.5 * (x[i] + x[j])))
+            if len(t) > 1
+            else 0.5 * (x[i, 0] + x[j, 0])
+        )
+        my = (
+            float(np.interp(tm, t, 0.5 * (y[i] + y[j])))
+            if len(t) > 1
+            else 0.5 * (y[i, 0] + y[j, 0])
+        )
+        hits = np.nonzero(below[p])[0]
+        pairs.append(
+            PairSeparation(
+                names[i],
+                names[j],
+                math.sqrt(dm2),
+                tm,
+                float(mx),
+                float(my),
+                float(t[hits[0]]) if hits.size else None,
+            )
+        )
+    return SeparationReport(tuple(pairs), min_separation)
