@@ -151,6 +151,8 @@ def _load_plan(args) -> tuple[Config, Any]:
 
 
 def cmd_plan(args) -> int:
+    if (formation := _formation(args)) is not None:  # [[followers]]: guidance.md section 11
+        return formation.plan(args)
     _, plan = _load_plan(args)
     if args.json:
         print(json.dumps(plan_json(plan)))
@@ -172,6 +174,13 @@ def cmd_plan(args) -> int:
         print(f"companion plan: {plan.refusal}", file=sys.stderr)
         return EXIT_INFEASIBLE
     return EXIT_OK
+
+
+def _formation(args):
+    """formation_cli when the config has [[followers]], else None (the one-follower path)."""
+    from . import formation_cli
+
+    return formation_cli if formation_cli.is_formation(args.config) else None
 
 
 def result_line(summary: dict[str, Any]) -> str:
@@ -197,6 +206,8 @@ def result_line(summary: dict[str, Any]) -> str:
 
 
 def cmd_simulate(args) -> int:
+    if (formation := _formation(args)) is not None:  # [[followers]]: guidance.md section 11
+        return formation.simulate(args)
     from .simulate import simulate
 
     cfg, plan = _load_plan(args)

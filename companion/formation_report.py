@@ -1,0 +1,170 @@
+"""Figures (PNG) of a formation (guidance.md section 11), planned or simulated.
+
+Drawn in the formation frame (X along the leader's course, Y to its left; the first follower's
+start frame offline), with report.py's conventions: matplotlib's object-oriented API on the
+Agg canvas, imported lazily, nothing registered with pyplot.
+
+- formation_tracks.png: every follower's track with its track line and its slot at arrival,
+  the leader's track, the starts and any obstacle; right panel: the join, zoomed;
+- formation_separation.png: the separation of every pair over time (follower pairs solid,
+  follower-leader pairs dashed) with min_separation and separation_abort marked, and the
+  closest approach annotated;
+- formation_closing.png: each follower's closing distance to its slot (log scale), t_f marked.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .report import LEADER, WIDE, _draw_obstacles, _figure, _save, _title
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from .formation_cli import FormationTracks
+    from .guidance.formation import FormationPlan
+
+
+def _context(fplan: FormationPlan, tracks: FormationTracks) -> str:
+    st = fplan.settings
+    return (
+        f"{tracks.label}: {len(fplan.followers)} followers, t_f = {fplan.engagement_time:.2f} s, "
+        f"min_separation {st.min_separation:g} m, assign = {st.assign}"
+    )
+
+
+# Follower colours: the leader is blue, so blue stays out of the cycle.
+COLOURS = (
+    "tab:red",
+    "tab:green",
+    "tab:purple",
+    "tab:orange",
+    "tab:brown",
+    "tab:pink",
+    "tab:olive",
+    "tab:cyan",
+    "black",
+)
+
+
+def _colour(i: int) -> str:
+    return COLOURS[i % len(COLOURS)]
+
+
+def _tracks_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks) -> Path:
+    fig, (ax, zoom) = _figure(WIDE, 1, 2)
+    t_f = fplan.engagement_time
+    # the join: up to when the last follower is within 1 m of its slot (or t_f / 2)
+    within = [np.nonzero(f.closing_distance < 1.0)[0] for f in tracks.followers]
+    k_end = max((int(w[0]) if w.size else len(tracks.t) - 1) for w in within)
+    k_end = max(k_end, int(np.searchsorted(tracks.t, 0.5 * t_f)))
+    for a, upto in ((ax, len(tracks.t)), (zoom, k_end + 1)):
+        a.plot(tracks.leader_x[:upto], tracks.leader_y[:upto], color=LEADER, lw=1.6, label="leader")
+        for i, f in enumerate(tracks.followers):
+            c = _colour(i)
+            a.plot(f.x[:upto], f.y[:upto], color=c, lw=1.3, label=f.name)
+            a.axhline(f.slot_y, color=c, ls="-.", lw=0.7, alpha=0.6)
+            a.plot(*f.start, marker="o", color=c, ms=5)
+        _draw_obstacles(a, _obstacles(fplan), legend=a is ax)
+        a.set_xlabel("X along the leader's course (m)")
+        a.set_ylabel("Y to the leader's left (m)")
+    for i, f in enumerate(tracks.followers):
+        ax.plot(*f.slot_at_arrival, marker="s", mfc="none", color=_colour(i), ms=8)
+    ax.plot([], [], ls="-.", color="0.4", lw=0.7, label="track lines y = y_l0 - l_c")
+    ax.plot([], [], ls="none", marker="s", mfc="none", color="0.3", label="slots at t_f")
+    ax.plot([], [], ls="none", marker="o", color="0.3", label="starts")
+    zoom.set_title("the join", fontsize=8.5)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.0, -0.13), ncols=5, borderaxespad=0.0)
+    _title(ax, "Formation: every track, its track line and its slot", _context(fplan, tracks))
+    return _save(fig, out / "formation_tracks.png")
+
+
+def _obstacles(fplan: FormationPlan):
+    """The obstacles in the formation frame (each follower's scenario has them shifted)."""
+    from .guidance.obstacles import Obstacle
+
+    fp = fplan.followers[0]
+    return tuple(
+        Obstacle(o.x + fp.spec.x0, o.y + fp.spec.y0, o.radius) for o in fp.plan.scenario.obstacles
+    )
+
+
+def _separation_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks) -> Path:
+    from .guidance.separation import pair_distances, pair_indices
+
+    fig, ax = _figure()
+    vehicles = tracks.tracks()
+    d = pair_distances(vehicles)
+    ii, jj = pair_indices(len(vehicles))
+    for p, (i, j) in enumerate(zip(ii, jj, strict=True)):
+        leader_pair = i == 0
+        ax.plot(
+            tracks.t,
+            d[p],
+            lw=1.0,
+            ls="--" if leader_pair else "-",
+            color="0.55" if leader_pair else _colour(p),
+            label=f"{vehicles[i].name} / {vehicles[j].name}",
+        )
+    st = fplan.settings
+    ax.axhline(
+        st.min_separation, color="tab:red", lw=1.4, label=f"min_separation {st.min_separation:g} m"
+    )
+    ax.axhline(
+        st.abort_distance,
+        color="black",
+        lw=1.0,
+        ls=":",
+        label=f"separation_abort {st.abort_distance:g} m",
+    )
+    ax.axvline(fplan.engagement_time, color="0.3", lw=0.8, ls=":", label="t_f")
+    c = tracks.separation.closest
+    if c is not None:
+        ax.plot(c.time, c.distance, marker="v", color="black", ms=7)
+        ax.annotate(
+            f"closest: {c.a} / {c.b}\n{c.distance:.2f} m at t = {c.time:.2f} s",
+            (c.time, c.distance),
+            xytext=(8, 14),
+            textcoords="offset points",
+            fontsize=7.5,
+        )
+    # every pair's final (slot) separation in view, and the limits well above the axis
+    ax.set_ylim(0.0, max(3.0 * st.min_separation, 1.15 * float(np.max(d[:, -1]))))
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("separation (m)")
+    ax.legend(fontsize=6.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    _title(ax, "Separation of every pair", _context(fplan, tracks))
+    return _save(fig, out / "formation_separation.png")
+
+
+def _closing_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks) -> Path:
+    fig, ax = _figure()
+    for i, f in enumerate(tracks.followers):
+        ax.semilogy(
+            tracks.t,
+            np.maximum(f.closing_distance, 1e-4),
+            color=_colour(i),
+            lw=1.2,
+            label=f"{f.name}" + ("" if f.arrival is None else f" (arrives {f.arrival:.2f} s)"),
+        )
+    eps = fplan.followers[0].plan.scenario.guidance.position_tolerance
+    ax.axhline(eps, color="0.3", lw=0.8, ls="--", label=f"position tolerance {eps:g} m")
+    ax.axvline(fplan.engagement_time, color="0.3", lw=0.8, ls=":", label="t_f")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("closing distance to the slot (m)")
+    ax.legend(fontsize=7.5)
+    _title(ax, "Each follower's closing distance", _context(fplan, tracks))
+    return _save(fig, out / "formation_closing.png")
+
+
+def write_formation_figures(
+    out_dir: Path, fplan: FormationPlan, tracks: FormationTracks
+) -> list[Path]:
+    """The three formation figures into out_dir (created); returns their paths."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return [
+        _tracks_figure(out_dir, fplan, tracks),
+        _separation_figure(out_dir, fplan, tracks),
+        _closing_figure(out_dir, fplan, tracks),
+    ]
