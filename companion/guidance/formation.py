@@ -451,19 +451,16 @@ def plan_formation(
         )
     if st.assign == "fixed":
         return _evaluate(planner, identity, 1, refused)
-    # auto: cost = planned path length at a reference t_f feasible for that follower in that slot.
+    # auto: cost = planned path length at one reference t_f, infinite where that follower in
+    # that slot cannot make it (guidance.md section 11).
     req = st.engagement_time
-    lowers = [
-        planner.plan(i, j, req).feasible_engagement_time.lower for i in range(n) for j in range(n)
-    ]
-    finite = [v for v in lowers if math.isfinite(v)]
-    t_ref = (max(finite) if finite else math.nan) if req == "min" else float(req)
+    sets = [[planner.plan(i, j, req).feasible_engagement_time for j in range(n)] for i in range(n)]
+    t_ref = float(req) if req != "min" else _earliest_assignable(sets)
     cost = np.full((n, n), BIG)
     for i in range(n):
         for j in range(n):
-            p = planner.plan(i, j, req)
-            if math.isfinite(t_ref) and p.feasible_engagement_time.contains(t_ref):
-                cost[i, j] = path_length(p, t_ref)
+            if math.isfinite(t_ref) and sets[i][j].contains(t_ref):
+                cost[i, j] = path_length(planner.plan(i, j, req), t_ref)
     first: FormationPlan | None = None
     tried = 0
     for assignment, _total in ranked_assignments(cost):
@@ -485,6 +482,21 @@ def plan_formation(
         assignments_tried=tried,
         refusal=f'{first.refusal} (best of {tried} assignments tried by assign = "auto")',
     )
+
+
+def _earliest_assignable(sets: list[list[IntervalSet]]) -> float:
+    """For "min": the earliest t_f at which some assignment has every follower able to make
+    its slot (a perfect matching on "t_f in T_ij"); the assignment's costs are taken there.
+    Candidates are the ends of every T_ij's intervals, in increasing order; nan if none."""
+    n = len(sets)
+    ends = sorted({lo for row in sets for t in row for lo, _ in t.intervals})
+    for t in ends:
+        ok = np.array(
+            [[0.0 if sets[i][j].contains(t) else BIG for j in range(n)] for i in range(n)]
+        )
+        if _solve(ok) is not None:
+            return t
+    return math.nan
 
 
 def _evaluate(planner: _Planner, assignment: tuple[int, ...], tried: int, refused) -> FormationPlan:

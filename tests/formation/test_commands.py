@@ -137,3 +137,18 @@ def test_forced_crossing_flight_shows_the_closest_approach_below_min_separation(
 def test_formation_rejects_lee_guidance_exit_2():
     p = companion("simulate", CONFIGS / "v4.toml", "--guidance", "lee")
     assert p.returncode == 2 and "--guidance" in p.stderr
+
+
+@pytest.mark.parametrize("t_f", ["100", "min"])
+def test_eight_followers_plan_feasible_fixed_and_auto(t_f, tmp_path):
+    text = (CONFIGS / "v8.toml").read_text()
+    for assign in ("fixed", "auto"):
+        path = tmp_path / f"v8-{assign}.toml"
+        path.write_text(text.replace('assign = "fixed"', f'assign = "{assign}"'))
+        p = companion("plan", path, "--engagement-time", t_f, "--json")
+        assert p.returncode == 0, p.stderr
+        out = _json(p)
+        assert len(out["followers"]) == 8
+        fm = out["formation"]
+        assert fm["min_separation"]["distance"] >= 15.0
+        assert [a["slot"] for a in fm["assignment"]] == list(range(8))  # the V is already best
