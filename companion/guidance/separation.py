@@ -16,7 +16,7 @@ Positions are planar (x, y) in one common frame, metres; altitude is outside the
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -202,3 +202,12 @@ def separation(
             )
         )
     return SeparationReport(tuple(pairs), min_separation)
+
+
+def separation_at(
+    t: float, positions: Mapping[str, tuple[float, float]], min_separation: float
+) -> SeparationReport:
+    """The separation of every pair at one instant (a live telemetry sample per vehicle, all
+    at the same time t): the in-flight monitor of guidance.md section 11."""
+    tracks = [Track(name, np.array([p[0]]), np.array([p[1]])) for name, p in positions.items()]
+    return separation(np.array([float(t)]), tracks, min_separation, refine=False)

@@ -21,7 +21,7 @@ from companion.guidance.formation import (
 )
 from companion.guidance.plan import make_plan
 from companion.guidance.scenario import FollowerLimits
-from companion.guidance.separation import Track, separation
+from companion.guidance.separation import Track, separation, separation_at
 from companion.simulate import simulate_ideal
 
 from .conftest import CONFIGS, ROOT
@@ -118,7 +118,7 @@ def test_separation_set_boundary_is_where_the_closest_approach_meets_d_min():
     s = FormationSettings(engagement_time="min", min_separation=15.0)
     fplan = plan_formation(base, specs, s)
     assert fplan.feasible
-    (lo, hi), = fplan.separation_feasible.intervals
+    ((lo, hi),) = fplan.separation_feasible.intervals
     assert lo == pytest.approx(fplan.common_set.lower)
     assert hi < fplan.separation_window[1]  # a boundary inside T, found by bisection
     # on either side of the boundary the independent brute force agrees with S
@@ -221,13 +221,46 @@ def test_closest_approach_of_straight_tracks_matches_the_closed_form():
 
 def test_one_sample_is_a_live_instant():
     t = np.array([12.0])
-    tracks = [Track("leader", np.array([0.0]), np.array([0.0])),
-              Track("follower 2", np.array([3.0]), np.array([4.0])),
-              Track("follower 3", np.array([30.0]), np.array([40.0]))]
+    tracks = [
+        Track("leader", np.array([0.0]), np.array([0.0])),
+        Track("follower 2", np.array([3.0]), np.array([4.0])),
+        Track("follower 3", np.array([30.0]), np.array([40.0])),
+    ]
     rep = separation(t, tracks, 10.0)
     assert [round(p.distance, 12) for p in rep.pairs] == [5.0, 50.0, 45.0]
     assert rep.closest.pair == ("leader", "follower 2") and rep.closest.time == 12.0
     assert rep.closest.first_breach == 12.0 and not rep.ok
+
+
+def test_separation_at_one_instant_names_the_pair():
+    rep = separation_at(
+        3.5,
+        {"leader": (0.0, 0.0), "follower 2": (-20.0, -20.0), "follower 3": (-28.0, -26.0)},
+        15.0,
+    )
+    assert rep.closest.pair == ("follower 2", "follower 3")
+    assert rep.closest.distance == pytest.approx(10.0) and rep.closest.time == 3.5
+    assert [b.pair for b in rep.breaches] == [("follower 2", "follower 3")]
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    by=st.floats(120.0, 260.0),
+    bx=st.floats(-45.0, 0.0),
+    t_f=st.floats(50.0, 120.0),
+)
+def test_planned_closest_approach_matches_an_independent_brute_force(by, bx, t_f):
+    """The planner's d_ij (0.05 s samples, refined) against simulate_ideal's traces at 5 ms."""
+    base = load(ROOT / "configs/paper/case2.toml").scenario
+    specs = _two(bx, by)
+    fplan = plan_formation(
+        base, specs, FormationSettings(engagement_time=t_f, check_separation=False)
+    )
+    if not fplan.feasible:  # outside T for this geometry: nothing to compare
+        return
+    assert fplan.planned_separation.distance == pytest.approx(
+        _brute_min(None, specs, base, t_f), abs=0.01
+    )
 
 
 def test_fewer_than_two_vehicles_is_trivially_separated():
