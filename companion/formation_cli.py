@@ -130,6 +130,7 @@ class FormationTracks:
     leader_y: np.ndarray
     followers: tuple[FollowerTrack, ...]
     separation: SeparationReport
+    engagement_time: float  # the planned t_f these tracks fly
 
     def tracks(self) -> list[Track]:
         return [Track(LEADER, self.leader_x, self.leader_y)] + [
@@ -143,10 +144,11 @@ def _slot_xy(fp, leader, t):
 
 
 def formation_tracks(fplan: FormationPlan, dt: float = 0.05) -> FormationTracks:
-    """The planned ideal trajectories (what S was computed from) at the chosen t_f."""
-    t_f = fplan.engagement_time
+    """The planned ideal trajectories (what S was computed from) at the chosen t_f, or for a
+    plan refused on separation, at the t_f it was refused for (to show the conflict)."""
+    t_f = fplan.checked_engagement_time
     if t_f is None:
-        raise ValueError("formation_tracks needs a feasible formation plan")
+        raise ValueError("formation_tracks needs a plan whose separation was checked")
     leader = fplan.leader
     t = np.linspace(
         0.0, t_f + fplan.settings.hold, int(math.ceil((t_f + fplan.settings.hold) / dt)) + 1
@@ -168,9 +170,8 @@ def formation_tracks(fplan: FormationPlan, dt: float = 0.05) -> FormationTracks:
                 t_f,
             )
         )
-    out = FormationTracks(
-        "planned (ideal)", t, leader.x(t), np.full_like(t, leader.y0), tuple(rows), None
-    )
+    label = "planned (ideal)" if fplan.feasible else "planned (ideal), REFUSED"
+    out = FormationTracks(label, t, leader.x(t), np.full_like(t, leader.y0), tuple(rows), None, t_f)
     return replace(out, separation=separation(t, out.tracks(), fplan.settings.min_separation))
 
 
@@ -224,7 +225,9 @@ def simulate_formation(
                 r.engagement_time_actual,
             )
         )
-    tracks = FormationTracks(model, t, leader.x(t), np.full_like(t, leader.y0), tuple(rows), None)
+    tracks = FormationTracks(
+        model, t, leader.x(t), np.full_like(t, leader.y0), tuple(rows), None, fplan.engagement_time
+    )
     tracks = replace(
         tracks, separation=separation(t, tracks.tracks(), fplan.settings.min_separation)
     )
@@ -385,7 +388,7 @@ def plan(args) -> int:
         print(json.dumps(plan_output(fplan)))
     else:
         print(plan_text(fplan))
-    if getattr(args, "plot", None) and fplan.feasible:
+    if getattr(args, "plot", None) and fplan.checked_engagement_time is not None:
         from .formation_report import write_formation_figures
 
         files = write_formation_figures(Path(args.plot), fplan, formation_tracks(fplan))

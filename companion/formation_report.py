@@ -29,7 +29,7 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 def _context(fplan: FormationPlan, tracks: FormationTracks) -> str:
     st = fplan.settings
     return (
-        f"{tracks.label}: {len(fplan.followers)} followers, t_f = {fplan.engagement_time:.2f} s, "
+        f"{tracks.label}: {len(fplan.followers)} followers, t_f = {tracks.engagement_time:.2f} s, "
         f"min_separation {st.min_separation:g} m, assign = {st.assign}"
     )
 
@@ -47,6 +47,9 @@ COLOURS = (
     "black",
 )
 
+# Pair colours: black is the limits', grey the follower-leader pairs'.
+PAIR_COLOURS = COLOURS[:-1] + ("tab:blue", "gold", "darkred", "teal", "navy", "lime")
+
 
 def _colour(i: int) -> str:
     return COLOURS[i % len(COLOURS)]
@@ -54,7 +57,7 @@ def _colour(i: int) -> str:
 
 def _tracks_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks) -> Path:
     fig, (ax, zoom) = _figure(WIDE, 1, 2)
-    t_f = fplan.engagement_time
+    t_f = tracks.engagement_time
     # the join: up to when the last follower is within 1 m of its slot (or t_f / 2)
     within = [np.nonzero(f.closing_distance < 1.0)[0] for f in tracks.followers]
     k_end = max((int(w[0]) if w.size else len(tracks.t) - 1) for w in within)
@@ -104,12 +107,12 @@ def _separation_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks)
             d[p],
             lw=1.0,
             ls="--" if leader_pair else "-",
-            color="0.55" if leader_pair else _colour(p),
+            color="0.55" if leader_pair else PAIR_COLOURS[p % len(PAIR_COLOURS)],
             label=f"{vehicles[i].name} / {vehicles[j].name}",
         )
     st = fplan.settings
     ax.axhline(
-        st.min_separation, color="tab:red", lw=1.4, label=f"min_separation {st.min_separation:g} m"
+        st.min_separation, color="black", lw=1.8, label=f"min_separation {st.min_separation:g} m"
     )
     ax.axhline(
         st.abort_distance,
@@ -118,7 +121,7 @@ def _separation_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks)
         ls=":",
         label=f"separation_abort {st.abort_distance:g} m",
     )
-    ax.axvline(fplan.engagement_time, color="0.3", lw=0.8, ls=":", label="t_f")
+    ax.axvline(tracks.engagement_time, color="0.3", lw=0.8, ls=":", label="t_f")
     c = tracks.separation.closest
     if c is not None:
         ax.plot(c.time, c.distance, marker="v", color="black", ms=7)
@@ -128,6 +131,7 @@ def _separation_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks)
             xytext=(8, 14),
             textcoords="offset points",
             fontsize=7.5,
+            bbox={"boxstyle": "round", "fc": "white", "ec": "0.6", "alpha": 0.9},
         )
     # every pair's final (slot) separation in view, and the limits well above the axis
     ax.set_ylim(0.0, max(3.0 * st.min_separation, 1.15 * float(np.max(d[:, -1]))))
@@ -150,7 +154,7 @@ def _closing_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks) ->
         )
     eps = fplan.followers[0].plan.scenario.guidance.position_tolerance
     ax.axhline(eps, color="0.3", lw=0.8, ls="--", label=f"position tolerance {eps:g} m")
-    ax.axvline(fplan.engagement_time, color="0.3", lw=0.8, ls=":", label="t_f")
+    ax.axvline(tracks.engagement_time, color="0.3", lw=0.8, ls=":", label="t_f")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("closing distance to the slot (m)")
     ax.legend(fontsize=7.5)

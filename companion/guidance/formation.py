@@ -124,6 +124,8 @@ class FormationPlan:
     refusal: str | None
     binding: tuple[str, ...] = ()  # the binding follower, or the pair
     warnings: tuple[str, ...] = ()
+    # the t_f planned_separation was computed for (the chosen one, or the refused one)
+    checked_engagement_time: float | None = None
 
     @property
     def arrival_spread_s(self) -> float | None:
@@ -440,6 +442,7 @@ def plan_formation(
             feasible=False,
             refusal=reason,
             binding=tuple(binding),
+            checked_engagement_time=kw.get("checked"),
         )
 
     if not slots.ok:
@@ -559,6 +562,7 @@ def _evaluate(planner: _Planner, assignment: tuple[int, ...], tried: int, refuse
                 f"{st.min_separation:g} m apart; at t_f = {t_probe:.2f} s {_describe_pair(rep)}",
                 rep.closest.pair,
                 planned=rep,
+                checked=t_probe,
                 **ctx,
             )
         t_f = achievable.lower
@@ -571,6 +575,7 @@ def _evaluate(planner: _Planner, assignment: tuple[int, ...], tried: int, refuse
             f"{_describe_pair(rep)}; separation-feasible t_f: {achievable.describe(' s')}",
             rep.closest.pair,
             planned=rep,
+            checked=t_f,
             **ctx,
         )
     finals = tuple(
@@ -605,6 +610,7 @@ def _evaluate(planner: _Planner, assignment: tuple[int, ...], tried: int, refuse
         feasible=True,
         refusal=None,
         warnings=warnings,
+        checked_engagement_time=t_f,
     )
 
 

@@ -152,3 +152,15 @@ def test_eight_followers_plan_feasible_fixed_and_auto(t_f, tmp_path):
         fm = out["formation"]
         assert fm["min_separation"]["distance"] >= 15.0
         assert [a["slot"] for a in fm["assignment"]] == list(range(8))  # the V is already best
+
+
+def test_refused_crossing_is_still_drawn_at_the_refused_time(tmp_path):
+    p = companion("plan", CONFIGS / "crossing.toml", "--plot", tmp_path)
+    assert p.returncode == 3
+    assert (tmp_path / "formation_separation.png").stat().st_size > 10_000
+    cfg = load(CONFIGS / "crossing.toml")
+    refused = plan_formation(cfg.scenario, specs_of(cfg), cfg.formation)
+    tracks = formation_tracks(refused)  # what the figure draws
+    assert tracks.engagement_time == 100.0
+    assert tracks.separation.closest.pair == ("follower 2", "follower 4")
+    assert tracks.separation.distance < 1.0
