@@ -121,30 +121,45 @@ def pair_distances(tracks: Sequence[Track]) -> np.ndarray:
     return np.hypot(x[i] - x[j], y[i] - y[j])
 
 
-def _refine(t: np.ndarray, d2: np.ndarray, k: int) -> tuple[float, float, float]:
-    """Minimum of a sampled smooth d^2 near sample k by the parabola through k-1, k, k+1.
+def _refine(t: np.ndarray, d2: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's minimum of a sampled smooth d^2 near its sample k, by the parabola through
+    three samples around it (all rows at once). Returns (time, d^2) per row.
 
-    Returns (time, d^2, fraction of the way from sample k toward the vertex's side). The vertex
-    is kept inside [t[k-1], t[k+1]] and never above the sampled minimum: sampled distances
-    bound the true minimum from above, the parabola only tightens that bound.
+    The stencil is k-1, k, k+1, moved inward at the ends of the samples (a minimum between the
+    first two samples shows as k = 0). The vertex is used only where the parabola is convex,
+    kept inside the stencil, and never above the sampled minimum: sampled distances bound the
+    true minimum from above, the parabola only tightens that bound.
     """
     n = len(t)
-    if n < 3 or k == 0 or k == n - 1:
-        return float(t[k]), float(d2[k]), 0.0
-    t0, t1, t2 = t[k - 1], t[k], t[k + 1]
-    f0, f1, f2 = d2[k - 1], d2[k], d2[k + 1]
-    denom = (t1 - t0) * (f1 - f2) - (t1 - t2) * (f1 - f0)
-    if denom == 0.0:
-        return float(t1), float(f1), 0.0
-    tv = t1 - 0.5 * ((t1 - t0) ** 2 * (f1 - f2) - (t1 - t2) ** 2 * (f1 - f0)) / denom
-    tv = min(max(tv, t0), t2)
-    # Lagrange value of the parabola at tv.
-    fv = (
-        f0 * (tv - t1) * (tv - t2) / ((t0 - t1) * (t0 - t2))
-        + f1 * (tv - t0) * (tv - t2) / ((t1 - t0) * (t1 - t2))
-        + f2 * (tv - t0) * (tv - t1) / ((t2 - t0) * (t2 - t1))
-    )
-    return float(tv), float(min(max(fv, 0.0), f1)), float(tv - t1)
+    rows = np.arange(d2.shape[0])
+    f_min, t_min = d2[rows, k], t[k]
+    if n < 3:
+        return t_min, f_min
+    c = np.clip(k, 1, n - 2)
+    t0, t1, t2 = t[c - 1], t[c], t[c + 1]
+    f0, f1, f2 = d2[rows, c - 1], d2[rows, c], d2[rows, c + 1]
+    # Newton form: p(s) = f0 + g01 (s - t0) + h (s - t0)(s - t1), h the second divided difference
+    g01 = (f1 - f0) / (t1 - t0)
+    g12 = (f2 - f1) / (t2 - t1)
+    h = (g12 - g01) / (t2 - t0)
+    convex = h > 0.0
+    safe_h = np.where(convex, h, 1.0)
+    tv = np.clip(0.5 * (t0 + t1) - g01 / (2.0 * safe_h), t0, t2)
+    fv = f0 + g01 * (tv - t0) + h * (tv - t0) * (tv - t1)
+    use = convex & (fv < f_min)
+    return np.where(use, tv, t_min), np.where(use, np.maximum(fv, 0.0), f_min)
+
+
+def _at(t: np.ndarray, v: np.ndarray, tv: np.ndarray) -> np.ndarray:
+    """Row-wise linear interpolation of v (rows x samples) at one time per row."""
+    n = len(t)
+    if n == 1:
+        return v[:, 0]
+    j = np.clip(np.searchsorted(t, tv, side="right") - 1, 0, n - 2)
+    rows = np.arange(v.shape[0])
+    span = t[j + 1] - t[j]
+    w = np.where(span > 0.0, (tv - t[j]) / np.where(span > 0.0, span, 1.0), 0.0)
+    return v[rows, j] + w * (v[rows, j + 1] - v[rows, j])
 
 
 def separation(
@@ -154,8 +169,9 @@ def separation(
 
     d_ij = min_t |p_i(t) - p_j(t)|. With `refine`, each pair's minimum is sharpened by a
     parabola through the three samples around it (d^2 is smooth in t for smooth tracks), so a
-    coarse grid does not overstate the separation; the place is interpolated at that time.
-    With one sample (a live telemetry instant) it is simply the distances at that instant.
+    coarse grid does not overstate the separation; the place (the pair's midpoint) is
+    interpolated at that time. With one sample (a live telemetry instant) it is simply the
+    distances at that instant. Vectorised over pairs: no Python loop but building the result.
     """
     t = np.asarray(t, dtype=float)
     names = [tr.name for tr in tracks]
@@ -170,38 +186,29 @@ def separation(
     ii, jj = pair_indices(len(tracks))
     dx, dy = x[ii] - x[jj], y[ii] - y[jj]
     d2 = dx * dx + dy * dy
-    kmin = np.argmin(d2, axis=1)
+    k = np.argmin(d2, axis=1)
+    if refine:
+        tm, dm2 = _refine(t, d2, k)
+    else:
+        tm, dm2 = t[k], d2[np.arange(len(k)), k]
+    mx = _at(t, 0.5 * (x[ii] + x[jj]), tm)
+    my = _at(t, 0.5 * (y[ii] + y[jj]), tm)
     below = d2 < min_separation * min_separation
-    pairs = []
-    for p, (i, j) in enumerate(zip(ii, jj, strict=True)):
-        k = int(kmin[p])
-        if refine:
-            tm, dm2, _ = _refine(t, d2[p], k)
-        else:
-            tm, dm2 = float(t[k]), float(d2[p, k])
-        mx = (
-            float(np.interp(tm, t, 0.5 * (x[i] + x[j])))
-            if len(t) > 1
-            else 0.5 * (x[i, 0] + x[j, 0])
+    breached = below.any(axis=1)
+    first = t[np.argmax(below, axis=1)]
+    pairs = tuple(
+        PairSeparation(
+            names[i],
+            names[j],
+            math.sqrt(float(dm2[p])),
+            float(tm[p]),
+            float(mx[p]),
+            float(my[p]),
+            float(first[p]) if breached[p] else None,
         )
-        my = (
-            float(np.interp(tm, t, 0.5 * (y[i] + y[j])))
-            if len(t) > 1
-            else 0.5 * (y[i, 0] + y[j, 0])
-        )
-        hits = np.nonzero(below[p])[0]
-        pairs.append(
-            PairSeparation(
-                names[i],
-                names[j],
-                math.sqrt(dm2),
-                tm,
-                float(mx),
-                float(my),
-                float(t[hits[0]]) if hits.size else None,
-            )
-        )
-    return SeparationReport(tuple(pairs), min_separation)
+        for p, (i, j) in enumerate(zip(ii.tolist(), jj.tolist(), strict=True))
+    )
+    return SeparationReport(pairs, min_separation)
 
 
 def separation_at(

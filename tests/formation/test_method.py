@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from companion.config import load
@@ -219,6 +219,43 @@ def test_closest_approach_of_straight_tracks_matches_the_closed_form():
     assert c.first_breach == t[np.argmax(d < 40.0)]
 
 
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(st.tuples(*[st.floats(-50.0, 50.0) for _ in range(6)]), min_size=2, max_size=6),
+    st.floats(1.0, 60.0),
+)
+def test_every_pair_in_a_report_is_that_pair_measured_alone(coeffs, limit):
+    """The vectorised report over n tracks agrees, pair by pair, with the pair on its own; its
+    refined minimum is never above the sampled one (refining may only lower the estimate)."""
+    t = np.linspace(0.0, 10.0, 41)
+    tracks = [
+        Track(f"v{n}", a + b * t + c * t * t / 10.0, d + e * t + f * t * t / 10.0)
+        for n, (a, b, c, d, e, f) in enumerate(coeffs)
+    ]
+    rep = separation(t, tracks, limit)
+    for p in rep.pairs:
+        ta, tb = (next(tr for tr in tracks if tr.name == name) for name in p.pair)
+        alone = separation(t, [ta, tb], limit).pairs[0]
+        assert alone == p
+        sampled = float(np.min(np.hypot(ta.x - tb.x, ta.y - tb.y)))
+        assert p.distance <= sampled + 1e-12
+        assert (p.first_breach is None) == (sampled >= limit)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.tuples(*[st.floats(-100.0, 100.0) for _ in range(4)]), st.floats(-20.0, 20.0))
+@example(r_v=(1.0, 0.0, -4.0, 0.0), vy=0.0)  # CPA between the first two samples: argmin = 0
+def test_refined_minimum_is_exact_for_straight_tracks(r_v, vy):
+    """Relative motion linear in t: d^2 is a parabola, so the refinement is the exact CPA."""
+    rx, ry, vx, _ = r_v
+    t = np.linspace(0.0, 10.0, 21)
+    rep = separation(t, [Track("a", 0 * t, 0 * t), Track("b", rx + vx * t, ry + vy * t)], 1.0)
+    v2 = vx * vx + vy * vy
+    t_star = min(max(-(rx * vx + ry * vy) / v2, 0.0), 10.0) if v2 > 0 else 0.0
+    exact = math.hypot(rx + vx * t_star, ry + vy * t_star)
+    assert rep.closest.distance == pytest.approx(exact, abs=1e-6)
+
+
 def test_one_sample_is_a_live_instant():
     t = np.array([12.0])
     tracks = [
@@ -249,8 +286,14 @@ def test_separation_at_one_instant_names_the_pair():
     bx=st.floats(-45.0, 0.0),
     t_f=st.floats(50.0, 120.0),
 )
+@example(by=124.0, bx=0.0, t_f=51.0)  # paths through one point: d ~ 0, where sqrt magnifies
 def test_planned_closest_approach_matches_an_independent_brute_force(by, bx, t_f):
-    """The planner's d_ij (0.05 s samples, refined) against simulate_ideal's traces at 5 ms."""
+    """The planner's d_ij (0.05 s samples, refined) against simulate_ideal's traces at 5 ms.
+
+    Compared in d^2 (m^2): the sampling error of either side is an error in d^2 (at most
+    v_rel^2 dt^2 / 4 for the brute force: 2.5e-3 m^2 at 20 m/s), which near d = 0 is a large
+    error in d but near d_min (15 m) a tiny one (1e-4 m).
+    """
     base = load(ROOT / "configs/paper/case2.toml").scenario
     specs = _two(bx, by)
     fplan = plan_formation(
@@ -258,9 +301,9 @@ def test_planned_closest_approach_matches_an_independent_brute_force(by, bx, t_f
     )
     if not fplan.feasible:  # outside T for this geometry: nothing to compare
         return
-    assert fplan.planned_separation.distance == pytest.approx(
-        _brute_min(None, specs, base, t_f), abs=0.01
-    )
+    planned = fplan.planned_separation.distance
+    brute = _brute_min(None, specs, base, t_f)
+    assert planned**2 == pytest.approx(brute**2, abs=0.01)
 
 
 def test_fewer_than_two_vehicles_is_trivially_separated():
