@@ -150,16 +150,20 @@ def _refine(t: np.ndarray, d2: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, n
     return np.where(use, tv, t_min), np.where(use, np.maximum(fv, 0.0), f_min)
 
 
-def _at(t: np.ndarray, v: np.ndarray, tv: np.ndarray) -> np.ndarray:
-    """Row-wise linear interpolation of v (rows x samples) at one time per row."""
+def _midpoint_at(
+    t: np.ndarray, v: np.ndarray, ii: np.ndarray, jj: np.ndarray, tv: np.ndarray
+) -> np.ndarray:
+    """Pair p's midpoint coordinate 0.5 (v[ii[p]] + v[jj[p]]) linearly interpolated at tv[p]
+    (only the two samples around each time are touched, not whole rows)."""
     n = len(t)
     if n == 1:
-        return v[:, 0]
+        return 0.5 * (v[ii, 0] + v[jj, 0])
     j = np.clip(np.searchsorted(t, tv, side="right") - 1, 0, n - 2)
-    rows = np.arange(v.shape[0])
     span = t[j + 1] - t[j]
     w = np.where(span > 0.0, (tv - t[j]) / np.where(span > 0.0, span, 1.0), 0.0)
-    return v[rows, j] + w * (v[rows, j + 1] - v[rows, j])
+    lo = 0.5 * (v[ii, j] + v[jj, j])
+    hi = 0.5 * (v[ii, j + 1] + v[jj, j + 1])
+    return lo + w * (hi - lo)
 
 
 def separation(
@@ -191,8 +195,8 @@ def separation(
         tm, dm2 = _refine(t, d2, k)
     else:
         tm, dm2 = t[k], d2[np.arange(len(k)), k]
-    mx = _at(t, 0.5 * (x[ii] + x[jj]), tm)
-    my = _at(t, 0.5 * (y[ii] + y[jj]), tm)
+    mx = _midpoint_at(t, x, ii, jj, tm)
+    my = _midpoint_at(t, y, ii, jj, tm)
     below = d2 < min_separation * min_separation
     breached = below.any(axis=1)
     first = t[np.argmax(below, axis=1)]
