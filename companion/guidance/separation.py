@@ -219,6 +219,23 @@ def separation_at(
     t: float, positions: Mapping[str, tuple[float, float]], min_separation: float
 ) -> SeparationReport:
     """The separation of every pair at one instant (a live telemetry sample per vehicle, all
-    at the same time t): the in-flight monitor of guidance.md section 11."""
-    tracks = [Track(name, np.array([p[0]]), np.array([p[1]])) for name, p in positions.items()]
-    return separation(np.array([float(t)]), tracks, min_separation, refine=False)
+    at the same time t): the in-flight monitor of guidance.md section 11.
+
+    Same answer as `separation` over one sample, in plain floats: at 20 Hz with nine vehicles
+    (36 pairs) numpy's per-call overhead would be most of the cost.
+    """
+    names = list(positions)
+    if len(set(names)) != len(names):
+        raise ValueError(f"vehicle names must be unique: {names}")
+    pts = [(float(positions[n][0]), float(positions[n][1])) for n in names]
+    t = float(t)
+    pairs = []
+    for i, (xi, yi) in enumerate(pts):
+        for j in range(i + 1, len(pts)):
+            xj, yj = pts[j]
+            d = math.hypot(xi - xj, yi - yj)
+            breach = t if d < min_separation else None
+            pairs.append(
+                PairSeparation(names[i], names[j], d, t, 0.5 * (xi + xj), 0.5 * (yi + yj), breach)
+            )
+    return SeparationReport(tuple(pairs), min_separation)

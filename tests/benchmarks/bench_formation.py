@@ -8,6 +8,7 @@
   boundaries bisected, and the check at the chosen t_f. Median of --repeat runs after one
   warm-up (the warm-up pays for scipy's import, reported on its own line).
   Targets: four followers <= 0.5 s, eight <= 2 s.
+- separation_at (the live monitor's call): nine vehicles (36 pairs) at one instant, by timeit.
 - `companion plan configs/formation/v4.toml` and v8.toml, whole process (interpreter start
   included), median of --repeat.
 --quick: one repeat, for the smoke test. Prints a table (name, figure, target, PASS/FAIL) and
@@ -24,6 +25,7 @@ import statistics
 import subprocess
 import sys
 import time
+import timeit
 from dataclasses import replace
 from pathlib import Path
 
@@ -33,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 from companion.config import load  # noqa: E402
 from companion.formation_cli import specs_of  # noqa: E402
 from companion.guidance.formation import plan_formation  # noqa: E402
+from companion.guidance.separation import separation_at  # noqa: E402
 
 CONFIGS = ROOT / "configs" / "formation"
 
@@ -119,6 +122,12 @@ def main(argv: list[str] | None = None) -> int:
                     "feasible" if feasible else "REFUSED",
                 )
     row("import scipy.optimize (first auto plan only)", time_scipy_import(), None)
+    positions = {f"vehicle {i}": (25.0 * i, 10.0 * i) for i in range(9)}
+    number = 200 if args.quick else 5000
+    per_call = timeit.timeit(lambda: separation_at(1.0, positions, 15.0), number=number) / number
+    rows.append(
+        ("separation_at, 9 vehicles (36 pairs), one instant", f"{per_call * 1e6:.0f} us", "", "")
+    )
     for config in ("v4.toml", "v8.toml"):
         row(
             f"companion plan configs/formation/{config}, whole process",

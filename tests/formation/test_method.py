@@ -278,6 +278,11 @@ def test_separation_at_one_instant_names_the_pair():
     assert rep.closest.pair == ("follower 2", "follower 3")
     assert rep.closest.distance == pytest.approx(10.0) and rep.closest.time == 3.5
     assert [b.pair for b in rep.breaches] == [("follower 2", "follower 3")]
+    # the plain-float live path gives what the array path gives over one sample
+    names = ("leader", "follower 2", "follower 3")
+    xs, ys = (0.0, -20.0, -28.0), (0.0, -20.0, -26.0)
+    tracks = [Track(n, np.array([x]), np.array([y])) for n, x, y in zip(names, xs, ys, strict=True)]
+    assert rep == separation(np.array([3.5]), tracks, 15.0, refine=False)
 
 
 @settings(max_examples=15, deadline=None)
