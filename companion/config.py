@@ -80,14 +80,14 @@ KEYS: tuple[Key, ...] = (
     _k("scenario", "leader_accel", "float", 0.0, "m/s^2", "leader along-track acceleration a [56]-[59]", -5.0, 5.0),
     _k("scenario", "leader_course_deg", "float", 90.0, "deg", "leader's geographic course; the X axis points this way", -360.0, 360.0),
     # [formation]
-    _k("formation", "forward_clearance", "float", 25.0, "m", "f_c: the slot is this far behind the leader", -1e4, 1e4),
-    _k("formation", "lateral_clearance", "float", 25.0, "m", "l_c: the slot is this far to the leader's right", -1e4, 1e4),
+    _k("formation", "forward_clearance", "float", 25.0, "m", "f_c: the slot is this far behind the leader (one follower; with [[followers]] each table has its own)", -1e4, 1e4),
+    _k("formation", "lateral_clearance", "float", 25.0, "m", "l_c: the slot is this far to the leader's right (one follower; with [[followers]] each table has its own)", -1e4, 1e4),
     _k("formation", "engagement_time", "float|min", "min", "s", 'desired t_f; "min" means t_f,min [33] (with [[followers]]: shared by all, "min" = min of T and S, guidance.md section 11)', 0.0, 1e6, lo_open=True, allowed='a number > 0, or "min"'),
     # [formation] keys of several followers (guidance.md section 11); ignored without [[followers]]
-    _k("formation", "min_separation", "float", 15.0, "m", "d_min: least distance between any two vehicles of the formation (leader included), at all times", 0.0, 1e4, lo_open=True),
-    _k("formation", "separation_abort", "float?", None, "m", "below this every follower gets failsafe_action; default: min_separation / 2", 0.0, 1e4, lo_open=True, allowed="a number > 0 and <= min_separation"),
-    _k("formation", "assign", "str", "fixed", "-", "fixed: each follower takes its own slot; auto: followers matched to slots by linear assignment, then separation-checked", choices=("fixed", "auto")),
-    _k("formation", "on_follower_loss", "str", "continue", "-", "a follower lost or leaving GUIDED stops alone (continue) or every follower gets failsafe_action (abort_all)", choices=("continue", "abort_all")),
+    _k("formation", "min_separation", "float", 15.0, "m", "with [[followers]]: d_min, the least distance between any two vehicles of the formation (leader included), at all times", 0.0, 1e4, lo_open=True),
+    _k("formation", "separation_abort", "float?", None, "m", "with [[followers]]: below this every follower gets failsafe_action; default: min_separation / 2", 0.0, 1e4, lo_open=True, allowed="a number > 0 and <= min_separation"),
+    _k("formation", "assign", "str", "fixed", "-", "with [[followers]]: fixed: each follower takes its own slot; auto: followers matched to slots by linear assignment, then separation-checked", choices=("fixed", "auto")),
+    _k("formation", "on_follower_loss", "str", "continue", "-", "with [[followers]]: a follower lost or leaving GUIDED stops alone (continue) or every follower gets failsafe_action (abort_all)", choices=("continue", "abort_all")),
     # [follower]
     _k("follower", "min_turn_radius", "float", 25.0, "m", "R_min: C_UAV = 1/R_min bounds k [18]", 0.0, 1e5, lo_open=True),
     _k("follower", "stall_speed", "float", 8.0, "m/s", "v_stall: lower speed bound [35]-[38]", 0.0, 200.0),
