@@ -23,8 +23,14 @@ extra requirement. This module is that method, pure (no I/O, no clock):
    moves on to the next-best assignment (Murty's ranking), up to `max_assignments`.
 
 A refusal names the binding follower (for T) or pair (for S) with the time, place and distance
-of the closest approach. The service can call `plan_formation` with live start positions and
-`separation.separation` on live samples.
+of the closest approach. Separation is planar (altitude is outside the method, as in section 1).
+
+For the service: build the base Scenario from the leader's state in any frame whose X axis is
+the leader's course (leader_x0/leader_y0), each FollowerSpec from that follower's position at
+the start decision (x0/y0 in the same frame), call `plan_formation` once for the whole
+formation (refuse all if it refuses), then fly each `FormationPlan.followers[i].plan` with its
+own engagement core; `separation.separation_at` is the in-flight monitor on one telemetry
+instant.
 """
 
 from __future__ import annotations
