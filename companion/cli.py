@@ -200,6 +200,8 @@ def _load_plan(args) -> tuple[Config, Any]:
 
 
 def cmd_plan(args) -> int:
+    if (formation := _formation(args)) is not None:  # [[followers]]: guidance.md section 11
+        return formation.plan(args)
     _, plan = _load_plan(args)
     if args.json:
         print(json.dumps(plan_json(plan)))
@@ -225,6 +227,13 @@ def cmd_plan(args) -> int:
     return EXIT_OK
 
 
+def _formation(args):
+    """formation_cli when the config has [[followers]], else None (the one-follower path)."""
+    from . import formation_cli
+
+    return formation_cli if formation_cli.is_formation(args.config) else None
+
+
 def result_line(summary: dict[str, Any]) -> str:
     def f(v, fmt=".3f"):
         return "-" if v is None else f"{v:{fmt}}"
@@ -248,6 +257,8 @@ def result_line(summary: dict[str, Any]) -> str:
 
 
 def cmd_simulate(args) -> int:
+    if (formation := _formation(args)) is not None:  # [[followers]]: guidance.md section 11
+        return formation.simulate(args)
     from .simulate import simulate
 
     if args.compare_times and args.guidance == "lee":
