@@ -473,6 +473,7 @@ class Engagement:
         requested = self.scenario.engagement_time
         t_f0 = plan.engagement_time
         radius = self.scenario.follower.min_turn_radius
+        straight = (plan, frame)
         turn = None
         for _ in range(4):  # psi_0 depends on k, k on the time left after the turn
             target = math.radians(plan.initial_heading_deg)
@@ -495,6 +496,16 @@ class Engagement:
             if abs(wrap(new_target - target)) < math.radians(0.01):
                 turn = predict_turn(course0, new_target, speed, radius)
                 break
+        if turn is not None and not plan.feasible:
+            # After the turn the asked time is not achievable (an obstacle's gap moves with the
+            # start), though it is from here: fly the plan from here and let the pursuit law
+            # turn, as the offline simulator does; the arrival may be late by about the turn.
+            plan, frame = straight
+            note += (
+                f": the {turn.duration:.1f} s turn onto the path is not planned (after it "
+                f"t_f is not achievable); arrival may be late by up to that"
+            )
+            return plan, frame, None, note
         if turn is not None:
             note += f": {turn.duration:.1f} s turn of {turn.angle_deg:+.1f} deg onto the path first"
         return plan, frame, turn, note

@@ -44,7 +44,7 @@ from .link.telemetry import (
     StatusText,
     TelemetryDecoder,
 )
-from .outputs import PlaneCommands
+from .outputs import PlaneCommands, StatusWriter
 from .pipeline import Pipeline
 from .streams import LagMeter, RateTable, Request, StreamKeeper, StreamNotice, StreamTarget
 
@@ -71,7 +71,6 @@ TIMESYNC_PERIOD_S = 0.25
 # wall time, below this fraction the run is stopped (its telemetry would arrive late).
 RATE_CHECK_WALL_S = 2.0
 RATE_MIN_FRACTION = 0.9
-STATUS_PERIOD_PLAIN_S = 5.0  # status lines into a log (not a terminal): one every 5 s
 TRACE_LIMIT = 200_000  # rows kept for the end-of-run figures (about 3 h at 20 Hz)
 
 
@@ -126,7 +125,9 @@ class Service:
         self._origin_logged = False
         self.decoder = TelemetryDecoder()
         self._monotonic, self._wall = monotonic, wall
-        self._status, self._status_period = status, status_period_s
+        self._status = (
+            StatusWriter(status, period_s=status_period_s) if status is not None else None
+        )
         self._install_signals = install_signals
         self.links: LinkSet | None = None
         self.recorder: TlogRecorder | None = None
@@ -148,7 +149,6 @@ class Service:
         self._plane = PlaneCommands()
         self._done = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
-        self._last_status = -math.inf
         self._stop_reason: str | None = None
         self._mode_tasks: list[asyncio.Task] = []
         self._errors = errors
@@ -252,8 +252,7 @@ class Service:
             self._close_records()
         summary = self.summary()
         if self._status is not None:
-            self._status.write("\n")
-            self._status.flush()
+            self._status.close()
         code = EXIT_OK
         if self.failure is not None:
             code = EXIT_ERROR
@@ -667,27 +666,16 @@ class Service:
                 # exit action is logged before it is sent).
                 self._fail("event log", f"{type(exc).__name__}: {exc}")
 
-    def _is_tty(self) -> bool:
-        try:
-            return bool(self._status.isatty())
-        except (AttributeError, ValueError):
-            return False
-
     def _notice_console(self, text: str) -> None:
         if self._status is not None:
-            # Terminal control only on a terminal: a log file gets plain lines.
-            self._status.write(("\r\x1b[K" if self._is_tty() else "") + f"{text}\n")
-            self._status.flush()
+            self._status.notice(text)
 
     def _maybe_status(self) -> None:
         if self._status is None:
             return
         wall = self._monotonic()
-        tty = self._is_tty()
-        period = self._status_period if tty else max(self._status_period, STATUS_PERIOD_PLAIN_S)
-        if wall - self._last_status < period:
+        if not self._status.due(wall):
             return
-        self._last_status = wall
         st = self.core.status()
 
         def f(v, fmt=".1f"):
@@ -704,9 +692,7 @@ class Service:
             f"leader {f(st.leader_speed)} m/s  pos L/F {f(rl, '.0f')}/{f(rf, '.0f')} Hz  "
             f"lag L/F {f(lag.get('leader'), '.2f')}/{f(lag.get('follower'), '.2f')} s{dr}"
         )
-        end = "\r" if tty else "\n"
-        self._status.write(("\r\x1b[K" if tty else "") + line + end)
-        self._status.flush()
+        self._status.update(line, wall)
 
     def summary(self) -> dict[str, Any]:
         s = self.core.summary()

@@ -57,13 +57,25 @@ def result_line(s: dict) -> str:
     )
 
 
+def _refuse_formation(cfg: Config) -> Config:
+    """Several followers are planned and simulated offline; over MAVLink the service flies one
+    follower. Say so rather than silently fly only the first."""
+    if cfg.followers:
+        raise ConfigError(
+            "followers", f"{len(cfg.followers)} tables",
+            "over MAVLink (run, demo) one follower for now: [[followers]] work with plan and "
+            "simulate",
+        )
+    return cfg
+
+
 # ------------------------------------------------------------------------------- run
 
 
 def cmd_run(args) -> int:
     from .service import Service
 
-    cfg = _apply_engagement_time(load(args.config), args.engagement_time)
+    cfg = _refuse_formation(_apply_engagement_time(load(args.config), args.engagement_time))
     if cfg.mavlink.record:
         Path(cfg.mavlink.record).parent.mkdir(parents=True, exist_ok=True)
     service = Service(cfg, status=sys.stderr)
@@ -164,7 +176,7 @@ def cmd_demo(args) -> int:
         raise ConfigError("CONFIG", str(path), "an existing companion config")
     if not (1.0 <= args.speedup <= 200.0):
         raise ConfigError("--speedup", args.speedup, ">= 1 and <= 200")
-    cfg = load(path)
+    cfg = _refuse_formation(load(path))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_f = cfg.scenario.engagement_time

@@ -112,6 +112,8 @@ def test_cli_exit_2_for_slots_closer_than_min_separation(tmp_path):
     path = tmp_path / "close.toml"
     path.write_text(text)
     p = companion("plan", path, "--json")
-    assert p.returncode == 2 and p.stdout == ""
+    assert p.returncode == 2
+    err = json.loads(p.stdout)  # --json: exactly one object, also on a usage error
+    assert err["exit_code"] == 2 and "followers[0].lateral_clearance" in err["error"]
     assert "followers[0].lateral_clearance" in p.stderr  # (25, 25) is 35.4 m from the leader
     assert len(p.stderr.strip().splitlines()) == 1
