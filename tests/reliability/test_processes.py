@@ -83,7 +83,10 @@ def test_kill_minus_9_leaves_a_tlog_that_replays(tmp_path):
             if ev.exists() and '"new": "engaging"' in ev.read_text():
                 break
             time.sleep(0.05)
-        time.sleep(1.5)  # 30 s of simulated flight into the engagement
+        # Well into the engagement: wait until the tlog holds about 30 s of flight.
+        while tlog.stat().st_size < 250_000:
+            assert time.monotonic() < deadline + 30, "the tlog does not grow"
+            time.sleep(0.05)
         killed_at = time.time()
         os.kill(run.pid, signal.SIGKILL)
         run.wait(5)
@@ -154,7 +157,11 @@ def test_sigint_stops_commanding_commands_exit_action_and_flushes(tmp_path):
             if ev.exists() and '"new": "engaging"' in ev.read_text():
                 break
             time.sleep(0.05)
-        time.sleep(1.0)
+        # Setpoints flowing: the tlog grows past what the wait for positions leaves in it.
+        tlog, start = tmp_path / "flight.tlog", (tmp_path / "flight.tlog").stat().st_size
+        while tlog.stat().st_size < start + 20_000:
+            assert time.monotonic() < deadline + 30, "no setpoints after engaging"
+            time.sleep(0.05)
         run.send_signal(signal.SIGINT)
         run.wait(20)
     assert run.returncode == 0

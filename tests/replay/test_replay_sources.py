@@ -173,7 +173,11 @@ max_speed = 30.0
         cwd=tmp_path,
     )
     try:
-        time.sleep(5.0)
+        # Wait (bounded) until MAVProxy has logged a few seconds of both vehicles.
+        deadline = time.monotonic() + 60.0
+        while not tlog.exists() or tlog.stat().st_size < 60_000:
+            assert time.monotonic() < deadline, "MAVProxy wrote no tlog"
+            time.sleep(0.05)
         assert proc.stdin is not None
         proc.stdin.close()
         proc.wait(15)
