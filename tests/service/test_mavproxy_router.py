@@ -39,8 +39,11 @@ def _fly_behind_mavproxy(tmp: Path, speedup: float, duration: float | None):
 
     master, out = free_udp_ports(2)
     cfg = load(DEMO)
+    # Behind a router written in Python on a shared 2-core machine, a router pause of 0.2 s
+    # wall is 1 s of telemetry at 5x: the link timeouts a user would set behind MAVProxy.
     m = replace(cfg.mavlink, leader=f"udpin:127.0.0.1:{out}", follower=f"udpin:127.0.0.1:{out}",
-                record=str(tmp / "flight.tlog"), duration=duration if duration else 200.0)
+                record=str(tmp / "flight.tlog"), duration=duration if duration else 200.0,
+                leader_timeout=2.0, follower_timeout=2.0)
     cfg = replace(cfg, mavlink=m)
     stub_toml = stub_config_text(cfg, master, master, speedup=speedup)
     (tmp / "stub.toml").write_text(stub_toml)
