@@ -154,32 +154,61 @@ class Commands:
         self._defer(streams.HOME_POSITION)
         return ACCEPTED
 
+    # message intervals and stream groups (streams.py) -----------------------------------
+    def default_interval(self, mid: int) -> float | None:
+        """The interval a message gets from its stream group (or its fixed rate)."""
+        if mid in streams.UNGROUPED:
+            return 1.0 / streams.UNGROUPED[mid]
+        return streams.interval_for_rate(self.stream_rates[streams.GROUP_OF_MESSAGE[mid]])
+
+    def _set_interval(self, mid: int, interval: float | None) -> None:
+        """GCS_MAVLINK::set_ap_message_interval: None removes the message (disabled)."""
+        if interval is None:
+            self.intervals.pop(mid, None)
+            return
+        self.intervals[mid] = interval
+        # a faster rate starts at once, a slower one after one new interval
+        self.next_due[mid] = min(self.next_due.get(mid, self.t), self.t + interval)
+
+    def initialise_intervals_for_stream(self, group: str) -> None:
+        """GCS_Common.cpp initialise_message_intervals_for_stream: every message of the group
+        gets the group's interval, whatever SET_MESSAGE_INTERVAL set before."""
+        interval = streams.interval_for_rate(self.stream_rates[group])
+        for mid in streams.GROUPS[group][1]:
+            self._set_interval(mid, interval)
+
+    def set_stream_rate(self, group: str, rate_hz: float) -> None:
+        """SR0_<group> (streamRates[]): store the rate and re-initialise the group's intervals.
+
+        ArduPilot applies a changed SRx_ parameter at the next REQUEST_DATA_STREAM or reboot;
+        the stub applies it at once, which is what a user setting it expects to see."""
+        self.stream_rates[group] = max(rate_hz, 0.0)
+        self.initialise_intervals_for_stream(group)
+
     def _set_message_interval(self, msg_id: float, interval_us: float) -> int:
         # GCS_MAVLINK::handle_command_set_message_interval: -1 disable, 0 default, else us
         if not (math.isfinite(msg_id) and math.isfinite(interval_us)):
             return DENIED
         mid = int(msg_id)
-        if mid not in self.default_intervals:
-            return FAILED
+        if mid not in self.next_due and mid not in streams.GROUP_OF_MESSAGE:
+            return FAILED  # no ap_message for this id
         if interval_us < 0:
-            self.intervals.pop(mid, None)
+            self._set_interval(mid, None)
         elif interval_us == 0:
-            self.intervals[mid] = self.default_intervals[mid]
+            self._set_interval(mid, self.default_interval(mid))
         else:
-            self.intervals[mid] = max(interval_us * 1e-6, 0.01)  # no faster than the physics
-        self.explicit.add(mid)
-        self.next_due[mid] = self.t
+            self._set_interval(mid, max(interval_us * 1e-6, 0.01))  # no faster than physics
         return ACCEPTED
 
     def _get_message_interval(self, msg_id: float) -> int:
         if not math.isfinite(msg_id) or not 0 <= msg_id < 1 << 24:
             return DENIED
         mid = int(msg_id)
-        if mid not in self.default_intervals:
-            interval = 0
+        if mid not in streams.REQUESTABLE or mid == streams.AUTOPILOT_VERSION:
+            interval = 0  # not available
         else:
             iv = self.intervals.get(mid)
-            interval = -1 if iv is None else int(iv * 1e6)
+            interval = -1 if iv is None else int(round(iv * 1e6))
         msg = self.mav.message_interval_encode(mid, interval)
         loop = self.world.loop
         if loop is None:
@@ -189,16 +218,19 @@ class Commands:
         return ACCEPTED
 
     def _on_request_data_stream(self, m: mavlink.MAVLink_message) -> None:
-        # GCS_MAVLINK::handle_request_data_stream: rate 0 or start_stop 0 stops the stream
-        group = streams.DATA_STREAMS.get(m.req_stream_id)
-        if group is None:
+        # GCS_Param.cpp GCS_MAVLINK::handle_request_data_stream: start_stop 0 -> rate 0,
+        # 1 -> req_message_rate, anything else ignored; ALL sets every group (but PARAMS)
+        if m.start_stop == 0:
+            rate = 0.0
+        elif m.start_stop == 1:
+            rate = float(m.req_message_rate)
+        else:
             return
-        for mid in group:
-            if mid in self.explicit:
-                continue  # SET_MESSAGE_INTERVAL wins over stream rates
-            if m.start_stop == 0 or m.req_message_rate == 0:
-                self.intervals.pop(mid, None)
-            else:
-                self.intervals[mid] = 1.0 / m.req_message_rate
-                self.next_due[mid] = min(self.next_due.get(mid, self.t), self.t + 1.0 /
-                                         m.req_message_rate)
+        if m.req_stream_id == mavlink.MAV_DATA_STREAM_ALL:
+            groups = list(streams.GROUPS)
+        elif m.req_stream_id in streams.GROUP_OF_STREAM:
+            groups = [streams.GROUP_OF_STREAM[m.req_stream_id]]
+        else:
+            return  # a stream the stub has no messages in (RAW_SENSORS, RC_CHANNELS ...)
+        for group in groups:
+            self.set_stream_rate(group, rate)

@@ -34,6 +34,26 @@ SENSORS = (
 )
 
 
+def _sat(value: float, lo: int, hi: int) -> int:
+    """An integer field saturated to its type (a 1e6 m/s SIM_WIND_SPD must not crash packing;
+    found by tests/stub/test_fuzz.py)."""
+    if not math.isfinite(value):
+        return hi if value > 0 else lo
+    return int(max(lo, min(hi, value)))
+
+
+def i16(v: float) -> int:
+    return _sat(v, -32768, 32767)
+
+
+def u16(v: float) -> int:
+    return _sat(v, 0, 65535)
+
+
+def i32(v: float) -> int:
+    return _sat(v, -(2**31), 2**31 - 1)
+
+
 def _deg100(rad: float) -> int:
     return int(round(math.degrees(rad) % 360.0 * 100)) % 36000
 
@@ -93,17 +113,17 @@ class Telemetry:
         lat, lon, alt = self.geodetic()
         vn, ve, _ = self.velocity_ned()
         return self.mav.gps_raw_int_encode(
-            self.time_unix_usec(), mavlink.GPS_FIX_TYPE_3D_FIX, int(lat * 1e7), int(lon * 1e7),
-            int(alt * 1000), 121, 200, int(math.hypot(vn, ve) * 100), _deg100(math.atan2(ve, vn)),
-            12)
+            self.time_unix_usec(), mavlink.GPS_FIX_TYPE_3D_FIX, i32(lat * 1e7), i32(lon * 1e7),
+            i32(alt * 1000), 121, 200, u16(math.hypot(vn, ve) * 100),
+            _deg100(math.atan2(ve, vn)), 12)
 
     def _msg_33(self) -> mavlink.MAVLink_message:  # GLOBAL_POSITION_INT
         lat, lon, alt = self.geodetic()
         vn, ve, vd = self.velocity_ned()
         rel = (alt - self.origin[2]) + self.home_ned[2]
         return self.mav.global_position_int_encode(
-            self.time_boot_ms(), int(lat * 1e7), int(lon * 1e7), int(alt * 1000),
-            int(rel * 1000), int(vn * 100), int(ve * 100), int(vd * 100),
+            self.time_boot_ms(), i32(lat * 1e7), i32(lon * 1e7), i32(alt * 1000),
+            i32(rel * 1000), i16(vn * 100), i16(ve * 100), i16(vd * 100),
             _deg100(self.state.heading))
 
     def _msg_32(self) -> mavlink.MAVLink_message:  # LOCAL_POSITION_NED
@@ -125,15 +145,15 @@ class Telemetry:
         vn, ve, vd = self.velocity_ned()
         _, _, alt = self.geodetic()
         airspeed = self.state.airspeed if self.armed else 0.0
-        heading = int(math.degrees(self.state.heading) % 360.0)
-        throttle = int(min(100, 20 + 60 * airspeed / self.model_params().max_speed)) \
+        heading = i16(math.degrees(self.state.heading) % 360.0)
+        throttle = u16(min(100, 20 + 60 * airspeed / self.model_params().max_speed)) \
             if self.armed else 0
         return self.mav.vfr_hud_encode(airspeed, math.hypot(vn, ve), heading, throttle, alt, -vd)
 
     def _msg_242(self) -> mavlink.MAVLink_message:  # HOME_POSITION
         lat, lon, alt = self.home_geodetic()
         x, y, z = self.home_ned
-        return self.mav.home_position_encode(int(lat * 1e7), int(lon * 1e7), int(alt * 1000),
+        return self.mav.home_position_encode(i32(lat * 1e7), i32(lon * 1e7), i32(alt * 1000),
                                              x, y, z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
                                              self.time_unix_usec())
 
@@ -149,6 +169,9 @@ class Telemetry:
 
     def _msg_2(self) -> mavlink.MAVLink_message:  # SYSTEM_TIME
         return self.mav.system_time_encode(self.time_unix_usec(), self.time_boot_ms())
+
+    def _msg_42(self) -> mavlink.MAVLink_message:  # MISSION_CURRENT
+        return self.mission_current_message()
 
     def _msg_148(self) -> mavlink.MAVLink_message:  # AUTOPILOT_VERSION
         return self.mav.autopilot_version_encode(

@@ -48,7 +48,7 @@ from sitl_stub.navigation import (
     orbit_course,
     velocity_command,
 )
-from sitl_stub.params import COMMON, GUID_TIMEOUT, Params
+from sitl_stub.params import COMMON, COPTER, PLANE, Params
 from sitl_stub.signing import configure as configure_signing
 from sitl_stub.signing import key_bytes
 from sitl_stub.telemetry import Telemetry
@@ -96,9 +96,22 @@ class Vehicle(Telemetry, Commands):
         # EKF origin = home = start point; LOCAL_POSITION_NED is relative to the origin
         self.origin = (cfg.lat, cfg.lon, cfg.alt)
         self.home_ned = (0.0, 0.0, 0.0)
-        specs = COMMON + ((GUID_TIMEOUT,) if self.flavour.has_guided_timeout else ())
+        specs = COMMON + (COPTER if self.flavour.name == "arducopter" else PLANE)
+        self.stream_rates = streams.default_group_rates(world.position_rate_hz)
         values = {
             "SYSID_THISMAV": float(cfg.sysid),
+            "ARMING_CHECK": 1.0,  # AP_Arming default: all checks
+            "WPNAV_SPEED": 1000.0,  # AC_WPNav defaults (cm, cm/s, cm/s/s)
+            "WPNAV_RADIUS": 200.0,
+            "WPNAV_SPEED_UP": 250.0,
+            "WPNAV_SPEED_DN": 150.0,
+            "WPNAV_ACCEL": 250.0,
+            "LAND_SPEED": 50.0,
+            "RTL_ALT": 1500.0,
+            "WP_RADIUS": 90.0,  # ArduPlane default
+            "NAVL1_PERIOD": 17.0,  # ArduPlane's default (AP_L1_Control's own is 20)
+            "NAVL1_DAMPING": 0.75,
+            "TKOFF_ALT": 50.0,
             "AIRSPEED_MIN": cfg.stall_speed,
             "AIRSPEED_MAX": cfg.max_speed,
             "AIRSPEED_CRUISE": min(max(cfg.speed, cfg.stall_speed), cfg.max_speed),
@@ -110,6 +123,9 @@ class Vehicle(Telemetry, Commands):
             "SIM_WIND_DIR": (world.wind_direction, world.set_wind_direction),
             "SIM_SPEEDUP": (lambda: world.speedup, world.set_speedup),
         }
+        for group in self.stream_rates:
+            hooks[f"SR0_{group}"] = (lambda g=group: self.stream_rates[g],
+                                     lambda hz, g=group: self.set_stream_rate(g, hz))
         self.params = Params(specs, values, hooks)
         self._model_params_key: tuple[float, float] | None = None
         self._model_params = self.model_params()
@@ -141,11 +157,13 @@ class Vehicle(Telemetry, Commands):
         self._signing_key = key_bytes(cfg.signing_key) if cfg.signing_key else None
         if self._signing_key is not None:
             configure_signing(self.mav, self._signing_key, cfg.require_signing)
-        rates = streams.default_rates(world.position_rate_hz)
-        self.default_intervals = {m: 1.0 / hz for m, hz in rates.items()}
-        self.intervals: dict[int, float] = dict(self.default_intervals)  # s; absent: disabled
-        self.explicit: set[int] = set()  # set by SET_MESSAGE_INTERVAL: data streams leave them
-        self.next_due: dict[int, float] = {m: 0.0 for m in self.intervals}
+        self.intervals: dict[int, float] = {}  # s; absent: disabled
+        self.next_due: dict[int, float] = {}
+        for msg_id, hz in streams.UNGROUPED.items():
+            self.intervals[msg_id] = 1.0 / hz
+            self.next_due[msg_id] = 0.0
+        for group in self.stream_rates:
+            self.initialise_intervals_for_stream(group)
         self._geo_cache_t = -1.0
         self._geo = (cfg.lat, cfg.lon, cfg.alt)
         self.link = Link(cfg.connection, self.handle_messages, self._parser)
@@ -174,7 +192,12 @@ class Vehicle(Telemetry, Commands):
         return parser
 
     def model_params(self) -> FixedWingParams:
-        key = (self.params["AIRSPEED_MIN"], self.params["AIRSPEED_MAX"])
+        # any finite value is stored (params.py); the model constrains what it cannot fly, as
+        # ArduPlane constrains its airspeed limits where it uses them
+        lo, hi = self.params["AIRSPEED_MIN"], self.params["AIRSPEED_MAX"]
+        lo = min(max(lo, 0.5), 200.0)
+        hi = min(max(hi, lo + 0.5), 250.0)
+        key = (lo, hi)
         if key != self._model_params_key:
             self._model_params_key = key
             self._model_params = FixedWingParams(
@@ -183,7 +206,7 @@ class Vehicle(Telemetry, Commands):
         return self._model_params
 
     def loiter_radius(self) -> float:
-        return abs(self.params["WP_LOITER_RAD"])
+        return max(abs(self.params["WP_LOITER_RAD"]), 1.0)
 
     def loiter_direction(self) -> int:
         return -1 if self.params["WP_LOITER_RAD"] < 0 else 1  # ArduPlane: negative = ccw
@@ -191,6 +214,10 @@ class Vehicle(Telemetry, Commands):
     def cruise_airspeed(self) -> float:
         p = self.model_params()
         return min(max(self.params["AIRSPEED_CRUISE"], p.stall_speed), p.max_speed)
+
+    def guided_timeout(self) -> float:
+        # ModeGuided::get_timeout_ms: constrain_float(g2.guided_timeout, 0.1, 5) * 1000
+        return min(max(self.params["GUID_TIMEOUT"], 0.1), 5.0)
 
     def mode_number(self) -> int:
         return self.flavour.mode_numbers[self.mode]
@@ -268,10 +295,10 @@ class Vehicle(Telemetry, Commands):
         self.t = t
         if (self.flavour.has_guided_timeout and self.mode == "GUIDED"
                 and isinstance(self.target, Velocity)
-                and t - self.last_setpoint_t > self.params["GUID_TIMEOUT"]):
+                and t - self.last_setpoint_t > self.guided_timeout()):
             # ModeGuided::velaccel_control_run: setpoint older than GUID_TIMEOUT -> stop
             log.info("sysid %d: GUIDED velocity setpoint timed out after %.1f s; holding",
-                     self.sysid, self.params["GUID_TIMEOUT"])
+                     self.sysid, self.guided_timeout())
             self.counters["guided_timeouts"] += 1
             self.target = Loiter(self.state.north, self.state.east, self.loiter_radius(),
                                  self.loiter_direction())
@@ -408,11 +435,13 @@ class Vehicle(Telemetry, Commands):
             return
         target = getattr(m, "target_system", 0)
         if target not in (0, self.sysid):
+            # normal on a shared link (the companion's setpoints for the follower reach the
+            # leader too): MAVLink_routing::handle_targeted just does not process them here
             self.counters["other_system"] += 1
             return
         comp = getattr(m, "target_component", 0)
         if comp not in (0, COMPONENT):
-            self.counters["other_component"] += 1
+            self.counters["other_component"] += 1  # for a camera, gimbal ... of this system
             return
         handler = self._handlers.get(m.get_msgId())
         if handler is None:
@@ -459,6 +488,9 @@ class Vehicle(Telemetry, Commands):
         self.send(self.mav.file_transfer_protocol_encode(0, m.get_srcSystem(),
                                                          m.get_srcComponent(), reply))
 
+    def mission_current_message(self) -> mavlink.MAVLink_message:
+        return self.mav.mission_current_encode(0, 0)
+
     # parameters ---------------------------------------------------------------------
     def _param_value(self, index: int) -> mavlink.MAVLink_message:
         spec = self.params.specs[index]
@@ -484,19 +516,21 @@ class Vehicle(Telemetry, Commands):
             self.counters["unknown_params"] += 1
             log.info("sysid %d: PARAM_SET of unknown parameter %r ignored", self.sysid, name)
             return
-        reason = self.params.set(name, float(m.param_value))
-        if reason is not None:
+        if not self.params.set(name, float(m.param_value)):
+            # GCS_Param.cpp handle_param_set: NaN / inf dropped, no PARAM_VALUE
             self.counters["params_refused"] += 1
-            log.info("sysid %d: PARAM_SET %s = %r refused: %s", self.sysid, name, m.param_value,
-                     reason)
+            log.info("sysid %d: PARAM_SET %s = %r dropped (not finite)", self.sysid, name,
+                     m.param_value)
+            return
         self.send(self._param_value(self.params.index[name]))
 
     # ------------------------------------------------------------------ bookkeeping
     def bad_input_summary(self) -> str | None:
         """One log line of the bad-input counters, when they changed since the last call."""
-        keys = ("bad_crc", "unknown_id", "bad_data", "other_system", "other_component",
-                "rejected_setpoints", "ignored_setpoints", "commands_refused", "params_refused",
-                "unknown_params", "handler_errors", "bad_ftp")
+        # frames for other systems / components are ordinary routing, not bad input
+        keys = ("bad_crc", "unknown_id", "bad_data", "rejected_setpoints", "ignored_setpoints",
+                "commands_refused", "params_refused", "unknown_params", "handler_errors",
+                "bad_ftp")
         now = {k: self.counters[k] for k in keys if self.counters[k]}
         if now == {k: self._reported[k] for k in now} and len(now) == sum(
                 1 for k in keys if self._reported[k]):

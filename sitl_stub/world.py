@@ -89,7 +89,16 @@ class World:
         self._set_wind_polar(self.wind_speed(), from_deg)
 
     def set_speedup(self, speedup: float) -> None:
-        """Change the pace without a jump in simulation time."""
+        """Change the pace without a jump in simulation time.
+
+        A SIM_SPEEDUP outside the documented (0, 1000] has no meaning as a pace (zero or less
+        would stop or reverse simulated time; far above 1000 the loop cannot keep up and starves
+        the sockets): it leaves the pace as it is, and the parameter reads back the pace used.
+        """
+        if not 0 < speedup <= 1000.0:
+            log.info("SIM_SPEEDUP %g ignored: the pace stays %g", speedup, self.speedup)
+            return
+        speedup = max(speedup, 0.01)
         if self.loop is not None:
             self._t_anchor, self._wall_anchor = self.t, self.loop.time()
         self.speedup = speedup

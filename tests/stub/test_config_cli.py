@@ -127,3 +127,31 @@ def test_benchmark_smoke():
     r = bench_stub.bench(duration=60.0, speedup=20.0, vehicles=2)
     assert r["wall_s"] <= 5.0  # the acceptance figure: 60 s simulated at 20x
     assert r["rtf"] >= 19.0
+
+
+def test_readme_reference_is_generated():
+    """sitl_stub/README.md's reference is exactly what the validator's KEYS generate."""
+    from sitl_stub.config import reference_markdown
+
+    text = (ROOT / "sitl_stub" / "README.md").read_text()
+    start, end = "<!-- config-reference:start -->\n", "<!-- config-reference:end -->"
+    section = text[text.index(start) + len(start):text.index(end)]
+    assert section == reference_markdown(), "regenerate it: python -m sitl_stub.config"
+
+
+def test_every_key_is_a_config_field_and_back():
+    """One place for every key: KEYS names exactly the fields the frozen values carry."""
+    from dataclasses import fields
+
+    from sitl_stub.config import KEYS, StubConfig, VehicleConfig
+
+    vehicle_keys = {k.name for k in KEYS if k.section == "vehicle"}
+    assert vehicle_keys == {f.name for f in fields(VehicleConfig)}
+    top = {k.name for k in KEYS if not k.section} | {f"wind_{k.name}" for k in KEYS
+                                                       if k.section == "wind"}
+    assert top == {f.name for f in fields(StubConfig)} - {"vehicles"}
+    defaults = VehicleConfig(sysid=1)
+    for k in KEYS:
+        if k.section == "vehicle" and k.name not in ("sysid", "connection"):
+            assert getattr(defaults, k.name) == k.default, k.name
+    assert str(defaults.connection) == next(k.default for k in KEYS if k.name == "connection")

@@ -89,6 +89,14 @@ def test_ten_thousand_bad_datagrams(start_stub, gcs, caplog):
             gcs.collect(0.002)  # drain what the stub sends, pace the flood a little
     gcs.collect(0.5)
     v = world.vehicle(1)
+    # The flood holds valid requests too, which ArduPilot obeys: PARAM_SET SIM_SPEEDUP 1e6 (the
+    # pace goes to its 1000x limit) and REQUEST_DATA_STREAM(ALL, 0) (every stream stops, as
+    # handle_request_data_stream does). A client that wants telemetry asks again:
+    gcs.send(gcs.mav.param_set_encode(1, 1, b"SIM_SPEEDUP", 5.0,
+                                      mavlink.MAV_PARAM_TYPE_REAL32), 1)
+    gcs.send(gcs.mav.request_data_stream_encode(1, 1, mavlink.MAV_DATA_STREAM_ALL, 10, 1), 1)
+    assert gcs.recv("PARAM_VALUE", 3, sysid=1, cond=lambda p: p.param_id == "SIM_SPEEDUP")
+    gcs.collect(0.5)  # what was queued before
     # still streaming ...
     before = gcs.recv("GLOBAL_POSITION_INT", 3, sysid=1)
     after = gcs.recv("GLOBAL_POSITION_INT", 3, sysid=1,

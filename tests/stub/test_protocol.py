@@ -117,15 +117,25 @@ def test_message_interval_and_data_streams(copter, gcs):
     gcs.send(gcs.mav.request_data_stream_encode(2, 1, mavlink.MAV_DATA_STREAM_POSITION, 5, 1), 2)
     gcs.collect(0.2)
     assert rate_hz(gcs, 2, "GLOBAL_POSITION_INT", 0.8) == pytest.approx(5.0, rel=0.1)
-    # SET_MESSAGE_INTERVAL (the companion's way) wins, and stream requests no longer move it
+    # SET_MESSAGE_INTERVAL (the companion's way) sets one message ...
     assert gcs.command_long(2, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, GPI, 20000) == ACCEPTED
-    gcs.collect(0.1)
-    assert rate_hz(gcs, 2, "GLOBAL_POSITION_INT", 0.5) == pytest.approx(50.0, rel=0.05)
-    gcs.send(gcs.mav.request_data_stream_encode(2, 1, mavlink.MAV_DATA_STREAM_POSITION, 2, 1), 2)
     gcs.collect(0.1)
     assert rate_hz(gcs, 2, "GLOBAL_POSITION_INT", 0.5) == pytest.approx(50.0, rel=0.05)
     assert gcs.command_long(2, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, GPI) == ACCEPTED
     assert gcs.recv("MESSAGE_INTERVAL", 2, sysid=2).interval_us == 20000
+    # ... and a stream request for its group resets it, as ArduPilot does
+    # (handle_request_data_stream -> initialise_message_intervals_for_stream)
+    gcs.send(gcs.mav.request_data_stream_encode(2, 1, mavlink.MAV_DATA_STREAM_POSITION, 2, 1), 2)
+    gcs.collect(0.1)
+    assert rate_hz(gcs, 2, "GLOBAL_POSITION_INT", 1.0) == pytest.approx(2.0, rel=0.1)
+    assert gcs.command_long(2, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, GPI) == ACCEPTED
+    assert gcs.recv("MESSAGE_INTERVAL", 2, sysid=2).interval_us == 500000
+    # SET_MESSAGE_INTERVAL 0: back to the group's (now 2 Hz) rate; SR0_POSITION says so
+    assert gcs.command_long(2, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, GPI, 20000) == ACCEPTED
+    assert gcs.command_long(2, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, GPI, 0) == ACCEPTED
+    assert gcs.command_long(2, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, GPI) == ACCEPTED
+    assert gcs.recv("MESSAGE_INTERVAL", 2, sysid=2).interval_us == 500000
+    assert copter.vehicle(2).params["SR0_POSITION"] == 2.0
     assert gcs.command_long(2, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, GPI, -1) == ACCEPTED
     gcs.collect(0.1)
     assert not [m for m in gcs.collect(0.5) if m.get_type() == "GLOBAL_POSITION_INT"
@@ -144,7 +154,10 @@ def test_parameters(copter, gcs):
         if len(got) == m.param_count:
             break
     assert set(got) >= {"SYSID_THISMAV", "GUID_TIMEOUT", "AIRSPEED_MIN", "AIRSPEED_MAX",
-                        "WP_LOITER_RAD", "SIM_WIND_SPD", "SIM_WIND_DIR"}
+                        "WP_LOITER_RAD", "SIM_WIND_SPD", "SIM_WIND_DIR", "ARMING_CHECK",
+                        "SR0_POSITION", "SR0_EXTRA1", "WPNAV_SPEED"}
+    assert got["ARMING_CHECK"].param_value == 1  # all checks (MAVProxy reads it at connect)
+    assert got["SR0_POSITION"].param_value == 20  # the group rate the positions stream at
     assert got["SYSID_THISMAV"].param_value == 2
     assert got["SYSID_THISMAV"].param_type == mavlink.MAV_PARAM_TYPE_INT16
     assert got["GUID_TIMEOUT"].param_value == pytest.approx(3.0)
@@ -156,10 +169,23 @@ def test_parameters(copter, gcs):
 
     assert pset("AIRSPEED_MAX", 22.0) == 22.0
     assert v.model_params().max_speed == 22.0  # drives the model
-    assert pset("GUID_TIMEOUT", 50.0) == pytest.approx(3.0)  # out of range: refused
-    assert pset("AIRSPEED_MIN", 23.0) == pytest.approx(8.0)  # would exceed AIRSPEED_MAX
-    assert pset("GUID_TIMEOUT", float("nan")) == pytest.approx(3.0)
-    assert v.counters["params_refused"] == 3
+    # any finite value is stored, as ArduPilot's GCS_Param.cpp handle_param_set does; the
+    # model constrains what it uses (ModeGuided::get_timeout_ms: GUID_TIMEOUT to 0.1..5 s)
+    assert pset("GUID_TIMEOUT", 50.0) == pytest.approx(50.0)
+    assert v.guided_timeout() == 5.0
+    assert pset("AIRSPEED_MIN", 500.0) == pytest.approx(500.0)
+    p = v.model_params()
+    assert p.stall_speed < p.max_speed
+    assert pset("AIRSPEED_MIN", 8.0) == pytest.approx(8.0)
+    assert pset("ARMING_CHECK", 0.4) == 0.0  # an INT32: rounded, as AP_Param stores it
+    # NaN / inf are dropped without a reply
+    for bad in (float("nan"), float("inf")):
+        gcs.send(gcs.mav.param_set_encode(2, 1, b"GUID_TIMEOUT", bad,
+                                          mavlink.MAV_PARAM_TYPE_REAL32), 2)
+        assert gcs.recv("PARAM_VALUE", 0.5, sysid=2,
+                        cond=lambda p: p.param_id == "GUID_TIMEOUT") is None
+    assert v.params["GUID_TIMEOUT"] == 50.0
+    assert v.counters["params_refused"] == 2
     # SIM_WIND_* drive the world's wind (shared by every vehicle)
     assert pset("SIM_WIND_DIR", 270.0) == pytest.approx(270.0)
     assert pset("SIM_WIND_SPD", 5.0) == pytest.approx(5.0)
@@ -261,3 +287,47 @@ def test_follower_obeys_velocity_until_settled(copter, gcs):
     last = track(gcs, 2, gpi.time_boot_ms / 1000 + 0.5)[-1]
     assert angle_diff(course_deg(last), 225.0) < 1.0
     assert math.hypot(last.vx, last.vy) / 100 == pytest.approx(math.hypot(10, 10), abs=0.2)
+
+
+def test_request_data_stream_all_lowers_an_explicit_interval(copter, gcs):
+    """MAVProxy's REQUEST_DATA_STREAM(ALL, 4 Hz) undoes a 20 Hz SET_MESSAGE_INTERVAL, as on
+    ArduPilot; a new SET_MESSAGE_INTERVAL (the companion's re-assertion) brings it back."""
+
+    def count_over(sysid: int, window_s: float) -> int:
+        """GLOBAL_POSITION_INT of sysid in `window_s` of stub time (time_boot_ms)."""
+        first = gcs.recv("GLOBAL_POSITION_INT", 3, sysid=sysid)
+        n = 1
+        while True:
+            m = gcs.recv("GLOBAL_POSITION_INT", 3, sysid=sysid)
+            assert m is not None, "position stream stopped"
+            if m.time_boot_ms - first.time_boot_ms > window_s * 1000:
+                return n
+            n += 1
+
+    assert gcs.command_long(2, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, GPI, 50000) == ACCEPTED
+    gcs.collect(0.1)
+    assert 90 <= count_over(2, 5.0) <= 110  # 20 Hz
+    gcs.send(gcs.mav.request_data_stream_encode(2, 1, mavlink.MAV_DATA_STREAM_ALL, 4, 1), 2)
+    gcs.collect(0.1)
+    assert 17 <= count_over(2, 5.0) <= 23  # 4 Hz
+    assert gcs.command_long(2, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, GPI, 50000) == ACCEPTED
+    gcs.collect(0.1)
+    assert 90 <= count_over(2, 5.0) <= 110
+
+
+def test_frames_for_another_system_are_not_bad_input(copter, gcs, caplog):
+    """On a shared link the leader hears the companion's setpoints for the follower: that is
+    routing, not bad input (issue 10: no WARNING for them)."""
+    leader = copter.vehicle(1)
+    for _ in range(5):
+        gcs.send(gcs.mav.set_position_target_local_ned_encode(
+            0, 2, 1, mavlink.MAV_FRAME_LOCAL_NED, VELOCITY_ONLY, 0, 0, 0, 0.0, 14.0, 0.0,
+            0, 0, 0, 0, 0), 1)  # addressed to sysid 2, sent to the leader's port
+    deadline = time.monotonic() + 3
+    while leader.counters["other_system"] < 5 and time.monotonic() < deadline:
+        gcs.collect(0.05)
+    assert leader.counters["other_system"] == 5
+    assert leader.bad_input_summary() is None
+    with caplog.at_level("WARNING", logger="sitl_stub"):
+        copter.log_bad_input()
+    assert not [r for r in caplog.records if r.levelname == "WARNING"]
