@@ -41,7 +41,17 @@ class Course:
     reference: CourseReference
 
 
-GuidedTarget = Loiter | Velocity | Course
+@dataclass(frozen=True)
+class Leg:
+    """AUTO: fly the straight leg from (a_north, a_east) to (b_north, b_east)."""
+
+    a_north: float
+    a_east: float
+    b_north: float
+    b_east: float
+
+
+GuidedTarget = Loiter | Velocity | Course | Leg
 
 
 def orbit_course(north: float, east: float, loiter: Loiter) -> float:

@@ -31,6 +31,9 @@ from sitl_stub.config import Turn, VehicleConfig
 from sitl_stub.flavours import make_flavour
 from sitl_stub.flavours.base import BEHAVIOUR
 from sitl_stub.links import Link
+from sitl_stub.mission_face import MissionFace
+from sitl_stub.mission_runner import MissionRunner
+from sitl_stub.models import l1_control
 from sitl_stub.models.fixed_wing import (
     CourseReference,
     FixedWingCommand,
@@ -42,6 +45,7 @@ from sitl_stub.models.fixed_wing import (
 from sitl_stub.navigation import (
     Course,
     GuidedTarget,
+    Leg,
     Loiter,
     Velocity,
     air_vector_for_ground,
@@ -85,7 +89,7 @@ class AutoPlan:
         return max(0.0, self.speed0 + self.accel * (t - self.t0))
 
 
-class Vehicle(Telemetry, Commands):
+class Vehicle(Telemetry, Commands, MissionFace):
     def __init__(self, cfg: VehicleConfig, world: World) -> None:
         self.cfg = cfg
         self.world = world
@@ -151,9 +155,13 @@ class Vehicle(Telemetry, Commands):
         self.course_override: Course | None = None
         self.airspeed_override: float | None = None
         self.last_setpoint_t = 0.0
+        self.landed = False  # on the ground (after a landing): no motion until a take-off
+        self.landing: tuple[float, float] | None = None  # NAV_LAND point (north, east)
+        self.runner = MissionRunner()
+        self.mav = mavlink.MAVLink(None, srcSystem=cfg.sysid, srcComponent=COMPONENT)
+        self.init_missions()
         self._enter_mode(self.mode, initial=True)
 
-        self.mav = mavlink.MAVLink(None, srcSystem=cfg.sysid, srcComponent=COMPONENT)
         self._signing_key = key_bytes(cfg.signing_key) if cfg.signing_key else None
         if self._signing_key is not None:
             configure_signing(self.mav, self._signing_key, cfg.require_signing)
@@ -168,6 +176,7 @@ class Vehicle(Telemetry, Commands):
         self._geo = (cfg.lat, cfg.lon, cfg.alt)
         self.link = Link(cfg.connection, self.handle_messages, self._parser)
         self._handlers = {
+            **self._mission_handlers,
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
             mavlink.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
             mavlink.MAVLINK_MSG_ID_COMMAND_INT: self._on_command_int,
@@ -180,7 +189,6 @@ class Vehicle(Telemetry, Commands):
             mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_position_target_local,
             mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_position_target_global,
             mavlink.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL: self._on_ftp,
-            mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: self._on_mission_request_list,
         }
 
     # ------------------------------------------------------------------ model and modes
@@ -238,11 +246,16 @@ class Vehicle(Telemetry, Commands):
         elif behaviour == "RTL":
             hn, he, _ = self.home_ned
             self.target = Loiter(hn, he, self.loiter_radius(), self.loiter_direction())
+        elif behaviour == "AUTO" and self.runner.active(self):
+            self.landing = None
+            self.runner.enter(self)  # the mission: resume or start at its first item
         elif behaviour == "AUTO" and not initial:
             # back on the schedule (course and speed as planned), turning from the current course
             vn, ve = self.state.ground_velocity(*self.world.wind)
             desired = self.auto.course(self.t)
             self.auto_course_cmd = desired + wrap_pi(math.atan2(ve, vn) - desired)
+        if behaviour != "AUTO":
+            self.landing = None
         if not initial and old != mode:
             log.info("sysid %d: mode %s -> %s (custom_mode %d)", self.sysid, old, mode,
                      self.mode_number())
@@ -262,6 +275,8 @@ class Vehicle(Telemetry, Commands):
             # GUIDED_CHANGE_ALTITUDE param3: climb no faster than the requested rate
             span = self.alt_rate / p.altitude_gain
             alt = self.state.altitude + max(-span, min(span, alt - self.state.altitude))
+        if self.mode == "AUTO" and self.runner.active(self):
+            return self.mission_command(alt, p, wn, we)
         if self.mode == "AUTO":
             desired = self.auto.course(self.t)
             limit = (math.radians(self.cfg.turn_rate_deg_s) if self.cfg.turn_rate_deg_s
@@ -290,9 +305,91 @@ class Vehicle(Telemetry, Commands):
         airspeed = self.airspeed_override or self.cruise_airspeed()
         return FixedWingCommand(course, airspeed, alt, CourseReference.COURSE)
 
+    def mission_command(self, alt: float, p: FixedWingParams, wn: float,
+                        we: float) -> FixedWingCommand:
+        """AUTO over a mission: legs by L1 guidance (models/l1_control.py), circles by the
+        orbit field; the airspeed is DO_CHANGE_SPEED's or the cruise speed."""
+        airspeed = self.airspeed_override or self.cruise_airspeed()
+        target = self.target
+        if self.landing is not None:
+            n, e, _ = self.position_ned()
+            if math.hypot(self.landing[0] - n, self.landing[1] - e) <= self.waypoint_radius():
+                # on the glide: aim a metre below the ground so the touch-down is decisive
+                alt = self.alt_target = self.ground_altitude() - 1.0
+        if isinstance(target, Leg):
+            vn, ve = self.state.ground_velocity(wn, we)
+            out = l1_control.update_waypoint(
+                self.state.north, self.state.east, vn, ve, target.a_north, target.a_east,
+                target.b_north, target.b_east, self.params["NAVL1_PERIOD"]
+                if "NAVL1_PERIOD" in self.params else l1_control.DEFAULT_PERIOD,
+                self.params["NAVL1_DAMPING"] if "NAVL1_DAMPING" in self.params
+                else l1_control.DEFAULT_DAMPING)
+            # the heading loop (rate b_psi * error) then turns at a_lat / V
+            rate = out.lateral_accel / max(self.state.airspeed, 0.1)
+            return FixedWingCommand(self.state.heading + rate / p.heading_gain, airspeed, alt,
+                                    CourseReference.HEADING)
+        if isinstance(target, Loiter):
+            course = orbit_course(self.state.north, self.state.east, target)
+            return FixedWingCommand(course, airspeed, alt, CourseReference.COURSE)
+        return FixedWingCommand(self.state.heading, airspeed, alt, CourseReference.HEADING)
+
+    # mission hooks (mission_runner.py) --------------------------------------------------
+    def waypoint_radius(self) -> float:
+        if "WP_RADIUS" in self.params:
+            return max(abs(self.params["WP_RADIUS"]), 1.0)
+        return max(self.params["WPNAV_RADIUS"] * 0.01, 0.05)  # cm
+
+    def is_fixed_wing(self) -> bool:
+        return True
+
+    def auto_speed(self, speed: float) -> None:
+        """DO_CHANGE_SPEED from the mission (airspeed, in the model's envelope)."""
+        p = self.model_params()
+        self.airspeed_override = min(max(speed, p.stall_speed), p.max_speed)
+
+    def ground_altitude(self) -> float:
+        """The ground is at home's altitude (model altitude above the origin)."""
+        return -self.home_ned[2]
+
+    def takeoff_target(self, altitude: float) -> None:
+        self.landed = False
+        self.alt_target = altitude
+        h = self.state.heading
+        n, e, _ = self.position_ned()
+        self.target = Leg(n, e, n + 1e4 * math.cos(h), e + 1e4 * math.sin(h))
+
+    def land_at(self, north: float, east: float) -> None:
+        self.landing = (north, east)
+
+    def touch_down(self) -> None:
+        """On the ground: motors off, as ArduCopter's auto-disarm after landing does."""
+        self.landed = True
+        self.landing = None
+        self.armed = False
+        self.state = FixedWingState(self.state.north, self.state.east,
+                                    -self.ground_altitude(), self.state.heading,
+                                    self.state.airspeed)
+        log.info("sysid %d: landed and disarmed", self.sysid)
+        self.statustext(mavlink.MAV_SEVERITY_INFO, "Landed, disarmed")
+
+    def mission_finished(self) -> None:
+        if self.flavour.name == "arduplane" and not self.landed:
+            self.set_mode("RTL")  # exit_mission_callback: "changing mode to RTL"
+        elif not self.landed:
+            n, e, _ = self.position_ned()  # ArduCopter: hold where the mission ended
+            self.target = Loiter(n, e, self.loiter_radius(), self.loiter_direction())
+
+    def statustext(self, severity: int, text: str) -> None:
+        self.send(self.mav.statustext_encode(severity, text.encode()[:50]))
+
     def tick(self, t: float, dt: float) -> None:
         """Advance to simulation time t (one physics step of dt), then emit due messages."""
         self.t = t
+        self.missions_update()
+        if self.mode == "AUTO" and self.armed and self.runner.active(self):
+            self.runner.update(self, t)
+        if self.landing is not None and self.state.altitude <= self.ground_altitude() + 0.3:
+            self.touch_down()
         if (self.flavour.has_guided_timeout and self.mode == "GUIDED"
                 and isinstance(self.target, Velocity)
                 and t - self.last_setpoint_t > self.guided_timeout()):
@@ -469,11 +566,6 @@ class Vehicle(Telemetry, Commands):
     def _on_position_target_global(self, m: mavlink.MAVLink_message) -> None:
         self.flavour.handle_position_target_global(self, m)
 
-    def _on_mission_request_list(self, m: mavlink.MAVLink_message) -> None:
-        # no mission stored: an empty list (clients stop asking)
-        self.send(self.mav.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(), 0,
-                                                getattr(m, "mission_type", 0)))
-
     def _on_ftp(self, m: mavlink.MAVLink_message) -> None:
         # MAVFTP is not offered: NAK every request so MAVProxy falls back to PARAM_REQUEST_LIST
         payload = bytes(m.payload)
@@ -487,9 +579,6 @@ class Vehicle(Telemetry, Commands):
         self.counters["ftp_nak"] += 1
         self.send(self.mav.file_transfer_protocol_encode(0, m.get_srcSystem(),
                                                          m.get_srcComponent(), reply))
-
-    def mission_current_message(self) -> mavlink.MAVLink_message:
-        return self.mav.mission_current_encode(0, 0)
 
     # parameters ---------------------------------------------------------------------
     def _param_value(self, index: int) -> mavlink.MAVLink_message:

@@ -61,6 +61,10 @@ class World:
             cfg = replace(cfg, speedup=speedup)
         return cls(cfg)
 
+    def wall_time(self) -> float:
+        """Wall-clock seconds (for protocol timeouts with real clients, see mission.py)."""
+        return self.loop.time() if self.loop is not None else time.monotonic()
+
     def vehicle(self, sysid: int) -> Vehicle:
         return next(v for v in self.vehicles if v.sysid == sysid)
 
