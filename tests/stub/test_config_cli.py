@@ -128,3 +128,31 @@ def test_benchmark_smoke():
     # The figures (3.0 s wall, RTF 20) are the benchmark's to report, not a test's to assert
     # (a shared CI machine makes timings flaky): here only that it ran, paced, to the end.
     assert r["wall_s"] > 0.0 and r["rtf"] > 1.0
+
+
+def test_readme_reference_is_generated():
+    """sitl_stub/README.md's reference is exactly what the validator's KEYS generate."""
+    from sitl_stub.config import reference_markdown
+
+    text = (ROOT / "sitl_stub" / "README.md").read_text()
+    start, end = "<!-- config-reference:start -->\n", "<!-- config-reference:end -->"
+    section = text[text.index(start) + len(start):text.index(end)]
+    assert section == reference_markdown(), "regenerate it: python -m sitl_stub.config"
+
+
+def test_every_key_is_a_config_field_and_back():
+    """One place for every key: KEYS names exactly the fields the frozen values carry."""
+    from dataclasses import fields
+
+    from sitl_stub.config import KEYS, StubConfig, VehicleConfig
+
+    vehicle_keys = {k.name for k in KEYS if k.section == "vehicle"}
+    assert vehicle_keys == {f.name for f in fields(VehicleConfig)}
+    top = {k.name for k in KEYS if not k.section} | {f"wind_{k.name}" for k in KEYS
+                                                       if k.section == "wind"}
+    assert top == {f.name for f in fields(StubConfig)} - {"vehicles"}
+    defaults = VehicleConfig(sysid=1)
+    for k in KEYS:
+        if k.section == "vehicle" and k.name not in ("sysid", "connection"):
+            assert getattr(defaults, k.name) == k.default, k.name
+    assert str(defaults.connection) == next(k.default for k in KEYS if k.name == "connection")
