@@ -83,6 +83,23 @@ def test_behind_mavproxy_the_position_rate_holds(tmp_path, speedup, duration):
         # Held: measured at the end within 20 % of the 20 Hz asked; else a warning says why.
         assert (s["held"] and s["measured_hz"] >= 16.0) or warnings, (who, s)
         assert s["held"], (who, s, warnings)
+    # MAVProxy's own REQUEST_DATA_STREAMs (on connect, then every 15 s of wall time) are in its
+    # tlog; each one after the companion's request reset the stub's intervals (as ArduPilot's
+    # GCS_Common.cpp does), and the companion asked again.
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(tmp_path / "mavproxy.tlog"))
+    resets = 0
+    while log.recv_match(type="REQUEST_DATA_STREAM") is not None:
+        resets += 1
+    log.close()
+    if resets >= 2:
+        for who in ("leader", "follower"):
+            s = _held_at(report, who)
+            assert s["low_episodes"] >= 1 and s["requests"] >= 2, (who, s)
+            again = [e for e in evs if e["kind"] == "stream_request" and e["who"] == who
+                     and e["reason"].startswith("measured")]
+            assert again, who
     lag = report.summary["telemetry_lag"]
     assert lag["leader"]["timesync_replies"] > 5 and lag["follower"]["timesync_replies"] > 5
     if duration is None:
