@@ -2,8 +2,9 @@
 
 Random engagements drawn from the ranges of the config's `[montecarlo]` section (see
 settings.py for the keys), flown by the ideal model vectorised with numpy (ideal.py) or by
-the kinematic model on a process pool (scalar.py); statistics of e_t, terminal error, max
-turn rate, stall margin and failures; histograms and scatter plots with --out.
+the kinematic closed loop vectorised likewise (kinematic.py), in chunks run in this process,
+on local processes or on a dask.distributed cluster (--scheduler); statistics of e_t, terminal
+error, max turn rate, stall margin and failures; histograms and scatter plots with --out.
 
 This module is imported by the CLI on every start: only argparse and the standard library at
 the top; numpy, tqdm and matplotlib are imported inside `run`.
@@ -37,6 +38,16 @@ def _nonnegative_int(text: str) -> int:
     return v
 
 
+def _scheduler(text: str) -> str:
+    from .settings import scheduler_address
+
+    if scheduler_address(text) is None:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: a dask scheduler address tcp://HOST:PORT or tls://HOST:PORT"
+        )
+    return text
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", help="TOML config with a [montecarlo] section of ranges")
     p.add_argument(
@@ -54,6 +65,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="W",
         help="processes for the kinematic model (default montecarlo.workers; "
         "0: one per core); results do not depend on it",
+    )
+    p.add_argument(
+        "--scheduler",
+        type=_scheduler,
+        metavar="ADDRESS",
+        help="dask.distributed scheduler (tcp://HOST:8786) to send the chunks to "
+        "(default montecarlo.scheduler; unset: this machine); results do not depend on it",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--out", metavar="DIR", help="write figures, samples.csv and summary.json there")
@@ -83,37 +101,30 @@ def _text(stats: dict) -> str:
             f"{name + ' (' + d['unit'] + ')':28} {f(d['mean']):>10} {f(d['std']):>10} "
             f"{f(d['p5']):>10} {f(d['p50']):>10} {f(d['p95']):>10} {f(d['max_abs']):>10}"
         )
-    t = stats["timing"]
-    lines.append(f"wall {t['total_s']:.3f} s ({t['workers']} worker(s))")
+    lines.append(f"wall {stats['timing']['total_s']:.3f} s ({_ran_on(stats)})")
     return "\n".join(lines)
 
 
-def _write_out(out_dir: str, result, stats: dict) -> list[str]:
-    import csv
+def _ran_on(stats: dict) -> str:
+    """Where the samples were flown, for the text summary."""
+    t = stats["timing"]
+    how = "vectorised" if stats.get("vectorised", True) else "scalar path"
+    if t.get("executor") == "dask":
+        return f"{how}, dask scheduler {t['scheduler']}, {t['workers']} workers"
+    if t.get("executor") == "processes":
+        return f"{how}, {t['workers']} worker processes"
+    return f"{how}, in this process"
+
+
+def _write_out(out_dir: str, result, stats: dict, sink) -> list[str]:
     import json
-    import math
     from pathlib import Path
 
-    from .campaign import per_sample_table
     from .plots import write_figures
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     files = [str(p) for p in write_figures(out, result)]
-    cols, rows = per_sample_table(result)
-    with open(out / "samples.csv", "w", newline="", encoding="utf-8") as fh:
-        w = csv.writer(fh)
-        w.writerow(cols)
-        for row in rows:
-            w.writerow(
-                [
-                    ""
-                    if isinstance(v, float) and math.isnan(v)
-                    else (repr(float(v)) if isinstance(v, float) else v)
-                    for v in (x.item() if hasattr(x, "item") else x for x in row)
-                ]
-            )
-    files.append(str(out / "samples.csv"))
+    files += [str(p) for p in sink.files]
     (out / "summary.json").write_text(json.dumps(stats, indent=1) + "\n", encoding="utf-8")
     files.append(str(out / "summary.json"))
     return files
@@ -132,6 +143,13 @@ def run(args) -> int:
     model = args.model or campaign.model
     workers = args.workers if args.workers is not None else campaign.workers
     workers = workers or os.cpu_count() or 1
+    scheduler = args.scheduler or campaign.scheduler
+    sink = None
+    if args.out:
+        from .store import TableSink
+
+        # The per-sample table streams to samples.parquet (and .csv) chunk by chunk.
+        sink = TableSink(args.out, n)
     quiet = args.json or not sys.stderr.isatty()
     from tqdm import tqdm
 
@@ -143,10 +161,26 @@ def run(args) -> int:
         disable=quiet,
         smoothing=0.1,
     ) as bar:
-        result = run_campaign(cfg, campaign, n, seed, model, workers, progress=bar.update)
+        result = run_campaign(
+            cfg,
+            campaign,
+            n,
+            seed,
+            model,
+            workers,
+            progress=bar.update,
+            scheduler=scheduler,
+            sink=sink,
+        )
+    if result.note:
+        print(
+            f"companion montecarlo: {result.note} is not vectorised: "
+            "every sample flown by the scalar path",
+            file=sys.stderr,
+        )
     stats = statistics(result, config_path=str(args.config))
     if args.out:
-        files = _write_out(args.out, result, stats)
+        files = _write_out(args.out, result, stats, sink)
         stats["files"] = files
     if args.json:
         print(json.dumps(stats))

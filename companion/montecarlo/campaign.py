@@ -1,11 +1,23 @@
 """A campaign: draw N engagements, fly them with one model, collect per-sample arrays and
-statistics (the JSON of `companion montecarlo`)."""
+statistics (the JSON of `companion montecarlo`).
+
+The campaign is cut into chunks of consecutive sample indices. Each chunk is one pure task,
+`run_chunk(cfg, campaign, model, rate_hz, part)`, on the chunk's own drawn values (never a
+random generator): the vectorised ideal model (ideal.py) or the vectorised kinematic closed loop
+(kinematic.py), with the samples they do not cover flown one by one by the scalar path
+(scalar.py) inside the same task. The tasks run in this process, on a pool of local processes
+(`workers`), or on a dask.distributed cluster (`scheduler`); their results are put back in
+index order, so the per-sample results are bit for bit the same whatever runs them and
+whatever the chunk size. A `sink` (outputs.ParquetSink) receives each chunk in index order as
+it completes: a campaign of any size then holds only a few chunks in memory, and the
+statistics are computed afterwards from the stored columns, one at a time.
+"""
 
 from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -13,10 +25,11 @@ import numpy as np
 
 from ..config import Config
 from . import ideal
-from .scalar import FIELDS, run_many
-from .settings import RANGE_KEYS, Campaign, draw
+from .scalar import FIELDS, run_one
+from .settings import RANGE_KEYS, Campaign, draw_chunks
 
-CHUNK = 2500  # vectorised samples per step (memory, and a progress bar that moves)
+CHUNK = 2500  # vectorised samples per task (memory, and a progress bar that moves)
+SCALAR_CHUNK = 16  # scalar samples per task: keeps the cores busy to the end
 FAILURES = ("infeasible", "not_reached", "stall", "turn_rate")
 STAT_FIELDS = (
     ("engagement_time_error_pct", "%"),
@@ -30,6 +43,28 @@ STAT_FIELDS = (
     ("k", "m"),
     ("engagement_time", "s"),
 )
+INPUTS = [k.name for k in RANGE_KEYS] + ["wind_north", "wind_east"]
+# The per-sample table's input columns: the drawn engagement_time is the *requested* t_f
+# (nan: "min"); the outcome column engagement_time is the plan's t_f.
+INPUT_COLUMNS = [("engagement_time_requested" if c == "engagement_time" else c) for c in INPUTS]
+OUTPUTS = [
+    "feasible",
+    "reason",
+    "k",
+    "engagement_time",
+    "reached",
+    "engagement_time_actual",
+    "engagement_time_error_s",
+    "engagement_time_error_pct",
+    "terminal_error",
+    "terminal_distance",
+    "max_turn_rate_deg_s",
+    "min_speed",
+    "max_speed",
+    "min_airspeed",
+    "stall_margin",
+    "max_curvature",
+] + [f"fail_{f}" for f in FAILURES]
 
 
 @dataclass
@@ -38,26 +73,80 @@ class Result:
     n: int
     seed: int
     workers: int
-    samples: dict[str, np.ndarray]  # the drawn inputs
-    arrays: dict[str, np.ndarray]  # per-sample outcomes
+    samples: dict[str, np.ndarray] | None  # the drawn inputs (None: streamed to the sink)
+    arrays: dict[str, np.ndarray] | None  # per-sample outcomes (None: streamed to the sink)
     limits: dict[str, float]
-    scalar_samples: int = 0  # samples the vectorised model handed to make_plan/simulate_ideal
+    scalar_samples: int = 0  # samples flown by the scalar path (make_plan + simulate_*)
     timing: dict[str, float] = field(default_factory=dict)
+    executor: str = "in-process"  # "in-process", "processes" or "dask"
+    scheduler: str | None = None
+    vectorised: bool = True  # False: the model ran through the scalar path throughout
+    note: str | None = None  # why the scalar path, when it was
+    sink: Any = None  # where the per-sample table went (column(name) reads one back)
+
+    def column(self, name: str) -> np.ndarray:
+        """One per-sample outcome column (OUTPUTS), from memory or read back from the sink."""
+        if self.arrays is not None:
+            return self.arrays[name]
+        return self.sink.column(name)
+
+    def drawn(self, name: str) -> np.ndarray:
+        """One drawn input (INPUTS, by its name in settings.draw)."""
+        if self.samples is not None:
+            return self.samples[name]
+        return self.sink.column(INPUT_COLUMNS[INPUTS.index(name)])
 
 
-def _ideal(
-    cfg: Config, samples: dict, progress: Callable[[int], None] | None, workers: int
-) -> tuple[dict, int]:
-    s = cfg.scenario
-    n = samples["leader_x0"].size
+def _limits(cfg: Config, campaign: Campaign) -> dict[str, float]:
+    f = cfg.scenario.follower
+    turn_limit = (
+        campaign.max_turn_rate_deg_s
+        if campaign.max_turn_rate_deg_s is not None
+        else math.degrees(f.max_speed / f.min_turn_radius)
+    )
+    return {
+        "stall_speed": f.stall_speed,
+        "min_stall_margin": campaign.min_stall_margin,
+        "max_turn_rate_deg_s": turn_limit,
+    }
+
+
+def _empty(n: int) -> dict[str, np.ndarray]:
     arrays = {name: np.full(n, np.nan) for name in FIELDS}
     arrays["feasible"] = np.zeros(n, dtype=bool)
     arrays["reached"] = np.zeros(n, dtype=bool)
     arrays["reason"] = np.full(n, "", dtype=object)
-    fallback: list[int] = []
-    for lo in range(0, n, CHUNK):
-        sl = slice(lo, min(lo + CHUNK, n))
-        part = {key: samples[key][sl] for key in samples}
+    return arrays
+
+
+def _put_rows(arrays: dict, rows: dict[int, dict]) -> None:
+    for i, row in rows.items():
+        for name, value in row.items():
+            arrays[name][i] = math.nan if value is None else value
+
+
+def vectorised_cover(cfg: Config, model: str) -> str | None:
+    """None when the vectorised model covers the campaign, else why it does not."""
+    if model == "ideal":
+        return None
+    from .kinematic import unsupported
+
+    return unsupported(cfg.scenario)
+
+
+def run_chunk(
+    cfg: Config, campaign: Campaign, model: str, rate_hz: float, part: dict[str, np.ndarray]
+) -> dict[str, np.ndarray]:
+    """Fly one chunk of drawn engagements: per-sample outcome arrays (with `scalar`, the
+    samples the vectorised model handed to the scalar path). Pure: the same part gives the
+    same arrays in any process."""
+    s = cfg.scenario
+    n = part["leader_x0"].size
+    arrays = _empty(n)
+    scalar = np.zeros(n, dtype=bool)
+    if vectorised_cover(cfg, model) is not None:
+        scalar[:] = True
+    else:
         p = ideal.plan(
             s,
             part["leader_x0"],
@@ -67,9 +156,18 @@ def _ideal(
             part["lateral_clearance"],
             part["engagement_time"],
         )
-        fl = ideal.fly(s, p, part["leader_speed"], part["forward_clearance"])
-        for name in ("k", "engagement_time", "feasible", "reason"):
-            arrays[name][sl] = p[name]
+        if model == "ideal":
+            fl = ideal.fly(s, p, part["leader_speed"], part["forward_clearance"])
+            arrays["min_airspeed"] = fl["min_speed"]  # no wind in the ideal model
+            scalar = fl["scalar"].copy()
+        else:
+            from . import kinematic
+
+            fl = kinematic.fly(s, p, part, rate_hz)
+            arrays["min_airspeed"] = fl["min_airspeed"]
+            scalar = p["scalar"].copy()
+        for name in ("engagement_time", "feasible", "reason"):
+            arrays[name] = p[name].copy() if name != "reason" else p[name].astype(object)
         for name in (
             "engagement_time_actual",
             "terminal_error",
@@ -80,60 +178,22 @@ def _ideal(
             "max_curvature",
             "reached",
         ):
-            arrays[name][sl] = fl[name]
-        arrays["min_airspeed"][sl] = fl["min_speed"]  # no wind in the ideal model
-        arrays["k"][sl] = np.where(p["feasible"], p["k"], np.nan)
-        fallback += [lo + int(j) for j in np.nonzero(fl["scalar"])[0]]
-        if progress:
-            progress(sl.stop - sl.start - int(np.count_nonzero(fl["scalar"])))
-    if fallback:
-        pool = workers if len(fallback) > 64 else 1
-        rows = run_many(cfg, samples, fallback, "ideal", 20.0, pool, progress)
-        _put_rows(arrays, rows)
-    return arrays, len(fallback)
+            arrays[name] = fl[name].copy()
+        arrays["k"] = np.where(p["feasible"], p["k"], np.nan)
+        arrays["feasible"] = arrays["feasible"].astype(bool)
+        arrays["reached"] = arrays["reached"].astype(bool)
+    rows = {int(j): run_one(cfg, part, int(j), model, rate_hz) for j in np.nonzero(scalar)[0]}
+    _put_rows(arrays, rows)
+    _derive(arrays, cfg, campaign)
+    arrays["scalar"] = scalar
+    return arrays
 
 
-def _put_rows(arrays: dict, rows: dict[int, dict]) -> None:
-    for i, row in rows.items():
-        for name, value in row.items():
-            arrays[name][i] = math.nan if value is None else value
-
-
-def run_campaign(
-    cfg: Config,
-    campaign: Campaign,
-    n: int,
-    seed: int,
-    model: str,
-    workers: int = 0,
-    progress: Callable[[int], None] | None = None,
-) -> Result:
-    """Draw and fly N engagements (workers 0: one per core; used by the kinematic model)."""
-    import time
-
-    t0 = time.perf_counter()
-    workers = workers or os.cpu_count() or 1
-    samples = draw(cfg, campaign, n, seed)
-    t1 = time.perf_counter()
-    s = cfg.scenario
-    if model == "ideal":
-        arrays, n_scalar = _ideal(cfg, samples, progress, workers)
-    else:
-        rate = campaign.rate_hz if campaign.rate_hz is not None else cfg.mavlink.rate_hz
-        arrays = {name: np.full(n, np.nan) for name in FIELDS}
-        arrays["feasible"] = np.zeros(n, dtype=bool)
-        arrays["reached"] = np.zeros(n, dtype=bool)
-        arrays["reason"] = np.full(n, "", dtype=object)
-        _put_rows(arrays, run_many(cfg, samples, range(n), model, rate, workers, progress))
-        n_scalar = n
-    t2 = time.perf_counter()
-    f = s.follower
-    turn_limit = (
-        campaign.max_turn_rate_deg_s
-        if campaign.max_turn_rate_deg_s is not None
-        else math.degrees(f.max_speed / f.min_turn_radius)
-    )
-    with np.errstate(invalid="ignore"):
+def _derive(arrays: dict, cfg: Config, campaign: Campaign) -> None:
+    """e_t, stall margin and failure flags, elementwise."""
+    f = cfg.scenario.follower
+    turn_limit = _limits(cfg, campaign)["max_turn_rate_deg_s"]
+    with np.errstate(invalid="ignore", divide="ignore"):
         arrays["engagement_time_error_s"] = (
             arrays["engagement_time_actual"] - arrays["engagement_time"]
         )
@@ -147,21 +207,182 @@ def run_campaign(
         arrays["fail_stall"] = feasible & (arrays["stall_margin"] < campaign.min_stall_margin)
         arrays["fail_turn_rate"] = feasible & (arrays["max_turn_rate_deg_s"] > turn_limit)
     arrays["reason"] = np.array([str(r) for r in arrays["reason"]], dtype=object)
+
+
+# ------------------------------------------------------------------------- executors
+
+
+def _ordered(
+    tasks: Iterator[tuple[int, dict]],
+    fn: Callable,
+    submit: Callable | None,
+    wait_any: Callable | None,
+    in_flight: int,
+    progress: Callable[[int], None] | None,
+) -> Iterator[tuple[int, dict, dict]]:
+    """(first index, drawn part, outcome) in index order, at most `in_flight` tasks out at a
+    time (memory stays bounded whatever N); progress as each task completes."""
+    if submit is None:
+        for lo, part in tasks:
+            out = fn(part)
+            if progress:
+                progress(part["leader_x0"].size)
+            yield lo, part, out
+        return
+    pending: dict[Any, tuple[int, dict]] = {}
+    ready: dict[int, tuple[dict, dict]] = {}
+    order: list[int] = []
+    exhausted = False
+    while True:
+        while not exhausted and len(pending) + len(ready) < in_flight:
+            nxt = next(tasks, None)
+            if nxt is None:
+                exhausted = True
+                break
+            lo, part = nxt
+            pending[submit(part)] = (lo, part)
+            order.append(lo)
+        if not pending and not ready:
+            return
+        if pending and (not order or order[0] not in ready):
+            for fut in wait_any(list(pending)):
+                lo, part = pending.pop(fut)
+                ready[lo] = (part, fut.result())
+                if progress:
+                    progress(part["leader_x0"].size)
+        while order and order[0] in ready:
+            lo = order.pop(0)
+            part, out = ready.pop(lo)
+            yield lo, part, out
+
+
+def _executor(workers: int, scheduler: str | None):
+    """(submit factory, wait_any, closer, workers actually used, label)."""
+    if scheduler:
+        from distributed import Client, wait
+
+        client = Client(scheduler, timeout="30s")
+        n_workers = len(client.nthreads()) or 1
+
+        def make_submit(fn):
+            return lambda part: client.submit(fn, part, pure=False)
+
+        def wait_any(futs):
+            return wait(futs, return_when="FIRST_COMPLETED").done
+
+        return make_submit, wait_any, client.close, n_workers, "dask"
+    if workers <= 1:
+        return None, None, lambda: None, 1, "in-process"
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    pool = ProcessPoolExecutor(max_workers=workers)
+
+    def make_submit(fn):
+        return lambda part: pool.submit(fn, part)
+
+    def wait_any_local(futs):
+        return wait(futs, return_when=FIRST_COMPLETED).done
+
+    return make_submit, wait_any_local, pool.shutdown, workers, "processes"
+
+
+class _Task:
+    """run_chunk with the campaign's fixed arguments (picklable for processes and dask)."""
+
+    def __init__(self, cfg: Config, campaign: Campaign, model: str, rate_hz: float) -> None:
+        self.args = (cfg, campaign, model, rate_hz)
+
+    def __call__(self, part: dict) -> dict:
+        return run_chunk(*self.args, part)
+
+
+def default_chunk_size(n: int, model: str, workers: int, vectorised: bool) -> int:
+    if not vectorised:
+        return max(1, min(SCALAR_CHUNK, n // (max(workers, 1) * 4) or 1))
+    if model == "ideal" or workers <= 1:
+        return CHUNK
+    # Every worker gets a few chunks: the last chunk of a worker flies as long as its slowest
+    # sample, so smaller chunks balance the end better (at some per-step numpy overhead).
+    return max(64, min(CHUNK, math.ceil(n / (2 * workers))))
+
+
+def run_campaign(
+    cfg: Config,
+    campaign: Campaign,
+    n: int,
+    seed: int,
+    model: str,
+    workers: int = 0,
+    progress: Callable[[int], None] | None = None,
+    scheduler: str | None = None,
+    chunk_size: int | None = None,
+    sink: Any = None,
+) -> Result:
+    """Draw and fly N engagements.
+
+    workers: local processes (0: one per core; 1: this process) when there is no scheduler;
+    scheduler: a dask.distributed scheduler address ("tcp://HOST:8786"); sink: receives each
+    chunk's per-sample table in index order (the Result then keeps no arrays)."""
+    import time
+
+    t0 = time.perf_counter()
+    workers = workers or os.cpu_count() or 1
+    rate = campaign.rate_hz if campaign.rate_hz is not None else cfg.mavlink.rate_hz
+    note = vectorised_cover(cfg, model)
+    vectorised = note is None
+    if model == "ideal" and not scheduler:
+        workers = 1  # vectorised in this process: a pool would only add start-up time
+    size = chunk_size or default_chunk_size(n, model, workers, vectorised)
+    make_submit, wait_any, close, used, label = _executor(workers, scheduler)
+    fn = _Task(cfg, campaign, model, rate)
+    submit = make_submit(fn) if make_submit else None
+    tasks = draw_chunks(cfg, campaign, n, seed, size)
+    keep = sink is None
+    samples_parts: list[dict] = []
+    array_parts: list[dict] = []
+    n_scalar = 0
+    try:
+        for lo, part, out in _ordered(tasks, fn, submit, wait_any, 2 * used + 2, progress):
+            n_scalar += int(np.count_nonzero(out.pop("scalar")))
+            if keep:
+                samples_parts.append(part)
+                array_parts.append(out)
+            else:
+                sink.write(lo, part, out)
+    finally:
+        close()
+    t1 = time.perf_counter()
+    samples = arrays = None
+    if keep:
+        samples = _concat(samples_parts, n)
+        arrays = _concat(array_parts, n)
+    else:
+        sink.close()
     return Result(
         model=model,
         n=n,
         seed=seed,
-        workers=workers,
+        workers=used,
         samples=samples,
         arrays=arrays,
-        limits={
-            "stall_speed": f.stall_speed,
-            "min_stall_margin": campaign.min_stall_margin,
-            "max_turn_rate_deg_s": turn_limit,
-        },
+        limits=_limits(cfg, campaign),
         scalar_samples=n_scalar,
-        timing={"draw_s": t1 - t0, "fly_s": t2 - t1, "total_s": time.perf_counter() - t0},
+        timing={"fly_s": t1 - t0, "total_s": time.perf_counter() - t0},
+        executor=label,
+        scheduler=scheduler,
+        vectorised=vectorised,
+        note=note,
+        sink=sink,
     )
+
+
+def _concat(parts: list[dict], n: int) -> dict[str, np.ndarray]:
+    if not parts:
+        return {}
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
+
+# ------------------------------------------------------------------------ statistics
 
 
 def describe(values: np.ndarray) -> dict[str, Any]:
@@ -194,24 +415,36 @@ def describe(values: np.ndarray) -> dict[str, Any]:
 
 
 def statistics(result: Result, config_path: str | None = None) -> dict[str, Any]:
-    """The JSON object of `companion montecarlo --json` (timing under "timing" only)."""
-    a = result.arrays
-    reached = a["reached"].astype(bool)
-    feasible = a["feasible"].astype(bool)
+    """The JSON object of `companion montecarlo --json` (timing under "timing" only).
+
+    Reads one per-sample column at a time (Result.column), so a streamed campaign needs the
+    memory of a few columns, not of the table."""
+    col = result.column
+    reached = col("reached").astype(bool)
+    feasible = col("feasible").astype(bool)
     any_fail = np.zeros(result.n, dtype=bool)
+    failures = {}
     for name in FAILURES:
-        any_fail |= a[f"fail_{name}"]
-    reasons = sorted({r for r in a["reason"] if r})
+        flag = col(f"fail_{name}").astype(bool)
+        failures[name] = int(flag.sum())
+        any_fail |= flag
+    reason = col("reason")
+    reasons, counts = np.unique(reason.astype(str), return_counts=True)
+    infeasible_by = {str(r): int(c) for r, c in zip(reasons, counts, strict=True) if r}
+    del reason
     stats: dict[str, Any] = {}
     for name, unit in STAT_FIELDS:
         # Arrival-dependent figures over the runs that arrived; the rest over feasible runs.
         mask = reached if name.startswith("engagement_time_error") else feasible
-        stats[name] = dict(describe(a[name][mask]), unit=unit)
+        stats[name] = dict(describe(col(name)[mask]), unit=unit)
     ranges = {}
     for key in RANGE_KEYS:
-        v = result.samples[key.name]
+        v = result.drawn(key.name)
         finite = v[np.isfinite(v)]
         ranges[key.name] = [float(finite.min()), float(finite.max())] if finite.size else None
+    timing = {"workers": result.workers, "executor": result.executor}
+    if result.scheduler:
+        timing["scheduler"] = result.scheduler
     return {
         "model": result.model,
         "n": result.n,
@@ -220,8 +453,8 @@ def statistics(result: Result, config_path: str | None = None) -> dict[str, Any]
         "feasible": int(feasible.sum()),
         "reached": int(reached.sum()),
         "failed": int(any_fail.sum()),
-        "failures": {name: int(a[f"fail_{name}"].sum()) for name in FAILURES},
-        "infeasible_by": {r: int(np.sum(a["reason"] == r)) for r in reasons},
+        "failures": failures,
+        "infeasible_by": infeasible_by,
         "limits": result.limits,
         "engagement_time_error_pct": stats["engagement_time_error_pct"],
         "terminal_error": stats["terminal_error"],
@@ -230,37 +463,26 @@ def statistics(result: Result, config_path: str | None = None) -> dict[str, Any]
         "statistics": stats,
         "sampled_ranges": ranges,
         "scalar_samples": result.scalar_samples,
-        # How the run went, not what it found: differs between runs and worker counts.
-        "timing": {"workers": result.workers, **{k: round(v, 6) for k, v in result.timing.items()}},
+        "vectorised": result.vectorised,
+        "scalar_reason": result.note,
+        # How the run went, not what it found: differs between runs and executors.
+        "timing": {**timing, **{k: round(v, 6) for k, v in result.timing.items()}},
     }
+
+
+def chunk_table(lo: int, part: dict, out: dict) -> tuple[list[str], list[np.ndarray]]:
+    """Columns and column arrays of one chunk of the per-sample table (index, the drawn
+    inputs, then the outcomes)."""
+    n = part["leader_x0"].size
+    cols = ["index"] + INPUT_COLUMNS + OUTPUTS
+    data = [np.arange(lo, lo + n, dtype=np.int64)]
+    data += [part[c] for c in INPUTS]
+    data += [out[c] for c in OUTPUTS]
+    return cols, data
 
 
 def per_sample_table(result: Result) -> tuple[list[str], list[list[Any]]]:
     """Columns and rows of samples.csv: the drawn inputs, then the outcomes."""
-    inputs = [k.name for k in RANGE_KEYS] + ["wind_north", "wind_east"]
-    outputs = [
-        "feasible",
-        "reason",
-        "k",
-        "engagement_time",
-        "reached",
-        "engagement_time_actual",
-        "engagement_time_error_s",
-        "engagement_time_error_pct",
-        "terminal_error",
-        "terminal_distance",
-        "max_turn_rate_deg_s",
-        "min_speed",
-        "max_speed",
-        "min_airspeed",
-        "stall_margin",
-        "max_curvature",
-    ] + [f"fail_{f}" for f in FAILURES]
-    cols = ["index"] + inputs + outputs
-    rows = []
-    for i in range(result.n):
-        row: list[Any] = [i]
-        row += [result.samples[c][i] for c in inputs]
-        row += [result.arrays[c][i] for c in outputs]
-        rows.append(row)
+    cols, data = chunk_table(0, result.samples, result.arrays)
+    rows = [list(r) for r in zip(*data, strict=True)]
     return cols, rows

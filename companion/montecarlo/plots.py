@@ -12,10 +12,10 @@ from .campaign import Result
 
 
 def _context(result: Result) -> str:
-    a = result.arrays
+    col = result.column
     return (
         f"{result.model} model, N = {result.n}, seed {result.seed}: "
-        f"{int(a['feasible'].sum())} feasible, {int(a['reached'].sum())} reached"
+        f"{int(col('feasible').sum())} feasible, {int(col('reached').sum())} reached"
     )
 
 
@@ -73,11 +73,14 @@ def _scatter(
 def write_figures(out_dir: str | Path, result: Result) -> list[Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    a, s = result.arrays, result.samples
+    # Column by column (Result.column): a streamed campaign is read back from its Parquet file.
+    col = result.column
     ctx = _context(result)
-    e_t = np.where(a["reached"].astype(bool), a["engagement_time_error_pct"], np.nan)
-    failed = a["fail_stall"] | a["fail_turn_rate"]
-    wind = np.hypot(s["wind_north"], s["wind_east"])
+    e_t = np.where(col("reached").astype(bool), col("engagement_time_error_pct"), np.nan)
+    failed = col("fail_stall").astype(bool) | col("fail_turn_rate").astype(bool)
+    wind = np.hypot(result.drawn("wind_north"), result.drawn("wind_east"))
+    terminal = np.where(col("feasible").astype(bool), col("terminal_error"), np.nan)
+    k = col("k")
     return [
         _hist(
             out,
@@ -89,7 +92,7 @@ def write_figures(out_dir: str | Path, result: Result) -> list[Path]:
         ),
         _hist(
             out,
-            np.where(a["feasible"].astype(bool), a["terminal_error"], np.nan),
+            terminal,
             "closing distance at the planned t_f (m)",
             "Monte Carlo: terminal error at t_f",
             "mc_terminal_error_hist",
@@ -98,7 +101,7 @@ def write_figures(out_dir: str | Path, result: Result) -> list[Path]:
         ),
         _scatter(
             out,
-            a["k"],
+            k,
             e_t,
             failed,
             "spatial guidance constant k (m)",

@@ -130,6 +130,15 @@ OTHER_KEYS: tuple[OtherKey, ...] = (
         1024,
     ),
     OtherKey(
+        "scheduler",
+        "address",
+        None,
+        "-",
+        '"tcp://HOST:PORT" or "tls://HOST:PORT" (port 1..65535)',
+        "dask.distributed scheduler the chunks are sent to when --scheduler is not given; "
+        "unset: in this machine's processes (workers)",
+    ),
+    OtherKey(
         "rate_hz",
         "float?",
         None,
@@ -175,6 +184,7 @@ class Campaign:
     model: str = "ideal"
     workers: int = 0
     rate_hz: float | None = None
+    scheduler: str | None = None
     min_stall_margin: float = 0.5
     max_turn_rate_deg_s: float | None = None
 
@@ -183,8 +193,24 @@ def _number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(float(v))
 
 
+def scheduler_address(value: Any) -> str | None:
+    """The address if `value` is a dask scheduler address this command accepts, else None."""
+    import re
+
+    if not isinstance(value, str):
+        return None
+    m = re.fullmatch(r"(tcp|tls)://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):([0-9]{1,5})", value)
+    if m is None or not 1 <= int(m.group(3)) <= 65535:
+        return None
+    return value
+
+
 def _check_other(spec: OtherKey, value: Any) -> Any:
     where = f"montecarlo.{spec.name}"
+    if spec.kind == "address":
+        if scheduler_address(value) is None:
+            raise ConfigError(where, value, spec.allowed)
+        return value
     if spec.kind == "str":
         if not isinstance(value, str) or (spec.choices and value not in spec.choices):
             raise ConfigError(where, value, spec.allowed)
@@ -277,6 +303,26 @@ def draw(cfg: Config, campaign: Campaign, n: int, seed: int) -> dict[str, Any]:
     import numpy as np
 
     u = np.random.default_rng(seed).random((n, len(RANGE_KEYS)))
+    return values_from_uniforms(cfg, campaign, u)
+
+
+def draw_chunks(cfg: Config, campaign: Campaign, n: int, seed: int, size: int):
+    """(first index, values) for consecutive chunks of `size` engagements: the same values as
+    draw(cfg, campaign, n, seed) split, since the generator's stream of doubles does not depend
+    on how many are asked for at a time (one 64-bit output each)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    for lo in range(0, n, size):
+        u = rng.random((min(size, n - lo), len(RANGE_KEYS)))
+        yield lo, values_from_uniforms(cfg, campaign, u)
+
+
+def values_from_uniforms(cfg: Config, campaign: Campaign, u) -> dict[str, Any]:
+    """The drawn values of the engagements whose uniforms are the rows of u."""
+    import numpy as np
+
+    n = u.shape[0]
     base = base_values(cfg)
     out: dict[str, Any] = {}
     for j, key in enumerate(RANGE_KEYS):
