@@ -29,6 +29,7 @@ from .scalar import FIELDS, run_one
 from .settings import RANGE_KEYS, Campaign, draw_chunks
 
 CHUNK = 2500  # vectorised samples per task (memory, and a progress bar that moves)
+KINEMATIC_CHUNK = 5000  # vectorised kinematic samples per task (~2 KB of state each)
 SCALAR_CHUNK = 16  # scalar samples per task: keeps the cores busy to the end
 FAILURES = ("infeasible", "not_reached", "stall", "turn_rate")
 STAT_FIELDS = (
@@ -301,9 +302,10 @@ def default_chunk_size(n: int, model: str, workers: int, vectorised: bool) -> in
         return max(1, min(SCALAR_CHUNK, n // (max(workers, 1) * 4) or 1))
     if model == "ideal" or workers <= 1:
         return CHUNK
-    # Every worker gets a few chunks: the last chunk of a worker flies as long as its slowest
-    # sample, so smaller chunks balance the end better (at some per-step numpy overhead).
-    return max(64, min(CHUNK, math.ceil(n / (2 * workers))))
+    # One chunk per worker up to KINEMATIC_CHUNK: every chunk ends in a tail of a few samples
+    # flown to the horizon, where numpy's per-operation overhead, not the samples, sets the
+    # pace; fewer, larger chunks have fewer tails.
+    return max(64, min(KINEMATIC_CHUNK, math.ceil(n / workers)))
 
 
 def run_campaign(

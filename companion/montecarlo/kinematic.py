@@ -70,14 +70,13 @@ def unsupported(s: Scenario) -> str | None:
 
 
 def wrap_pi(a):
-    """fixed_wing.wrap_pi for arrays with a + pi in (-2 pi, 4 pi).
+    """fixed_wing.wrap_pi for arrays with |a| < 5 pi: a - 2 pi m, m the nearest turn count.
 
-    fmod(a + pi, 2 pi) is exact, and so is a + pi - 2 pi for a + pi in [2 pi, 4 pi) (Sterbenz):
-    two comparisons replace numpy's fmod (ten times slower than a multiply)."""
-    b = a + math.pi
-    b = b - TWO_PI * (b >= TWO_PI)
-    b = b + TWO_PI * (b <= 0.0)
-    return b - math.pi
+    For |a| < 5 pi, |m| <= 2 and a - 2 pi m is exact (Sterbenz), so this differs from
+    the scalar fmod(a + pi, 2 pi) - pi by the rounding of its two additions only (one ulp),
+    and at a = -pi exactly (-pi here, pi there: a heading error of exactly 180 deg). Four
+    array operations instead of numpy's fmod (ten times slower than a multiply)."""
+    return a - TWO_PI * np.floor((a + math.pi) * (1.0 / TWO_PI))
 
 
 def _exp(z):
@@ -183,12 +182,12 @@ def crossing_in_step(p0x, p0y, p1x, p1y, eps):
     return np.where(a <= 0.0, 1.0, s)
 
 
-def simulator_arrival(prev_x, prev_y, cur_x, cur_y, eps):
+def simulator_arrival(prev_x, prev_y, cur_x, cur_y, eps, pending):
     """The arrival test of simulate_kinematic at a physics substep: the closing distance to the
-    slot (relative position (x_d - x, y_f - y)) under eps_p; returns (arrived, fraction of the
-    substep at the crossing). Kept apart so that a change of the arrival criterion in the
+    slot (relative position (x_d - x, y_f - y)) under eps_p, for the samples still `pending`;
+    returns (arrived in this substep, fraction of the substep at the crossing). Kept apart so that a change of the arrival criterion in the
     scalar path has one place to be mirrored here."""
-    arrived = np.hypot(cur_x, cur_y) < eps
+    arrived = pending & (np.hypot(cur_x, cur_y) < eps)
     frac = np.zeros(cur_x.shape)
     if arrived.any():
         sel = np.nonzero(arrived)[0]
@@ -402,7 +401,10 @@ def fly(
         course = (psi + chi) - math.pi / 2.0
         va_cmd = airspeed_for_ground_velocity(vg_cmd, course, wn, we)
         va_cmd = np.minimum(np.maximum(va_cmd, stall), vmax)
-        course_cmd = np.remainder(course * DEG, 360.0) * RAD
+        # The Setpoint's course_deg = degrees(course) % 360, back in radians (a multiple of
+        # 360 deg off at the very edge of the interval changes nothing: every use is periodic).
+        deg = course * DEG
+        course_cmd = (deg - 360.0 * np.floor(deg * (1.0 / 360.0))) * RAD
         if replan:
             _core_arrival_step(st, x, y, x_d, y_f, eps, (c, sn), hist_t, ring, i_tick)
 
@@ -427,9 +429,7 @@ def fly(
             prev_y = y_f - py
             cur_x = ((x_l0 + v_l * t1) - fc) - nx
             cur_y = y_f - ny
-            pending = np.isnan(arrival)
-            arrived, frac = simulator_arrival(prev_x, prev_y, cur_x, cur_y, eps)
-            new = pending & arrived
+            new, frac = simulator_arrival(prev_x, prev_y, cur_x, cur_y, eps, np.isnan(arrival))
             if new.any():
                 arrival = np.where(new, t0 + frac * dt, arrival)
             px, py = nx, ny
@@ -443,9 +443,8 @@ def fly(
         vg = np.hypot(vx, vy)
         d = np.hypot((x_l0 + v_l * t_row) - fc - px, y_f - py)
         dd = course_row - st["course_prev"]
-        ddmod = np.remainder(dd + math.pi, TWO_PI) - math.pi
-        ddmod = np.where((ddmod == -math.pi) & (dd > 0), math.pi, ddmod)
-        dcourse = np.where(np.abs(dd) < math.pi, dd, ddmod)
+        # np.unwrap's step: dd where |dd| < pi, else dd wrapped into [-pi, pi].
+        dcourse = np.where(np.abs(dd) < math.pi, dd, wrap_pi(dd))
         t_before = t_rows[-1]
         if len(t_rows) >= 2:
             # np.gradient's second-order interior formula at the previous row.
@@ -497,9 +496,9 @@ def airframe_step(north, east, heading, airspeed, course_cmd, cross_num, va_c, w
 
     def deriv(h, a):
         cr = np.minimum(np.maximum(cross_num / np.maximum(a, 1e-6), -1.0), 1.0)
-        hc = wrap_pi(course_cmd + np.arcsin(cr))
+        # wrap(wrap(chi_c + asin(cr)) - h) = wrap(chi_c + asin(cr) - h): one wrap, not two.
         limit = a / r_min
-        tr = b_psi * wrap_pi(hc - h)
+        tr = b_psi * wrap_pi((course_cmd + np.arcsin(cr)) - h)
         tr = np.maximum(-limit, np.minimum(limit, tr))
         return a * np.cos(h) + wn, a * np.sin(h) + we, tr, b_va * (va_c - a)
 
