@@ -183,10 +183,14 @@ def crossing_in_step(p0x, p0y, p1x, p1y, eps):
 
 
 def simulator_arrival(prev_x, prev_y, cur_x, cur_y, eps, pending):
-    """The arrival test of simulate_kinematic at a physics substep: the closing distance to the
-    slot (relative position (x_d - x, y_f - y)) under eps_p, for the samples still `pending`;
-    returns (arrived in this substep, fraction of the substep at the crossing). Kept apart so that a change of the arrival criterion in the
-    scalar path has one place to be mirrored here."""
+    """The arrival that simulate_kinematic reports (t_f,actual), at one physics substep.
+
+    Replicates simulate.py's `if arrival is None and math.hypot(*cur) < eps: arrival = t0 +
+    _crossing_in_step(prev, cur, eps) * dt`: cur / prev = (x_l(t) - f_c - x, y_f - y) at the
+    end / start of the substep, true (not fitted) follower position, first crossing only.
+    Returns (arrived in this substep among `pending`, fraction of the substep at the
+    crossing). Kept apart so that a change of the simulator's arrival criterion has one place
+    to be mirrored here (the core's own test, which only ends re-anchoring, is core_arrival)."""
     arrived = pending & (np.hypot(cur_x, cur_y) < eps)
     frac = np.zeros(cur_x.shape)
     if arrived.any():
