@@ -161,17 +161,27 @@ def run(args) -> int:
         disable=quiet,
         smoothing=0.1,
     ) as bar:
-        result = run_campaign(
-            cfg,
-            campaign,
-            n,
-            seed,
-            model,
-            workers,
-            progress=bar.update,
-            scheduler=scheduler,
-            sink=sink,
-        )
+        try:
+            result = run_campaign(
+                cfg,
+                campaign,
+                n,
+                seed,
+                model,
+                workers,
+                progress=bar.update,
+                scheduler=scheduler,
+                sink=sink,
+            )
+        except OSError as exc:  # dask's connect timeout is an OSError too
+            if not scheduler:
+                raise
+            why = (str(exc).splitlines() or [type(exc).__name__])[0]
+            print(
+                f"companion montecarlo: dask scheduler {scheduler} unreachable: {why}",
+                file=sys.stderr,
+            )
+            return EXIT_ERROR
     if result.note:
         print(
             f"companion montecarlo: {result.note} is not vectorised: "

@@ -31,6 +31,7 @@ from .settings import RANGE_KEYS, Campaign, draw_chunks
 CHUNK = 2500  # vectorised samples per task (memory, and a progress bar that moves)
 KINEMATIC_CHUNK = 5000  # vectorised kinematic samples per task (~2 KB of state each)
 SCALAR_CHUNK = 16  # scalar samples per task: keeps the cores busy to the end
+SCHEDULER_TIMEOUT = 10  # s to reach a dask scheduler before giving up
 FAILURES = ("infeasible", "not_reached", "stall", "turn_rate")
 STAT_FIELDS = (
     ("engagement_time_error_pct", "%"),
@@ -262,7 +263,7 @@ def _executor(workers: int, scheduler: str | None):
     if scheduler:
         from distributed import Client, wait
 
-        client = Client(scheduler, timeout="30s")
+        client = Client(scheduler, timeout=f"{SCHEDULER_TIMEOUT}s")
         n_workers = len(client.nthreads()) or 1
 
         def make_submit(fn):
