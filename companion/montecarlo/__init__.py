@@ -63,8 +63,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--workers",
         type=_nonnegative_int,
         metavar="W",
-        help="processes for the kinematic model (default montecarlo.workers; "
-        "0: one per core); results do not depend on it",
+        help="local processes (default montecarlo.workers; 0: one per core, fewer for a "
+        "small vectorised campaign); results do not depend on it",
     )
     p.add_argument(
         "--scheduler",
@@ -132,7 +132,6 @@ def _write_out(out_dir: str, result, stats: dict, sink) -> list[str]:
 
 def run(args) -> int:
     import json
-    import os
 
     from .campaign import run_campaign, statistics
     from .settings import load_campaign
@@ -142,7 +141,6 @@ def run(args) -> int:
     seed = args.seed if args.seed is not None else campaign.seed
     model = args.model or campaign.model
     workers = args.workers if args.workers is not None else campaign.workers
-    workers = workers or os.cpu_count() or 1
     scheduler = args.scheduler or campaign.scheduler
     sink = None
     if args.out:

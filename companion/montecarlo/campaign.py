@@ -30,6 +30,7 @@ from .settings import RANGE_KEYS, Campaign, draw_chunks
 
 CHUNK = 2500  # vectorised samples per task (memory, and a progress bar that moves)
 KINEMATIC_CHUNK = 5000  # vectorised kinematic samples per task (~2 KB of state each)
+MIN_PER_PROCESS = 1500  # vectorised samples worth a process of their own (workers = 0)
 SCALAR_CHUNK = 16  # scalar samples per task: keeps the cores busy to the end
 SCHEDULER_TIMEOUT = 10  # s to reach a dask scheduler before giving up
 FAILURES = ("infeasible", "not_reached", "stall", "turn_rate")
@@ -323,16 +324,22 @@ def run_campaign(
 ) -> Result:
     """Draw and fly N engagements.
 
-    workers: local processes (0: one per core; 1: this process) when there is no scheduler;
+    workers: local processes when there is no scheduler (1: this process; 0: one per core, and
+    for a vectorised model no more than have MIN_PER_PROCESS samples each);
     scheduler: a dask.distributed scheduler address ("tcp://HOST:8786"); sink: receives each
     chunk's per-sample table in index order (the Result then keeps no arrays)."""
     import time
 
     t0 = time.perf_counter()
+    auto = not workers
     workers = workers or os.cpu_count() or 1
     rate = campaign.rate_hz if campaign.rate_hz is not None else cfg.mavlink.rate_hz
     note = vectorised_cover(cfg, model)
     vectorised = note is None
+    if auto and vectorised:
+        # Below ~MIN_PER_PROCESS samples a vectorised step costs numpy's per-operation
+        # overhead, the same for 50 samples as for 1000: another process only adds its start.
+        workers = max(1, min(workers, math.ceil(n / MIN_PER_PROCESS)))
     if model == "ideal" and not scheduler:
         workers = 1  # vectorised in this process: a pool would only add start-up time
     size = chunk_size or default_chunk_size(n, model, workers, vectorised)

@@ -10,6 +10,8 @@ import numpy as np
 from ..report import FOLLOWER, LIMIT, _figure, _save, _title
 from .campaign import Result
 
+SCATTER_MAX = 50_000  # markers per group in a scatter plot
+
 
 def _context(result: Result) -> str:
     col = result.column
@@ -57,8 +59,18 @@ def _scatter(
     ok = np.isfinite(x) & np.isfinite(y)
     good = ok & ~failed
     bad = ok & failed
+    # A million markers take minutes and hundreds of MB to draw and show no more than fifty
+    # thousand: every m-th run of each group beyond SCATTER_MAX (deterministic, by index).
+    shown = []
+    for sel in (good, bad):
+        idx = np.nonzero(sel)[0]
+        step = max(1, -(-idx.size // SCATTER_MAX))
+        shown.append(idx[::step])
+        if step > 1:
+            ctx = f"{ctx}; 1 in {step} {'failed ' if sel is bad else ''}runs shown"
+    good, bad = shown
     ax.scatter(x[good], y[good], s=6, color=FOLLOWER, alpha=0.6, lw=0, label="no failure")
-    if np.any(bad):
+    if bad.size:
         ax.scatter(
             x[bad], y[bad], s=10, color=LIMIT, marker="x", lw=0.8, label="stall / turn-rate failure"
         )
@@ -66,7 +78,7 @@ def _scatter(
     ax.set_xlabel(xlabel)
     ax.set_ylabel("engagement-time error e_t (%)")
     _title(ax, what, ctx)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper right")
     return _save(fig, out / f"{name}.png")
 
 

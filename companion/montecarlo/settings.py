@@ -125,7 +125,8 @@ OTHER_KEYS: tuple[OtherKey, ...] = (
         0,
         "-",
         "an integer >= 0",
-        "processes for the kinematic model; 0: one per core (os.cpu_count())",
+        "local processes that fly the chunks (kinematic model, no scheduler); 0: one per core "
+        "(os.cpu_count()), and no more than have 1500 samples each when vectorised",
         0,
         1024,
     ),
