@@ -101,6 +101,16 @@ def _text(stats: dict) -> str:
             f"{name + ' (' + d['unit'] + ')':28} {f(d['mean']):>10} {f(d['std']):>10} "
             f"{f(d['p5']):>10} {f(d['p50']):>10} {f(d['p95']):>10} {f(d['max_abs']):>10}"
         )
+    if stats.get("scalar_samples"):
+        lines.append(
+            f"{stats['scalar_samples']} samples flown by the scalar path: "
+            + (
+                stats["scalar_reason"]
+                if stats.get("scalar_reason")
+                else "not covered by the vectorised model (follower on the track line, "
+                "decelerating leader or exact obstacle test)"
+            )
+        )
     lines.append(f"wall {stats['timing']['total_s']:.3f} s ({_ran_on(stats)})")
     return "\n".join(lines)
 
