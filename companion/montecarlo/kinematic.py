@@ -6,7 +6,7 @@ guidance/law.py, and sitl_stub's Beard-McLain model (sitl_stub/models/fixed_wing
 the follower between ticks. This module runs the same closed loop for a whole chunk of
 engagements at once, one numpy operation per step of the scalar code, so that every sample
 gives the same answer as its scalar flight (tests/montecarlo/test_vectorised_kinematic.py:
-arrival within 1e-6 s and the same verdict on 600 random samples):
+arrival within 1e-6 s and the same verdict on 550 random samples):
 
 - Guidance, per tick and per sample, as Engagement._setpoint does it: the virtual target on the
   exponential path [1] at lead distance R (law.project and law.virtual_target, with their
@@ -302,7 +302,14 @@ def fly(
     north = np.zeros(m)
     east = np.zeros(m)
 
-    air = (r_min, stall, vmax, b_psi, b_va)
+    # heading_for_course's guards (max(V_a, 1e-6), asin's domain) can only act when the stall
+    # speed is ~0, the airspeed loop overshoots (b_Va dt > 1) or the wind reaches the stall speed.
+    guards = bool(
+        stall <= 1e-3
+        or b_va * (1.0 / rate_hz) / max(1, round((1.0 / rate_hz) / PHYSICS_DT)) > 1.0
+        or np.max(np.hypot(wn, we)) >= 0.999 * stall
+    )
+    air = (r_min, stall, vmax, b_psi, b_va, guards)
     tick = 1.0 / rate_hz
     steps = max(1, round(tick / PHYSICS_DT))
     dt = tick / steps
@@ -496,31 +503,43 @@ def airframe_step(north, east, heading, airspeed, course_cmd, cross_num, va_c, w
     """fixed_wing.step for every sample: classical RK4 of fixed_wing.derivatives with the
     command held, course-over-ground reference. cross_num = w_n sin(chi_c) - w_e cos(chi_c),
     the numerator of heading_for_course, is the same at every stage of the tick."""
-    r_min, stall, vmax, b_psi, b_va = air
+    r_min, stall, vmax, b_psi, b_va, exact_guards = air
 
-    def deriv(h, a):
-        cr = np.minimum(np.maximum(cross_num / np.maximum(a, 1e-6), -1.0), 1.0)
+    def deriv(h, a, out):
+        """fixed_wing.derivatives into out = (p_n', p_e', psi', V_a') (the altitude loop is
+        idle); written in place, the four stages side by side for one combination below."""
+        if exact_guards:
+            cr = np.minimum(np.maximum(cross_num / np.maximum(a, 1e-6), -1.0), 1.0)
+        else:
+            # Airspeed never below stall_speed > 1e-3 (a stage value lies between the state's
+            # and the command's: b_Va dt <= 1) and crosswind below it: both guards of
+            # heading_for_course are the identity here, and cost two array operations each.
+            cr = cross_num / a
         # wrap(wrap(chi_c + asin(cr)) - h) = wrap(chi_c + asin(cr) - h): one wrap, not two.
         limit = a / r_min
         tr = b_psi * wrap_pi((course_cmd + np.arcsin(cr)) - h)
-        tr = np.maximum(-limit, np.minimum(limit, tr))
-        return a * np.cos(h) + wn, a * np.sin(h) + we, tr, b_va * (va_c - a)
+        np.maximum(-limit, np.minimum(limit, tr), out=out[2])
+        np.multiply(a, np.cos(h), out=out[0])
+        out[0] += wn
+        np.multiply(a, np.sin(h), out=out[1])
+        out[1] += we
+        np.subtract(va_c, a, out=out[3])
+        out[3] *= b_va
 
     half = dt / 2
-    k1 = deriv(heading, airspeed)
-    k2 = deriv(heading + half * k1[2], airspeed + half * k1[3])
-    k3 = deriv(heading + half * k2[2], airspeed + half * k2[3])
-    k4 = deriv(heading + dt * k3[2], airspeed + dt * k3[3])
-    dn = (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]) / 6.0
-    de = (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]) / 6.0
-    dh = (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2]) / 6.0
-    dva = (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3]) / 6.0
+    k = np.empty((4, 4) + heading.shape)
+    deriv(heading, airspeed, k[0])
+    deriv(heading + half * k[0, 2], airspeed + half * k[0, 3], k[1])
+    deriv(heading + half * k[1, 2], airspeed + half * k[1, 3], k[2])
+    deriv(heading + dt * k[2, 2], airspeed + dt * k[2, 3], k[3])
+    # (k1 + 2 k2 + 2 k3 + k4) / 6 as fixed_wing.step sums it, for the four rates at once.
+    d = (k[0] + 2 * k[1] + 2 * k[2] + k[3]) / 6.0
     return (
-        north + dt * dn,
-        east + dt * de,
-        wrap_pi(heading + dt * dh),
-        np.minimum(np.maximum(airspeed + dt * dva, stall), vmax),
-        dh,
+        north + dt * d[0],
+        east + dt * d[1],
+        wrap_pi(heading + dt * d[2]),
+        np.minimum(np.maximum(airspeed + dt * d[3], stall), vmax),
+        d[2],
     )
 
 
