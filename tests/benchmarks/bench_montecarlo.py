@@ -8,7 +8,8 @@
   the whole `companion montecarlo ... --json` process (interpreter start included).
   Target <= 3 s;
 - kinematic: N runs on 1 worker and on every core (runs/s, speed-up), and that the two give
-  identical per-sample arrays.
+  identical per-sample arrays (the vectorised loop since issue 14: at these tiny N it measures
+  numpy's per-operation overhead; bench_montecarlo_scale.py measures it at scale).
 Prints a table (name, figure, target, PASS/FAIL) and the machine. --quick: tiny sizes (CI).
 """
 
