@@ -74,7 +74,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(default montecarlo.scheduler; unset: this machine); results do not depend on it",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    p.add_argument("--out", metavar="DIR", help="write figures, samples.csv and summary.json there")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="write figures, samples.parquet (streamed), samples.csv (<= 200,000 samples) "
+        "and summary.json there",
+    )
 
 
 def _text(stats: dict) -> str:
