@@ -48,11 +48,13 @@ from companion.montecarlo.settings import draw, load_campaign  # noqa: E402
 
 CONFIG = ROOT / "configs/montecarlo/case2.toml"
 
-# Runs a command and reports the peak RSS of it alone (its only child) on stderr's last line.
+# Runs a command; reports on stderr's last line the peak RSS of it alone (its only child) and
+# the CPU time of it and of every process it waited for (its worker pool).
 _RSS_WRAPPER = (
     "import resource, subprocess, sys\n"
     "p = subprocess.run(sys.argv[1:])\n"
-    "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, file=sys.stderr)\n"
+    "u = resource.getrusage(resource.RUSAGE_CHILDREN)\n"
+    "print(u.ru_maxrss, u.ru_utime + u.ru_stime, file=sys.stderr)\n"
     "sys.exit(p.returncode)\n"
 )
 
@@ -69,15 +71,18 @@ def load() -> str:
 
 
 def cli(*args: str) -> tuple[float, float, dict]:
-    """(wall s, peak RSS MB of the CLI process, its JSON)."""
+    """(wall s, peak RSS MB of the CLI process, its JSON with "cpu_s" added: CPU seconds of
+    the CLI and its local worker processes)."""
     cmd = [sys.executable, "-c", _RSS_WRAPPER, sys.executable, "-m", "companion", *args]
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     wall = time.perf_counter() - t0
     if p.returncode != 0:
         raise SystemExit(f"{' '.join(args)} failed ({p.returncode}): {p.stderr[-2000:]}")
-    rss_kb = int(p.stderr.strip().splitlines()[-1])
-    return wall, rss_kb / 1024.0, json.loads(p.stdout)
+    rss_kb, cpu = p.stderr.strip().splitlines()[-1].split()
+    out = json.loads(p.stdout)
+    out["cpu_s"] = float(cpu)
+    return wall, int(rss_kb) / 1024.0, out
 
 
 def scalar_subsample(m: int, workers: int) -> tuple[float, dict, dict]:
@@ -112,8 +117,9 @@ def agree(ref: dict, vec: dict) -> tuple[bool, float]:
     return same and err <= 1e-6, err
 
 
-def cluster_run(n_workers: int, n: int, out: Path | None) -> tuple[float, float, list[float]]:
-    """The ideal CLI on a fresh LocalCluster: (wall s, CLI peak RSS MB, workers' peak RSS MB)."""
+def cluster_run(n_workers: int, n: int, out: Path | None) -> tuple:
+    """The ideal CLI on a fresh LocalCluster: (wall s, CLI peak RSS MB, workers' peak RSS MB,
+    the CLI's JSON)."""
     from distributed import Client, LocalCluster
 
     with LocalCluster(
@@ -133,7 +139,7 @@ def cluster_run(n_workers: int, n: int, out: Path | None) -> tuple[float, float,
             peaks = client.run(
                 lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
             )
-    return wall, rss, sorted(peaks.values())
+    return wall, rss, sorted(peaks.values()), stats
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -163,8 +169,9 @@ def main(argv: list[str] | None = None) -> int:
     rows += [
         (f"kinematic N={a.n}, whole process (CLI --json)", f"{t_vec:.2f} s", "<= 30 s",
          t_vec <= 30.0 if full else None),
-        (f"  vectorised, {st['timing']['workers']} processes ({before})",
+        (f"  vectorised, {st['timing']['workers']} process(es) ({before})",
          f"{rate_vec:.0f} runs/s", "", None),
+        ("  CPU time, CLI + its worker processes", f"{st['cpu_s']:.1f} s", "", None),
         ("  samples on the scalar path", str(st["scalar_samples"]), "0", st["scalar_samples"] == 0),
         ("  peak RSS of the CLI process", f"{rss_vec:.0f} MB", "", None),
         (f"scalar pool ({cores} processes), first {a.subsample} samples",
@@ -179,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     # -- 1M ideal through a dask LocalCluster, streamed to Parquet
     with tempfile.TemporaryDirectory(prefix="bench-mc-") as tmp:
         before = load()
-        t_big, rss_big, peaks = cluster_run(2, a.big, Path(tmp) / "out")
+        t_big, rss_big, peaks, st_big = cluster_run(2, a.big, Path(tmp) / "out")
         size_mb = (Path(tmp) / "out" / "samples.parquet").stat().st_size / 2**20
     rss_ok = rss_big <= 500.0
     ok &= rss_ok or a.quick
@@ -187,6 +194,8 @@ def main(argv: list[str] | None = None) -> int:
         (f"ideal N={a.big}, LocalCluster 2 workers, --out (CLI)", f"{t_big:.1f} s", "",
          None),
         (f"  {a.big / t_big:.0f} runs/s ({before})", "", "", None),
+        ("  CPU time of the CLI process (the workers' not counted)",
+         f"{st_big['cpu_s']:.1f} s", "", None),
         ("  peak RSS of the CLI process", f"{rss_big:.0f} MB", "<= 500 MB",
          rss_ok if not a.quick else None),
         ("  peak RSS of each worker", ", ".join(f"{v:.0f}" for v in peaks) + " MB", "", None),
@@ -208,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     n_scale = a.big // 4
     for w in (1, 2):
         before = load()
-        dask_walls[w], _, _ = cluster_run(w, n_scale, None)
+        dask_walls[w] = cluster_run(w, n_scale, None)[0]
         rows.append((f"ideal N={n_scale}, LocalCluster {w} worker(s) (CLI, {before})",
                      f"{dask_walls[w]:.2f} s", "", None))
     rows.append(("  speed-up 2 vs 1", f"{dask_walls[1] / dask_walls[2]:.2f}x", "<= 2x", None))
