@@ -10,12 +10,14 @@ import numpy as np
 from ..report import FOLLOWER, LIMIT, _figure, _save, _title
 from .campaign import Result
 
+SCATTER_MAX = 50_000  # markers per group in a scatter plot
+
 
 def _context(result: Result) -> str:
-    a = result.arrays
+    col = result.column
     return (
         f"{result.model} model, N = {result.n}, seed {result.seed}: "
-        f"{int(a['feasible'].sum())} feasible, {int(a['reached'].sum())} reached"
+        f"{int(col('feasible').sum())} feasible, {int(col('reached').sum())} reached"
     )
 
 
@@ -57,8 +59,18 @@ def _scatter(
     ok = np.isfinite(x) & np.isfinite(y)
     good = ok & ~failed
     bad = ok & failed
+    # A million markers take minutes and hundreds of MB to draw and show no more than fifty
+    # thousand: every m-th run of each group beyond SCATTER_MAX (deterministic, by index).
+    shown = []
+    for sel in (good, bad):
+        idx = np.nonzero(sel)[0]
+        step = max(1, -(-idx.size // SCATTER_MAX))
+        shown.append(idx[::step])
+        if step > 1:
+            ctx = f"{ctx}; 1 in {step} {'failed ' if sel is bad else ''}runs shown"
+    good, bad = shown
     ax.scatter(x[good], y[good], s=6, color=FOLLOWER, alpha=0.6, lw=0, label="no failure")
-    if np.any(bad):
+    if bad.size:
         ax.scatter(
             x[bad], y[bad], s=10, color=LIMIT, marker="x", lw=0.8, label="stall / turn-rate failure"
         )
@@ -66,18 +78,21 @@ def _scatter(
     ax.set_xlabel(xlabel)
     ax.set_ylabel("engagement-time error e_t (%)")
     _title(ax, what, ctx)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper right")
     return _save(fig, out / f"{name}.png")
 
 
 def write_figures(out_dir: str | Path, result: Result) -> list[Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    a, s = result.arrays, result.samples
+    # Column by column (Result.column): a streamed campaign is read back from its Parquet file.
+    col = result.column
     ctx = _context(result)
-    e_t = np.where(a["reached"].astype(bool), a["engagement_time_error_pct"], np.nan)
-    failed = a["fail_stall"] | a["fail_turn_rate"]
-    wind = np.hypot(s["wind_north"], s["wind_east"])
+    e_t = np.where(col("reached").astype(bool), col("engagement_time_error_pct"), np.nan)
+    failed = col("fail_stall").astype(bool) | col("fail_turn_rate").astype(bool)
+    wind = np.hypot(result.drawn("wind_north"), result.drawn("wind_east"))
+    terminal = np.where(col("feasible").astype(bool), col("terminal_error"), np.nan)
+    k = col("k")
     return [
         _hist(
             out,
@@ -89,7 +104,7 @@ def write_figures(out_dir: str | Path, result: Result) -> list[Path]:
         ),
         _hist(
             out,
-            np.where(a["feasible"].astype(bool), a["terminal_error"], np.nan),
+            terminal,
             "closing distance at the planned t_f (m)",
             "Monte Carlo: terminal error at t_f",
             "mc_terminal_error_hist",
@@ -98,7 +113,7 @@ def write_figures(out_dir: str | Path, result: Result) -> list[Path]:
         ),
         _scatter(
             out,
-            a["k"],
+            k,
             e_t,
             failed,
             "spatial guidance constant k (m)",
