@@ -246,6 +246,7 @@ class _Engaged:
     turn: TurnIn | None = None  # flown first, from t0 to t0 + turn.duration
     path_start: float = 0.0  # when the path (plan, frame) takes over from the turn
     turn_duration: float = 0.0
+    start_plan: Plan | None = None  # the plan from where the follower was at t0 (no turn)
     candidate: float | None = None  # first crossing of eps_p, not yet held
     hold_fixes: list[tuple[Fix, float]] = field(default_factory=list)  # (fix, distance)
     candidate_min: float = math.inf
@@ -291,6 +292,7 @@ class Engagement:
         self.lag: dict[str, float] = {}
         self.max_lag: dict[str, float] = {}
         self._lag_warned = False
+        self._lag_since: float | None = None
         self.start_notes: list[str] = []
 
     # ------------------------------------------------------------------ entry point
@@ -386,7 +388,9 @@ class Engagement:
 
     def _on_lag(self, ev: LinkLag) -> list[Output]:
         """With seconds of lag the closed loop cannot be stable (it acts on where the vehicles
-        were): past max_telemetry_lag, stop commanding rather than fly blind."""
+        were): past max_telemetry_lag the engagement does not start, and once engaged, a lag
+        that stays past it for failsafe_hold (as a silent leader is given) ends in
+        failsafe_action rather than flying blind."""
         if not math.isfinite(ev.lag) or ev.lag < 0.0:
             self._reject("lag_not_finite")
             return []
@@ -394,25 +398,31 @@ class Engagement:
         self.max_lag[ev.link] = max(self.max_lag.get(ev.link, 0.0), ev.lag)
         over = self._lag_exceeded()
         if over is None:
-            if self._lag_warned and self.state in (State.WAITING, State.READY):
-                self._lag_warned = False
-                return [Notice(ev.time, "info", "telemetry lag back within max_telemetry_lag")]
-            return []
+            out: list[Output] = []
+            if self._lag_warned:
+                out.append(Notice(ev.time, "info", "telemetry lag back within max_telemetry_lag"))
+            self._lag_warned, self._lag_since = False, None
+            return out
         link, lag = over
         reason = (
             f"telemetry lag {lag:.2f} s on the {link} link exceeds max_telemetry_lag "
             f"{self.settings.max_telemetry_lag:g} s"
         )
-        if self.state in ACTIVE:
+        if self._lag_since is None:
+            self._lag_since = ev.time
+        if self.state in ACTIVE and ev.time - self._lag_since >= self.settings.failsafe_hold:
             action = self.settings.failsafe_action
-            out: list[Output] = [Notice(ev.time, "critical", f"{reason}: failsafe {action}")]
+            out = [Notice(ev.time, "critical", f"{reason}: failsafe {action}")]
             if action != "none":
                 out.append(ModeCommand(ev.time, action, reason))
             self.end_reason = f"failsafe: {reason}"
             return out + self._go(State.FAILSAFE, ev.time, self.end_reason)
-        if not self._lag_warned and self.state in (State.WAITING, State.READY):
+        if not self._lag_warned and self.state in (State.WAITING, State.READY, *ACTIVE):
             self._lag_warned = True
-            return [Notice(ev.time, "warning", f"{reason}: not starting")]
+            what = "not starting" if self.state not in ACTIVE else (
+                f"failsafe in {self.settings.failsafe_hold:g} s unless it recovers"
+            )
+            return [Notice(ev.time, "warning", f"{reason}: {what}")]
         return []
 
     def _go(self, new: State, time: float, reason: str) -> list[Output]:
@@ -453,7 +463,8 @@ class Engagement:
         """Plan on what the follower is doing: from its measured course and speed, with the
         turn onto the path's initial heading (turn_in.py) flown first and the path planned
         from the turn's end for the time left to the same arrival instant. Returns
-        (plan, frame, turn or None, note) or None when there is nothing to plan on."""
+        (plan, frame, turn or None, note, straight plan) or None when there is nothing to plan
+        on."""
         made = self._scenario_now(now)
         if made is None:
             return None
@@ -462,14 +473,15 @@ class Engagement:
         f = self.follower
         speed = math.hypot(f.v_north, f.v_east)
         if speed < 1.0:
-            return plan, frame, None, "follower nearly stationary: planned from its position"
+            note = "follower nearly stationary: planned from its position"
+            return plan, frame, None, note, plan
         course0 = math.atan2(f.v_east, f.v_north)
         note = (
             f"planned from the follower's measured course {math.degrees(course0) % 360:.1f} deg "
             f"and {speed:.1f} m/s"
         )
         if not plan.feasible or plan.initial_heading_deg is None:
-            return plan, frame, None, note
+            return plan, frame, None, note, plan
         requested = self.scenario.engagement_time
         t_f0 = plan.engagement_time
         radius = self.scenario.follower.min_turn_radius
@@ -505,10 +517,10 @@ class Engagement:
                 f": the {turn.duration:.1f} s turn onto the path is not planned (after it "
                 f"t_f is not achievable); arrival may be late by up to that"
             )
-            return plan, frame, None, note
+            return plan, frame, None, note, plan
         if turn is not None:
             note += f": {turn.duration:.1f} s turn of {turn.angle_deg:+.1f} deg onto the path first"
-        return plan, frame, turn, note
+        return plan, frame, turn, note, straight[0]
 
     def _on_mode(self, ev: FollowerMode) -> list[Output]:
         out: list[Output] = []
@@ -529,7 +541,7 @@ class Engagement:
         made = self._plan_with_turn(now)
         if made is None:
             return []
-        plan, frame, turn, note = made
+        plan, frame, turn, note, start_plan = made
         if not plan.feasible:
             if turn is not None:
                 plan = replace(
@@ -549,7 +561,7 @@ class Engagement:
             t_f = float(self.scenario.engagement_time)
         self.engaged = _Engaged(
             now, plan, frame, path, altitude, t_f, turn=turn, path_start=now + t_turn,
-            turn_duration=t_turn,
+            turn_duration=t_turn, start_plan=start_plan,
         )
         self.start_notes.append(note)
         out = self._go(

@@ -555,21 +555,30 @@ class Service:
                     self._done.set()
 
     def _log_engagement(self) -> None:
-        """Everything needed to check the flight from the tlog alone (tests, replay)."""
+        """Everything needed to check the flight from the tlog alone (tests, replay): the
+        geometry at the start (leader relative to the follower, the plan from there) and the
+        path flown (after any turn onto it); the arrival is due at t0 + engagement_time."""
         eng = self.core.engaged
         sc = eng.plan.scenario
+        start = eng.start_plan if eng.start_plan is not None else eng.plan
+        st = start.scenario
         self._log(
             "engagement",
             t0=eng.t0,
-            engagement_time=eng.plan.engagement_time,
-            k=eng.plan.k,
-            y_final=eng.plan.y_final,
-            leader_course_deg=sc.leader_course_deg,
-            leader_x0=sc.leader_x0,
-            leader_y0=sc.leader_y0,
-            leader_speed=sc.leader_speed,
+            engagement_time=eng.engagement_time,
+            k=start.k,
+            y_final=start.y_final,
+            leader_course_deg=st.leader_course_deg,
+            leader_x0=st.leader_x0,
+            leader_y0=st.leader_y0,
+            leader_speed=st.leader_speed,
             forward_clearance=sc.forward_clearance,
             lateral_clearance=sc.lateral_clearance,
+            turn_in_s=eng.turn_duration,
+            path_start=eng.path_start,
+            path_k=eng.plan.k,
+            path_y_final=eng.plan.y_final,
+            path_engagement_time=eng.plan.engagement_time,
             origin_north=eng.frame.origin_north,
             origin_east=eng.frame.origin_east,
             frame_lat0=self.frame.lat0,

@@ -108,10 +108,15 @@ def test_lag_past_the_limit_while_engaged_commands_the_failsafe():
     assert core.state is State.ENGAGING
     assert core.handle(LinkLag(3.0, "leader", 0.3)) == []
     out = core.handle(LinkLag(3.05, "leader", 2.4))
+    assert core.state is State.ENGAGING  # warned: failsafe after failsafe_hold unless it recovers
+    assert any(isinstance(o, Notice) and "unless it recovers" in o.text for o in out)
+    assert core.handle(LinkLag(4.0, "leader", 0.2))[0].text.startswith("telemetry lag back")
+    core.handle(LinkLag(4.5, "leader", 2.4))
+    out = core.handle(LinkLag(4.5 + 3.0, "leader", 2.4))  # failsafe_hold 3 s, still lagging
     assert core.state is State.FAILSAFE
     assert [o.mode for o in out if isinstance(o, ModeCommand)] == ["LOITER"]
     assert "telemetry lag 2.40 s on the leader link" in core.end_reason
-    assert not [o for o in _fly(core, lambda t: -10.0, 4.0, t0=3.1) if isinstance(o, Setpoint)]
+    assert not [o for o in _fly(core, lambda t: -10.0, 9.0, t0=7.6) if isinstance(o, Setpoint)]
 
 
 def test_lag_before_the_start_holds_the_start():
