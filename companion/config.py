@@ -82,7 +82,7 @@ KEYS: tuple[Key, ...] = (
     # [formation]
     _k("formation", "forward_clearance", "float", 25.0, "m", "f_c: the slot is this far behind the leader (one follower; with [[followers]] each table has its own)", -1e4, 1e4),
     _k("formation", "lateral_clearance", "float", 25.0, "m", "l_c: the slot is this far to the leader's right (one follower; with [[followers]] each table has its own)", -1e4, 1e4),
-    _k("formation", "engagement_time", "float|min", "min", "s", 'desired t_f; "min" means t_f,min [33] (with [[followers]]: shared by all, "min" = min of T and S, guidance.md section 11)', 0.0, 1e6, lo_open=True, allowed='a number > 0, or "min"'),
+    _k("formation", "engagement_time", "float|min", "min", "s", 'desired t_f; "min" means t_f,min [33] (with [[followers]]: shared by all, "min" = min of T and S, paper section 11)', 0.0, 1e6, lo_open=True, allowed='a number > 0, or "min"'),
     # [formation] keys of several followers (guidance.md section 11); ignored without [[followers]]
     _k("formation", "min_separation", "float", 15.0, "m", "with [[followers]]: d_min, the least distance between any two vehicles of the formation (leader included), at all times", 0.0, 1e4, lo_open=True),
     _k("formation", "separation_abort", "float?", None, "m", "with [[followers]]: below this every follower gets failsafe_action; default: min_separation / 2", 0.0, 1e4, lo_open=True, allowed="a number > 0 and <= min_separation"),
@@ -104,7 +104,7 @@ KEYS: tuple[Key, ...] = (
     _k("guidance", "obstacle_test", "str", "square", "-", "square: the paper's bounding square [52]; exact: circle clearance", choices=("square", "exact")),
     _k("guidance", "k", "float?", None, "m", "override Algorithm 1's k (the engagement time then follows from [32])", 0.0, 1e7, lo_open=True),
     _k("guidance", "arrival_hold", "float", 1.0, "s", "formation counts as reached once position, course and speed stay within tolerance this long (a pass through the slot is no arrival)", 0.0, 60.0),
-    _k("guidance", "replan", "bool", False, "-", "re-anchor the exponential at the follower each tick (guidance.md section 10)"),
+    _k("guidance", "replan", "bool", False, "-", "re-anchor the exponential at the follower each tick (companion/guidance/README.md section 8)"),
     _k("guidance", "heading_gain", "float", 2.0, "1/s", "follower heading-hold bandwidth b_psi in the kinematic model", 0.0, 100.0, lo_open=True),
     _k("guidance", "airspeed_gain", "float", 1.0, "1/s", "follower airspeed-hold bandwidth b_Va in the kinematic model", 0.0, 100.0, lo_open=True),
     _k("guidance", "lee_k", "float", 175.0, "m", "Lee et al.'s guidance constant (paper: 175 m)", 0.0, 1e7, lo_open=True),
