@@ -47,6 +47,13 @@ def earliest_after(times, t: float) -> float | None:
     return None if math.isnan(best) else best
 
 
+def _geometry(plan: Plan) -> dict:
+    """Where the leader was, seen from the follower at the start (engagement frame, m)."""
+    sc = plan.scenario
+    return {"leader_x0": sc.leader_x0, "leader_y0": sc.leader_y0, "y_final": plan.y_final,
+            "k": plan.k, "leader_speed": sc.leader_speed}
+
+
 def _held_velocity(fixes: list[Fix]) -> tuple[float, float] | None:
     """Least-squares ground velocity (north, east) through fixes; None for fewer than three
     or no time spread."""
@@ -923,6 +930,7 @@ class Engagement:
             "end_reason": self.end_reason,
             "rejected": dict(self.rejected),
             "feasible_engagement_time": plan.feasible_engagement_time.to_json() if plan else None,
+            "start_geometry": _geometry(eng.start_plan) if eng and eng.start_plan else None,
             "turn_in_s": eng.turn_duration if eng else None,
             "passes_through_slot": eng.passes if eng else 0,
             "start": self.start_notes[0] if self.start_notes else None,

@@ -54,6 +54,18 @@ def result_line(s: dict) -> str:
         f"{f(s.get('engagement_time_error_s'), '+.3f')} s); distance to the slot at the planned "
         f"time {f(s.get('distance_at_planned_time'), '.3f')} m; k = {f(s.get('k'))} m; "
         f"{s.get('setpoints_sent', 0)} setpoints"
+        + _start_text(s)
+    )
+
+
+def _start_text(s: dict) -> str:
+    g = s.get("start_geometry")
+    if not g:
+        return ""
+    turn = s.get("turn_in_s") or 0.0
+    return (
+        f"; engaged with the leader at ({g['leader_x0']:.1f}, {g['leader_y0']:.1f}) m, "
+        f"y_f {g['y_final']:.1f} m" + (f", {turn:.1f} s turn onto the path first" if turn else "")
     )
 
 
