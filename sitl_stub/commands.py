@@ -71,6 +71,18 @@ class Commands:
             return ACCEPTED if self.set_mode("LOITER") else FAILED
         if cmd == mavlink.MAV_CMD_MISSION_START:
             return ACCEPTED if self.set_mode("AUTO") else FAILED
+        if cmd == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
+            if not math.isfinite(c.param1):
+                return DENIED
+            return ACCEPTED if self.set_mission_current(int(c.param1)) else DENIED
+        if cmd == mavlink.MAV_CMD_DO_LAND_START:
+            # jump_to_landing_sequence: the DO_LAND_START item of the mission, else FAILED
+            for item in self.waypoints.items:
+                if item.command == mavlink.MAV_CMD_DO_LAND_START and self.set_mode("AUTO"):
+                    self.set_mission_current(item.seq)
+                    return ACCEPTED
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, "Unable to start landing sequence")
+            return FAILED
         if cmd == mavlink.MAV_CMD_GET_HOME_POSITION:
             self._defer(streams.HOME_POSITION)
             return ACCEPTED
@@ -104,19 +116,27 @@ class Commands:
     def _arm_disarm(self, c: Command) -> int:
         # GCS_MAVLINK::handle_command_component_arm_disarm
         if c.param1 == 1.0:
-            if not self.armed:
-                self.armed = True
-                self._enter_mode(self.mode)
-                log.info("sysid %d: armed", self.sysid)
+            if self.armed:
+                return ACCEPTED
+            forced = c.param2 == FORCE_DISARM_MAGIC
+            if self.mode in self.flavour.not_armable and not forced:
+                # AP_Arming_Copter::mandatory_checks: the reason goes out as STATUSTEXT
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Arm: {self.mode} mode not armable")
+                return FAILED
+            self.armed = True
+            self._enter_mode(self.mode)
+            log.info("sysid %d: armed (%s)", self.sysid,
+                     "on the ground" if self.landed else "in the air")
             return ACCEPTED
         if c.param1 == 0.0:
             if not self.armed:
                 return ACCEPTED
-            # the vehicle is flying: disarm checks refuse unless forced
-            if c.param2 != FORCE_DISARM_MAGIC:
+            # in the air the disarm checks refuse unless forced; on the ground it is allowed
+            if not self.landed and c.param2 != FORCE_DISARM_MAGIC:
                 return FAILED
             self.armed = False
-            log.info("sysid %d: disarmed (forced)", self.sysid)
+            self.taking_off = None
+            log.info("sysid %d: disarmed%s", self.sysid, "" if self.landed else " (forced)")
             return ACCEPTED
         return UNSUPPORTED
 

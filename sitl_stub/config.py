@@ -18,7 +18,7 @@ from typing import Any
 
 ROLES = ("leader", "follower")
 FLAVOURS = ("arducopter", "arduplane")
-MODELS = ("fixed_wing",)
+MODELS = ("multirotor", "fixed_wing")
 MODES = ("AUTO", "GUIDED", "LOITER", "RTL")
 SCHEMES = ("udpout", "udpin", "tcpin")
 
@@ -79,10 +79,10 @@ KEYS: tuple[Key, ...] = (
     Key("vehicle", "mode", "str", "AUTO", "-", "initial flight mode", choices=MODES, default_text='"AUTO" for a leader, "GUIDED" for a follower'),
     Key("vehicle", "armed", "bool", True, "-", "start armed (flying) or disarmed"),
     Key("vehicle", "flavour", "str", "arducopter", "-", "which autopilot's MAVLink face (modes, GUIDED semantics, parameters)", choices=FLAVOURS),
-    Key("vehicle", "model", "str", "fixed_wing", "-", "dynamics model (sitl_stub/models/)", choices=MODELS),
+    Key("vehicle", "model", "str", "multirotor", "-", "dynamics model (sitl_stub/models/): a multirotor can hover and land on the spot, a fixed wing cannot stop", choices=MODELS, default_text='"multirotor" for arducopter, "fixed_wing" for arduplane'),
     Key("vehicle", "min_turn_radius", "float", 25.0, "m", "fixed wing: coordinated-turn radius R_min", 1.0, 10000.0),
     Key("vehicle", "stall_speed", "float", 8.0, "m/s", "lowest airspeed (AIRSPEED_MIN); below max_speed", 0.5, 100.0),
-    Key("vehicle", "max_speed", "float", 30.0, "m/s", "highest airspeed (AIRSPEED_MAX)", 0.5, 200.0),
+    Key("vehicle", "max_speed", "float", 30.0, "m/s", "fixed wing: highest airspeed (AIRSPEED_MAX); multirotor: top horizontal speed (WPNAV_SPEED)", 0.5, 200.0),
     Key("vehicle", "loiter_radius", "float", 60.0, "m", "WP_LOITER_RAD (ArduPlane default 60 m)", 1.0, 10000.0),
     Key("vehicle", "guided_timeout", "float", 3.0, "s", "GUID_TIMEOUT (ArduCopter default 3 s, range 0.1..5)", 0.1, 5.0),
     Key("vehicle", "signing_key", "str?", None, "-", "MAVLink 2 signing key; outgoing frames are signed", allowed_text="64 hex digits or passphrase:WORDS", default_text="unset"),
@@ -256,6 +256,11 @@ def _vehicle(i: int, raw: Any) -> VehicleConfig:
                          MODES)
     if "connection" in raw:
         kw["connection"] = parse_endpoint(f"{p}.connection", raw["connection"])
+    if "flavour" in raw:
+        kw["flavour"] = _choice(f"{p}.flavour", raw["flavour"], FLAVOURS)
+    flavour = kw.get("flavour", _d("vehicle.flavour"))
+    kw["model"] = _choice(f"{p}.model", raw.get(
+        "model", "multirotor" if flavour == "arducopter" else "fixed_wing"), MODELS)
     for spec in KEYS:
         if spec.section != "vehicle" or spec.name not in raw or spec.name in kw:
             continue

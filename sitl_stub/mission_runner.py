@@ -90,8 +90,12 @@ class MissionRunner:
             self.item = None
 
     def enter(self, v: Vehicle) -> None:
-        """Mode AUTO entered: resume the current item, or start at the first."""
+        """Mode AUTO entered: resume the current item, or start at the first. Disarmed, the
+        mission waits for the arming (ArduCopter's auto_armed)."""
         self.prev = None
+        if not v.armed:
+            self.item = None
+            return
         if self.finished or v.waypoints.current == 0:
             self.finished = False
             self.jumps = {}

@@ -134,20 +134,21 @@ class Telemetry:
 
     def _msg_30(self) -> mavlink.MAVLink_message:  # ATTITUDE
         s = self.state
-        rate = s.turn_rate if self.armed else 0.0
+        flying = self.airborne()
+        rate = s.turn_rate if flying else 0.0
         v = max(s.airspeed, 0.1)
-        roll = math.atan(v * rate / GRAVITY) if self.armed else 0.0  # coordinated turn
-        pitch = math.atan2(s.climb_rate, v) if self.armed else 0.0
+        roll = math.atan(v * rate / GRAVITY) if flying else 0.0  # coordinated turn
+        pitch = math.atan2(s.climb_rate, v) if flying else 0.0
         return self.mav.attitude_encode(self.time_boot_ms(), roll, pitch, s.heading, 0.0, 0.0,
                                         rate)
 
     def _msg_74(self) -> mavlink.MAVLink_message:  # VFR_HUD
         vn, ve, vd = self.velocity_ned()
         _, _, alt = self.geodetic()
-        airspeed = self.state.airspeed if self.armed else 0.0
+        airspeed = self.state.airspeed if self.airborne() else 0.0
         heading = i16(math.degrees(self.state.heading) % 360.0)
         throttle = u16(min(100, 20 + 60 * airspeed / self.model_params().max_speed)) \
-            if self.armed else 0
+            if self.airborne() else 0
         return self.mav.vfr_hud_encode(airspeed, math.hypot(vn, ve), heading, throttle, alt, -vd)
 
     def _msg_242(self) -> mavlink.MAVLink_message:  # HOME_POSITION
@@ -158,8 +159,15 @@ class Telemetry:
                                              self.time_unix_usec())
 
     def _msg_245(self) -> mavlink.MAVLink_message:  # EXTENDED_SYS_STATE
-        landed = mavlink.MAV_LANDED_STATE_IN_AIR if self.armed else \
-            mavlink.MAV_LANDED_STATE_ON_GROUND
+        # GCS_MAVLINK_Copter::send_extended_sys_state / AP_Vehicle landed state
+        if self.landed or not self.armed:
+            landed = mavlink.MAV_LANDED_STATE_ON_GROUND
+        elif self.taking_off is not None:
+            landed = mavlink.MAV_LANDED_STATE_TAKEOFF
+        elif self.landing is not None or self.mode == "LAND":
+            landed = mavlink.MAV_LANDED_STATE_LANDING
+        else:
+            landed = mavlink.MAV_LANDED_STATE_IN_AIR
         return self.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, landed)
 
     def _msg_168(self) -> mavlink.MAVLink_message:  # WIND

@@ -19,7 +19,7 @@ import logging
 import math
 import struct
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import pymap3d
@@ -34,6 +34,7 @@ from sitl_stub.links import Link
 from sitl_stub.mission_face import MissionFace
 from sitl_stub.mission_runner import MissionRunner
 from sitl_stub.models import l1_control
+from sitl_stub.models import multirotor as mr
 from sitl_stub.models.fixed_wing import (
     CourseReference,
     FixedWingCommand,
@@ -42,6 +43,7 @@ from sitl_stub.models.fixed_wing import (
     step,
     wrap_pi,
 )
+from sitl_stub.multirotor_flight import MultirotorFlight
 from sitl_stub.navigation import (
     Course,
     GuidedTarget,
@@ -63,6 +65,8 @@ if TYPE_CHECKING:
 log = logging.getLogger("sitl_stub.vehicle")
 
 COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
+TAKEOFF_MARGIN = 0.5  # m: a take-off is complete this close to its altitude
+TOUCH_DOWN = 0.05  # m above the ground: landed
 
 FTP_NAK = 129
 FTP_ERR_UNKNOWN_COMMAND, FTP_ERR_FILE_NOT_FOUND = 7, 10
@@ -89,12 +93,13 @@ class AutoPlan:
         return max(0.0, self.speed0 + self.accel * (t - self.t0))
 
 
-class Vehicle(Telemetry, Commands, MissionFace):
+class Vehicle(Telemetry, Commands, MissionFace, MultirotorFlight):
     def __init__(self, cfg: VehicleConfig, world: World) -> None:
         self.cfg = cfg
         self.world = world
         self.sysid = cfg.sysid
         self.flavour = make_flavour(cfg.flavour)
+        self.multirotor = cfg.model == "multirotor"
         self.counters: Counter[str] = Counter()
         self._reported: Counter[str] = Counter()
         # EKF origin = home = start point; LOCAL_POSITION_NED is relative to the origin
@@ -105,7 +110,8 @@ class Vehicle(Telemetry, Commands, MissionFace):
         values = {
             "SYSID_THISMAV": float(cfg.sysid),
             "ARMING_CHECK": 1.0,  # AP_Arming default: all checks
-            "WPNAV_SPEED": 1000.0,  # AC_WPNav defaults (cm, cm/s, cm/s/s)
+            # AC_WPNav defaults (cm, cm/s, cm/s/s); a multirotor's top speed is its max_speed
+            "WPNAV_SPEED": cfg.max_speed * 100.0 if self.multirotor else 1000.0,
             "WPNAV_RADIUS": 200.0,
             "WPNAV_SPEED_UP": 250.0,
             "WPNAV_SPEED_DN": 150.0,
@@ -143,8 +149,19 @@ class Vehicle(Telemetry, Commands, MissionFace):
             heading, airspeed = math.radians(cfg.heading_deg), cfg.speed
         p = self._model_params
         airspeed = min(max(airspeed, p.stall_speed), p.max_speed)
-        self.state = FixedWingState(0.0, 0.0, 0.0, wrap_pi(heading), airspeed)
         self.armed = cfg.armed
+        # a vehicle that starts disarmed is on the ground; armed, it flies at `alt`
+        self.landed = not cfg.armed
+        self.state: FixedWingState | mr.MultirotorState
+        if self.multirotor:
+            v = 0.0 if self.landed else cfg.speed
+            h = math.radians(cfg.heading_deg) if cfg.heading_deg is not None else course
+            self.state = mr.MultirotorState(0.0, 0.0, 0.0, v * math.cos(course),
+                                            v * math.sin(course), 0.0, wrap_pi(h), 0.0,
+                                            math.hypot(v * math.cos(course) - wn,
+                                                       v * math.sin(course) - we))
+        else:
+            self.state = FixedWingState(0.0, 0.0, 0.0, wrap_pi(heading), airspeed)
         self.mode = cfg.mode
         self.t = 0.0
         self.auto = AutoPlan(course, cfg.speed, cfg.accel, 0.0, cfg.turns)
@@ -155,8 +172,8 @@ class Vehicle(Telemetry, Commands, MissionFace):
         self.course_override: Course | None = None
         self.airspeed_override: float | None = None
         self.last_setpoint_t = 0.0
-        self.landed = False  # on the ground (after a landing): no motion until a take-off
         self.landing: tuple[float, float] | None = None  # NAV_LAND point (north, east)
+        self.taking_off: tuple[float, float, float] | None = None  # (north, east, altitude)
         self.runner = MissionRunner()
         self.mav = mavlink.MAVLink(None, srcSystem=cfg.sysid, srcComponent=COMPONENT)
         self.init_missions()
@@ -246,6 +263,17 @@ class Vehicle(Telemetry, Commands, MissionFace):
         elif behaviour == "RTL":
             hn, he, _ = self.home_ned
             self.target = Loiter(hn, he, self.loiter_radius(), self.loiter_direction())
+        elif behaviour == "LAND":
+            # ModeLand::init: land here (a fixed wing circles down where it is)
+            self.target = Loiter(n, e, self.loiter_radius(), self.loiter_direction())
+        elif behaviour == "FBWA":
+            # no pilot input: wings level, straight on, holding the altitude
+            h = self.state.heading
+            self.target = Leg(n, e, n + 1e5 * math.cos(h), e + 1e5 * math.sin(h))
+        elif behaviour == "TAKEOFF":
+            # ArduPlane ModeTakeoff: climb out on the heading to TKOFF_ALT, then loiter there
+            if self.armed:
+                self.takeoff_target(self.ground_altitude() + max(self.params["TKOFF_ALT"], 1.0))
         elif behaviour == "AUTO" and self.runner.active(self):
             self.landing = None
             self.runner.enter(self)  # the mission: resume or start at its first item
@@ -256,12 +284,22 @@ class Vehicle(Telemetry, Commands, MissionFace):
             self.auto_course_cmd = desired + wrap_pi(math.atan2(ve, vn) - desired)
         if behaviour != "AUTO":
             self.landing = None
+        if behaviour not in ("AUTO", "TAKEOFF") and old != mode:
+            self.taking_off = None  # a new mode ends a GUIDED take-off where it is
         if not initial and old != mode:
             log.info("sysid %d: mode %s -> %s (custom_mode %d)", self.sysid, old, mode,
                      self.mode_number())
 
     def set_mode(self, mode: str) -> bool:
         if mode not in self.flavour.mode_numbers:
+            return False
+        if mode == self.mode:
+            return True  # Copter::set_mode / Plane::set_mode: already there, nothing re-enters
+        if BEHAVIOUR[mode] == "AUTO" and not self.runner.active(self) \
+                and self.cfg.mode != "AUTO":
+            # ModeAuto::init: no mission, no AUTO (the configured scripted line is the stub's
+            # own plan for a vehicle that starts in AUTO, and stays selectable for it)
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, "Mode change to AUTO failed: no mission")
             return False
         self._enter_mode(mode)
         return True
@@ -275,8 +313,11 @@ class Vehicle(Telemetry, Commands, MissionFace):
             # GUIDED_CHANGE_ALTITUDE param3: climb no faster than the requested rate
             span = self.alt_rate / p.altitude_gain
             alt = self.state.altitude + max(-span, min(span, alt - self.state.altitude))
-        if self.mode == "AUTO" and self.runner.active(self):
+        if self.taking_off is not None or (self.mode == "AUTO" and self.runner.active(self)) \
+                or isinstance(self.target, Leg):
             return self.mission_command(alt, p, wn, we)
+        if BEHAVIOUR[self.mode] == "LAND":
+            alt = self.alt_target = self.ground_altitude() - 1.0  # circle down, touch down
         if self.mode == "AUTO":
             desired = self.auto.course(self.t)
             limit = (math.radians(self.cfg.turn_rate_deg_s) if self.cfg.turn_rate_deg_s
@@ -340,7 +381,10 @@ class Vehicle(Telemetry, Commands, MissionFace):
         return max(self.params["WPNAV_RADIUS"] * 0.01, 0.05)  # cm
 
     def is_fixed_wing(self) -> bool:
-        return True
+        return not self.multirotor
+
+    def airborne(self) -> bool:
+        return self.armed and not self.landed
 
     def auto_speed(self, speed: float) -> None:
         """DO_CHANGE_SPEED from the mission (airspeed, in the model's envelope)."""
@@ -352,11 +396,40 @@ class Vehicle(Telemetry, Commands, MissionFace):
         return -self.home_ned[2]
 
     def takeoff_target(self, altitude: float) -> None:
+        """Climb to `altitude` (model altitude): a multirotor straight up, a fixed wing
+        straight ahead along its heading (ArduPlane TAKEOFF: hold the runway heading)."""
         self.landed = False
         self.alt_target = altitude
-        h = self.state.heading
         n, e, _ = self.position_ned()
-        self.target = Leg(n, e, n + 1e4 * math.cos(h), e + 1e4 * math.sin(h))
+        self.taking_off = (n, e, altitude)
+        if not self.multirotor:
+            h = self.state.heading
+            self.target = Leg(n, e, n + 1e4 * math.cos(h), e + 1e4 * math.sin(h))
+            p = self.model_params()
+            self.state = replace(self.state, airspeed=max(self.state.airspeed,
+                                                          self.cruise_airspeed(), p.stall_speed))
+        log.info("sysid %d: taking off to %.1f m", self.sysid, altitude - self.ground_altitude())
+
+    def takeoff_complete(self) -> None:
+        n, e, alt = self.taking_off
+        self.taking_off = None
+        self.alt_target = alt
+        if not (self.mode == "AUTO" and self.runner.active(self)):
+            # GUIDED take-off done: hold (copter) / circle (plane) where it is
+            self.target = Loiter(self.state.north, self.state.east, self.loiter_radius(),
+                                 self.loiter_direction())
+        log.info("sysid %d: take-off complete at %.1f m", self.sysid,
+                 self.state.altitude - self.ground_altitude())
+
+    def user_takeoff(self, altitude_above_home: float) -> int:
+        """Mode::do_user_takeoff (ArduCopter): only armed, on the ground, in a mode with a
+        user take-off (GUIDED); the altitude is above home."""
+        from sitl_stub.flavours.base import ACCEPTED, FAILED
+
+        if not self.armed or not self.landed or self.mode != "GUIDED":
+            return FAILED
+        self.takeoff_target(self.ground_altitude() + max(altitude_above_home, 1.0))
+        return ACCEPTED
 
     def land_at(self, north: float, east: float) -> None:
         self.landing = (north, east)
@@ -365,12 +438,20 @@ class Vehicle(Telemetry, Commands, MissionFace):
         """On the ground: motors off, as ArduCopter's auto-disarm after landing does."""
         self.landed = True
         self.landing = None
+        self.taking_off = None
         self.armed = False
-        self.state = FixedWingState(self.state.north, self.state.east,
-                                    -self.ground_altitude(), self.state.heading,
-                                    self.state.airspeed)
+        if self.multirotor:
+            self.state = mr.MultirotorState(self.state.north, self.state.east,
+                                            -self.ground_altitude(), 0.0, 0.0, 0.0,
+                                            self.state.heading)
+        else:
+            self.state = FixedWingState(self.state.north, self.state.east,
+                                        -self.ground_altitude(), self.state.heading,
+                                        self.state.airspeed)
         log.info("sysid %d: landed and disarmed", self.sysid)
         self.statustext(mavlink.MAV_SEVERITY_INFO, "Landed, disarmed")
+        if self.mode == "AUTO" and self.runner.item is not None:
+            self.runner.update(self, self.t)  # the NAV_LAND item is done: report it
 
     def mission_finished(self) -> None:
         if self.flavour.name == "arduplane" and not self.landed:
@@ -380,7 +461,14 @@ class Vehicle(Telemetry, Commands, MissionFace):
             self.target = Loiter(n, e, self.loiter_radius(), self.loiter_direction())
 
     def statustext(self, severity: int, text: str) -> None:
-        self.send(self.mav.statustext_encode(severity, text.encode()[:50]))
+        """GCS::send_text: queued, so it goes out after the reply being built (the ACK)."""
+        log.info("sysid %d: STATUSTEXT %s", self.sysid, text)
+        msg = self.mav.statustext_encode(severity, text.encode()[:50])
+        loop = self.world.loop
+        if loop is None:
+            self.send(msg)
+        else:
+            loop.call_soon(self.send, msg)
 
     def tick(self, t: float, dt: float) -> None:
         """Advance to simulation time t (one physics step of dt), then emit due messages."""
@@ -388,7 +476,8 @@ class Vehicle(Telemetry, Commands, MissionFace):
         self.missions_update()
         if self.mode == "AUTO" and self.armed and self.runner.active(self):
             self.runner.update(self, t)
-        if self.landing is not None and self.state.altitude <= self.ground_altitude() + 0.3:
+        if (self.landing is not None or BEHAVIOUR[self.mode] == "LAND") and self.airborne() \
+                and self.state.altitude <= self.ground_altitude() + TOUCH_DOWN:
             self.touch_down()
         if (self.flavour.has_guided_timeout and self.mode == "GUIDED"
                 and isinstance(self.target, Velocity)
@@ -399,9 +488,16 @@ class Vehicle(Telemetry, Commands, MissionFace):
             self.counters["guided_timeouts"] += 1
             self.target = Loiter(self.state.north, self.state.east, self.loiter_radius(),
                                  self.loiter_direction())
-        if self.armed:
+        if self.airborne():
             wn, we = self.world.wind
-            self.state = step(self.state, self.command(dt), self.model_params(), dt, wn, we)
+            if self.multirotor:
+                self.state = mr.step(self.state, self.multirotor_command(dt),
+                                     self.multirotor_params(), dt, wn, we)
+            else:
+                self.state = step(self.state, self.command(dt), self.model_params(), dt, wn, we)
+            if self.taking_off is not None and \
+                    self.state.altitude >= self.taking_off[2] - TAKEOFF_MARGIN:
+                self.takeoff_complete()
         self.emit_due(t)
 
     # ------------------------------------------------------------------ geometry
@@ -423,7 +519,7 @@ class Vehicle(Telemetry, Commands, MissionFace):
         return float(lat), float(lon), float(h)
 
     def velocity_ned(self) -> tuple[float, float, float]:
-        if not self.armed:
+        if not self.airborne():
             return 0.0, 0.0, 0.0
         vn, ve = self.state.ground_velocity(*self.world.wind)
         return vn, ve, -self.state.climb_rate
@@ -453,7 +549,7 @@ class Vehicle(Telemetry, Commands, MissionFace):
 
     def guided_velocity(self, north: float, east: float, down: float) -> None:
         self.last_setpoint_t = self.t
-        if math.hypot(north, east) < 0.1:
+        if math.hypot(north, east) < 0.1 and not self.multirotor:
             # "stand still": a fixed wing cannot, so it circles here (not counted as bad input)
             if not isinstance(self.target, Loiter):
                 self.target = Loiter(self.state.north, self.state.east, self.loiter_radius(),

@@ -59,7 +59,10 @@ class ArduCopter:
     name = "arducopter"
     mav_type = mavlink.MAV_TYPE_QUADROTOR
     # ArduCopter/mode.h Mode::Number (also pymavlink mavutil.mode_mapping_acm)
-    mode_numbers = {"AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "CIRCLE": 7, "BRAKE": 17}
+    mode_numbers = {"ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "CIRCLE": 7,
+                    "LAND": 9, "POSHOLD": 16, "BRAKE": 17}
+    # Mode::allows_arming: RTL, LAND, CIRCLE, BRAKE (and AUTO without AUTO_OPTIONS) say no
+    not_armable = frozenset({"AUTO", "RTL", "LAND", "CIRCLE", "BRAKE"})
     all_modes = dict(mavutil.mode_mapping_acm)
     # GCS_MAVLINK_Copter::capabilities() (+ MAVLINK2 from GCS_MAVLINK::capabilities())
     capabilities = (
@@ -146,6 +149,13 @@ class ArduCopter:
             v.guided_stop("no position or velocity in setpoint")
 
     def handle_command(self, v: GuidedVehicle, c: Command) -> int | None:
+        if c.command == mavlink.MAV_CMD_NAV_TAKEOFF:
+            # GCS_MAVLINK_Copter::handle_MAV_CMD_NAV_TAKEOFF -> Mode::do_user_takeoff
+            # (param7 metres above home; armed, landed and in GUIDED, else FAILED)
+            return v.user_takeoff(c.z) if finite(c.z) else FAILED
+        if c.command == mavlink.MAV_CMD_NAV_LAND:
+            # handle_command_int_packet MAV_CMD_NAV_LAND: switch to LAND
+            return ACCEPTED if v.set_mode("LAND") else FAILED
         if c.command == mavlink.MAV_CMD_DO_REPOSITION:
             return self._reposition(v, c)
         if c.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:

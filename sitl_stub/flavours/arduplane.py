@@ -41,7 +41,9 @@ class ArduPlane:
     name = "arduplane"
     mav_type = mavlink.MAV_TYPE_FIXED_WING
     # ArduPlane/defines.h / mode.h Mode::Number (also pymavlink mavutil.mode_mapping_apm)
-    mode_numbers = {"AUTO": 10, "GUIDED": 15, "LOITER": 12, "RTL": 11, "CIRCLE": 1}
+    mode_numbers = {"AUTO": 10, "GUIDED": 15, "LOITER": 12, "RTL": 11, "CIRCLE": 1, "FBWA": 5,
+                    "TAKEOFF": 13}
+    not_armable: frozenset[str] = frozenset()  # ArduPlane arms in any mode
     all_modes = dict(mavutil.mode_mapping_apm)
     # GCS_MAVLINK_Plane::capabilities() (+ MAVLINK2 from GCS_MAVLINK::capabilities())
     capabilities = (

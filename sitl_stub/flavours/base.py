@@ -42,6 +42,7 @@ UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
 
 # How the stub flies each mode it knows: CIRCLE and ArduCopter's BRAKE (what MAVSDK's hold()
 # selects on Copter) hold position, which for a fixed wing means circling where it is.
+# Without pilot sticks ALT_HOLD and POSHOLD hold position as LOITER does.
 BEHAVIOUR = {
     "AUTO": "AUTO",
     "GUIDED": "GUIDED",
@@ -49,6 +50,11 @@ BEHAVIOUR = {
     "RTL": "RTL",
     "CIRCLE": "LOITER",
     "BRAKE": "LOITER",
+    "ALT_HOLD": "LOITER",
+    "POSHOLD": "LOITER",
+    "LAND": "LAND",
+    "TAKEOFF": "TAKEOFF",
+    "FBWA": "FBWA",
 }
 
 
@@ -114,6 +120,7 @@ class GuidedVehicle(Protocol):
     def guided_altitude(self, altitude: float, rate: float | None = None) -> None: ...
     def change_speed(self, speed_type: int, speed: float) -> bool: ...
     def note_ignored(self, what: str) -> None: ...
+    def user_takeoff(self, altitude_above_home: float) -> int: ...
 
 
 class Flavour(Protocol):
@@ -125,6 +132,8 @@ class Flavour(Protocol):
     all_modes: dict[int, str]
     capabilities: int
     has_guided_timeout: bool
+    # modes the autopilot refuses to arm in (Mode::allows_arming false)
+    not_armable: frozenset[str]
 
     def handle_position_target_local(self, v: GuidedVehicle, m: mavlink.MAVLink_message) -> None:
         ...

@@ -51,7 +51,8 @@ def test_leader_acceleration_and_wind(start_stub, gcs):
 
 def test_guided_timeout_stops_obeying_the_last_setpoint(start_stub, gcs):
     world = start_stub({"speedup": FAST, "vehicle": [vehicle(
-        2, gcs.port, flavour="arducopter", mode="GUIDED", course_deg=0.0, speed=12.0)]})
+        2, gcs.port, flavour="arducopter", model="fixed_wing", mode="GUIDED", course_deg=0.0,
+        speed=12.0)]})
     gcs.wait_peer(2)
     mask = 0b0000_1111_1100_0111  # velocity only (ignore position, acceleration, yaw, yaw rate)
     last_sent_ms = 0
@@ -105,7 +106,8 @@ def test_loiter_circles_at_wp_loiter_rad(start_stub, gcs):
 
 def test_rtl_flies_home_then_loiters(start_stub, gcs):
     world = start_stub({"speedup": FAST, "vehicle": [vehicle(
-        2, gcs.port, flavour="arducopter", mode="AUTO", course_deg=30.0, speed=15.0)]})
+        2, gcs.port, flavour="arducopter", model="fixed_wing", mode="AUTO", course_deg=30.0,
+        speed=15.0)]})
     track(gcs, 2, 30.0)  # 450 m out
     assert gcs.set_mode(2, 6) == mavlink.MAV_RESULT_ACCEPTED  # ArduCopter RTL
     home = gcs.recv("HOME_POSITION", 3, sysid=2)

@@ -161,3 +161,38 @@ def test_mavproxy_wp_load_list_auto_and_rtl(start_stub, mavproxy, tmp_path):
     assert [c for c in currents if c > 0][:3] == [1, 2, 3]
     assert modes[:2] == [12, 10] and modes[-1] == 11  # LOITER, AUTO, ..., RTL
     assert math.isclose(max(alts), 30.0, abs_tol=1.0)  # climbed to the items' altitude
+
+
+def test_mavproxy_copter_takeoff_20_then_land(start_stub, mavproxy):
+    """ArduCopter face, multirotor model: `arm throttle`, `takeoff 20`, `mode LAND`."""
+    port = free_udp_port()
+    world = start_stub({"speedup": 20.0, "vehicle": [vehicle(
+        1, port, flavour="arducopter", mode="GUIDED", armed=False, lat=LAT, lon=LON, alt=ALT,
+        course_deg=0.0, speed=0.0)]})
+    v = world.vehicle(1)
+    mp = mavproxy(port)
+    mp.expect("Received", 30)
+    mp.send("arm throttle")
+    mp.expect("ARM_DISARM: ACCEPTED")
+    assert v.armed and v.landed
+    mp.send("takeoff 20")
+    mp.expect("NAV_TAKEOFF: ACCEPTED")
+    deadline = time.monotonic() + 30
+    while v.state.altitude < 19.5 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert v.state.altitude == pytest.approx(20.0, abs=0.6)
+    mp.send("mode LAND")
+    mp.expect("Mode LAND")
+    deadline = time.monotonic() + 30
+    while not v.landed and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert v.landed and not v.armed
+    time.sleep(0.5)
+    mp.close()
+    log = mavutil.mavlink_connection(str(mp.tlog))
+    states = []
+    while (m := log.recv_match(type="EXTENDED_SYS_STATE")) is not None:
+        if m.get_srcSystem() == 1 and (not states or states[-1] != m.landed_state):
+            states.append(m.landed_state)
+    on_ground, takeoff, in_air, landing = 1, 3, 2, 4  # MAV_LANDED_STATE
+    assert states == [on_ground, takeoff, in_air, landing, on_ground]

@@ -46,9 +46,9 @@ async def connected(start_stub):
     port = free_udp_port()
     world = start_stub({
         "speedup": SPEEDUP,
-        "vehicle": [vehicle(2, port, role="follower", flavour="arducopter", mode="GUIDED",
-                            armed=False, lat=LAT, lon=LON, alt=ALT, course_deg=0.0,
-                            speed=12.0, min_turn_radius=25.0)],
+        "vehicle": [vehicle(2, port, role="follower", flavour="arducopter", model="fixed_wing",
+                            mode="GUIDED", armed=False, lat=LAT, lon=LON, alt=ALT,
+                            course_deg=0.0, speed=12.0, min_turn_radius=25.0)],
         "wind": {"north": 1.0, "east": 2.0},
     })
     config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
@@ -79,9 +79,16 @@ async def test_discovery_and_telemetry_match_the_model(connected):
     assert await first(tel.subscribe_armed()) is False
     assert v.armed is False
 
-    await ActionAsync(system).arm()
+    action = ActionAsync(system)
+    await action.arm()
     assert await until(tel.subscribe_armed(), lambda a: a is True)
     assert v.armed
+    # armed on the ground is not airborne (issue 13): still parked, not in the air
+    assert await first(tel.subscribe_in_air()) is False
+    vel = await first(tel.subscribe_velocity_ned())
+    assert (vel.north_m_s, vel.east_m_s, vel.down_m_s) == (0.0, 0.0, 0.0)
+    await action.takeoff()  # GUIDED + NAV_TAKEOFF: a fixed wing climbs out on its heading
+    assert await until(tel.subscribe_in_air(), lambda a: a is True)
     # flying: MAVSDK's velocity is the model's ground velocity (wind included)
     vel = await until(tel.subscribe_velocity_ned(), lambda x: math.hypot(x.north_m_s,
                                                                           x.east_m_s) > 1)
@@ -99,6 +106,8 @@ async def test_offboard_velocity_turn_is_rate_limited_and_settles(connected):
     tel, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
     await action.arm()
     await until(tel.subscribe_armed(), lambda a: a is True)
+    await action.takeoff()
+    await until(tel.subscribe_in_air(), lambda a: a is True)
     # command: due east at 15 m/s ground speed (a 90 degree turn from north)
     await offboard.set_velocity_ned(VelocityNedYaw(0.0, 15.0, 0.0, 90.0))
     await offboard.start()
@@ -138,3 +147,37 @@ async def test_offboard_velocity_turn_is_rate_limited_and_settles(connected):
     await action.hold()
     assert await until(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD)
     assert v.mode != "GUIDED"
+
+
+async def test_copter_arm_takeoff_land_in_air(start_stub):
+    """The multirotor (the ArduCopter face's default): MAVSDK arm, takeoff, land; in_air goes
+    false again and the copter disarms on the ground, as ArduCopter does."""
+    port = free_udp_port()
+    world = start_stub({"speedup": SPEEDUP, "vehicle": [vehicle(
+        1, port, flavour="arducopter", mode="GUIDED", armed=False, lat=LAT, lon=LON, alt=ALT,
+        speed=0.0)]})
+    v = world.vehicle(1)
+    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(config) as mavsdk:
+        await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = await mavsdk.first_autopilot(timeout_s=10.0)
+        assert system is not None
+        tel, action = TelemetryAsync(system), ActionAsync(system)
+        assert await first(tel.subscribe_in_air()) is False
+        await action.arm()
+        assert await until(tel.subscribe_armed(), lambda a: a is True)
+        assert await first(tel.subscribe_in_air()) is False  # armed on the ground
+        await action.set_takeoff_altitude(8.0)
+        await action.takeoff()
+        assert await until(tel.subscribe_in_air(), lambda a: a is True)
+        pos = await until(tel.subscribe_position(), lambda p: p.relative_altitude_m > 7.4,
+                          timeout=20.0)
+        assert pos.relative_altitude_m == pytest.approx(8.0, abs=0.6)
+        assert v.multirotor and not v.landed
+        await action.land()
+        assert await until(tel.subscribe_flight_mode(), lambda m: m == FlightMode.LAND)
+        assert await until(tel.subscribe_in_air(), lambda a: a is False, timeout=30.0) is False
+        assert await until(tel.subscribe_armed(), lambda a: a is False) is False
+        pos = await first(tel.subscribe_position())
+        assert abs(pos.relative_altitude_m) < 0.2
+        assert v.landed and not v.armed
