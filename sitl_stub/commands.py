@@ -189,6 +189,7 @@ class Commands:
         self.intervals[mid] = interval
         # a faster rate starts at once, a slower one after one new interval
         self.next_due[mid] = min(self.next_due.get(mid, self.t), self.t + interval)
+        self._earliest_due = min(self._earliest_due, self.next_due[mid])
 
     def initialise_intervals_for_stream(self, group: str) -> None:
         """GCS_Common.cpp initialise_message_intervals_for_stream: every message of the group

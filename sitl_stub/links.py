@@ -22,6 +22,9 @@ from sitl_stub.config import Endpoint
 log = logging.getLogger("sitl_stub.link")
 
 Handler = Callable[[list[mavlink.MAVLink_message]], None]
+# bytes per UDP datagram when frames are sent together: under a 1500-byte Ethernet MTU with the
+# IP and UDP headers (ArduPilot SITL's UDP ports write what a loop produced, about this size)
+DATAGRAM_MAX = 1400
 ParserFactory = Callable[[], mavlink.MAVLink]
 
 
@@ -115,6 +118,22 @@ class Link:
                 continue
             writer.write(data)
             self.bytes_sent += len(data)
+
+    def send_batch(self, frames: list[bytes]) -> None:
+        """Several frames in as few writes as fit DATAGRAM_MAX bytes each (UDP), or one (TCP)."""
+        if self._udp is None:
+            self.send(b"".join(frames))
+            return
+        chunk: list[bytes] = []
+        size = 0
+        for f in frames:
+            if chunk and size + len(f) > DATAGRAM_MAX:
+                self.send(b"".join(chunk))
+                chunk, size = [], 0
+            chunk.append(f)
+            size += len(f)
+        if chunk:
+            self.send(b"".join(chunk))
 
     def _datagram(self, data: bytes, addr: tuple[str, int]) -> None:
         if self.endpoint.scheme == "udpin":

@@ -98,6 +98,7 @@ class Params:
         self.index = {s.name: i for i, s in enumerate(specs)}
         self._values = {k: v for k, v in values.items() if k in self.index}
         self._hooks = hooks or {}
+        self.version = 0  # counts stores: users cache what they derive from the values
 
     def __len__(self) -> int:
         return len(self.specs)
@@ -119,6 +120,7 @@ class Params:
         if not math.isfinite(value):
             return False
         v = stored_value(self.spec(name), value)
+        self.version += 1
         hook = self._hooks.get(name)
         if hook is not None:
             hook[1](v)

@@ -62,19 +62,37 @@ class Telemetry:
     """Mixin of Vehicle: scheduling and building of the streamed messages."""
 
     # ------------------------------------------------------------------ sending
-    def send(self, msg: mavlink.MAVLink_message) -> None:
-        self.link.send(msg.pack(self.mav))
+    def pack(self, msg: mavlink.MAVLink_message) -> bytes:
+        data = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
+        return data
+
+    def send(self, msg: mavlink.MAVLink_message) -> None:
+        self.link.send(self.pack(msg))
 
     def emit_due(self, t: float) -> None:
+        """The messages due at this step, sent together: one datagram per step (up to the
+        datagram size), as ArduPilot's UDP port flushes what a loop wrote. Replies (ACKs,
+        parameters, mission items) still go out on their own, at once."""
+        if t + 1e-9 < self._earliest_due:
+            return  # nothing due at this step (most steps: positions are 20 Hz, physics 100)
+        batch: list[bytes] = []
+        earliest = math.inf
         for msg_id, due in self.next_due.items():
             if due <= t + 1e-9:
                 interval = self.intervals.get(msg_id)
                 if interval is None:
                     continue
-                self.send_message(msg_id)
+                build = getattr(self, f"_msg_{msg_id}", None)
+                if build is not None:
+                    batch.append(self.pack(build()))
                 nxt = due + interval
-                self.next_due[msg_id] = nxt if nxt > t else t + interval
+                due = self.next_due[msg_id] = nxt if nxt > t else t + interval
+            if msg_id in self.intervals and due < earliest:
+                earliest = due
+        self._earliest_due = earliest
+        if batch:
+            self.link.send_batch(batch)
 
     def time_boot_ms(self) -> int:
         return int(self.t * 1000) & 0xFFFFFFFF

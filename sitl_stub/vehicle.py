@@ -22,7 +22,6 @@ from collections import Counter
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
-import pymap3d
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl_stub import streams
@@ -30,6 +29,7 @@ from sitl_stub.commands import Commands
 from sitl_stub.config import Turn, VehicleConfig
 from sitl_stub.flavours import make_flavour
 from sitl_stub.flavours.base import BEHAVIOUR
+from sitl_stub.geo import LocalFrame
 from sitl_stub.links import Link
 from sitl_stub.mission_face import MissionFace
 from sitl_stub.mission_runner import MissionRunner
@@ -104,6 +104,7 @@ class Vehicle(Telemetry, Commands, MissionFace, MultirotorFlight):
         self._reported: Counter[str] = Counter()
         # EKF origin = home = start point; LOCAL_POSITION_NED is relative to the origin
         self.origin = (cfg.lat, cfg.lon, cfg.alt)
+        self.frame = LocalFrame(*self.origin)
         self.home_ned = (0.0, 0.0, 0.0)
         specs = COMMON + (COPTER if self.flavour.name == "arducopter" else PLANE)
         self.stream_rates = streams.default_group_rates(world.position_rate_hz)
@@ -137,7 +138,7 @@ class Vehicle(Telemetry, Commands, MissionFace, MultirotorFlight):
             hooks[f"SR0_{group}"] = (lambda g=group: self.stream_rates[g],
                                      lambda hz, g=group: self.set_stream_rate(g, hz))
         self.params = Params(specs, values, hooks)
-        self._model_params_key: tuple[float, float] | None = None
+        self._model_params_version = -1
         self._model_params = self.model_params()
 
         wn, we = world.wind
@@ -184,6 +185,7 @@ class Vehicle(Telemetry, Commands, MissionFace, MultirotorFlight):
             configure_signing(self.mav, self._signing_key, cfg.require_signing)
         self.intervals: dict[int, float] = {}  # s; absent: disabled
         self.next_due: dict[int, float] = {}
+        self._earliest_due = 0.0  # no message is due before this (emit_due skips the step)
         for msg_id, hz in streams.UNGROUPED.items():
             self.intervals[msg_id] = 1.0 / hz
             self.next_due[msg_id] = 0.0
@@ -217,17 +219,16 @@ class Vehicle(Telemetry, Commands, MissionFace, MultirotorFlight):
         return parser
 
     def model_params(self) -> FixedWingParams:
+        if self.params.version == self._model_params_version:
+            return self._model_params  # several calls a step: derived once per PARAM_SET
         # any finite value is stored (params.py); the model constrains what it cannot fly, as
         # ArduPlane constrains its airspeed limits where it uses them
         lo, hi = self.params["AIRSPEED_MIN"], self.params["AIRSPEED_MAX"]
         lo = min(max(lo, 0.5), 200.0)
         hi = min(max(hi, lo + 0.5), 250.0)
-        key = (lo, hi)
-        if key != self._model_params_key:
-            self._model_params_key = key
-            self._model_params = FixedWingParams(
-                min_turn_radius=self.cfg.min_turn_radius, stall_speed=key[0], max_speed=key[1]
-            )
+        self._model_params = FixedWingParams(
+            min_turn_radius=self.cfg.min_turn_radius, stall_speed=lo, max_speed=hi)
+        self._model_params_version = self.params.version
         return self._model_params
 
     def loiter_radius(self) -> float:
@@ -505,18 +506,16 @@ class Vehicle(Telemetry, Commands, MissionFace, MultirotorFlight):
         """(lat, lon, alt AMSL) of the current state, computed once per step."""
         if self._geo_cache_t != self.t:
             s = self.state
-            lat, lon, h = pymap3d.ned2geodetic(s.north, s.east, s.down, *self.origin)
-            self._geo = (float(lat), float(lon), float(h))
+            self._geo = self.frame.to_geodetic(s.north, s.east, s.down)
             self._geo_cache_t = self.t
         return self._geo
 
     def local_from_global(self, lat: float, lon: float) -> tuple[float, float]:
-        n, e, _ = pymap3d.geodetic2ned(lat, lon, self.origin[2], *self.origin)
-        return float(n), float(e)
+        n, e, _ = self.frame.to_local(lat, lon, self.origin[2])
+        return n, e
 
     def home_geodetic(self) -> tuple[float, float, float]:
-        lat, lon, h = pymap3d.ned2geodetic(*self.home_ned, *self.origin)
-        return float(lat), float(lon), float(h)
+        return self.frame.to_geodetic(*self.home_ned)
 
     def velocity_ned(self) -> tuple[float, float, float]:
         if not self.airborne():

@@ -20,7 +20,7 @@ Pure functions on frozen values: no clock, no I/O.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from enum import Enum
 
 
@@ -150,24 +150,54 @@ def step(
     size chosen by the caller (the stub and the simulator use 10 ms or less).
     """
 
-    def f(s: FixedWingState) -> tuple[float, float, float, float, float]:
-        return derivatives(s, command, params, wind_north, wind_east)
+    # The stages below are `derivatives` written out with plain floats (no intermediate
+    # states, no calls per term): the stub runs this for every vehicle at 100 Hz, and the
+    # arithmetic is the same expression for expression, so the result is bit for bit that of
+    # RK4 over `derivatives` (tests/stub/test_models.py checks it).
+    lo, hi = params.stall_speed, params.max_speed
+    airspeed_cmd = min(max(command.airspeed, lo), hi)
+    course = command.reference is CourseReference.COURSE
+    direction = command.direction
+    if course:
+        cross_wind = wind_north * math.sin(direction) - wind_east * math.cos(direction)
+    k_psi, k_va, k_h = params.heading_gain, params.airspeed_gain, params.altitude_gain
+    radius, max_climb = params.min_turn_radius, params.max_climb_rate
+    altitude_cmd = command.altitude
+    cos, sin, asin, pi, two_pi = math.cos, math.sin, math.asin, math.pi, 2.0 * math.pi
+    fmod = math.fmod
 
-    def nudge(s: FixedWingState, d: tuple[float, ...], h: float) -> FixedWingState:
-        return replace(
-            s,
-            north=state.north + h * d[0],
-            east=state.east + h * d[1],
-            down=state.down + h * d[2],
-            heading=state.heading + h * d[3],
-            airspeed=state.airspeed + h * d[4],
-        )
+    def rates(heading: float, airspeed: float, down: float) -> tuple[float, ...]:
+        if course:
+            cross = cross_wind / max(airspeed, 1e-6)
+            cross = max(-1.0, min(1.0, cross))
+            a = fmod(direction + asin(cross) + pi, two_pi)  # wrap_pi, inlined
+            if a <= 0.0:
+                a += two_pi
+            heading_cmd = a - pi
+        else:
+            heading_cmd = direction
+        limit = airspeed / radius
+        a = fmod(heading_cmd - heading + pi, two_pi)
+        if a <= 0.0:
+            a += two_pi
+        turn_rate = k_psi * (a - pi)
+        turn_rate = max(-limit, min(limit, turn_rate))
+        climb = k_h * (altitude_cmd - -down)
+        climb = max(-max_climb, min(max_climb, climb))
+        return (airspeed * cos(heading) + wind_north, airspeed * sin(heading) + wind_east,
+                -climb, turn_rate, k_va * (airspeed_cmd - airspeed))
 
-    k1 = f(state)
-    k2 = f(nudge(state, k1, dt / 2))
-    k3 = f(nudge(state, k2, dt / 2))
-    k4 = f(nudge(state, k3, dt))
-    d = tuple((a + 2 * b + 2 * c + e) / 6.0 for a, b, c, e in zip(k1, k2, k3, k4, strict=True))
+    d0, h0, v0 = state.down, state.heading, state.airspeed
+    k1 = rates(h0, v0, d0)
+    half = dt / 2
+    k2 = rates(h0 + half * k1[3], v0 + half * k1[4], d0 + half * k1[2])
+    k3 = rates(h0 + half * k2[3], v0 + half * k2[4], d0 + half * k2[2])
+    k4 = rates(h0 + dt * k3[3], v0 + dt * k3[4], d0 + dt * k3[2])
+    d = ((k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]) / 6.0,
+         (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]) / 6.0,
+         (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2]) / 6.0,
+         (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3]) / 6.0,
+         (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4]) / 6.0)
     airspeed = min(max(state.airspeed + dt * d[4], params.stall_speed), params.max_speed)
     return FixedWingState(
         north=state.north + dt * d[0],

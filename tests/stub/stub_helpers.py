@@ -3,6 +3,7 @@ ground station on a raw UDP socket (no recv_match loops, bounded waits)."""
 
 from __future__ import annotations
 
+import collections
 import math
 import socket
 import time
@@ -38,11 +39,18 @@ class Gcs:
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=190)
         self.mav.robust_parsing = True
         self.peers: dict[int, tuple[str, int]] = {}  # sysid -> stub address
+        # a datagram can hold several messages (the stub sends a step's telemetry together):
+        # what recv() has not consumed yet waits here
+        self.pending: collections.deque[mavlink.MAVLink_message] = collections.deque()
 
     def close(self) -> None:
         self.sock.close()
 
     def poll(self, timeout: float) -> list[mavlink.MAVLink_message]:
+        if self.pending:
+            out = list(self.pending)
+            self.pending.clear()
+            return out
         self.sock.settimeout(max(timeout, 1e-3))
         try:
             data, addr = self.sock.recvfrom(65536)
@@ -62,12 +70,14 @@ class Gcs:
              sysid: int | None = None) -> mavlink.MAVLink_message | None:
         deadline = time.monotonic() + timeout
         while (left := deadline - time.monotonic()) > 0:
-            for m in self.poll(left):
+            msgs = self.poll(left)
+            for i, m in enumerate(msgs):
                 if mtype is not None and m.get_type() != mtype:
                     continue
                 if sysid is not None and m.get_srcSystem() != sysid:
                     continue
                 if cond is None or cond(m):
+                    self.pending.extend(msgs[i + 1:])  # the rest of the datagram, for later
                     return m
         return None
 

@@ -119,14 +119,15 @@ def test_cli_exit_1_when_endpoint_cannot_open(tmp_path):
 
 
 def test_benchmark_smoke():
-    sys.path.insert(0, str(ROOT / "tests" / "benchmarks"))
-    try:
-        import bench_stub
-    finally:
-        sys.path.pop(0)
-    r = bench_stub.bench(duration=60.0, speedup=20.0, vehicles=2)
-    assert r["wall_s"] <= 5.0  # the acceptance figure: 60 s simulated at 20x
-    assert r["rtf"] >= 19.0
+    """bench_stub.py --quick runs and prints its table; timings are the benchmark's business
+    (issue 10: a test only bounds a hang)."""
+    r = subprocess.run([sys.executable, str(ROOT / "tests" / "benchmarks" / "bench_stub.py"),
+                        "--quick"], capture_output=True, text=True, timeout=180, cwd=ROOT)
+    assert r.returncode == 0, r.stdout + r.stderr
+    for row in ("paced 20x, 2 vehicles", "unpaced, 2 vehicles, fixed_wing",
+                "unpaced, 5 vehicles, fixed_wing", "unpaced, 5 vehicles, multirotor"):
+        assert row in r.stdout, r.stdout
+    assert "CPUs" in r.stdout and "RTF" in r.stdout
 
 
 def test_readme_reference_is_generated():
