@@ -196,3 +196,63 @@ def test_mavproxy_copter_takeoff_20_then_land(start_stub, mavproxy):
             states.append(m.landed_state)
     on_ground, takeoff, in_air, landing = 1, 3, 2, 4  # MAV_LANDED_STATE
     assert states == [on_ground, takeoff, in_air, landing, on_ground]
+
+
+def test_mavproxy_as_router_resets_a_20hz_interval_like_ardupilot(start_stub, gcs, tmp_path):
+    """Behind MAVProxy (--out to the client), MAVProxy's REQUEST_DATA_STREAM(ALL, 4 Hz) at
+    connect and every 15 s resets the position group: a client's 20 Hz SET_MESSAGE_INTERVAL
+    falls back to 4 Hz as on ArduPilot, and re-asserting it brings 20 Hz back."""
+    if not MAVPROXY.exists():
+        pytest.skip("mavproxy.py not installed beside the interpreter")
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    port = free_udp_port()
+    world = start_stub({"speedup": 5.0, "vehicle": [vehicle(1, port, flavour="arducopter")]})
+    v = world.vehicle(1)
+    proc = subprocess.Popen(
+        [sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{port}",
+         f"--out=udp:127.0.0.1:{gcs.port}", f"--state-basedir={tmp_path}",
+         "--default-modules=mode", "--non-interactive"],
+        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        cwd=tmp_path)
+    gpi = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+
+    def per_second() -> int:
+        """GLOBAL_POSITION_INT over the next 2 s of stub time, per second."""
+        gcs.collect(0.3)  # what was queued before the change
+        first = gcs.recv("GLOBAL_POSITION_INT", 5, sysid=1)
+        assert first is not None
+        n = 0
+        while (m := gcs.recv("GLOBAL_POSITION_INT", 5, sysid=1)) is not None:
+            if m.time_boot_ms - first.time_boot_ms > 2000:
+                return n // 2
+            n += 1
+        raise AssertionError("positions stopped")
+
+    try:
+        gcs.wait_peer(1, timeout=20)  # heartbeats through MAVProxy
+        deadline = time.monotonic() + 20  # MAVProxy's first request, at connect
+        while v.stream_rates["POSITION"] != 4.0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert v.stream_rates["POSITION"] == 4.0
+        assert per_second() <= 5
+        assert gcs.command_long(1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, gpi, 50000,
+                                timeout=5) == mavlink.MAV_RESULT_ACCEPTED
+        assert 18 <= per_second() <= 22
+        # MAVProxy's periodic request (every 15 s of its wall time) takes it back to 4 Hz
+        deadline = time.monotonic() + 25
+        while v.intervals.get(gpi) != 0.25 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert v.intervals.get(gpi) == 0.25
+        assert per_second() <= 5
+        # the client's re-assertion (what the companion must do) restores it
+        assert gcs.command_long(1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, gpi, 50000,
+                                timeout=5) == mavlink.MAV_RESULT_ACCEPTED
+        assert 18 <= per_second() <= 22
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
