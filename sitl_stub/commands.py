@@ -148,8 +148,7 @@ class Commands:
             number = int(custom_mode)
             for name, num in self.flavour.mode_numbers.items():
                 if num == number:
-                    self.set_mode(name)
-                    return ACCEPTED
+                    return ACCEPTED if self.set_mode(name) else FAILED
             known = self.flavour.all_modes.get(number)
             log.info("sysid %d: mode %s (%d) %s", self.sysid, known or "?", number,
                      "not simulated" if known else "does not exist")

@@ -183,3 +183,59 @@ def test_auto_flies_the_waypoints_in_order(plane, gcs):
     assert gcs.recv("HEARTBEAT", 5, sysid=1, cond=lambda h: h.custom_mode == 11) is not None
     assert v.runner.finished and v.mode == "RTL"
     assert v.counters["mission_items_reached"] == 4
+
+
+def test_auto_without_a_mission_is_refused(start_stub, gcs):
+    start_stub({"speedup": 10.0, "vehicle": [vehicle(1, gcs.port, flavour="arducopter",
+                                                     mode="GUIDED")]})
+    gcs.wait_peer(1)
+    assert gcs.set_mode(1, 3) == mavlink.MAV_RESULT_FAILED  # ModeAuto::init: no mission
+    text = gcs.recv("STATUSTEXT", 3, sysid=1)
+    assert text is not None and "AUTO" in text.text
+    assert gcs.command_long(1, mavlink.MAV_CMD_MISSION_START) == mavlink.MAV_RESULT_FAILED
+    hb = gcs.recv("HEARTBEAT", 3, sysid=1)
+    assert hb.custom_mode == 4  # still GUIDED
+
+
+def test_plane_takeoff_mode_loiter_time_jump_and_rtl_items(start_stub, gcs):
+    """ArduPlane from the ground: TAKEOFF mode climbs out to TKOFF_ALT; then a mission with a
+    DO_JUMP (repeat 1), LOITER_TIME and an RTL item, flown in this order."""
+    world = start_stub({"speedup": 25.0, "vehicle": [vehicle(
+        1, gcs.port, flavour="arduplane", mode="GUIDED", armed=False, lat=LAT, lon=LON,
+        alt=ALT, course_deg=0.0, speed=15.0)]})
+    gcs.wait_peer(1)
+    v = world.vehicle(1)
+    assert gcs.command_long(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == \
+        mavlink.MAV_RESULT_ACCEPTED
+    assert v.landed and gcs.recv("EXTENDED_SYS_STATE", 3, sysid=1).landed_state == 1
+    assert gcs.set_mode(1, 13) == mavlink.MAV_RESULT_ACCEPTED  # TAKEOFF
+    while True:
+        m = gcs.recv("GLOBAL_POSITION_INT", 3, sysid=1)
+        assert m is not None and m.time_boot_ms < 200_000
+        if v.taking_off is None and not v.landed:
+            break
+    assert v.state.altitude == pytest.approx(50.0, abs=0.6)  # TKOFF_ALT
+    plan = [item(0, WP), item(1, WP, 300, 0, 50), item(2, WP, 300, 300, 50),
+            item(3, mavlink.MAV_CMD_DO_JUMP, p1=1, p2=1, here=True),
+            item(4, mavlink.MAV_CMD_NAV_LOITER_TIME, 0, 300, 50, p1=20, p3=70),
+            item(5, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, here=True)]
+    assert upload(gcs, 1, plan) == mavlink.MAV_MISSION_ACCEPTED
+    assert gcs.set_mode(1, 10) == mavlink.MAV_RESULT_ACCEPTED
+    reached, loiter_start = [], None
+    while len(reached) < 6:
+        m = gcs.recv(None, 5, sysid=1, cond=lambda m: m.get_type() in (
+            "MISSION_ITEM_REACHED", "GLOBAL_POSITION_INT"))
+        assert m is not None
+        if m.get_type() == "MISSION_ITEM_REACHED":
+            reached.append((m.seq, v.t))
+        else:
+            assert m.time_boot_ms < 900_000, reached
+        if v.runner.loiter_since is not None and loiter_start is None \
+                and v.waypoints.current == 4:
+            loiter_start = v.runner.loiter_since
+    assert [s for s, _ in reached] == [1, 2, 1, 2, 4, 5]  # the jump once, then on
+    t_loiter_done = reached[4][1]
+    assert loiter_start is not None and t_loiter_done - loiter_start >= 20.0
+    # mission complete: ArduPlane switches to RTL (11)
+    assert gcs.recv("HEARTBEAT", 5, sysid=1, cond=lambda h: h.custom_mode == 11) is not None
+    assert v.runner.finished
