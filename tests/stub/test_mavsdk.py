@@ -181,3 +181,37 @@ async def test_copter_arm_takeoff_land_in_air(start_stub):
         pos = await first(tel.subscribe_position())
         assert abs(pos.relative_altitude_m) < 0.2
         assert v.landed and not v.armed
+
+
+async def test_copter_offboard_velocity_and_hold_on_the_multirotor(start_stub):
+    """Offboard velocity on the multirotor: the setpoint is flown at WPNAV_ACCEL, and hold()
+    (BRAKE) stops it: it hovers, which the fixed wing cannot."""
+    port = free_udp_port()
+    world = start_stub({"speedup": SPEEDUP, "vehicle": [vehicle(
+        1, port, flavour="arducopter", mode="GUIDED", armed=False, lat=LAT, lon=LON, alt=ALT,
+        speed=0.0)]})
+    v = world.vehicle(1)
+    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(config) as mavsdk:
+        await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = await mavsdk.first_autopilot(timeout_s=10.0)
+        assert system is not None
+        tel, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+        await action.arm()
+        await action.set_takeoff_altitude(5.0)
+        await action.takeoff()
+        await until(tel.subscribe_position(), lambda p: p.relative_altitude_m > 4.5, 20.0)
+        await offboard.set_velocity_ned(VelocityNedYaw(0.0, 6.0, 0.0, 90.0))
+        await offboard.start()
+        vel = await until(tel.subscribe_velocity_ned(),
+                          lambda x: abs(x.east_m_s - 6.0) < 0.05 and abs(x.north_m_s) < 0.05,
+                          timeout=10.0)
+        assert vel is not None and v.mode == "GUIDED"
+        await action.hold()
+        assert await until(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD)
+        vel = await until(tel.subscribe_velocity_ned(),
+                          lambda x: abs(x.east_m_s) < 0.02 and abs(x.north_m_s) < 0.02,
+                          timeout=10.0)
+        assert vel is not None  # stopped and hovering
+        pos = await first(tel.subscribe_position())
+        assert pos.relative_altitude_m == pytest.approx(5.0, abs=0.6)
