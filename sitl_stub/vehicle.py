@@ -693,6 +693,10 @@ class Vehicle(Telemetry, Commands, MissionFace, MultirotorFlight):
         name = m.param_id
         if name in self.params:
             self.send(self._param_value(self.params.index[name]))
+        else:
+            # GCS_Param.cpp param_io_timer: an unknown name gets no reply
+            self.counters["unknown_param_reads"] += 1
+            log.debug("sysid %d: PARAM_REQUEST_READ of unknown %r", self.sysid, name)
 
     def _on_param_set(self, m: mavlink.MAVLink_message) -> None:
         name = m.param_id
