@@ -160,3 +160,27 @@ def test_copter_mission_takeoff_waypoints_land(start_stub, gcs):
     assert v.landed and not v.armed
     n, e, _ = v.position_ned()
     assert math.hypot(n - 0.0, e - 100.0) < 1.0 and abs(v.state.altitude) < 0.1
+
+
+def test_modes_the_stub_used_to_refuse(start_stub, gcs):
+    """ArduCopter ALT_HOLD / POSHOLD (no sticks: hold position) and ArduPlane FBWA (wings
+    level, straight on, altitude held) are accepted and flown."""
+    world = start_stub({"speedup": 20.0, "vehicle": [
+        vehicle(1, gcs.port, flavour="arducopter", mode="GUIDED", speed=5.0, course_deg=0.0),
+        vehicle(2, gcs.port, flavour="arduplane", mode="LOITER", speed=15.0)]})
+    gcs.wait_peer(1)
+    gcs.wait_peer(2)
+    for custom in (2, 16):  # ALT_HOLD, POSHOLD
+        assert gcs.set_mode(1, custom) == ACCEPTED
+        assert gcs.recv("HEARTBEAT", 3, sysid=1, cond=lambda h, c=custom: h.custom_mode == c)
+    t0 = gcs.recv("GLOBAL_POSITION_INT", 3, sysid=1).time_boot_ms
+    m = gcs.recv("GLOBAL_POSITION_INT", 10, sysid=1,
+                 cond=lambda m: m.time_boot_ms > t0 + 10000)
+    assert math.hypot(m.vx, m.vy) <= 2  # cm/s: stopped and holding
+    assert gcs.set_mode(2, 5) == ACCEPTED  # FBWA
+    p = world.vehicle(2)
+    h0 = p.state.heading
+    t0 = gcs.recv("GLOBAL_POSITION_INT", 3, sysid=2).time_boot_ms
+    gcs.recv("GLOBAL_POSITION_INT", 10, sysid=2, cond=lambda m: m.time_boot_ms > t0 + 10000)
+    assert abs(math.remainder(p.state.heading - h0, 2 * math.pi)) < math.radians(45)
+    assert abs(p.state.turn_rate) < 0.01  # straight on after the roll-out
