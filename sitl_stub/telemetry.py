@@ -62,19 +62,37 @@ class Telemetry:
     """Mixin of Vehicle: scheduling and building of the streamed messages."""
 
     # ------------------------------------------------------------------ sending
-    def send(self, msg: mavlink.MAVLink_message) -> None:
-        self.link.send(msg.pack(self.mav))
+    def pack(self, msg: mavlink.MAVLink_message) -> bytes:
+        data = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
+        return data
+
+    def send(self, msg: mavlink.MAVLink_message) -> None:
+        self.link.send(self.pack(msg))
 
     def emit_due(self, t: float) -> None:
+        """The messages due at this step, sent together: one datagram per step (up to the
+        datagram size), as ArduPilot's UDP port flushes what a loop wrote. Replies (ACKs,
+        parameters, mission items) still go out on their own, at once."""
+        if t + 1e-9 < self._earliest_due:
+            return  # nothing due at this step (most steps: positions are 20 Hz, physics 100)
+        batch: list[bytes] = []
+        earliest = math.inf
         for msg_id, due in self.next_due.items():
             if due <= t + 1e-9:
                 interval = self.intervals.get(msg_id)
                 if interval is None:
                     continue
-                self.send_message(msg_id)
+                build = getattr(self, f"_msg_{msg_id}", None)
+                if build is not None:
+                    batch.append(self.pack(build()))
                 nxt = due + interval
-                self.next_due[msg_id] = nxt if nxt > t else t + interval
+                due = self.next_due[msg_id] = nxt if nxt > t else t + interval
+            if msg_id in self.intervals and due < earliest:
+                earliest = due
+        self._earliest_due = earliest
+        if batch:
+            self.link.send_batch(batch)
 
     def time_boot_ms(self) -> int:
         return int(self.t * 1000) & 0xFFFFFFFF
@@ -134,20 +152,21 @@ class Telemetry:
 
     def _msg_30(self) -> mavlink.MAVLink_message:  # ATTITUDE
         s = self.state
-        rate = s.turn_rate if self.armed else 0.0
+        flying = self.airborne()
+        rate = s.turn_rate if flying else 0.0
         v = max(s.airspeed, 0.1)
-        roll = math.atan(v * rate / GRAVITY) if self.armed else 0.0  # coordinated turn
-        pitch = math.atan2(s.climb_rate, v) if self.armed else 0.0
+        roll = math.atan(v * rate / GRAVITY) if flying else 0.0  # coordinated turn
+        pitch = math.atan2(s.climb_rate, v) if flying else 0.0
         return self.mav.attitude_encode(self.time_boot_ms(), roll, pitch, s.heading, 0.0, 0.0,
                                         rate)
 
     def _msg_74(self) -> mavlink.MAVLink_message:  # VFR_HUD
         vn, ve, vd = self.velocity_ned()
         _, _, alt = self.geodetic()
-        airspeed = self.state.airspeed if self.armed else 0.0
+        airspeed = self.state.airspeed if self.airborne() else 0.0
         heading = i16(math.degrees(self.state.heading) % 360.0)
         throttle = u16(min(100, 20 + 60 * airspeed / self.model_params().max_speed)) \
-            if self.armed else 0
+            if self.airborne() else 0
         return self.mav.vfr_hud_encode(airspeed, math.hypot(vn, ve), heading, throttle, alt, -vd)
 
     def _msg_242(self) -> mavlink.MAVLink_message:  # HOME_POSITION
@@ -158,8 +177,15 @@ class Telemetry:
                                              self.time_unix_usec())
 
     def _msg_245(self) -> mavlink.MAVLink_message:  # EXTENDED_SYS_STATE
-        landed = mavlink.MAV_LANDED_STATE_IN_AIR if self.armed else \
-            mavlink.MAV_LANDED_STATE_ON_GROUND
+        # GCS_MAVLINK_Copter::send_extended_sys_state / AP_Vehicle landed state
+        if self.landed or not self.armed:
+            landed = mavlink.MAV_LANDED_STATE_ON_GROUND
+        elif self.taking_off is not None:
+            landed = mavlink.MAV_LANDED_STATE_TAKEOFF
+        elif self.landing is not None or self.mode == "LAND":
+            landed = mavlink.MAV_LANDED_STATE_LANDING
+        else:
+            landed = mavlink.MAV_LANDED_STATE_IN_AIR
         return self.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, landed)
 
     def _msg_168(self) -> mavlink.MAVLink_message:  # WIND
