@@ -140,6 +140,7 @@ position_rate_hz = {m.rate_hz!r}
 sysid = {m.leader_sysid}
 role = "leader"
 connection = "udpout:127.0.0.1:{leader_port}"
+model = "fixed_wing"
 lat = {lat!r}
 lon = {lon!r}
 alt = 100.0
