@@ -218,17 +218,346 @@ def fit_weights(times: np.ndarray) -> np.ndarray:
     return (1.0 - st * (n * t - st) / det) / n
 
 
-def core_arrival(distance_raw, fit_north, fit_east, frame, x_d, y_f, eps, n_fixes):
-    """Engagement._setpoint's arrival test: the closing distance on the raw fix, replaced near
-    the slot (< FIT_NEAR eps_p + 1 m, with >= 5 fixes) by the one on the fitted follower track;
-    arrived when it is under eps_p. fit_north/east: the fitted position (only read where near).
-    """
-    c, s = frame
-    near = (distance_raw < FIT_NEAR * eps + 1.0) & (n_fixes >= 5)
-    xs = fit_north * c + fit_east * s
-    ys = fit_north * s - fit_east * c
-    d = np.where(near, np.hypot(x_d - xs, y_f - ys), distance_raw)
-    return d < eps
+# ----------------------------------------------------------------- the engagement core
+#
+# Each function below mirrors one method of engagement.Engagement (or of guidance/turn_in.py)
+# for arrays of samples; its docstring names it. The leader of a campaign flies a straight line
+# at constant speed, so the core's line estimate at time t is that line: position
+# (x_l0 + v_l t, y_l0) in the simulator's frame (origin at the follower's start, X along the
+# leader's course chi), velocity v_l along chi. Every frame the core makes has that same course
+# (EngagementFrame(north, east, est.course)); they differ by their origin only.
+
+
+def wrap(a):
+    """turn_in.wrap elementwise: angle to (-pi, pi] (np.remainder is Python's float %)."""
+    a = np.remainder(a + math.pi, TWO_PI) - math.pi
+    return np.where(a == -math.pi, math.pi, a)
+
+
+def predict_turn(course0, course1, speed, radius: float):
+    """turn_in.predict_turn elementwise: (duration, d_north, d_east) of the arc from course0
+    onto course1 the short way at `radius` and ground speed `speed`."""
+    delta = wrap(course1 - course0)
+    none = (speed <= 0.0) | (radius <= 0.0) | (delta == 0.0)
+    sign = np.where(delta > 0.0, 1.0, -1.0)
+    c1 = course0 + delta
+    with np.errstate(divide="ignore", invalid="ignore"):
+        duration = np.abs(delta) * radius / speed
+    d_north = sign * radius * (np.sin(c1) - np.sin(course0))
+    d_east = sign * radius * (np.cos(course0) - np.cos(c1))
+    return (
+        np.where(none, 0.0, duration),
+        np.where(none, 0.0, d_north),
+        np.where(none, 0.0, d_east),
+    )
+
+
+def initial_heading_deg(k, y_final, leader_course_deg: float):
+    """Plan.initial_heading_deg as make_plan computes it: psi_0 [5] (path.initial_heading)
+    turned geographic, % 360 (nan where there is no k)."""
+    psi0 = (math.pi / 2.0 - np.arctan(y_final / k)) * DEG
+    return np.remainder(psi0 + leader_course_deg - 90.0, 360.0)
+
+
+PLAN_KEYS = ("k", "y_final", "engagement_time", "feasible", "degenerate", "heading_deg",
+             "origin_n", "origin_e", "leader_x0", "leader_y0")
+
+
+def plan_from(s: Scenario, at_n, at_e, t, x_l0, y_l0, v_l, fc, lc, t_req):
+    """Engagement._scenario_now(t, at=(at_n, at_e), engagement_time=t_req) + make_plan, by
+    ideal.plan (make_plan vectorised; t_req nan: "min"). The frame's origin is the follower's
+    (at_n, at_e); the leader's estimate at t is taken to that frame as
+    EngagementFrame.to_frame does. Returns arrays of PLAN_KEYS; `degenerate`: the follower
+    on the track line there (make_plan's degenerate plan, which ideal.plan does not make)."""
+    from . import ideal
+
+    chi = math.radians(s.leader_course_deg)
+    c, sn = math.cos(chi), math.sin(chi)
+    x_l = x_l0 + v_l * t
+    dn = (x_l * c + y_l0 * sn) - at_n
+    de = (x_l * sn - y_l0 * c) - at_e
+    x_f, y_f = dn * c + de * sn, dn * sn - de * c
+    p = ideal.plan(s, x_f, y_f, v_l, fc, lc, t_req)
+    feasible = p["feasible"]
+    # make_plan's t_f is the requested time itself ("min": the achievable set's lower end).
+    t_f = np.where(np.isnan(t_req), p["engagement_time"], t_req)
+    return {
+        "k": p["k"],
+        "y_final": p["y_final"],
+        "engagement_time": np.where(feasible, t_f, np.nan),
+        "feasible": feasible,
+        "degenerate": p["scalar"].copy(),
+        "heading_deg": initial_heading_deg(p["k"], p["y_final"], s.leader_course_deg),
+        "origin_n": np.broadcast_to(at_n, x_f.shape).astype(float),
+        "origin_e": np.broadcast_to(at_e, x_f.shape).astype(float),
+        "leader_x0": x_f,
+        "leader_y0": y_f,
+    }
+
+
+def plan_one(s: Scenario, part: dict, i: int, x_l: float, y_l: float, v_l: float, t_req):
+    """Engagement._scenario_now + make_plan for sample i of the chunk `part`, one by one: for
+    what ideal.plan does not make (the degenerate plan; the achievable set of an infeasible
+    one). x_l, y_l: the leader in the new frame; t_req: float, nan or "min"."""
+    from dataclasses import replace
+
+    from ..guidance.plan import make_plan
+    from .settings import scenario_of
+
+    if not isinstance(t_req, str) and math.isnan(t_req):
+        t_req = "min"
+    return make_plan(
+        replace(
+            scenario_of(s, part, i),
+            leader_x0=float(x_l),
+            leader_y0=float(y_l),
+            leader_speed=float(v_l),
+            leader_accel=0.0,
+            leader_course_deg=s.leader_course_deg,
+            engagement_time=t_req if isinstance(t_req, str) else float(t_req),
+        )
+    )
+
+
+def _put_plan(q: dict, j: int, pl) -> None:
+    """make_plan's Plan into row j of plan_from's arrays (k None: the core's TrackPath 1e12)."""
+    q["k"][j] = pl.k if pl.k is not None else 1e12
+    q["y_final"][j] = pl.y_final
+    q["feasible"][j] = pl.feasible
+    q["engagement_time"][j] = pl.engagement_time if pl.feasible else np.nan
+    q["heading_deg"][j] = np.nan if pl.initial_heading_deg is None else pl.initial_heading_deg
+    q["degenerate"][j] = False
+
+
+def plan_with_turn(
+    s: Scenario, course0, speed, straight: dict, leader: tuple, t_req, part: dict, idx
+):
+    """Engagement._plan_with_turn at the engagement's start (t = 0, follower at the origin):
+    from the follower's measured ground course and speed, the turn onto the path's initial
+    heading (turn_in.predict_turn at min_turn_radius), the path planned from the arc's end for
+    the time left, up to 4 times (psi_0 depends on k, k on the time after the turn); the
+    straight plan when the one after the turn is infeasible. No turn within MIN_TURN_DEG or
+    below 1 m/s.
+
+    straight: plan_from's arrays for the plan from here (all feasible). leader: (x_l0, y_l0,
+    v_l, fc, lc); idx: the samples' rows in `part`. A plan after the turn that ideal.plan does
+    not make (the follower would start on the track line: make_plan's degenerate plan) is made
+    by make_plan (plan_one). Returns (plan, turn): the plan's arrays and turn = (has_turn,
+    course1, duration, d_north, d_east)."""
+    from ..guidance.turn_in import MIN_TURN_DEG
+
+    radius = s.follower.min_turn_radius
+    m = course0.size
+    plan = {key: np.array(v, copy=True) for key, v in straight.items()}
+    has_turn = np.zeros(m, dtype=bool)
+    course1 = np.full(m, np.nan)
+    duration, d_north, d_east = np.zeros(m), np.zeros(m), np.zeros(m)
+    t_f0 = straight["engagement_time"]
+    active = (speed >= 1.0) & plan["feasible"] & ~np.isnan(plan["heading_deg"])
+
+    def set_turn(sel, target):
+        dur, dn, de = predict_turn(course0[sel], target, speed[sel], radius)
+        has_turn[sel] = True
+        course1[sel], duration[sel], d_north[sel], d_east[sel] = target, dur, dn, de
+
+    for _ in range(4):
+        sel = np.nonzero(active)[0]
+        if sel.size == 0:
+            break
+        target = plan["heading_deg"][sel] * RAD
+        small = np.abs(wrap(target - course0[sel]) * DEG) <= MIN_TURN_DEG
+        active[sel[small]] = False
+        sel, target = sel[~small], target[~small]
+        set_turn(sel, target)
+        left = np.where(np.isnan(t_req[sel]), np.nan, t_f0[sel] - duration[sel])
+        over = left <= 0.0
+        active[sel[over]] = False
+        sel, target, left = sel[~over], target[~over], left[~over]
+        if sel.size == 0:
+            break
+        q = plan_from(
+            s, d_north[sel], d_east[sel], duration[sel], *(a[sel] for a in leader), left
+        )
+        for j in np.nonzero(q["degenerate"])[0]:
+            i = sel[j]
+            pl = plan_one(
+                s, part, int(idx[i]), q["leader_x0"][j], q["leader_y0"][j], leader[2][i], left[j]
+            )
+            _put_plan(q, j, pl)
+        for key in PLAN_KEYS:
+            plan[key][sel] = q[key]
+        stop = ~q["feasible"]
+        active[sel[stop]] = False
+        sel, target, new_target = sel[~stop], target[~stop], q["heading_deg"][~stop] * RAD
+        converged = np.abs(wrap(new_target - target)) < math.radians(0.01)
+        set_turn(sel[converged], new_target[converged])
+        active[sel[converged]] = False
+    # After the turn the asked time is not achievable, though it is from here: the straight
+    # plan, the pursuit law turning.
+    back = has_turn & ~plan["feasible"]
+    for key in PLAN_KEYS:
+        plan[key][back] = straight[key][back]
+    has_turn &= ~back
+    duration[~has_turn] = 0.0
+    return plan, (has_turn, course1, duration, d_north, d_east)
+
+
+def engage_times(plan: dict, turn: tuple, t_req):
+    """Engagement._engage's times: (t_plan, path_start) from t0 = 0. The arrival is due at
+    the turn's duration plus the plan's t_f, or at the requested instant itself when there is
+    a turn and t_f was asked for (the iteration leaves ~1e-4 s)."""
+    has_turn, _, duration, _, _ = turn
+    t_turn = np.where(has_turn, duration, 0.0)
+    t_plan = t_turn + plan["engagement_time"]
+    t_plan = np.where(has_turn & ~np.isnan(t_req), t_req, t_plan)
+    return t_plan, 0.0 + t_turn
+
+
+def _use_plan(st, sel, k, y_final, origin_n, origin_e, t, cs):
+    """The core's eng.plan/frame/path/path_start set to a plan (a frame is its origin)."""
+    c, sn = cs
+    st["path_k"][sel] = k
+    st["path_yf"][sel] = y_final
+    st["o_n"][sel] = origin_n
+    st["o_e"][sel] = origin_e
+    st["o_x"][sel] = origin_n * c + origin_e * sn
+    st["path_start"][sel] = t
+
+
+def end_turn(st, ending, t, s: Scenario, part: dict, cs) -> None:
+    """Engagement._end_turn for the samples `ending` (the first tick at or after path_start):
+    plan again from where the follower is for the time left to the same arrival instant; if
+    that is infeasible, the earliest achievable time after it (engagement.earliest_after) and
+    the arrival moved by the slip; if none, the plan made at the start is kept. The feasible
+    re-plans go through ideal.plan at once; the others (rare) through make_plan one by one,
+    as the core does, for make_plan's achievable set."""
+    from dataclasses import replace
+
+    from ..engagement import earliest_after
+    from ..guidance.plan import make_plan
+
+    sel = np.nonzero(ending)[0]
+    st["turning"][sel] = False
+    left = st["t_plan"][sel] - t
+    leader = tuple(st[key][sel] for key in ("x_l0", "y_l0", "v_l", "fc", "lc"))
+    q = plan_from(s, st["north"][sel], st["east"][sel], t, *leader, left)
+    ok = q["feasible"] & ~q["degenerate"]
+    _use_plan(
+        st, sel[ok], q["k"][ok], q["y_final"][ok], q["origin_n"][ok], q["origin_e"][ok], t, cs
+    )
+    for j in np.nonzero(~ok)[0]:
+        i, lf = int(sel[j]), float(left[j])
+        pl = plan_one(
+            s, part, int(st["idx"][i]), q["leader_x0"][j], q["leader_y0"][j], st["v_l"][i], lf
+        )
+        if not pl.feasible:
+            fallback = earliest_after(pl.feasible_engagement_time, lf)
+            if fallback is None:
+                continue  # keep the plan made at the start
+            pl = make_plan(replace(pl.scenario, engagement_time=fallback))
+            if not pl.feasible:
+                continue
+            st["t_plan"][i] += fallback - lf
+        k = pl.k if pl.k is not None else 1e12
+        _use_plan(st, i, k, pl.y_final, q["origin_n"][j], q["origin_e"][j], t, cs)
+
+
+def core_distance(st, sel, x, y, x_d, eps, fit, cs):
+    """Engagement._setpoint's closing distance for the samples sel: on the fix, replaced near
+    the slot (< FIT_NEAR eps_p + 1 m, with >= 5 fixes in the follower's LineFit) by the one on
+    the fitted track at the newest fix. fit(rows) -> (north, east) of the fitted position, or
+    None when the fit has fewer than 5 fixes."""
+    x_d, x, y, y_f = x_d[sel], x[sel], y[sel], st["path_yf"][sel]
+    d = np.hypot(x_d - x, y_f - y)
+    near = np.nonzero(d < FIT_NEAR * eps + 1.0)[0]
+    if near.size:
+        got = fit(sel[near])
+        if got is not None:
+            fn, fe = got
+            c, sn = cs
+            dn, de = fn - st["o_n"][sel[near]], fe - st["o_e"][sel[near]]
+            xs, ys = dn * c + de * sn, dn * sn - de * c
+            d[near] = np.hypot(x_d[near] - xs, y_f[near] - ys)
+    return d
+
+
+def held_velocity(st, rows, start, i_tick, times, ring):
+    """engagement._held_velocity per sample: the least-squares ground velocity (north, east)
+    through the follower's fixes of ticks start..i_tick (ring columns), summed fix by fix in
+    time order as the core does; valid False where it returns None (< 3 fixes, no spread)."""
+    t0 = times[start]
+    n = np.zeros(rows.size)
+    s_t = np.zeros(rows.size)
+    s_tt = np.zeros(rows.size)
+    s_n = np.zeros(rows.size)
+    s_e = np.zeros(rows.size)
+    s_tn = np.zeros(rows.size)
+    s_te = np.zeros(rows.size)
+    hn, he = st["hist_n"][rows], st["hist_e"][rows]
+    for tk in range(int(start.min()), i_tick + 1):
+        inc = tk >= start
+        col = tk % ring
+        t = np.where(inc, times[tk] - t0, 0.0)
+        fn = np.where(inc, hn[:, col], 0.0)
+        fe = np.where(inc, he[:, col], 0.0)
+        n += inc
+        s_t += t
+        s_tt += t * t
+        s_n += fn
+        s_e += fe
+        s_tn += t * fn
+        s_te += t * fe
+    det = n * s_tt - s_t * s_t
+    valid = (n >= 3) & (det > 1e-12)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vn = (n * s_tn - s_t * s_n) / det
+        ve = (n * s_te - s_t * s_e) / det
+    return vn, ve, valid
+
+
+def arrival_test(st, w, d, t, i_tick, g, chi, times, ring):
+    """Engagement._arrival_test for the samples w (after the turn, no arrival yet) with their
+    closing distances d: a candidate at the first crossing of eps_p (interpolated in the tick
+    from the last distance); dropped when the distance exceeds 2 eps_p (a pass); after
+    arrival_hold, the held velocity (held_velocity) against the leader's course and speed
+    within eps_psi / eps_v confirms it (st["core_done"]), else the window slides on to the
+    next fix within eps_p. Only the confirmation matters here: it ends re-anchoring."""
+    eps, hold = g.position_tolerance, g.arrival_hold
+    cand, start, last = st["cand"][w], st["hold_start"][w], st["last_d"][w]
+    new = np.isnan(cand) & (d < eps)
+    if new.any():
+        t_prev = times[i_tick - 1] if i_tick > 0 else t
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = (last - eps) / (last - d)
+        interp = new & (last > d)  # nan (no last distance) compares False
+        cand = np.where(
+            new,
+            np.where(interp, t_prev + np.minimum(np.maximum(frac, 0.0), 1.0) * (t - t_prev), t),
+            cand,
+        )
+        start = np.where(new, i_tick, start)
+    check = ~np.isnan(cand) & (~new | (hold <= 0.0))
+    passed = check & (d > 2.0 * eps)
+    cand = np.where(passed, np.nan, cand)
+    ripe = np.nonzero(check & ~passed & ~(t - cand < hold))[0]
+    if ripe.size:
+        rows = w[ripe]
+        vn, ve, valid = held_velocity(st, rows, start[ripe], i_tick, times, ring)
+        d_course = np.abs(wrap(np.arctan2(ve, vn) - chi) * DEG)
+        d_speed = np.abs(np.hypot(vn, ve) - st["v_l"][rows])
+        slide = valid & ((d_course > g.heading_tolerance_deg) | (d_speed > g.speed_tolerance))
+        st["core_done"][rows[~slide]] = True
+        if slide.any():
+            sl = ripe[slide]
+            ticks = np.arange(max(0, i_tick - ring + 1), i_tick + 1)
+            dist = st["hist_d"][w[sl]][:, ticks % ring]
+            within = (ticks[None, :] > start[sl][:, None]) & (dist < eps)
+            first = ticks[np.argmax(within, axis=1)]
+            some = within.any(axis=1)
+            start[sl] = np.where(some, first, start[sl])
+            cand[sl] = np.where(some, times[first], np.nan)
+    st["cand"][w] = cand
+    st["hold_start"][w] = start
 
 
 # ---------------------------------------------------------------------------- flight
@@ -263,13 +592,7 @@ def fly(
     if idx.size == 0:
         return out
 
-    eps, fc_all, r, kv, lead = (
-        g.position_tolerance,
-        part["forward_clearance"],
-        g.speed_advantage,
-        g.kv,
-        g.lead_distance,
-    )
+    eps, r, kv, lead = g.position_tolerance, g.speed_advantage, g.kv, g.lead_distance
     stall, vmax, r_min = f.stall_speed, f.max_speed, f.min_turn_radius
     b_psi, b_va = g.heading_gain, g.airspeed_gain
     chi = math.radians(s.leader_course_deg)
@@ -277,9 +600,12 @@ def fly(
 
     # Per-sample constants (compacted with the state).
     x_l0 = part["leader_x0"][idx]
+    y_l0 = part["leader_y0"][idx]
     v_l = part["leader_speed"][idx]
-    fc = fc_all[idx]
-    y_f = p["y_final"][idx]
+    fc = part["forward_clearance"][idx]
+    lc = part["lateral_clearance"][idx]
+    t_req = part["engagement_time"][idx]
+    y_f = p["y_final"][idx]  # the simulator's (the plan simulate_kinematic is given)
     k = p["k"][idx]
     t_f = p["engagement_time"][idx]
     wn = part["wind_north"][idx]
@@ -299,8 +625,29 @@ def fly(
         va0 = airspeed_for_ground_velocity(vg0, (course0 + chi) - math.pi / 2.0, wn, we)
         spd = np.where(np.isnan(spd), va0, spd)
     airspeed = np.minimum(np.maximum(spd, stall), vmax)
-    north = np.zeros(m)
-    east = np.zeros(m)
+
+    # The core's engagement at t = 0 (Engagement._engage): the follower's first fix carries
+    # its ground velocity (FixedWingState.ground_velocity), on which the turn-in is planned.
+    vn0 = airspeed * np.cos(heading) + wn
+    ve0 = airspeed * np.sin(heading) + we
+    leader = (x_l0, y_l0, v_l, fc, lc)
+    straight = {
+        "k": k,
+        "y_final": y_f,
+        "engagement_time": np.where(np.isnan(t_req), t_f, t_req),
+        "feasible": np.ones(m, dtype=bool),
+        "degenerate": np.zeros(m, dtype=bool),
+        "heading_deg": initial_heading_deg(k, y_f, s.leader_course_deg),
+        "origin_n": np.zeros(m),
+        "origin_e": np.zeros(m),
+        "leader_x0": x_l0,
+        "leader_y0": y_l0,
+    }
+    plan0, turn = plan_with_turn(
+        s, np.arctan2(ve0, vn0), np.hypot(vn0, ve0), straight, leader, t_req, part, idx
+    )
+    t_plan, path_start = engage_times(plan0, turn, t_req)
+    has_turn, course1 = turn[0], turn[1]
 
     # heading_for_course's guards (max(V_a, 1e-6), asin's domain) can only act when the stall
     # speed is ~0, the airspeed loop overshoots (b_Va dt > 1) or the wind reaches the stall speed.
@@ -317,42 +664,45 @@ def fly(
     n_ticks = np.ceil(horizon / tick).astype(np.int64)
 
     # Row 0 of the trace: the start state.
-    vn0 = airspeed * np.cos(heading) + wn
-    ve0 = airspeed * np.sin(heading) + we
     vx, vy = vn0 * c + ve0 * sn, vn0 * sn - ve0 * c
-    course_prev = np.arctan2(vx, vy)
     vg_prev = np.hypot(vx, vy)
-    d_prev = np.hypot(x_l0 - fc, y_f)
-    max_turn = np.zeros(m)
-    min_vg = vg_prev.copy()
-    max_vg = vg_prev.copy()
-    min_va = airspeed.copy()
-    max_kappa = np.full(m, -np.inf)
-    dcourse_prev = zeros.copy()
-    term = np.full(m, np.nan)
-    arrival = np.full(m, np.nan)
     replan = g.replan
-    core_done = np.zeros(m, dtype=bool)  # the core's own arrival (ends re-anchoring)
-    live = np.ones(m, dtype=bool)
-
-    # The follower's fixes for its line fit (replan only): a ring of the last ticks.
-    ring = 0
-    if replan:
-        ring = int(math.ceil(FOLLOWER_WINDOW * rate_hz)) + 4
-        hist_n = np.zeros((m, ring))
-        hist_e = np.zeros((m, ring))
-    hist_t: list[float] = []
 
     state = {
-        "x_l0": x_l0, "v_l": v_l, "fc": fc, "y_f": y_f, "k": k, "t_f": t_f, "wn": wn, "we": we,
-        "heading": heading, "airspeed": airspeed, "north": north, "east": east,
-        "n_ticks": n_ticks, "course_prev": course_prev, "vg_prev": vg_prev, "d_prev": d_prev,
-        "max_turn": max_turn, "min_vg": min_vg, "max_vg": max_vg, "min_va": min_va,
-        "max_kappa": max_kappa, "dcourse_prev": dcourse_prev, "term": term,
-        "arrival": arrival, "core_done": core_done, "live": live, "idx": idx,
+        "x_l0": x_l0, "y_l0": y_l0, "v_l": v_l, "fc": fc, "lc": lc, "y_f": y_f, "t_f": t_f,
+        "wn": wn, "we": we, "heading": heading, "airspeed": airspeed,
+        "north": np.zeros(m), "east": np.zeros(m), "n_ticks": n_ticks,
+        "course_prev": np.arctan2(vx, vy), "vg_prev": vg_prev,
+        "d_prev": np.hypot(x_l0 - fc, y_f), "max_turn": np.zeros(m), "min_vg": vg_prev.copy(),
+        "max_vg": vg_prev.copy(), "min_va": airspeed.copy(), "max_kappa": np.full(m, -np.inf),
+        "dcourse_prev": np.zeros(m), "term": np.full(m, np.nan),
+        "arrival": np.full(m, np.nan), "live": np.ones(m, dtype=bool), "idx": idx,
+        # The core's engagement (_Engaged): its plan's path in its frame (a frame is its
+        # origin: o_n, o_e; o_x its X coordinate), the turn, the arrival instant it keeps.
+        "path_k": np.array(plan0["k"]), "path_yf": np.array(plan0["y_final"]),
+        "o_n": np.zeros(m), "o_e": np.zeros(m), "o_x": np.zeros(m),
+        "turning": has_turn.copy(), "course1": course1, "path_start": path_start,
+        "t_plan": t_plan,
+        # The core's arrival test (replan only: it ends the re-anchoring).
+        "core_done": np.zeros(m, dtype=bool), "cand": np.full(m, np.nan),
+        "hold_start": np.full(m, -1, dtype=np.int64), "last_d": np.full(m, np.nan),
     }
+    cs = (c, sn)
+    _use_plan(
+        state, slice(None), plan0["k"], plan0["y_final"], plan0["origin_n"], plan0["origin_e"],
+        path_start, cs,
+    )
+
+    # The follower's fixes for its line fit and the hold window (replan only): a ring of the
+    # last ticks (fix positions and the core's closing distance at each).
+    ring = 0
     if replan:
-        state["hist_n"], state["hist_e"] = hist_n, hist_e
+        window = max(FOLLOWER_WINDOW, g.arrival_hold)
+        ring = int(math.ceil(window * rate_hz)) + 8
+        state["hist_n"] = np.zeros((m, ring))
+        state["hist_e"] = np.zeros((m, ring))
+        state["hist_d"] = np.full((m, ring), np.inf)
+    times = np.arange(int(n_ticks.max()) + 2) * tick  # the fixes' times, i_tick * tick
 
     def finish(sel, t_last, t_before):
         """Write the outputs of the samples `sel` whose last row is at t_last."""
@@ -378,38 +728,52 @@ def fly(
     i_tick = 0
     while True:
         st = state
-        x_l0, v_l, fc, y_f, k, t_f = st["x_l0"], st["v_l"], st["fc"], st["y_f"], st["k"], st["t_f"]
-        wn, we = st["wn"], st["we"]
-        heading, airspeed, north, east = st["heading"], st["airspeed"], st["north"], st["east"]
         t = i_tick * tick
 
         # ---- guidance: Engagement._setpoint at `now` = t
-        x = north * c + east * sn
-        y = north * sn - east * c
-        x_l = x_l0 + v_l * t
-        x_d = x_l - fc
-        path_k, path_x0, path_y0 = k, 0.0, 0.0
+        turning = st["turning"]
+        if turning.any():
+            ending = turning & (t >= st["path_start"])
+            if ending.any():
+                end_turn(st, ending, t, s, part, cs)
+                turning = st["turning"]
+            any_turning = bool(turning.any())
+        else:
+            any_turning = False
+        x_l0, v_l, fc, y_f, t_f = st["x_l0"], st["v_l"], st["fc"], st["y_f"], st["t_f"]
+        wn, we = st["wn"], st["we"]
+        heading, airspeed, north, east = st["heading"], st["airspeed"], st["north"], st["east"]
+        # In the core's frame (EngagementFrame.to_frame of the fix and of the leader's estimate).
+        dn_, de_ = north - st["o_n"], east - st["o_e"]
+        x = dn_ * c + de_ * sn
+        y = dn_ * sn - de_ * c
+        x_d = ((x_l0 + v_l * t) - st["o_x"]) - fc
+        path_k, path_yf = st["path_k"], st["path_yf"]
+        path_x0 = path_y0 = None
         if replan:
             slot = i_tick % ring
             st["hist_n"][:, slot] = north
             st["hist_e"][:, slot] = east
-            hist_t.append(t)
-            t_plan = t_f
-            redo = (~st["core_done"]) & (t < t_plan) & (np.abs(y_f - y) > eps)
+            t_plan = st["t_plan"]
+            redo = (~st["core_done"]) & (t < t_plan) & (np.abs(path_yf - y) > eps)
+            if any_turning:
+                redo &= ~turning
             if redo.any():
                 x_slot_tf = x_d + v_l * (t_plan - t)
-                k_re = reanchored_k(x_slot_tf, x, y, y_f, eps)
-                path_k = np.where(redo, k_re, k)
+                k_re = reanchored_k(x_slot_tf, x, y, path_yf, eps)
+                path_k = np.where(redo, k_re, path_k)
                 path_x0 = np.where(redo, x, 0.0)
                 path_y0 = np.where(redo, y, 0.0)
-        if np.ndim(path_x0) == 0:
-            path_x0 = np.full(x.shape, path_x0)
-            path_y0 = np.full(x.shape, path_y0)
+        if path_x0 is None:
+            path_x0 = path_y0 = np.zeros(x.shape)
         psi, vg_cmd = track_command(
-            y_f, path_y0, path_k, path_x0, x, y, x_d, np.maximum(v_l, 0.1), r, kv, lead,
+            path_yf, path_y0, path_k, path_x0, x, y, x_d, np.maximum(v_l, 0.1), r, kv, lead,
             stall, vmax,
         )
         course = (psi + chi) - math.pi / 2.0
+        if any_turning:
+            # The turn-in holds turn.course1 at the law's ground speed on the planned path.
+            course = np.where(turning, st["course1"], course)
         va_cmd = airspeed_for_ground_velocity(vg_cmd, course, wn, we)
         va_cmd = np.minimum(np.maximum(va_cmd, stall), vmax)
         # The Setpoint's course_deg = degrees(course) % 360, back in radians (a multiple of
@@ -417,14 +781,15 @@ def fly(
         deg = course * DEG
         course_cmd = (deg - 360.0 * np.floor(deg * (1.0 / 360.0))) * RAD
         if replan:
-            _core_arrival_step(st, x, y, x_d, y_f, eps, (c, sn), hist_t, ring, i_tick)
+            _core_arrival_step(st, x, y, x_d, t, i_tick, g, chi, times, ring, cs)
 
-        # ---- airframe: RK4 substeps with the simulator's arrival test
+        # ---- airframe: RK4 substeps with the simulator's arrival test (its own frame: the
+        # origin at the follower's start, the plan it was given)
         sin_c, cos_c = np.sin(course_cmd), np.cos(course_cmd)
         cross_num = wn * sin_c - we * cos_c
         va_c = np.minimum(np.maximum(va_cmd, stall), vmax)
-        px = x
-        py = y
+        px = north * c + east * sn
+        py = north * sn - east * c
         arrival = st["arrival"]
         for j in range(steps):
             t0 = t + j * dt
@@ -543,35 +908,38 @@ def airframe_step(north, east, heading, airspeed, course_cmd, cross_num, va_c, w
     )
 
 
-def _core_arrival_step(st, x, y, x_d, y_f, eps, frame, hist_t, ring, i_tick):
-    """Engagement._setpoint's arrival for the `replan` re-anchoring: the fit of the fixes
-    within FOLLOWER_WINDOW s of the newest (the same float test as LineFit.add's cut)."""
-    pending = ~st["core_done"]
-    if not pending.any():
+def _core_arrival_step(st, x, y, x_d, t, i_tick, g, chi, times, ring, cs):
+    """The core's side of one tick under `replan`, for the samples whose re-anchoring has not
+    ended: the closing distance (core_distance, the follower's LineFit of the fixes within
+    FOLLOWER_WINDOW s of the newest, the same float test as LineFit.add's cut), the arrival
+    test (arrival_test) once their turn is flown, and the distance kept for the next tick's
+    interpolation (eng.last_distance). From t_plan on, re-anchoring is over whatever the
+    arrival: those samples are done too."""
+    watch = np.nonzero(~st["core_done"])[0]
+    if watch.size == 0:
         return
-    distance_raw = np.hypot(x_d - x, y_f - y)
-    near = pending & (distance_raw < FIT_NEAR * eps + 1.0)
-    arrived = pending & (distance_raw < eps)
-    cut = hist_t[-1] - FOLLOWER_WINDOW
-    first = len(hist_t) - 1
-    while first > 0 and not (hist_t[first - 1] < cut) and len(hist_t) - first < ring:
-        first -= 1
-    if near.any() and len(hist_t) - first >= 5:
-        times = np.array(hist_t[first:])
-        w = fit_weights(times)
-        cols = np.arange(first, len(hist_t)) % ring
-        sel = np.nonzero(near)[0]
+    eps = g.position_tolerance
+    first = max(int(np.searchsorted(times[: i_tick + 1], t - FOLLOWER_WINDOW)), i_tick - ring + 1)
+
+    def fit(rows):
+        if i_tick + 1 - first < 5:
+            return None
+        w = fit_weights(times[first : i_tick + 1])
+        cols = np.arange(first, i_tick + 1) % ring
         # Summed column by column (not a BLAS product): each sample's sum in the same order
         # whatever the other samples of its chunk, so results do not depend on the chunking.
-        hn, he = st["hist_n"][sel], st["hist_e"][sel]
-        fn = np.zeros(sel.size)
-        fe = np.zeros(sel.size)
+        hn, he = st["hist_n"][rows], st["hist_e"][rows]
+        fn = np.zeros(rows.size)
+        fe = np.zeros(rows.size)
         for wj, cj in zip(w.tolist(), cols.tolist(), strict=True):
             fn += wj * hn[:, cj]
             fe += wj * he[:, cj]
-        hit = core_arrival(
-            distance_raw[sel], fn, fe, frame, x_d[sel], y_f[sel], eps, np.full(sel.size, 5)
-        )
-        arrived[sel] = hit
-        arrived &= pending
-    st["core_done"] = st["core_done"] | arrived
+        return fn, fe
+
+    d = core_distance(st, watch, x, y, x_d, eps, fit, cs)
+    st["hist_d"][watch, i_tick % ring] = d
+    after = ~st["turning"][watch]
+    if after.any():
+        arrival_test(st, watch[after], d[after], t, i_tick, g, chi, times, ring)
+    st["last_d"][watch] = d
+    st["core_done"] |= ~st["turning"] & (t >= st["t_plan"])

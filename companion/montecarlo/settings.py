@@ -348,9 +348,12 @@ def values_from_uniforms(cfg: Config, campaign: Campaign, u) -> dict[str, Any]:
 
 def sample_scenario(cfg: Config, samples: dict[str, Any], i: int):
     """The scalar Scenario of engagement i (for make_plan / simulate_*)."""
-    from dataclasses import replace
+    return scenario_of(cfg.scenario, samples, i)
 
-    s = cfg.scenario
+
+def scenario_of(s, samples: dict[str, Any], i: int):
+    """sample_scenario on the base Scenario `s` (what kinematic.fly holds)."""
+    from dataclasses import replace
 
     def v(key: str) -> float:
         return float(samples[key][i])
