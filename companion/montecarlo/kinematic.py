@@ -413,6 +413,62 @@ def engage_times(plan: dict, turn: tuple, t_req):
     return t_plan, 0.0 + t_turn
 
 
+def start_state(s: Scenario, p: dict, part: dict, idx):
+    """simulate_kinematic's start state of the samples idx: (heading, airspeed), given or
+    from the plan's path (its initial heading, the airspeed the law asks for at t = 0)."""
+    g, f = s.guidance, s.follower
+    chi = math.radians(s.leader_course_deg)
+    x_l0, v_l = part["leader_x0"][idx], part["leader_speed"][idx]
+    fc = part["forward_clearance"][idx]
+    wn, we = part["wind_north"][idx], part["wind_east"][idx]
+    y_f, k = p["y_final"][idx], p["k"][idx]
+    zeros = np.zeros(idx.size)
+    hd = part["initial_heading_deg"][idx]
+    psi_path = math.pi / 2.0 - np.arctan(y_f / k)
+    heading = np.where(np.isnan(hd), (psi_path + chi) - math.pi / 2.0, hd * RAD)
+    spd = part["initial_speed"][idx]
+    if np.isnan(spd).any():
+        course0, vg0 = track_command(
+            y_f, zeros, k, zeros, zeros, zeros, x_l0 - fc, v_l, g.speed_advantage, g.kv,
+            g.lead_distance, 0.0, math.inf,
+        )
+        va0 = airspeed_for_ground_velocity(vg0, (course0 + chi) - math.pi / 2.0, wn, we)
+        spd = np.where(np.isnan(spd), va0, spd)
+    return heading, np.minimum(np.maximum(spd, f.stall_speed), f.max_speed)
+
+
+def engagement_start(s: Scenario, p: dict, part: dict, idx, heading, airspeed):
+    """Engagement._engage at t = 0 for the samples idx (plan p: ideal.plan of the chunk): the
+    follower's first fix carries its ground velocity (FixedWingState.ground_velocity), on
+    which the turn-in is planned (plan_with_turn). Returns (plan, turn, t_plan, path_start)."""
+    x_l0, y_l0 = part["leader_x0"][idx], part["leader_y0"][idx]
+    leader = (
+        x_l0, y_l0, part["leader_speed"][idx], part["forward_clearance"][idx],
+        part["lateral_clearance"][idx],
+    )
+    t_req = part["engagement_time"][idx]
+    k, y_f, m = p["k"][idx], p["y_final"][idx], idx.size
+    vn0 = airspeed * np.cos(heading) + part["wind_north"][idx]
+    ve0 = airspeed * np.sin(heading) + part["wind_east"][idx]
+    straight = {
+        "k": k,
+        "y_final": y_f,
+        "engagement_time": np.where(np.isnan(t_req), p["engagement_time"][idx], t_req),
+        "feasible": np.ones(m, dtype=bool),
+        "degenerate": np.zeros(m, dtype=bool),
+        "heading_deg": initial_heading_deg(k, y_f, s.leader_course_deg),
+        "origin_n": np.zeros(m),
+        "origin_e": np.zeros(m),
+        "leader_x0": x_l0,
+        "leader_y0": y_l0,
+    }
+    plan, turn = plan_with_turn(
+        s, np.arctan2(ve0, vn0), np.hypot(vn0, ve0), straight, leader, t_req, part, idx
+    )
+    t_plan, path_start = engage_times(plan, turn, t_req)
+    return plan, turn, t_plan, path_start
+
+
 def _use_plan(st, sel, k, y_final, origin_n, origin_e, t, cs):
     """The core's eng.plan/frame/path/path_start set to a plan (a frame is its origin)."""
     c, sn = cs
@@ -604,49 +660,17 @@ def fly(
     v_l = part["leader_speed"][idx]
     fc = part["forward_clearance"][idx]
     lc = part["lateral_clearance"][idx]
-    t_req = part["engagement_time"][idx]
     y_f = p["y_final"][idx]  # the simulator's (the plan simulate_kinematic is given)
-    k = p["k"][idx]
     t_f = p["engagement_time"][idx]
     wn = part["wind_north"][idx]
     we = part["wind_east"][idx]
     m = idx.size
-    zeros = np.zeros(m)
 
-    # Start state (simulate_kinematic): heading and airspeed given or from the path.
-    hd = part["initial_heading_deg"][idx]
-    psi_path = math.pi / 2.0 - np.arctan(y_f / k)
-    heading = np.where(np.isnan(hd), (psi_path + chi) - math.pi / 2.0, hd * RAD)
-    spd = part["initial_speed"][idx]
-    if np.isnan(spd).any():
-        course0, vg0 = track_command(
-            y_f, zeros, k, zeros, zeros, zeros, x_l0 - fc, v_l, r, kv, lead, 0.0, math.inf
-        )
-        va0 = airspeed_for_ground_velocity(vg0, (course0 + chi) - math.pi / 2.0, wn, we)
-        spd = np.where(np.isnan(spd), va0, spd)
-    airspeed = np.minimum(np.maximum(spd, stall), vmax)
-
-    # The core's engagement at t = 0 (Engagement._engage): the follower's first fix carries
-    # its ground velocity (FixedWingState.ground_velocity), on which the turn-in is planned.
+    # Start state (simulate_kinematic), and the core's engagement at t = 0 from its first fix.
+    heading, airspeed = start_state(s, p, part, idx)
+    plan0, turn, t_plan, path_start = engagement_start(s, p, part, idx, heading, airspeed)
     vn0 = airspeed * np.cos(heading) + wn
     ve0 = airspeed * np.sin(heading) + we
-    leader = (x_l0, y_l0, v_l, fc, lc)
-    straight = {
-        "k": k,
-        "y_final": y_f,
-        "engagement_time": np.where(np.isnan(t_req), t_f, t_req),
-        "feasible": np.ones(m, dtype=bool),
-        "degenerate": np.zeros(m, dtype=bool),
-        "heading_deg": initial_heading_deg(k, y_f, s.leader_course_deg),
-        "origin_n": np.zeros(m),
-        "origin_e": np.zeros(m),
-        "leader_x0": x_l0,
-        "leader_y0": y_l0,
-    }
-    plan0, turn = plan_with_turn(
-        s, np.arctan2(ve0, vn0), np.hypot(vn0, ve0), straight, leader, t_req, part, idx
-    )
-    t_plan, path_start = engage_times(plan0, turn, t_req)
     has_turn, course1 = turn[0], turn[1]
 
     # heading_for_course's guards (max(V_a, 1e-6), asin's domain) can only act when the stall

@@ -54,7 +54,9 @@ def _config(replan=False, path_defaults=False, **sections):
 
 VARIANTS = {
     "wind_turns_stall": (dict(), 300, 7),
-    "replan": (dict(replan=True), 150, 8),
+    # A shorter hold and a tighter speed tolerance: the core's held arrival test then both
+    # confirms arrivals before t_plan (ending re-anchoring early) and slides its window.
+    "replan": (dict(replan=True, guidance=dict(arrival_hold=0.5, speed_tolerance=0.001)), 150, 8),
     "path_defaults": (dict(path_defaults=True), 100, 9),
 }
 
