@@ -1,0 +1,202 @@
+"""The vectorised loop's copies of the engagement core's methods, each against the core itself
+(kinematic.py mirrors them so that the flights agree; these check the pieces directly, where
+the flight comparison of test_vectorised_kinematic.py sees them only through arrivals):
+
+- engagement_start / plan_with_turn / engage_times against Engagement._engage fed as
+  simulate_kinematic feeds it (the turn-in onto the path's initial heading, or none);
+- arrival_test / held_velocity against Engagement._arrival_test on synthetic approaches
+  (candidates, passes through the slot, windows slid on a course or speed mismatch).
+"""
+
+import math
+
+import numpy as np
+
+from companion.engagement import (
+    Engagement,
+    EngagementSettings,
+    FollowerFix,
+    FollowerMode,
+    FollowerWind,
+    LeaderFix,
+    _Engaged,
+)
+from companion.estimator import Fix, LineEstimate
+from companion.guidance.frame import EngagementFrame
+from companion.guidance.law import TrackPath
+from companion.guidance.plan import make_plan
+from companion.montecarlo import ideal
+from companion.montecarlo.kinematic import (
+    FOLLOWER_WINDOW,
+    arrival_test,
+    engagement_start,
+    start_state,
+)
+from companion.montecarlo.settings import draw, parse_section, sample_scenario
+from sitl_stub.models.fixed_wing import FixedWingState
+
+from .test_vectorised_kinematic import SHORT, _config
+
+RATE = 20.0
+TICK = 1.0 / RATE
+
+
+def _core_engaged(s, heading: float, airspeed: float):
+    """Engagement after its first setpoint, fed as simulate_kinematic feeds it: the leader
+    flying for a second before the start, the follower in GUIDED, then both fixes at t = 0."""
+    frame = EngagementFrame(0.0, 0.0, math.radians(s.leader_course_deg))
+    leader = make_plan(s).leader
+
+    def leader_fix(t):
+        n, e = frame.to_local(leader.x(t), s.leader_y0)
+        vn, ve = frame.vector_to_local(leader.velocity(t), 0.0)
+        return Fix(t, n, e, -100.0, vn, ve)
+
+    core = Engagement(
+        s, EngagementSettings(rate_hz=RATE, leader_timeout=5.0, follower_timeout=5.0)
+    )
+    for i in range(-int(RATE), 0):
+        core.handle(LeaderFix(leader_fix(i * TICK)))
+    core.handle(FollowerMode(-TICK, "GUIDED", True))
+    core.handle(FollowerWind(-TICK, s.wind_north, s.wind_east))
+    core.handle(LeaderFix(leader_fix(0.0)))
+    state = FixedWingState(0.0, 0.0, -100.0, heading, airspeed)
+    core.handle(FollowerFix(Fix(0.0, 0.0, 0.0, -100.0, *state.ground_velocity(
+        s.wind_north, s.wind_east))))
+    return core
+
+
+def _start_cases(cfg, campaign, n, seed):
+    samples = draw(cfg, campaign, n, seed)
+    s = cfg.scenario
+    p = ideal.plan(
+        s, samples["leader_x0"], samples["leader_y0"], samples["leader_speed"],
+        samples["forward_clearance"], samples["lateral_clearance"], samples["engagement_time"],
+    )
+    idx = np.nonzero(p["feasible"] & ~p["scalar"])[0]
+    heading, airspeed = start_state(s, p, samples, idx)
+    plan, turn, t_plan, path_start = engagement_start(s, p, samples, idx, heading, airspeed)
+    return samples, idx, heading, airspeed, plan, turn, t_plan, path_start
+
+
+def test_engagement_start_is_the_cores_turn_in():
+    seen = {"turn": 0, "straight_after_turn_infeasible": 0, "within_1_deg": 0}
+    light_wind = {
+        key: v
+        for key, v in dict(SHORT, wind_speed=[0.0, 0.6]).items()
+        if key not in ("initial_heading_deg", "initial_speed")
+    }
+    cases = [
+        (*_config(), 80, 21),
+        # The path's own heading at the start, in light wind: the course differs from the
+        # path's initial heading by the wind's drift only, often by less than MIN_TURN_DEG.
+        (_config(path_defaults=True)[0], parse_section(light_wind), 40, 22),
+    ]
+    for cfg, campaign, n, seed in cases:
+        samples, idx, heading, airspeed, plan, turn, t_plan, path_start = _start_cases(
+            cfg, campaign, n, seed
+        )
+        has_turn, course1, duration, _, _ = turn
+        for j, i in enumerate(idx):
+            core = _core_engaged(sample_scenario(cfg, samples, int(i)), heading[j], airspeed[j])
+            eng = core.engaged
+            assert eng is not None, core.end_reason
+            assert bool(has_turn[j]) == (eng.turn is not None), (i, core.start_notes)
+            note = core.start_notes[0]
+            if eng.turn is not None:
+                seen["turn"] += 1
+                assert math.isclose(course1[j], eng.turn.course1, abs_tol=1e-9)
+                assert math.isclose(duration[j], eng.turn.duration, abs_tol=1e-9)
+            elif "is not planned" in note:
+                seen["straight_after_turn_infeasible"] += 1
+            elif "measured course" in note:
+                seen["within_1_deg"] += 1
+            assert math.isclose(t_plan[j], eng.t0 + eng.engagement_time, abs_tol=1e-6)
+            assert math.isclose(path_start[j], eng.path_start, abs_tol=1e-9)
+            assert math.isclose(plan["k"][j], eng.plan.k, rel_tol=1e-9)
+            assert math.isclose(plan["y_final"][j], eng.plan.y_final, abs_tol=1e-9)
+            assert math.isclose(plan["origin_n"][j], eng.frame.origin_north, abs_tol=1e-9)
+            assert math.isclose(plan["origin_e"][j], eng.frame.origin_east, abs_tol=1e-9)
+    assert all(count > 0 for count in seen.values()), seen
+
+
+def _approach(rng, n_ticks, eps, v_l):
+    """A synthetic approach to the slot: a closing distance that dips under eps_p, wanders up
+    to ~2.5 eps_p (some passes) and settles, and fixes whose velocity mismatch with the leader
+    (along +North at v_l) decays, so that held windows first fail and then hold."""
+    t = np.arange(n_ticks) * TICK
+    t_cross = rng.uniform(0.5, 2.0)
+    wobble = rng.uniform(0.0, 2.0) * np.sin(2 * math.pi * t / rng.uniform(0.4, 1.5)) ** 2
+    d = eps * np.where(
+        t < t_cross,
+        1.0 + 2.0 * (t_cross - t),
+        0.5 + wobble * np.exp(-(t - t_cross) / rng.uniform(0.5, 3.0)),
+    )
+    dv = rng.uniform(0.0, 0.02) * np.exp(-t / rng.uniform(0.3, 2.0))
+    dc = rng.uniform(-0.3, 0.3) * math.pi / 180 * np.exp(-t / rng.uniform(0.3, 2.0))
+    north = np.cumsum((v_l + dv) * np.cos(dc)) * TICK
+    east = np.cumsum((v_l + dv) * np.sin(dc)) * TICK
+    return t, d, north, east
+
+
+def test_arrival_test_is_the_cores():
+    cfg, _ = _config(guidance=dict(arrival_hold=0.5, speed_tolerance=0.001))
+    s = cfg.scenario
+    g = s.guidance
+    eps, v_l = g.position_tolerance, 12.0
+    plan = make_plan(s)
+    est = LineEstimate(0.0, 0.0, 0.0, 0.0, v_l, 0.0, 0.0)  # the leader due North
+    rng = np.random.default_rng(5)
+    m, n_ticks = 60, 160
+    paths = [_approach(rng, n_ticks, eps, v_l) for _ in range(m)]
+    times = paths[0][0]
+
+    # The core, one Engagement per approach.
+    core_arrival = np.full(m, -1)
+    core_cand = np.full((n_ticks, m), np.nan)
+    for j, (t, d, north, east) in enumerate(paths):
+        core = Engagement(s)
+        frame = EngagementFrame(0.0, 0.0, 0.0)
+        eng = _Engaged(0.0, plan, frame, TrackPath(1e12, plan.y_final), 100.0, 10.0)
+        for i in range(n_ticks):
+            fix = Fix(float(t[i]), float(north[i]), float(east[i]), -100.0, v_l, 0.0)
+            if eng.arrival is None:
+                core._arrival_test(eng, float(t[i]), fix, est, float(d[i]))
+                if eng.arrival is not None:
+                    core_arrival[j] = i
+            eng.last_distance = (float(t[i]), float(d[i]))
+            core_cand[i, j] = np.nan if eng.candidate is None else eng.candidate
+
+    # The copy, all approaches at once, as the flight calls it.
+    ring = int(math.ceil(max(FOLLOWER_WINDOW, g.arrival_hold) * RATE)) + 8
+    st = {
+        "cand": np.full(m, np.nan),
+        "hold_start": np.full(m, -1, dtype=np.int64),
+        "last_d": np.full(m, np.nan),
+        "core_done": np.zeros(m, dtype=bool),
+        "hist_n": np.zeros((m, ring)),
+        "hist_e": np.zeros((m, ring)),
+        "hist_d": np.full((m, ring), np.inf),
+        "v_l": np.full(m, v_l),
+    }
+    vec_arrival = np.full(m, -1)
+    for i in range(n_ticks):
+        slot = i % ring
+        st["hist_n"][:, slot] = [p[2][i] for p in paths]
+        st["hist_e"][:, slot] = [p[3][i] for p in paths]
+        d = np.array([p[1][i] for p in paths])
+        w = np.nonzero(~st["core_done"])[0]
+        st["hist_d"][w, slot] = d[w]
+        arrival_test(st, w, d[w], float(times[i]), i, g, 0.0, times, ring)
+        vec_arrival[w[st["core_done"][w]]] = i
+        st["last_d"][w] = d[w]
+        before = (core_arrival == -1) | (i < core_arrival)  # nan (no candidate) alike
+        np.testing.assert_allclose(st["cand"][before], core_cand[i][before], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(vec_arrival, core_arrival)
+    # The approaches exercise every branch: arrivals, passes (a candidate dropped), slides.
+    assert (core_arrival >= 0).sum() > m // 3
+    dropped = np.isnan(core_cand[1:]) & ~np.isnan(core_cand[:-1])
+    moved = ~np.isnan(core_cand[1:]) & ~np.isnan(core_cand[:-1]) & (
+        core_cand[1:] != core_cand[:-1]
+    )
+    assert dropped.any() and moved.any()
