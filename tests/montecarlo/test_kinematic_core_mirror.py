@@ -29,6 +29,7 @@ from companion.montecarlo import ideal
 from companion.montecarlo.kinematic import (
     FOLLOWER_WINDOW,
     arrival_test,
+    end_turn,
     engagement_start,
     start_state,
 )
@@ -200,3 +201,72 @@ def test_arrival_test_is_the_cores():
         core_cand[1:] != core_cand[:-1]
     )
     assert dropped.any() and moved.any()
+
+
+def test_end_turn_is_the_cores():
+    """After the turn the follower is not where the arc was predicted (the autopilot's turn is
+    no perfect arc, the wind drifts it): both re-plan from where it is, moving the arrival to
+    the earliest achievable time (a slip) or keeping the first plan where none is left."""
+    cfg, campaign = _config()
+    samples, idx, heading, airspeed, plan, turn, t_plan, path_start = _start_cases(
+        cfg, campaign, 60, 23
+    )
+    s = cfg.scenario
+    has_turn, _, _, d_north, d_east = turn
+    sel = np.nonzero(has_turn)[0]
+    rng = np.random.default_rng(3)
+    # Where the turn really ends: the predicted arc's end, off by up to 20 m.
+    north = d_north[sel] + rng.uniform(-20.0, 20.0, sel.size)
+    east = d_east[sel] + rng.uniform(-20.0, 20.0, sel.size)
+    t_end = np.ceil(path_start[sel] / TICK) * TICK  # the first tick at or after path_start
+    chi = math.radians(s.leader_course_deg)
+    st = {
+        "turning": np.ones(sel.size, dtype=bool),
+        "t_plan": t_plan[sel].copy(),
+        "x_l0": samples["leader_x0"][idx[sel]],
+        "y_l0": samples["leader_y0"][idx[sel]],
+        "v_l": samples["leader_speed"][idx[sel]],
+        "fc": samples["forward_clearance"][idx[sel]],
+        "lc": samples["lateral_clearance"][idx[sel]],
+        "north": north,
+        "east": east,
+        "idx": idx[sel],
+        "path_k": plan["k"][sel].copy(),
+        "path_yf": plan["y_final"][sel].copy(),
+        "o_n": plan["origin_n"][sel].copy(),
+        "o_e": plan["origin_e"][sel].copy(),
+        "o_x": np.zeros(sel.size),
+        "path_start": path_start[sel].copy(),
+    }
+    seen = {"replanned": 0, "slip": 0, "kept": 0}
+    for t in np.unique(t_end):
+        end_turn(st, t_end == t, float(t), s, samples, (math.cos(chi), math.sin(chi)))
+    for j, jj in enumerate(sel):
+        i = int(idx[jj])
+        sc = sample_scenario(cfg, samples, i)
+        core = _core_engaged(sc, heading[jj], airspeed[jj])
+        eng = core.engaged
+        frame = EngagementFrame(0.0, 0.0, chi)
+        leader = make_plan(sc).leader
+        n_ticks = int(round(t_end[j] / TICK))
+        for k in range(1, n_ticks + 1):
+            n_, e_ = frame.to_local(leader.x(k * TICK), sc.leader_y0)
+            vn, ve = frame.vector_to_local(leader.velocity(k * TICK), 0.0)
+            core.handle(LeaderFix(Fix(k * TICK, n_, e_, -100.0, vn, ve)))
+        before = (eng.t0 + eng.engagement_time, eng.plan)
+        core.handle(FollowerFix(Fix(n_ticks * TICK, north[j], east[j], -100.0, 10.0, 0.0)))
+        assert eng.turn is None
+        if eng.plan is before[1]:
+            seen["kept"] += 1
+            assert st["path_start"][j] == path_start[jj]
+        else:
+            seen["replanned"] += 1
+            assert math.isclose(st["path_start"][j], eng.path_start, abs_tol=1e-9)
+            assert math.isclose(st["path_k"][j], eng.plan.k or 1e12, rel_tol=1e-9)
+            assert math.isclose(st["path_yf"][j], eng.plan.y_final, abs_tol=1e-9)
+            assert math.isclose(st["o_n"][j], eng.frame.origin_north, abs_tol=1e-9)
+            assert math.isclose(st["o_e"][j], eng.frame.origin_east, abs_tol=1e-9)
+        if eng.t0 + eng.engagement_time != before[0]:
+            seen["slip"] += 1
+        assert math.isclose(st["t_plan"][j], eng.t0 + eng.engagement_time, abs_tol=1e-6)
+    assert all(count > 0 for count in seen.values()), seen
