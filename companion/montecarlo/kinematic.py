@@ -13,13 +13,31 @@ arrival within 1e-6 s and the same verdict on 550 random samples):
   Newton iterations and their per-sample early exits), the along-track speed [19] and ground
   speed [46] clamped to [stall, max], the wind triangle [47]-[48] for the airspeed command,
   the course through degrees % 360 as the Setpoint carries it; re-anchoring of the path
-  (guidance.md section 10) while `replan` is set, until the core's own arrival.
+  (guidance.md section 10) while `replan` is set, after the turn-in and until the core's own
+  (confirmed) arrival or t_plan. Each frame the core makes is held as its origin.
 - The leader's line fit: the leader of a campaign flies a straight line at constant speed, so
   the core's least-squares line through its fixes *is* that line (to rounding); the guidance
   uses x_l(t) = x_l0 + v_l t directly.
-- The core's arrival (`core_arrival` below), which only matters with `replan` (it ends the
-  re-anchoring): the closing distance on the raw fix, and below 10 eps_p + 1 m on the follower's
-  fitted track (LineFit, 3 s window, evaluated at the newest fix), under eps_p.
+- The core's start (Engagement._engage, at t = 0 on the follower's first fix): the turn-in
+  of Engagement._plan_with_turn (`plan_with_turn`: turn_in.predict_turn from the measured
+  ground course onto the path's initial heading at min_turn_radius, the path planned from the
+  arc's end for the time left, iterated up to 4 times; the straight plan when the one after
+  the turn is infeasible; none within MIN_TURN_DEG or below 1 m/s), the times of _engage
+  (`engage_times`); while turning, the constant course turn.course1 at the law's ground speed
+  on the planned path; at the first tick at or after path_start, Engagement._end_turn
+  (`end_turn`: re-planned from the follower's actual position, earliest_after if that is
+  infeasible, the first plan kept if nothing is achievable). Plans are ideal.plan's (make_plan
+  vectorised) in a frame with the core's origin (`plan_from`); make_plan itself runs, one
+  sample at a time, only where ideal.plan has no answer (`plan_one`: a degenerate plan after
+  the turn, the achievable set of an infeasible re-plan).
+- The core's arrival, which only matters with `replan` (re-anchoring runs until the core's
+  CONFIRMED arrival): the closing distance on the raw fix, and below 10 eps_p + 1 m on the
+  follower's fitted track (LineFit, 3 s window, evaluated at the newest fix)
+  (`core_distance`); Engagement._arrival_test (`arrival_test`): the candidate at the first
+  crossing of eps_p interpolated in the tick, dropped above 2 eps_p, confirmed after
+  arrival_hold when the least-squares velocity through the held fixes (`held_velocity`,
+  engagement._held_velocity) matches the leader's course and speed within eps_psi / eps_v,
+  else the window slid on to the next fix within eps_p.
 - Setpoint rate gating: the simulator ticks exactly at the guidance rate, so every tick passes
   the core's `now - last >= 0.999 / rate` test and carries a new setpoint.
 - The airframe: classical RK4 of fixed_wing.derivatives/step at the simulator's PHYSICS_DT,
