@@ -61,9 +61,10 @@ def _core_engaged(s, heading: float, airspeed: float):
     core.handle(FollowerMode(-TICK, "GUIDED", True))
     core.handle(FollowerWind(-TICK, s.wind_north, s.wind_east))
     core.handle(LeaderFix(leader_fix(0.0)))
-    state = FixedWingState(0.0, 0.0, -100.0, heading, airspeed)
-    core.handle(FollowerFix(Fix(0.0, 0.0, 0.0, -100.0, *state.ground_velocity(
-        s.wind_north, s.wind_east))))
+    vn, ve = FixedWingState(0.0, 0.0, -100.0, heading, airspeed).ground_velocity(
+        s.wind_north, s.wind_east
+    )
+    core.handle(FollowerFix(Fix(0.0, 0.0, 0.0, -100.0, vn, ve)))
     return core
 
 
