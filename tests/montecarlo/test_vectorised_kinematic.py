@@ -1,7 +1,10 @@
 """The vectorised kinematic closed loop against the scalar flight through the engagement core
 (scalar.run_one -> simulate_kinematic -> Engagement), sample by sample: arrival within 1e-6 s
 and the same verdict (reached / not reached / stall / turn-rate / infeasible) on 550 random
-engagements, with wind, arbitrary start headings, re-anchoring and the path's default start.
+engagements, with wind, arbitrary start headings (so the core's turn-in onto the path, its
+re-plan at the turn's end and its fall-back to the straight plan), re-anchoring until the
+core's held arrival (confirmed before t_plan in some samples, its window slid in others) and
+the path's default start.
 
 Short engagements (t_f 22..40 s) keep the scalar side to a few tens of seconds on two
 processes; every verdict occurs in the draw (checked, so the comparison cannot pass empty).
@@ -54,7 +57,9 @@ def _config(replan=False, path_defaults=False, **sections):
 
 VARIANTS = {
     "wind_turns_stall": (dict(), 300, 7),
-    "replan": (dict(replan=True), 150, 8),
+    # A shorter hold and a tighter speed tolerance: the core's held arrival test then both
+    # confirms arrivals before t_plan (ending re-anchoring early) and slides its window.
+    "replan": (dict(replan=True, guidance=dict(arrival_hold=0.5, speed_tolerance=0.001)), 150, 8),
     "path_defaults": (dict(path_defaults=True), 100, 9),
 }
 
