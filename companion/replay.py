@@ -42,6 +42,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from .link.frames import IFLAG_SIGNED, SIGNATURE_LEN, V1_HEADER, V2_HEADER, V2_MAGIC
+from .link.tlog import NotATlogError, TlogReader
+
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_UNMET = 0, 1, 2, 3
 
 COMPANION_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER, link/connection.py DEFAULT_COMPONENT_ID
@@ -238,44 +241,40 @@ def _light_class(cls: Any) -> type:
 
 class _FastDecoder:
     """Stands in for TlogReader's MAVLink.decode: GLOBAL_POSITION_INT, HEARTBEAT,
-    SYSTEM_TIME and WIND with the same checks (length, CRC with CRC_EXTRA; a signature is
-    accepted unverified, as by pymavlink without a key) and the same struct unpacking, every
-    other id by pymavlink. Raises on a bad frame, which TlogReader counts as crc_mismatch."""
+    SYSTEM_TIME and WIND unpacked with pymavlink's own struct (and its own field order),
+    every other id by pymavlink. It gets only frames `link.frames` has split and whose CRC
+    (with CRC_EXTRA) TlogReader has already checked, so it checks only the length; a signature
+    is accepted unverified, as by pymavlink without a key."""
 
-    def __init__(self, mav: Any, crc: Any) -> None:
+    def __init__(self, mav: Any) -> None:
         from .link._mav import mavlink2 as m
 
         self._generic = mav.decode
-        self._crc = crc
-        self._types: dict[int, tuple[Any, int, bytes, type]] = {}
+        self._types: dict[int, tuple[Any, int, type]] = {}
         gpi = m.MAVLink_global_position_int_message
         assert list(gpi.orders) == list(range(len(gpi.fieldnames)))  # _t is TRACK_FIELDS[1:]
         for cls in (gpi, m.MAVLink_heartbeat_message, m.MAVLink_system_time_message,
                     m.MAVLink_wind_message):  # fmt: skip
             light = _Gpi if cls is gpi else _light_class(cls)
-            self._types[cls.id] = (cls.unpacker.unpack_from, cls.unpacker.size,
-                                   bytes((cls.crc_extra,)), light)  # fmt: skip
+            self._types[cls.id] = (cls.unpacker.unpack_from, cls.unpacker.size, light)
 
     def decode(self, buf: bytearray) -> Any:
-        if buf[0] == 0xFD:
+        if buf[0] == V2_MAGIC:
             spec = self._types.get(buf[7] | (buf[8] << 8) | (buf[9] << 16))
             if spec is None:
                 return self._generic(buf)
-            hlen, sig = 10, 13 if buf[2] & 1 else 0
+            hlen, sig = V2_HEADER, SIGNATURE_LEN if buf[2] & IFLAG_SIGNED else 0
             src, comp = buf[5], buf[6]
         else:
             spec = self._types.get(buf[5])
             if spec is None:
                 return self._generic(buf)
-            hlen, sig, src, comp = 6, 0, buf[3], buf[4]
-        unpack, size, extra, light = spec
+            hlen, sig, src, comp = V1_HEADER, 0, buf[3], buf[4]
+        unpack, size, light = spec
         plen = buf[1]
         end = hlen + plen
         if end + 2 + sig != len(buf):
             raise ValueError("invalid MAVLink length")
-        crc = self._crc
-        if crc(extra, crc(memoryview(buf)[1:end])) != buf[end] | (buf[end + 1] << 8):
-            raise ValueError("invalid MAVLink CRC")
         m = light()
         if plen >= size:
             m._t = unpack(buf, hlen)
@@ -288,21 +287,8 @@ class _FastDecoder:
 
 
 def _open_reader(path: Path, msg_ids: Any, fast: bool) -> Any:
-    from .link.tlog import NotATlogError, TlogReader
-
-    wrap = None
-    if fast:
-        try:
-            import fastcrc
-
-            crc = fastcrc.crc16.mcrf4xx
-
-            def wrap(mav):
-                return _FastDecoder(mav, crc)
-        except ImportError:  # pragma: no cover - fastcrc is a pymavlink dependency
-            wrap = None
     try:
-        reader = TlogReader(path, msg_ids=msg_ids, wrap_decoder=wrap)
+        reader = TlogReader(path, msg_ids=msg_ids, wrap_decoder=_FastDecoder if fast else None)
     except NotATlogError as exc:
         raise ReplayError(EXIT_USAGE, str(exc)) from None
     except OSError as exc:

@@ -4,17 +4,21 @@ A tlog is a sequence of records ``>Q microsecond UNIX time`` + one raw MAVLink f
 (MAVProxy ``mavproxy.py`` and pymavlink ``mavutil.mavlogfile``).  The reader
 
 * memory-maps the file (no full load; pages are file-backed and reclaimable),
-* reads only the frame header of each record to get its length and message id, and
-  skips frames whose id was not requested without touching the payload,
-* decodes requested ids with pymavlink (CRC incl. CRC_EXTRA verified there),
+* splits it into records by frame header with `companion.link.frames` (the one MAVLink
+  splitter), a block of records at a time,
+* checks the CRC (with CRC_EXTRA) of EVERY frame, vectorised over the block
+  (`frames.crc_ok_many`), so a corrupt frame of an id nobody decodes is a bad frame too --
+  as for pymavlink's ``mavlogdump.py``, which reports it as BAD_DATA,
+* decodes only the requested ids of the good frames, with pymavlink (or `wrap_decoder`),
 * never raises on damaged data: it resynchronises on the next plausible
   ``timestamp + magic`` and counts what happened in ``stats``.
 
 Counting rules (``TlogStats.counters``; ``bad_frames`` = crc_mismatch + garbage +
 truncated):
 
-``crc_mismatch``   a frame whose CRC failed (requested ids, or any frame whose length
-                   could not be confirmed by the next record's header); dropped.
+``crc_mismatch``   a frame of a known id whose CRC failed, or that pymavlink cannot
+                   unpack; dropped (the next record starts after it, by its length
+                   byte, as in pymavlink's parser).
 ``garbage``        a run of bytes that is not a record (one per run; bytes in
                    ``garbage_bytes``), including MAVLink 2 headers with unknown
                    incompat flags; skipped up to the next plausible record.
@@ -39,7 +43,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ._mav import MAVLinkMessage, mavlink2
+from .frames import crc_ok, crc_ok_many, header_at, known_ids, walk_records
 
 __all__ = ["NotATlogError", "TlogReader", "TlogStats", "message_ids"]
 
@@ -49,6 +56,7 @@ _V2, _V1 = 0xFD, 0xFE
 _SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
 _KNOWN: dict[int, Any] = mavlink2.mavlink_map
 _PROBE_BYTES = 1 << 16  # how far into the file we look for a first valid record
+_BLOCK = 1 << 16  # records walked, then CRC-checked together (bounds the block's arrays)
 
 
 class NotATlogError(ValueError):
@@ -73,27 +81,6 @@ def message_ids(names: Iterable[str]) -> frozenset[int]:
             raise ValueError(f"unknown MAVLink message name {n!r}")
         out.add(int(getattr(mavlink2, key)))
     return frozenset(out)
-
-
-def _frame_len(buf: Any, q: int, n: int) -> tuple[int, int]:
-    """(frame length, msgid) of the frame at q (magic at q), or (-1, -1)/( -2,-2) if
-    the header is implausible/truncated."""
-    m = buf[q]
-    if m == _V2:
-        if q + 10 > n:
-            return -2, -2
-        inc = buf[q + 2]
-        if inc & ~_SIGNED:
-            return -1, -1
-        return (
-            buf[q + 1] + (25 if inc else 12),
-            buf[q + 7] | (buf[q + 8] << 8) | (buf[q + 9] << 16),
-        )
-    if m == _V1:
-        if q + 6 > n:
-            return -2, -2
-        return buf[q + 1] + 8, buf[q + 5]
-    return -1, -1
 
 
 class TlogReader:
@@ -128,17 +115,25 @@ class TlogReader:
         self._mav.robust_parsing = False
         if wrap_decoder is not None:
             self._mav = wrap_decoder(self._mav)
+        self._decode = self._mav.decode
+        self._wanted_by_id: np.ndarray | None = None
+        if self._wanted is not None:
+            self._wanted_by_id = np.zeros(1 << 16, bool)
+            self._wanted_by_id[[i for i in self._wanted if 0 <= i < 1 << 16]] = True
         self._fh = open(self.path, "rb")  # noqa: SIM115 - closed in close()
         self._size = os.fstat(self._fh.fileno()).st_size
         self._mm: mmap.mmap | None = None
+        self._a = np.zeros(0, np.uint8)
         if self._size:
             self._mm = mmap.mmap(self._fh.fileno(), 0, access=mmap.ACCESS_READ)
+            self._a = np.frombuffer(self._mm, np.uint8)
             if hasattr(self._mm, "madvise") and hasattr(mmap, "MADV_SEQUENTIAL"):
                 self._mm.madvise(mmap.MADV_SEQUENTIAL)
             self._check_is_tlog()
 
     # --- context / cleanup ---------------------------------------------------------
     def close(self) -> None:
+        self._a = np.zeros(0, np.uint8)  # the mmap cannot close while numpy views it
         if self._mm is not None:
             self._mm.close()
             self._mm = None
@@ -151,21 +146,6 @@ class TlogReader:
         self.close()
 
     # --- validation ----------------------------------------------------------------
-    def _crc_ok(self, p: int, flen: int, msgid: int) -> bool:
-        """CRC (with CRC_EXTRA) of the frame starting at p (magic), for a known id."""
-        mm = self._mm
-        assert mm is not None
-        t = _KNOWN.get(msgid)
-        if t is None:
-            return False
-        hlen = 10 if mm[p] == _V2 else 6
-        plen = mm[p + 1]
-        crc_at = p + hlen + plen
-        if crc_at + 2 > self._size:
-            return False
-        body = mm[p + 1 : crc_at] + bytes((t.crc_extra,))
-        return mavlink2.x25crc(body).crc == (mm[crc_at] | (mm[crc_at + 1] << 8))
-
     def _plausible(self, r: int, last_ts: int | None) -> bool:
         """Is there a valid record starting at r (timestamp at r, magic at r+8)?"""
         mm, n = self._mm, self._size
@@ -176,14 +156,12 @@ class TlogReader:
             ts = _TS.unpack_from(mm, r)[0]
             if not last_ts - _WINDOW_US <= ts <= last_ts + _WINDOW_US:
                 return False
-        flen, msgid = _frame_len(mm, r + 8, n)
-        if flen < 0:
+        h = header_at(mm, r + 8, n)
+        if not h:
             return False
-        end = r + 8 + flen
-        if end > n:
-            return False
-        if msgid in _KNOWN:
-            return self._crc_ok(r + 8, flen, msgid)
+        end = r + 8 + h.length
+        if h.msgid in _KNOWN:
+            return crc_ok(mm, r + 8, n)
         # unknown id: accept only if the next record's magic lines up (or EOF)
         return end == n or (end + 8 < n and mm[end + 8] in (_V2, _V1))
 
@@ -227,107 +205,135 @@ class TlogReader:
 
     # --- iteration -----------------------------------------------------------------
     def __iter__(self) -> Iterator[tuple[int, MAVLinkMessage]]:
+        """Blocks of records found by header (`frames.walk_records`), each block's CRCs checked
+        at once (`frames.crc_ok_many`), then the requested ids decoded; damage in between is
+        handled one record at a time by `_repair` (the rules in the module docstring)."""
         mm = self._mm
         if mm is None:
             return
         n = self._size
-        st = self.stats
-        c = st.counters
-        wanted = self._wanted
-        known = _KNOWN
-        unpack_ts = _TS.unpack_from
-        decode = self._mav.decode
-        win = _WINDOW_US
         pos = 0
         last_ts: int | None = None
-        records = decoded = 0
-        try:
-            while pos < n:
-                if pos + 9 > n:
-                    c["truncated"] += 1
-                    st.bad_frames += 1
-                    break
-                ts = unpack_ts(mm, pos)[0]
-                q = pos + 8
-                m = mm[q]
-                ok = True
-                if m == _V2:
-                    if q + 10 > n:
-                        c["truncated"] += 1
-                        st.bad_frames += 1
-                        break
-                    inc = mm[q + 2]
-                    if inc & 0xFE:
-                        ok = False
-                    flen = mm[q + 1] + (25 if inc else 12)
-                    msgid = mm[q + 7] | (mm[q + 8] << 8) | (mm[q + 9] << 16)
-                elif m == _V1:
-                    flen = mm[q + 1] + 8
-                    msgid = mm[q + 5]
-                else:
-                    ok = False
-                if ok and last_ts is not None and not last_ts - win <= ts <= last_ts + win:
-                    ok = False
-                if not ok:
-                    nxt = self._resync(pos + 1, last_ts)
-                    c["garbage"] += 1
-                    c["garbage_bytes"] += nxt - pos
-                    st.bad_frames += 1
-                    pos = nxt
+        while pos < n:
+            starts, stop = walk_records(mm, pos, n, 8, _BLOCK)
+            if starts:
+                r = np.array(starts, np.int64)
+                ts = self._timestamps(r)
+                cut = _first_out_of_window(ts, last_ts)
+                if cut < len(r):  # that record is garbage: _repair resyncs past it (rare)
+                    r, ts, stop = r[:cut], ts[:cut], int(r[cut])
+                if len(r):
+                    yield from self._emit(r, ts, last_ts)
+                    last_ts = int(ts[-1])
+                if cut == len(starts) == _BLOCK:
+                    pos = stop  # a full block, nothing wrong: walk on
                     continue
-                end = q + flen
-                if end > n:
-                    c["truncated"] += 1
+            pos = stop
+            if pos < n:
+                one, pos = self._repair(pos, last_ts)
+                if one is not None:
+                    r = np.array([one], np.int64)
+                    ts = self._timestamps(r)
+                    yield from self._emit(r, ts, last_ts)
+                    last_ts = int(ts[0])
+
+    def _timestamps(self, r: np.ndarray) -> np.ndarray:
+        a = self._a
+        ts = np.zeros(len(r), np.uint64)
+        for k in range(8):  # big-endian microseconds
+            ts = (ts << np.uint64(8)) | a[r + k].astype(np.uint64)
+        return ts.astype(np.int64)
+
+    def _repair(self, pos: int, last_ts: int | None) -> tuple[int | None, int]:
+        """The record at `pos` could not be confirmed by header: (its offset if it is a record
+        after all, the next position). Counts what is wrong with it."""
+        mm, n = self._mm, self._size
+        assert mm is not None
+        st, c = self.stats, self.stats.counters
+        h = header_at(mm, pos + 8, n) if pos + 9 <= n else False
+        ts = _TS.unpack_from(mm, pos)[0] if pos + 8 <= n else None
+        in_window = ts is None or last_ts is None or abs(ts - last_ts) <= _WINDOW_US
+        if h is False and in_window:
+            c["truncated"] += 1
+            st.bad_frames += 1
+            return None, n
+        if h and in_window:
+            end = pos + 8 + h.length
+            if end == n or (end + 8 < n and mm[end + 8] in (_V2, _V1)):
+                return pos, end
+            if crc_ok(mm, pos + 8, n):  # the next record is damaged, not this one
+                return pos, end
+            if h.msgid in _KNOWN:
+                c["crc_mismatch"] += 1
+                st.bad_frames += 1
+                return None, self._resync(pos + 1, last_ts)
+        nxt = self._resync(pos + 1, last_ts)
+        c["garbage"] += 1
+        c["garbage_bytes"] += nxt - pos
+        st.bad_frames += 1
+        return None, nxt
+
+    def _emit(self, r: np.ndarray, ts: np.ndarray,
+              last_ts: int | None) -> Iterator[tuple[int, MAVLinkMessage]]:
+        """Check the CRC of every record of a block, count, decode the requested good ones."""
+        a = self._a
+        st, c = self.stats, self.stats.counters
+        q = r + 8
+        v2 = a[q] == _V2
+        plen = a[q + 1].astype(np.int64)
+        inc = np.where(v2, a[q + 2], 0)
+        msgid = np.where(v2, a[q + 7].astype(np.int64) | (a[q + 8].astype(np.int64) << 8)
+                         | (a[q + 9].astype(np.int64) << 16), a[q + 5])  # fmt: skip
+        known = known_ids(msgid)
+        good = ~known  # an unknown id cannot be checked: counted apart, not a bad frame
+        kq = np.flatnonzero(known)
+        good[kq] = crc_ok_many(a, q[kq], np.where(v2, 10, 6)[kq] + plen[kq], msgid[kq])
+        prev = np.empty_like(ts)
+        prev[1:] = ts[:-1]
+        prev[0] = ts[0] if last_ts is None else last_ts
+        n_bad = len(r) - int(good.sum())
+        if n_bad:
+            c["crc_mismatch"] += n_bad
+            st.bad_frames += n_bad
+        for key, hits in (("unknown_msgid", ~known), ("mavlink1", good & ~v2),
+                          ("signed", good & (inc != 0)),
+                          ("timestamp_backwards", good & (ts < prev))):  # fmt: skip
+            k = int(hits.sum())
+            if k:
+                c[key] += k
+        st.records += len(r) - n_bad
+        wanted = good & known
+        if self._wanted_by_id is not None:
+            wanted &= self._wanted_by_id[np.where(known, msgid, 0)]
+        sel = np.flatnonzero(wanted)
+        mm, decode = self._mm, self._decode
+        assert mm is not None
+        length = np.where(v2, 12 + 13 * (inc != 0), 8) + plen
+        decoded = 0
+        try:
+            for t, s, e in zip(ts[sel].tolist(), q[sel].tolist(), (q + length)[sel].tolist(),
+                               strict=True):
+                try:
+                    msg = decode(bytearray(mm[s:e]))
+                except Exception:
+                    # the CRC is right but pymavlink cannot unpack the payload
+                    c["crc_mismatch"] += 1
                     st.bad_frames += 1
-                    break
-                # Confirm the length with the next record's magic; if it does not line
-                # up, the length byte or the following bytes are damaged: the CRC decides.
-                if end < n and (end + 8 >= n or mm[end + 8] not in (_V2, _V1)):
-                    if not self._crc_ok(q, flen, msgid):
-                        if msgid in known:
-                            c["crc_mismatch"] += 1
-                            st.bad_frames += 1
-                            pos = self._resync(pos + 1, last_ts)
-                        else:
-                            nxt = self._resync(pos + 1, last_ts)
-                            c["garbage"] += 1
-                            c["garbage_bytes"] += nxt - pos
-                            st.bad_frames += 1
-                            pos = nxt
-                        continue
-                if last_ts is not None and ts < last_ts:
-                    c["timestamp_backwards"] += 1
-                if m == _V1:
-                    c["mavlink1"] += 1
-                elif inc:
-                    c["signed"] += 1
-                records += 1
-                if wanted is None or msgid in wanted:
-                    if msgid not in known:
-                        c["unknown_msgid"] += 1
-                    else:
-                        try:
-                            msg = decode(bytearray(mm[q:end]))
-                        except Exception:
-                            # CRC mismatch (pymavlink checks it with CRC_EXTRA) or a
-                            # payload it cannot unpack: the record costs only itself
-                            c["crc_mismatch"] += 1
-                            st.bad_frames += 1
-                            records -= 1
-                            last_ts = ts
-                            pos = end
-                            continue
-                        msg._timestamp = ts * 1e-6
-                        decoded += 1
-                        last_ts = ts
-                        pos = end
-                        yield ts, msg
-                        continue
-                elif msgid not in known:
-                    c["unknown_msgid"] += 1
-                last_ts = ts
-                pos = end
+                    st.records -= 1
+                    continue
+                msg._timestamp = t * 1e-6
+                decoded += 1
+                yield t, msg
         finally:
-            st.records += records
             st.decoded += decoded
             st.skipped = st.records - st.decoded - c["unknown_msgid"]
+
+
+def _first_out_of_window(ts: np.ndarray, last_ts: int | None) -> int:
+    """Index of the first record whose timestamp is more than 3 days from its predecessor's
+    (the first one against `last_ts`), or len(ts)."""
+    prev = np.empty_like(ts)
+    prev[1:] = ts[:-1]
+    prev[0] = ts[0] if last_ts is None else last_ts
+    bad = np.flatnonzero(np.abs(ts - prev) > _WINDOW_US)
+    return int(bad[0]) if len(bad) else len(ts)

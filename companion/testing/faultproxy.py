@@ -51,6 +51,8 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from companion.link.frames import SIGNATURE_LEN, header_at
+
 log = logging.getLogger("companion.testing.faultproxy")
 
 __all__ = [
@@ -180,7 +182,9 @@ class Frame:
 
 
 def split_frames(data: bytes) -> list[Frame]:
-    """Split a datagram into whole MAVLink frames and raw chunks, by header only (no CRC check).
+    """Split a datagram into whole MAVLink frames and raw chunks, by header only (no CRC check:
+    the proxy passes a damaged frame on as it is, the receiver decides), with the one splitter
+    `companion.link.frames.header_at`.
 
     A chunk that is not a whole frame (junk, truncated frame) becomes one raw `Frame` covering
     everything up to the next frame start."""
@@ -189,23 +193,8 @@ def split_frames(data: bytes) -> list[Frame]:
     i = 0
     raw_start = -1
     while i < n:
-        b = data[i]
-        frame: Frame | None = None
-        if b == 0xFD and i + 12 <= n:
-            length, incompat = data[i + 1], data[i + 2]
-            sig = 13 if incompat & 0x01 else 0
-            total = 10 + length + 2 + sig
-            if i + total <= n:
-                frame = Frame(bytes(data[i:i + total]), 2,
-                              msgid=int.from_bytes(data[i + 7:i + 10], "little"),
-                              sysid=data[i + 5], compid=data[i + 6], header_len=10,
-                              trailer_len=sig)
-        elif b == 0xFE and i + 8 <= n:
-            total = 6 + data[i + 1] + 2
-            if i + total <= n:
-                frame = Frame(bytes(data[i:i + total]), 1, msgid=data[i + 5], sysid=data[i + 3],
-                              compid=data[i + 4], header_len=6)
-        if frame is None:
+        h = header_at(data, i, n)
+        if not h:
             if raw_start < 0:
                 raw_start = i
             i += 1
@@ -213,8 +202,10 @@ def split_frames(data: bytes) -> list[Frame]:
         if raw_start >= 0:
             out.append(Frame(bytes(data[raw_start:i]), 0))
             raw_start = -1
-        out.append(frame)
-        i += len(frame.data)
+        out.append(Frame(bytes(data[i:i + h.length]), h.version, msgid=h.msgid, sysid=h.sysid,
+                         compid=h.compid, header_len=h.header_len,
+                         trailer_len=SIGNATURE_LEN if h.signed else 0))
+        i += h.length
     if raw_start >= 0:
         out.append(Frame(bytes(data[raw_start:]), 0))
     return out

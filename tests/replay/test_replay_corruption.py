@@ -150,13 +150,12 @@ def test_missing_file_exits_2(tmp_path, capsys):
 
 def test_fast_decoder_agrees_with_pymavlink():
     """The GLOBAL_POSITION_INT fast path: MAVLink 2 (incl. a trimmed payload), 1, signed."""
-    import fastcrc
-
+    from companion.link.frames import crc_ok
     from companion.replay import _FastDecoder
 
     mav2 = m.MAVLink(None, srcSystem=3, srcComponent=1)
     ref = m.MAVLink(None)
-    fast = _FastDecoder(ref, fastcrc.crc16.mcrf4xx)
+    fast = _FastDecoder(ref)
     msg = m.MAVLink_global_position_int_message(123456, -353632621, 1491652374, 584000,
                                                  100000, -150, 1200, 3, 0)  # hdg 0: trimmed
     frames = [bytes(msg.pack(mav2))]
@@ -176,10 +175,12 @@ def test_fast_decoder_agrees_with_pymavlink():
         for f in ("time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz", "hdg"):
             assert getattr(a, f) == getattr(b, f), f
         assert a.get_srcSystem() == b.get_srcSystem()
+        assert crc_ok(fr, 0)
         bad = bytearray(fr)
         bad[12] ^= 1
+        assert not crc_ok(bad, 0)  # the splitter rejects it before any decoder sees it
         with pytest.raises(ValueError):
-            fast.decode(bad)
+            fast.decode(bad[:-1])
     assert struct.calcsize("<IiiiihhhH") == 28
     others = [
         m.MAVLink_heartbeat_message(1, 3, 217, 15, 4, 3),
