@@ -1,6 +1,6 @@
 """Benchmark: `companion replay FILE --json` (whole process) vs a pymavlink recv_match loop.
 
-Run:  /tmp/venv/bin/python tests/benchmarks/bench_replay.py [--messages 1000000]
+Run:  python tests/benchmarks/bench_replay.py [--messages 1000000] [--quick]
 
 The file is a synthetic but realistic companion flight log: two vehicles (sysid 1 leader,
 2 follower) streaming GLOBAL_POSITION_INT and ATTITUDE at 20 Hz, VFR_HUD and RAW_IMU at
@@ -12,8 +12,10 @@ events file beside it holds the config (paper Case 2) and the engagement, so the
 does everything it does on a real log: track analysis of both vehicles, the open-loop re-run
 through the engagement, and the setpoint comparison.
 
+Against pymavlink's own loop (mavlink_connection + recv_match on the same file): once limited
+to the message types replay decodes (fair: both skip the others), once decoding every type.
 Each measurement is one subprocess; wall time includes interpreter start and imports; peak
-RSS is that child's ru_maxrss (os.wait4).
+RSS is that child's ru_maxrss (os.wait4); each is the best of --repeat runs, all in one run.
 """
 
 from __future__ import annotations
@@ -140,71 +142,102 @@ def generate(dirpath: Path, n: int) -> tuple[Path, dict]:
     return path, {"duration_s": duration, "engage_s": t_engage, "leave_s": t_leave}
 
 
+# pymavlink's own loop: mavlink_connection on the tlog, recv_match until the end. TYPES limits
+# it to the message types replay decodes (the fair comparison: both skip the rest), "" = all.
 BASELINE = """
 import sys
 from pymavlink import mavutil
+types = sys.argv[2].split(",") if sys.argv[2] else None
 conn = mavutil.mavlink_connection(sys.argv[1])
 n = 0
-while conn.recv_match() is not None:
+while conn.recv_match(type=types) is not None:
     n += 1
 print(n)
 """
 
 
-def _run(cmd: list[str]) -> dict:
-    """Wall time and peak RSS (MB) of one child process."""
-    t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
-    out = p.stdout.read()  # type: ignore[union-attr]
-    err = p.stderr.read()  # type: ignore[union-attr]
-    _, status, ru = os.wait4(p.pid, 0)
-    wall = time.perf_counter() - t0
-    p.returncode = os.waitstatus_to_exitcode(status)
-    return {"wall_s": wall, "rss_mb": ru.ru_maxrss / 1024.0, "rc": p.returncode,
-            "stdout": out.decode(), "stderr": err.decode()}
+def run_child(cmd: list[str]) -> dict:
+    """Wall time and peak RSS (MB, that child's ru_maxrss) of one child process."""
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        p = subprocess.Popen(cmd, stdout=out, stderr=err, cwd=ROOT)
+        _, status, ru = os.wait4(p.pid, 0)
+        wall = time.perf_counter() - t0
+        p.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        err.seek(0)
+        return {"wall_s": wall, "rss_mb": ru.ru_maxrss / 1024.0, "rc": p.returncode,
+                "stdout": out.read().decode(), "stderr": err.read().decode()}
+
+
+def best_of(cmd: list[str], repeat: int) -> dict:
+    runs = []
+    for _ in range(repeat):
+        r = run_child(cmd)
+        if r["rc"] != 0:
+            raise SystemExit(f"{cmd[:4]} failed rc={r['rc']}: {r['stderr'][-2000:]}")
+        runs.append(r)
+    best = min(runs, key=lambda r: r["wall_s"])
+    best["all_s"] = [r["wall_s"] for r in runs]
+    best["rss_mb"] = max(r["rss_mb"] for r in runs)
+    return best
+
+
+def machine() -> str:
+    import platform
+
+    import numpy
+
+    return (f"machine: {platform.node()}, {platform.system()} {platform.release()} "
+            f"{platform.machine()}, {os.cpu_count()} CPUs, load average "
+            f"{os.getloadavg()[0]:.1f}, Python {platform.python_version()} "
+            f"({platform.python_implementation()}), numpy {numpy.__version__}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--messages", type=int, default=1_000_000)
-    ap.add_argument("--repeat", type=int, default=3, help="replay runs (best is reported)")
-    ap.add_argument("--skip-baseline", action="store_true")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each (best is reported)")
+    ap.add_argument("--quick", action="store_true", help="20,000 messages, one run of each")
+    ap.add_argument("--skip-all-types", action="store_true",
+                    help="skip pymavlink decoding every type (the slowest run)")
     a = ap.parse_args()
-    n = a.messages
+    n, repeat = (20_000, 1) if a.quick else (a.messages, a.repeat)
+    from companion.replay import _DECODED
+
+    print(machine())
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         path, layout = generate(Path(d), n)
         print(f"generated {n:,} messages ({os.path.getsize(path) / 1e6:.1f} MB, "
               f"{layout['duration_s']:.0f} s of flight, engaged at {layout['engage_s']} s) "
-              f"in {time.perf_counter() - t0:.1f} s")
-        runs = []
-        for _ in range(a.repeat):
-            r = _run([sys.executable, "-m", "companion", "replay", str(path), "--json"])
-            if r["rc"] != 0:
-                raise SystemExit(f"replay failed rc={r['rc']}: {r['stderr']}")
-            runs.append(r)
-        ours = min(runs, key=lambda r: r["wall_s"])
+              f"in {time.perf_counter() - t0:.1f} s; best of {repeat} runs each")
+        ours = best_of([sys.executable, "-m", "companion", "replay", str(path), "--json"],
+                       repeat)
         res = json.loads(ours["stdout"])
-        o_rate = res["messages"] / ours["wall_s"]
-        rows = [("companion replay --json", ours["wall_s"], o_rate, max(r["rss_mb"] for r in runs))]
-        if not a.skip_baseline:
-            b = _run([sys.executable, "-c", BASELINE, str(path)])
-            if b["rc"] != 0:
-                raise SystemExit(f"baseline failed: {b['stderr']}")
-            rows.append(("pymavlink recv_match loop", b["wall_s"],
-                         int(b["stdout"].split()[-1]) / b["wall_s"], b["rss_mb"]))
-        print(f"{'':28} {'wall s':>8} {'msgs/s':>12} {'peak RSS MB':>12}")
-        for name, w, rate, rss in rows:
-            print(f"{name:28} {w:8.2f} {rate:12,.0f} {rss:12.1f}")
-        if len(rows) == 2:
-            print(f"ratio: {rows[0][2] / rows[1][2]:.1f}x")
+        same = best_of([sys.executable, "-c", BASELINE, str(path), ",".join(_DECODED)], repeat)
+        rows = [("companion replay --json", ours, n),
+                (f"recv_match, replay's {len(_DECODED)} types", same, int(same["stdout"]))]
+        if not a.skip_all_types:
+            every = best_of([sys.executable, "-c", BASELINE, str(path), ""], repeat)
+            rows.append(("recv_match, every type", every, int(every["stdout"])))
+        rate = {name: n / r["wall_s"] for name, r, _ in rows}
+        print(f"{'benchmark':34} {'wall s':>7} {'msgs/s':>10} {'RSS MB':>7} {'yielded':>9}  runs")
+        for name, r, got in rows:
+            print(f"{name:34} {r['wall_s']:7.2f} {rate[name]:10,.0f} {r['rss_mb']:7.1f} "
+                  f"{got:9,}  " + ", ".join(f"{w:.2f}" for w in r["all_s"]))
+        o = rate[rows[0][0]]
+        print(f"ratio vs recv_match of the same types: {o / rate[rows[1][0]]:.2f}x")
+        if len(rows) == 3:
+            print(f"ratio vs recv_match of every type: {o / rate[rows[2][0]]:.2f}x")
         print(f"replay: {res['messages']:,} messages, leader {res['leader_samples']:,} / "
               f"follower {res['follower_samples']:,} samples, setpoints recorded "
               f"{res['setpoints_recorded']} computed {res['setpoints_computed']}, "
-              f"bad frames {res['bad_frames']}, all runs "
-              + ", ".join(f"{r['wall_s']:.2f}" for r in runs) + " s")
-        print(f"target: >= 400,000 msgs/s and <= 200 MB: "
-              f"{'MET' if o_rate >= 400_000 and rows[0][3] <= 200 else 'NOT MET'}")
+              f"bad frames {res['bad_frames']}")
+        met = o >= 600_000 and ours["rss_mb"] <= 200
+        print(f"target (1M messages): >= 600,000 msgs/s whole process and <= 200 MB peak RSS: "
+              f"{'MET' if met else 'NOT MET'}" + (" (--quick: not a measurement)" if a.quick
+                                                  else ""))
 
 
 if __name__ == "__main__":

@@ -1,11 +1,13 @@
 """Benchmark: companion.link.tlog.TlogReader vs pymavlink recv_match on a 1M-message tlog.
 
-Run:  /tmp/venv/bin/python tests/benchmarks/bench_tlog.py [--messages 1000000]
+Run:  python tests/benchmarks/bench_tlog.py [--messages 1000000] [--quick]
 
 Each reader runs in its own subprocess so the figures are whole-process (interpreter
 start, imports, reading, decoding) and peak RSS is not shared.  The "analysis" decodes
 GLOBAL_POSITION_INT + HEARTBEAT (2 of the 10 message types in the file, 20% of the
-records), the typical replay of leader/follower tracks; "all" decodes every record.
+records), the typical replay of leader/follower tracks; "all" decodes every record. Both
+readers are limited to the same types (recv_match(type=...)); each figure is the best of
+--repeat runs, all in one run. TlogReader checks the CRC of every frame in both modes.
 """
 
 from __future__ import annotations
@@ -15,7 +17,6 @@ import json
 import os
 import resource
 import struct
-import subprocess
 import sys
 import tempfile
 import time
@@ -88,21 +89,11 @@ def _child(kind: str, path: str, mode: str) -> None:
     print(json.dumps({"yielded": n, "records": records, "loop_s": dt, "rss_mb": rss_mb}))
 
 
-def _run(kind: str, path: Path, mode: str) -> dict[str, float]:
-    t0 = time.perf_counter()
-    out = subprocess.run(
-        [sys.executable, __file__, "--child", kind, str(path), mode],
-        check=True, capture_output=True, text=True, timeout=1800,
-    )
-    wall = time.perf_counter() - t0
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    res["wall_s"] = wall
-    return res
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--messages", type=int, default=1_000_000)
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each (best is reported)")
+    ap.add_argument("--quick", action="store_true", help="20,000 messages, one run of each")
     ap.add_argument("--child", nargs=3, metavar=("KIND", "PATH", "MODE"))
     ap.add_argument("--skip-pymavlink-all", action="store_true",
                     help="skip the (slow) pymavlink decode-everything run")
@@ -110,31 +101,39 @@ def main() -> None:
     if a.child:
         _child(*a.child)
         return
-    n = a.messages
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bench_replay import best_of, machine
+
+    n, repeat = (20_000, 1) if a.quick else (a.messages, a.repeat)
+    print(machine())
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "bench.tlog"
         t0 = time.perf_counter()
         generate(path, n)
         print(f"generated {n:,} messages, {os.path.getsize(path) / 1e6:.1f} MB "
-              f"in {time.perf_counter() - t0:.1f} s")
+              f"in {time.perf_counter() - t0:.1f} s; best of {repeat} runs each, whole process")
+        print(f"{'benchmark':40} {'wall s':>7} {'msgs/s':>10} {'RSS MB':>7} {'yielded':>9}  "
+              "ratio")
         for mode in ("analysis", "all"):
-            ours = _run("ours", path, mode)
-            if mode == "all" and a.skip_pymavlink_all:
-                theirs = None
-            else:
-                theirs = _run("pymavlink", path, mode)
+            cmd = [sys.executable, __file__, "--child"]
+            ours = best_of(cmd + ["ours", str(path), mode], repeat)
+            theirs = None
+            if not (mode == "all" and a.skip_pymavlink_all):
+                theirs = best_of(cmd + ["pymavlink", str(path), mode], repeat)
             o_rate = n / ours["wall_s"]
-            print(f"[{mode}] TlogReader : {o_rate:>10,.0f} msgs/s whole process "
-                  f"({ours['wall_s']:.2f} s, yielded {ours['yielded']:,}), "
-                  f"peak RSS {ours['rss_mb']:.0f} MB")
+            got = json.loads(ours["stdout"])["yielded"]
+            ratio = ""
             if theirs is not None:
-                t_rate = n / theirs["wall_s"]
-                print(f"[{mode}] recv_match : {t_rate:>10,.0f} msgs/s whole process "
-                      f"({theirs['wall_s']:.2f} s, yielded {theirs['yielded']:,}), "
-                      f"peak RSS {theirs['rss_mb']:.0f} MB")
-                print(f"[{mode}] ratio      : {o_rate / t_rate:.1f}x")
-                if theirs["yielded"] != ours["yielded"]:
-                    print(f"[{mode}] WARNING yielded counts differ")
+                t_got = json.loads(theirs["stdout"])["yielded"]
+                ratio = f"{o_rate / (n / theirs['wall_s']):.2f}x"
+                if t_got != got:
+                    ratio += f" (WARNING: recv_match yielded {t_got:,})"
+            label = "GLOBAL_POSITION_INT+HEARTBEAT" if mode == "analysis" else "every type"
+            print(f"{'TlogReader, ' + label:40} {ours['wall_s']:7.2f} {o_rate:10,.0f} "
+                  f"{ours['rss_mb']:7.1f} {got:9,}  {ratio}")
+            if theirs is not None:
+                print(f"{'recv_match, ' + label:40} {theirs['wall_s']:7.2f} "
+                      f"{n / theirs['wall_s']:10,.0f} {theirs['rss_mb']:7.1f} {t_got:9,}")
 
 
 if __name__ == "__main__":
