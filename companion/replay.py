@@ -36,14 +36,40 @@ the engagement time not inside the log; 1 anything else.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
+import stat
 import sys
+import time
+import tomllib
+from array import array
+from collections import deque
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from .config import Config, ConfigError, from_dict, load
+from .engagement import (
+    ACTIVE,
+    Engagement,
+    FollowerMode,
+    Setpoint,
+    State,
+    Stop,
+    Transition,
+    settings_from_config,
+)
+from .geo import LocalFrame
+from .link._mav import mavlink2, mavutil
 from .link.frames import IFLAG_SIGNED, SIGNATURE_LEN, V1_HEADER, V2_HEADER, V2_MAGIC
-from .link.tlog import NotATlogError, TlogReader
+from .link.recorder import events_path_for
+from .link.telemetry import TelemetryDecoder, VehicleStatus, mode_name
+from .link.tlog import NotATlogError, TlogReader, message_ids
+from .outputs import PlaneCommands
+from .pipeline import Pipeline
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_UNMET = 0, 1, 2, 3
 
@@ -141,8 +167,6 @@ def _check_live_url(url: str) -> None:
         if not parts[2].isdigit() or not 0 <= int(parts[2]) <= 65535:
             raise ReplayError(EXIT_USAGE, f"--live {url}: the port must be 0..65535; {allowed}")
         return
-    import stat
-
     dev = url.split(",")[0]  # pymavlink's DEVICE,BAUD
     try:
         is_char = stat.S_ISCHR(Path(dev).stat().st_mode)
@@ -247,8 +271,7 @@ class _FastDecoder:
     is accepted unverified, as by pymavlink without a key."""
 
     def __init__(self, mav: Any) -> None:
-        from .link._mav import mavlink2 as m
-
+        m = mavlink2
         self._generic = mav.decode
         self._types: dict[int, tuple[Any, int, type]] = {}
         gpi = m.MAVLink_global_position_int_message
@@ -300,8 +323,6 @@ def _open_reader(path: Path, msg_ids: Any, fast: bool) -> Any:
 
 
 def _read_events(tlog: Path) -> tuple[Path, list[dict[str, Any]]]:
-    from .link.recorder import events_path_for
-
     p = events_path_for(tlog)
     events: list[dict[str, Any]] = []
     if not p.exists():
@@ -320,16 +341,12 @@ def _read_events(tlog: Path) -> tuple[Path, list[dict[str, Any]]]:
     return p, events
 
 
-def _resolve_config(args, events: list[dict[str, Any]]) -> tuple[Any, str | None]:
+def _resolve_config(args, events: list[dict[str, Any]]) -> tuple[Config | None, str | None]:
     """(Config or None, where it came from)."""
-    from .config import ConfigError, from_dict, load
-
     if args.config:
         return load(args.config), "argument"
     for ev in events:
         if ev.get("kind") == "start" and isinstance(ev.get("config_text"), str):
-            import tomllib
-
             src = f"recorded config ({ev.get('config') or 'events'})"
             try:
                 raw = tomllib.loads(ev["config_text"])
@@ -339,28 +356,118 @@ def _resolve_config(args, events: list[dict[str, Any]]) -> tuple[Any, str | None
     return None, None
 
 
-def settings_for(cfg: Any) -> Any:
+def settings_for(cfg: Config) -> Any:
     """EngagementSettings from a Config, exactly as the live service builds them."""
-    from .engagement import settings_from_config
-
     return settings_from_config(cfg)
 
 
-# ---------------------------------------------------------------------------- scan
+# --------------------------------------------------------------------- stage values
+
+
+@dataclass(frozen=True)
+class ScanPlan:
+    """What the scan needs to know before reading the file (from arguments and events)."""
+
+    cfg: Config | None
+    leader: int | None
+    follower: int | None
+    trigger_us: int | None = None  # start the re-run at this record time (absolute us)
+    start_offset_us: int | None = None  # --start: microseconds after the first record
+    trigger_on_setpoint: bool = False  # start the re-run at the first recorded setpoint
+    stops: tuple[tuple[int, float, str], ...] = ()  # (record us, core time, reason)
+    companion_sysid: int | None = None
+    engagement_source: str | None = None
+
+
+@dataclass(frozen=True)
+class Rerun:
+    """What the open-loop re-run produced (the engagement core's own values, kept as is)."""
+
+    leader: int
+    follower: int
+    output: str
+    state: State
+    summary: dict[str, Any]  # Engagement.summary(), the live service's summary keys
+    engaged: Any  # the core's engaged plan (plan, path, frame, t0, arrival) or None
+    frame: LocalFrame | None
+    transitions: tuple[dict[str, Any], ...]
+    engage_ts: int | None
+    setpoints: np.ndarray  # (n, 11): SETPOINT_COLUMNS
+    plane_cmds: tuple[tuple[str, float, float], ...]  # (kind, value sent, time)
+
+
+# what each re-run setpoint row holds, in order
+SETPOINT_COLUMNS = ("time", "v_north", "v_east", "v_down", "course_deg", "ground_speed",
+                    "airspeed", "altitude", "along_track_error", "cross_track_error",
+                    "closing_distance")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Scan:
+    """Everything the one pass over the file collected."""
+
+    tracks: dict[int, Any]  # sysid -> array('q') of TRACK_FIELDS
+    first_fix: dict[int, Any]  # sysid -> first accepted PositionSample
+    unix_offset: dict[int, float]  # sysid -> UNIX - boot time (SYSTEM_TIME)
+    guided: frozenset[int]
+    heartbeat_sysids: frozenset[int]
+    autopilot_sysids: frozenset[int]
+    companion: frozenset[tuple[int, int]]
+    sp_targets: dict[int, int]  # setpoints of the re-run's companion, by target system
+    # setpoints of a companion component under another sysid than the one re-run (for the
+    # sysid warning: swapped --leader-sysid/--follower-sysid filter the log's own)
+    other_sp_targets: dict[int, int]
+    first_ts: int | None
+    last_ts: int | None
+    decoded: int
+    rec_vel: np.ndarray  # (n, 5): ts, time_boot_ms, vx, vy, vz of the recorded setpoints
+    rec_plane: tuple[tuple[str, float, int], ...]  # (kind, value, ts)
+    rerun: Rerun | None
+    sysid_source: str | None
+    detected_at_start: tuple[int, int] | None
+    stats: Any  # TlogStats
+    start_ts: int | None
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """The leader's and follower's positions on the follower's timeline, local NED."""
+
+    follower: np.ndarray  # (n, NF) int64, filtered and in time order
+    frame: LocalFrame
+    time_alignment: str | None
+    rows: dict[str, np.ndarray]  # the CSV columns so far, one row per follower fix
+
+
+@dataclass(frozen=True)
+class EngagementAnalysis:
+    """The engagement as the tracks show it, in its own frame (paper Figure 2)."""
+
+    start_time: float
+    arrival_from_tracks: float | None
+    max_path_deviation: float | None
+    position_tolerance: float
+    rows: dict[str, np.ndarray]  # t_engagement_s, x, y, leader_x/y, slot, path, distance
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Recorded vs re-run setpoints."""
+
+    recorded: int
+    computed: int = 0
+    ticks: int | None = None
+    fields: tuple[tuple[str, Any], ...] = ()  # matched/unmatched counts, differences
+    rows: tuple[tuple[str, np.ndarray], ...] = ()  # computed_* and recorded_* columns
+
+
+# ------------------------------------------------------------------------- re-run
 
 
 class _Rerun:
     """The live service's receive path (decoder -> pipeline -> core -> output profile)."""
 
-    def __init__(self, cfg: Any, leader: int, follower: int, synthetic_mode: bool) -> None:
-        from array import array
-
-        from .engagement import ACTIVE, Engagement, Setpoint, State, Stop, Transition
-        from .link.telemetry import TelemetryDecoder, VehicleStatus
-        from .outputs import PlaneCommands
-        from .pipeline import Pipeline
-
-        self.cfg = cfg
+    def __init__(self, cfg: Config, leader: int, follower: int, synthetic_mode: bool) -> None:
         self.core = Engagement(cfg.scenario, settings_for(cfg))
         self.pipeline = Pipeline(self.core, leader, follower)
         self.decoder = TelemetryDecoder()
@@ -368,12 +475,8 @@ class _Rerun:
         self.synthetic_mode = synthetic_mode
         self.output = cfg.mavlink.output
         self.plane = PlaneCommands()
-        self._ACTIVE, self._Setpoint, self._Transition = ACTIVE, Setpoint, Transition
-        self._State, self._Stop, self._VehicleStatus = State, Stop, VehicleStatus
-        # time, v_north, v_east, v_down, course, ground_speed, airspeed, altitude,
-        # along_track_error, cross_track_error, closing_distance
-        self.setpoints = array("d")
-        self.plane_cmds: list[tuple[str, float, float]] = []  # (kind, value sent, time)
+        self.setpoints = array("d")  # SETPOINT_COLUMNS, flat
+        self.plane_cmds: list[tuple[str, float, float]] = []
         self.transitions: list[dict[str, Any]] = []
         self.engage_ts: int | None = None
         self.fed = 0
@@ -384,11 +487,7 @@ class _Rerun:
         v = self.decoder.decode(msg, ts / 1e6)
         if v is None:
             return
-        if (
-            self.synthetic_mode
-            and isinstance(v, self._VehicleStatus)
-            and v.sysid == self.follower
-        ):
+        if self.synthetic_mode and isinstance(v, VehicleStatus) and v.sysid == self.follower:
             return  # --start: the engagement is ours, not the recorded mode's
         self.fed += 1
         self.now_ts = ts
@@ -397,19 +496,19 @@ class _Rerun:
     def handle(self, outputs: list[Any]) -> None:
         st = self.core.state
         for out in outputs:
-            if isinstance(out, self._Transition):
+            if isinstance(out, Transition):
                 self.transitions.append(
                     {"old": out.old.value, "new": out.new.value, "time": out.time,
                      "reason": out.reason}  # fmt: skip
                 )
-                if out.new is self._State.ENGAGING and self.engage_ts is None:
+                if out.new is State.ENGAGING and self.engage_ts is None:
                     self.engage_ts = self.now_ts
-                if out.new in (self._State.ENDED, self._State.FAILSAFE):
+                if out.new in (State.ENDED, State.FAILSAFE):
                     self.done = True
-            elif isinstance(out, self._Setpoint) and st in self._ACTIVE:
+            elif isinstance(out, Setpoint) and st in ACTIVE:
                 self._sent(out)
 
-    def _sent(self, sp: Any) -> None:
+    def _sent(self, sp: Setpoint) -> None:
         self.setpoints.extend((sp.time, sp.v_north, sp.v_east, sp.v_down, sp.course_deg,
                                sp.ground_speed, sp.airspeed, sp.altitude, sp.along_track_error,
                                sp.cross_track_error, sp.closing_distance))  # fmt: skip
@@ -422,46 +521,66 @@ class _Rerun:
                 self.plane_cmds.append((pc.kind, value, pc.time))
 
     def mode(self, ts: int, mode: str) -> None:
-        from .engagement import FollowerMode
-
         self.now_ts = ts
         now = self.pipeline.clock.now(ts / 1e6)
         self.handle(self.core.handle(FollowerMode(now, mode, True)))
 
     def stop(self, time: float, reason: str) -> None:
-        if self.core.state not in (self._State.ENDED, self._State.FAILSAFE):
-            self.handle(self.core.handle(self._Stop(time, reason)))
+        if self.core.state not in (State.ENDED, State.FAILSAFE):
+            self.handle(self.core.handle(Stop(time, reason)))
+
+    def warm_up(self, ring: Any, hist: dict, first_fix: Any, stops: list) -> None:
+        """Feed the tail of the ring holding >= WARMUP_FIXES fixes of each vehicle, after the
+        latest mode, wind and SYSTEM_TIME older than that tail, in file order."""
+        p = self.pipeline
+        p.frame = LocalFrame(first_fix.lat, first_fix.lon, first_fix.alt_msl)
+        p.first_time = first_fix.time_boot_s
+        items = list(ring)
+        lead = fol = 0
+        start = 0
+        for i in range(len(items) - 1, -1, -1):
+            m = items[i][2]
+            if m.__class__ is _Gpi:
+                s = m._src
+                if s == self.leader:
+                    lead += 1
+                elif s == self.follower:
+                    fol += 1
+                if lead >= WARMUP_FIXES and fol >= WARMUP_FIXES:
+                    start = i
+                    break
+        start_n = items[start][0] if items else -1
+        feed = items[start:]
+        for h in hist.values():
+            older = [e for e in h if e[0] < start_n]
+            if older:
+                feed.append(older[-1])
+            feed += [e for e in h if e[0] >= start_n]
+        feed.sort(key=lambda e: e[0])
+        for _, ts, m in feed:
+            while stops and ts > stops[0][0]:
+                _, t_stop, why = stops.pop(0)
+                self.stop(t_stop, why)
+            self.feed(ts, m)
+
+    def result(self) -> Rerun:
+        return Rerun(
+            leader=self.leader, follower=self.follower, output=self.output,
+            state=self.core.state, summary=self.core.summary(), engaged=self.core.engaged,
+            frame=self.pipeline.frame, transitions=tuple(self.transitions),
+            engage_ts=self.engage_ts,
+            setpoints=np.frombuffer(self.setpoints, dtype=np.float64).reshape(
+                -1, len(SETPOINT_COLUMNS)),
+            plane_cmds=tuple(self.plane_cmds),
+        )  # fmt: skip
 
 
-class _Scan:
-    """Everything one pass over the file collects."""
-
-    def __init__(self) -> None:
-        self.tracks: dict[int, Any] = {}  # sysid -> array('q') of TRACK_FIELDS
-        self.first_fix: dict[int, Any] = {}  # sysid -> first accepted PositionSample
-        self.unix_offset: dict[int, float] = {}  # sysid -> UNIX - boot time (SYSTEM_TIME)
-        self.guided: set[int] = set()
-        self.heartbeat_sysids: set[int] = set()
-        self.autopilot_sysids: set[int] = set()
-        self.companion: set[tuple[int, int]] = set()
-        self.sp_targets: dict[int, int] = {}
-        # setpoints of a companion component under another sysid than the one re-run (for
-        # the sysid warning: swapped --leader-sysid/--follower-sysid filter the log's own)
-        self.other_sp_targets: dict[int, int] = {}
-        self.first_ts: int | None = None
-        self.last_ts: int | None = None
-        self.decoded = 0
-        self.rec_vel: Any = None  # array('d'): ts, time_boot_ms, vx, vy, vz
-        self.rec_plane: list[tuple[str, float, int]] = []  # (kind, value, ts)
-        self.rerun: _Rerun | None = None
-        self.sysid_source: str | None = None
-        self.detected_at_start: tuple[int, int] | None = None
-        self.stats: Any = None
-        self.start_ts: int | None = None
+# ---------------------------------------------------------------------------- scan
 
 
-def _detect(scan: _Scan, leader: int | None, follower: int | None) -> tuple[int, int]:
-    """(leader, follower) from what the log shows, or ReplayError(3)."""
+def _detect(scan: Any, leader: int | None, follower: int | None) -> tuple[int, int]:
+    """(leader, follower) from what the log shows (a Scan or the scanner so far), or
+    ReplayError(3)."""
     vehicles = sorted(s for s in scan.tracks if s != GCS_SYSID)
     if leader is not None and follower is not None:
         return leader, follower
@@ -491,237 +610,241 @@ def _detect(scan: _Scan, leader: int | None, follower: int | None) -> tuple[int,
     return leader, follower
 
 
-def _scan(path: Path, plan: dict[str, Any], progress: Any) -> _Scan:
-    """The one pass. `plan`: cfg, leader, follower, trigger_us (absolute or None),
-    start_offset_us (--start), trigger_on_setpoint, stops [(t_us, time, reason)],
-    companion_sysid."""
-    from array import array
-    from collections import deque
-
-    from .link.telemetry import TelemetryDecoder
-    from .link.tlog import message_ids
-
-    ids = message_ids(_DECODED)
-    sc = _Scan()
-    sc.rec_vel = array("d")
-    cfg = plan["cfg"]
-    leader, follower = plan["leader"], plan["follower"]
-    csys = plan["companion_sysid"]
-    trigger_us = plan["trigger_us"]
-    trigger_at = None if trigger_us is None else trigger_us - ENGAGE_MARGIN_US
-    start_off = plan["start_offset_us"]
-    on_setpoint = plan["trigger_on_setpoint"]
-    stops = list(plan["stops"])
-    ring: deque = deque(maxlen=RING_SIZE)
-    hist: dict[tuple[int, str], deque] = {}  # HEARTBEAT/SYSTEM_TIME/WIND, kept apart
-    tracks = sc.tracks
-    first_dec: dict[int, Any] = {}
-    first_fix = sc.first_fix
-    Gpi = _Gpi  # noqa: N806
-    rerun: _Rerun | None = None
-    feeding = False
-    finished = cfg is None  # nothing to re-run without a config
-    pending_mode_us: int | None = None
-    n = 0
-    first_ts = last_ts = None
-    ring_from = -1  # GLOBAL_POSITION_INTs older than this are not kept for the warm-up
-    tried: tuple[int, int, int] | None = None  # what the last failed sysid detection saw
-    own_comp = COMPANION_COMPID
-    tick = 1 << 15
-    mask = tick - 1
-    reader = _open_reader(path, ids, fast=True)
-    try:
-        for ts, msg in reader:
-            n += 1
-            if progress is not None and not n & mask:
-                progress.update(tick)
-            if first_ts is None:
-                first_ts = sc.first_ts = ts
-                if start_off is not None:
-                    trigger_at = pending_mode_us = ts + start_off
-                if trigger_at is not None:
-                    ring_from = trigger_at - RING_WINDOW_US
-            last_ts = ts
-            if msg.__class__ is Gpi and msg._comp != own_comp:
-                # the hot path: a quarter of a typical log
-                src = msg._src
-                tr = tracks.get(src)
-                if tr is None:
-                    tr = tracks[src] = array("q")
-                tr.append(ts)
-                tr.extend(msg._t)
-                if src not in first_fix:
-                    d = first_dec.get(src) or first_dec.setdefault(src, TelemetryDecoder())
-                    v = d.decode(msg, ts / 1e6)
-                    if v is not None:
-                        first_fix[src] = v
-                if finished:
-                    continue
-                if not feeding:
-                    if trigger_at is None or ts < trigger_at:
-                        if ts >= ring_from:
-                            ring.append((n, ts, msg))
-                        continue
-                typ, comp = "GLOBAL_POSITION_INT", msg._comp
-            else:
-                typ = msg.get_type()
-                src = msg.get_srcSystem()
-                comp = msg.get_srcComponent()
-            if typ == "GLOBAL_POSITION_INT":
-                pass
-            elif comp == COMPANION_COMPID and (csys is None or src == csys):
-                sc.companion.add((src, comp))
-                if typ == "SET_POSITION_TARGET_LOCAL_NED":
-                    sc.rec_vel.extend((ts, msg.time_boot_ms, msg.vx, msg.vy, msg.vz))
-                    sc.sp_targets[msg.target_system] = sc.sp_targets.get(msg.target_system, 0) + 1
-                elif typ == "COMMAND_INT" and msg.command in PLANE_KIND:
-                    kind = PLANE_KIND[msg.command]
-                    sc.rec_plane.append((kind, msg.z if kind == "altitude" else msg.param2, ts))
-                    sc.sp_targets[msg.target_system] = sc.sp_targets.get(msg.target_system, 0) + 1
-                else:
-                    continue
-                if on_setpoint and not feeding and not finished:
-                    trigger_at = ts  # engage now: the ring holds the message that caused it
-                    on_setpoint = False
-                else:
-                    continue
-            elif comp == COMPANION_COMPID and typ in ("SET_POSITION_TARGET_LOCAL_NED",
-                                                      "COMMAND_INT"):  # fmt: skip
-                t_ = msg.target_system
-                sc.other_sp_targets[t_] = sc.other_sp_targets.get(t_, 0) + 1
-            elif typ == "SYSTEM_TIME":
-                if msg.time_unix_usec > 0 and src not in sc.unix_offset:
-                    sc.unix_offset[src] = msg.time_unix_usec / 1e6 - msg.time_boot_ms / 1000.0
-            elif typ == "HEARTBEAT":
-                sc.heartbeat_sysids.add(src)
-                if comp == 1 and msg.autopilot != 8:  # MAV_AUTOPILOT_INVALID
-                    sc.autopilot_sysids.add(src)
-                    if src not in sc.guided and _is_guided(msg):
-                        sc.guided.add(src)
-            if finished:
-                continue
-            if not feeding and trigger_at is not None and ts >= trigger_at:
-                if leader is None or follower is None:
-                    m_ = cfg.mavlink
-                    if (leader is None and follower is None and m_.leader_sysid in tracks
-                            and m_.follower_sysid in tracks):  # fmt: skip
-                        leader, follower = m_.leader_sysid, m_.follower_sysid
-                        sc.sysid_source = "config"
-                    elif (seen := (len(tracks), len(sc.sp_targets), len(sc.guided))) != tried:
-                        # The engagement may start before the log has shown enough (at the
-                        # first record, no track at all): try again whenever it shows more;
-                        # never resolved, the end of the log decides (and names the systems).
-                        tried = seen
-                        try:
-                            found = _detect(sc, leader, follower)
-                        except ReplayError:
-                            found = None
-                        if found is not None:
-                            sc.detected_at_start = found
-                            leader, follower = found
-                            sc.sysid_source = "detected"
-            if (
-                not feeding
-                and trigger_at is not None
-                and ts >= trigger_at
-                and follower is not None
-                and leader is not None
-                and follower in sc.first_fix  # nothing happens before the origin fix
-            ):
-                rerun = _Rerun(cfg, leader, follower, synthetic_mode=start_off is not None)
-                _warm_up(rerun, ring, hist, sc.first_fix[follower], stops)
-                ring.clear()
-                hist.clear()
-                sc.start_ts = ts
-                feeding = True
-            if feeding:
-                while stops and ts > stops[0][0]:
-                    _, t_stop, why = stops.pop(0)
-                    rerun.stop(t_stop, why)
-                if pending_mode_us is not None and ts >= pending_mode_us:
-                    rerun.mode(pending_mode_us, "GUIDED")
-                    pending_mode_us = None
-                if comp != COMPANION_COMPID or (csys is not None and src != csys):
-                    rerun.feed(ts, msg)
-                if rerun.done:
-                    finished = True
-                    feeding = False
-                continue
-            if typ in _STATEFUL:
-                h = hist.get((src, typ))
-                if h is None:
-                    h = hist[(src, typ)] = deque(maxlen=RING_SIZE // 8)
-                h.append((n, ts, msg))
-            else:
-                ring.append((n, ts, msg))
-        if feeding and pending_mode_us is not None:
-            rerun.mode(pending_mode_us, "GUIDED")
-    finally:
-        sc.last_ts = last_ts
-        sc.stats = reader.stats
-        reader.close()
-        if progress is not None:
-            progress.update(n % tick)
-    sc.decoded = n
-    sc.rerun = rerun
-    return sc
-
-
 _DECODED = ("GLOBAL_POSITION_INT", "HEARTBEAT", "SYSTEM_TIME", "WIND", "FOLLOW_TARGET",
             "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_INT")  # fmt: skip
 _STATEFUL = ("HEARTBEAT", "SYSTEM_TIME", "WIND")  # the core/clock keep only their latest
+_SETPOINT_TYPES = ("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_INT")
+
+
+class _Scanner:
+    """The one pass over the file, in three phases per message: collect (tracks, the
+    companion's own setpoints, modes, clocks), before the re-run keep the recent history for
+    its warm-up, once it starts feed the re-run until the core has ENDED."""
+
+    def __init__(self, plan: ScanPlan) -> None:
+        self.plan = plan
+        self.cfg = plan.cfg
+        self.leader, self.follower = plan.leader, plan.follower
+        self.trigger_at = None if plan.trigger_us is None else plan.trigger_us - ENGAGE_MARGIN_US
+        self.on_setpoint = plan.trigger_on_setpoint
+        self.stops = list(plan.stops)
+        self.pending_mode_us: int | None = None
+        self.ring: deque = deque(maxlen=RING_SIZE)
+        self.hist: dict[tuple[int, str], deque] = {}  # HEARTBEAT/SYSTEM_TIME/WIND, apart
+        self.ring_from = -1  # GLOBAL_POSITION_INTs older than this are not kept for warm-up
+        self.tried: tuple[int, int, int] | None = None  # what the last failed detection saw
+        self.rerun: _Rerun | None = None
+        self.feeding = False
+        self.finished = plan.cfg is None  # nothing to re-run without a config
+        # what is collected
+        self.tracks: dict[int, Any] = {}
+        self.first_fix: dict[int, Any] = {}
+        self.first_dec: dict[int, TelemetryDecoder] = {}
+        self.unix_offset: dict[int, float] = {}
+        self.guided: set[int] = set()
+        self.heartbeat_sysids: set[int] = set()
+        self.autopilot_sysids: set[int] = set()
+        self.companion: set[tuple[int, int]] = set()
+        self.sp_targets: dict[int, int] = {}
+        self.other_sp_targets: dict[int, int] = {}
+        self.rec_vel = array("d")
+        self.rec_plane: list[tuple[str, float, int]] = []
+        self.sysid_source: str | None = None
+        self.detected_at_start: tuple[int, int] | None = None
+        self.first_ts: int | None = None
+        self.start_ts: int | None = None
+
+    def run(self, path: Path, progress: Any) -> Scan:
+        reader = _open_reader(path, message_ids(_DECODED), fast=True)
+        n = 0
+        last_ts = None
+        tick = 1 << 15
+        mask = tick - 1
+        own_comp = COMPANION_COMPID
+        csys = self.plan.companion_sysid
+        tracks, first_fix = self.tracks, self.first_fix
+        gpi_class = _Gpi
+        try:
+            for ts, msg in reader:
+                n += 1
+                if progress is not None and not n & mask:
+                    progress.update(tick)
+                if self.first_ts is None:
+                    self._first_record(ts)
+                last_ts = ts
+                if msg.__class__ is gpi_class and msg._comp != own_comp:
+                    # the hot path: a quarter of a typical log
+                    src = msg._src
+                    tr = tracks.get(src)
+                    if tr is None:
+                        tr = tracks[src] = array("q")
+                    tr.append(ts)
+                    tr.extend(msg._t)
+                    if src not in first_fix:
+                        self._first_fix(src, ts, msg)
+                    if self.finished:
+                        continue
+                    if not self.feeding and (self.trigger_at is None or ts < self.trigger_at):
+                        if ts >= self.ring_from:
+                            self.ring.append((n, ts, msg))
+                        continue
+                    typ, comp = "GLOBAL_POSITION_INT", msg._comp
+                else:
+                    typ, src, comp = msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent()
+                    if typ == "GLOBAL_POSITION_INT":
+                        pass
+                    elif comp == own_comp and (csys is None or src == csys):
+                        if not self._own_setpoint(ts, typ, msg):
+                            continue
+                    else:
+                        self._collect(typ, src, comp, msg)
+                if self.finished:
+                    continue
+                if not self.feeding and self.trigger_at is not None and ts >= self.trigger_at:
+                    self._try_start(ts)
+                if self.feeding:
+                    self._feed(ts, msg, src, comp, csys)
+                elif typ in _STATEFUL:
+                    h = self.hist.get((src, typ))
+                    if h is None:
+                        h = self.hist[(src, typ)] = deque(maxlen=RING_SIZE // 8)
+                    h.append((n, ts, msg))
+                else:
+                    self.ring.append((n, ts, msg))
+            if self.feeding and self.pending_mode_us is not None:
+                self.rerun.mode(self.pending_mode_us, "GUIDED")
+        finally:
+            reader.close()
+            if progress is not None:
+                progress.update(n % tick)
+        return self._result(reader.stats, n, last_ts)
+
+    # --- phases ------------------------------------------------------------------
+    def _first_record(self, ts: int) -> None:
+        self.first_ts = ts
+        if self.plan.start_offset_us is not None:
+            self.trigger_at = self.pending_mode_us = ts + self.plan.start_offset_us
+        if self.trigger_at is not None:
+            self.ring_from = self.trigger_at - RING_WINDOW_US
+
+    def _first_fix(self, src: int, ts: int, msg: Any) -> None:
+        d = self.first_dec.get(src) or self.first_dec.setdefault(src, TelemetryDecoder())
+        v = d.decode(msg, ts / 1e6)
+        if v is not None:
+            self.first_fix[src] = v
+
+    def _own_setpoint(self, ts: int, typ: str, msg: Any) -> bool:
+        """A frame the companion sent: record it if it is a setpoint; True if it is the one
+        that starts the re-run (the engagement known from the first recorded setpoint)."""
+        self.companion.add((msg.get_srcSystem(), COMPANION_COMPID))
+        if typ == "SET_POSITION_TARGET_LOCAL_NED":
+            self.rec_vel.extend((ts, msg.time_boot_ms, msg.vx, msg.vy, msg.vz))
+        elif typ == "COMMAND_INT" and msg.command in PLANE_KIND:
+            kind = PLANE_KIND[msg.command]
+            self.rec_plane.append((kind, msg.z if kind == "altitude" else msg.param2, ts))
+        else:
+            return False
+        self.sp_targets[msg.target_system] = self.sp_targets.get(msg.target_system, 0) + 1
+        if self.on_setpoint and not self.feeding and not self.finished:
+            self.trigger_at = ts  # engage now: the ring holds the message that caused it
+            self.on_setpoint = False
+            return True
+        return False
+
+    def _collect(self, typ: str, src: int, comp: int, msg: Any) -> None:
+        if comp == COMPANION_COMPID and typ in _SETPOINT_TYPES:
+            t_ = msg.target_system
+            self.other_sp_targets[t_] = self.other_sp_targets.get(t_, 0) + 1
+        elif typ == "SYSTEM_TIME":
+            if msg.time_unix_usec > 0 and src not in self.unix_offset:
+                self.unix_offset[src] = msg.time_unix_usec / 1e6 - msg.time_boot_ms / 1000.0
+        elif typ == "HEARTBEAT":
+            self.heartbeat_sysids.add(src)
+            if comp == 1 and msg.autopilot != 8:  # MAV_AUTOPILOT_INVALID
+                self.autopilot_sysids.add(src)
+                if src not in self.guided and _is_guided(msg):
+                    self.guided.add(src)
+
+    def _resolve_sysids(self) -> None:
+        """The engagement may start before the log has shown enough (at the first record, no
+        track at all): try again whenever it shows more; never resolved, the end of the log
+        decides (and names the systems)."""
+        m_ = self.cfg.mavlink
+        if (self.leader is None and self.follower is None and m_.leader_sysid in self.tracks
+                and m_.follower_sysid in self.tracks):  # fmt: skip
+            self.leader, self.follower = m_.leader_sysid, m_.follower_sysid
+            self.sysid_source = "config"
+            return
+        seen = (len(self.tracks), len(self.sp_targets), len(self.guided))
+        if seen == self.tried:
+            return
+        self.tried = seen
+        try:
+            found = _detect(self, self.leader, self.follower)
+        except ReplayError:
+            return
+        self.detected_at_start = found
+        self.leader, self.follower = found
+        self.sysid_source = "detected"
+
+    def _try_start(self, ts: int) -> None:
+        if self.leader is None or self.follower is None:
+            self._resolve_sysids()
+        if self.follower is None or self.leader is None or self.follower not in self.first_fix:
+            return  # nothing happens before the origin fix
+        self.rerun = _Rerun(self.cfg, self.leader, self.follower,
+                            synthetic_mode=self.plan.start_offset_us is not None)
+        self.rerun.warm_up(self.ring, self.hist, self.first_fix[self.follower], self.stops)
+        self.ring.clear()
+        self.hist.clear()
+        self.start_ts = ts
+        self.feeding = True
+
+    def _feed(self, ts: int, msg: Any, src: int, comp: int, csys: int | None) -> None:
+        rerun = self.rerun
+        while self.stops and ts > self.stops[0][0]:
+            _, t_stop, why = self.stops.pop(0)
+            rerun.stop(t_stop, why)
+        if self.pending_mode_us is not None and ts >= self.pending_mode_us:
+            rerun.mode(self.pending_mode_us, "GUIDED")
+            self.pending_mode_us = None
+        if comp != COMPANION_COMPID or (csys is not None and src != csys):
+            rerun.feed(ts, msg)  # never the companion's own frames: live it never read them
+        if rerun.done:
+            self.finished = True
+            self.feeding = False
+
+    def _result(self, stats: Any, n: int, last_ts: int | None) -> Scan:
+        return Scan(
+            tracks=self.tracks, first_fix=self.first_fix, unix_offset=self.unix_offset,
+            guided=frozenset(self.guided), heartbeat_sysids=frozenset(self.heartbeat_sysids),
+            autopilot_sysids=frozenset(self.autopilot_sysids),
+            companion=frozenset(self.companion), sp_targets=self.sp_targets,
+            other_sp_targets=self.other_sp_targets, first_ts=self.first_ts, last_ts=last_ts,
+            decoded=n, rec_vel=np.frombuffer(self.rec_vel, dtype=np.float64).reshape(-1, 5),
+            rec_plane=tuple(self.rec_plane),
+            rerun=self.rerun.result() if self.rerun is not None else None,
+            sysid_source=self.sysid_source, detected_at_start=self.detected_at_start,
+            stats=stats, start_ts=self.start_ts,
+        )  # fmt: skip
+
+
+def _scan(path: Path, plan: ScanPlan, progress: Any) -> Scan:
+    """Stage 1: the one pass over the file (collect, warm up, re-run)."""
+    return _Scanner(plan).run(path, progress)
 
 
 def _is_guided(msg: Any) -> bool:
     """mode_name is total over a HEARTBEAT's integer fields (an unknown type or mode number
     gives "Mode(n)"/"UNKNOWN"), and TlogReader already drops frames that do not decode, so
     nothing is expected to raise here: an exception is a decoder bug and propagates."""
-    from .link.telemetry import mode_name
-
     return mode_name(msg.type, msg.autopilot, msg.base_mode, msg.custom_mode) == "GUIDED"
-
-
-def _warm_up(rerun: _Rerun, ring: Any, hist: dict, first_fix: Any, stops: list) -> None:
-    """Feed the tail of the ring holding >= WARMUP_FIXES fixes of each vehicle, after the
-    latest mode, wind and SYSTEM_TIME older than that tail, in file order."""
-    from .geo import LocalFrame
-
-    p = rerun.pipeline
-    p.frame = LocalFrame(first_fix.lat, first_fix.lon, first_fix.alt_msl)
-    p.first_time = first_fix.time_boot_s
-    items = list(ring)
-    lead = fol = 0
-    start = 0
-    for i in range(len(items) - 1, -1, -1):
-        m = items[i][2]
-        if m.__class__ is _Gpi:
-            s = m._src
-            if s == rerun.leader:
-                lead += 1
-            elif s == rerun.follower:
-                fol += 1
-            if lead >= WARMUP_FIXES and fol >= WARMUP_FIXES:
-                start = i
-                break
-    start_n = items[start][0] if items else -1
-    feed = items[start:]
-    for h in hist.values():
-        older = [e for e in h if e[0] < start_n]
-        if older:
-            feed.append(older[-1])
-        feed += [e for e in h if e[0] >= start_n]
-    feed.sort(key=lambda e: e[0])
-    for _, ts, m in feed:
-        while stops and ts > stops[0][0]:
-            _, t_stop, why = stops.pop(0)
-            rerun.stop(t_stop, why)
-        rerun.feed(ts, m)
 
 
 # ------------------------------------------------------------------------- driver
 
 
-def _choose(sc: _Scan, args, cfg: Any) -> tuple[int, int, str]:
+def _choose(sc: Scan, args, cfg: Config | None) -> tuple[int, int, str]:
     """(leader, follower, how chosen): arguments, then the config's sysids when the log
     has both, else detection."""
     lead, fol = args.leader_sysid, args.follower_sysid
@@ -735,47 +858,38 @@ def _choose(sc: _Scan, args, cfg: Any) -> tuple[int, int, str]:
     return lead, fol, "detected"
 
 
-def _plan_scan(args, cfg: Any, events: list[dict[str, Any]]) -> dict[str, Any]:
-    plan: dict[str, Any] = {
-        "cfg": cfg,
-        "leader": args.leader_sysid,
-        "follower": args.follower_sysid,
-        "trigger_us": None,
-        "start_offset_us": None,
-        "trigger_on_setpoint": False,
-        "stops": [],
-        "companion_sysid": None,
-        "engagement_source": None,
-    }
+# events whose end the core reaches by itself in the re-run (not re-fed as a Stop)
+_OWN_ENDS = ("station kept", "follower left GUIDED", "refused", "in formation")
+
+
+def _plan_scan(args, cfg: Config | None, events: list[dict[str, Any]]) -> ScanPlan:
+    """Stage 0: when the re-run starts and what stops it, from the arguments and events."""
     if cfg is None:
-        return plan
+        return ScanPlan(None, args.leader_sysid, args.follower_sysid)
     m = cfg.mavlink
-    plan["companion_sysid"] = m.source_system or (args.follower_sysid or m.follower_sysid)
-    if args.leader_sysid is None and args.follower_sysid is None and events:
-        plan["leader"], plan["follower"] = m.leader_sysid, m.follower_sysid
+    leader, follower = args.leader_sysid, args.follower_sysid
+    if leader is None and follower is None and events:
+        leader, follower = m.leader_sysid, m.follower_sysid
+    base = ScanPlan(cfg, leader, follower,
+                    companion_sysid=m.source_system or (args.follower_sysid or m.follower_sysid))
     if args.start is not None:
-        plan["start_offset_us"] = round(args.start * 1e6)
-        plan["engagement_source"] = "start"
-        return plan
-    own = ("station kept", "follower left GUIDED", "refused", "in formation")
+        return replace(base, start_offset_us=round(args.start * 1e6), engagement_source="start")
+    trigger_us = None
+    stops = []
     for ev in events:
         if ev.get("kind") != "transition" or not isinstance(ev.get("t"), int | float):
             continue
-        if ev.get("new") == "engaging" and plan["trigger_us"] is None:
-            plan["trigger_us"] = round(ev["t"] * 1e6)
-            plan["engagement_source"] = "events"
+        if ev.get("new") == "engaging" and trigger_us is None:
+            trigger_us = round(ev["t"] * 1e6)
         elif ev.get("new") in ("ended", "failsafe") and isinstance(ev.get("time"), int | float):
             reason = str(ev.get("reason") or "")
-            if not reason.startswith(own):
-                plan["stops"].append((round(ev["t"] * 1e6), float(ev["time"]), reason))
-    if plan["trigger_us"] is None:
-        if events:
-            plan["trigger_us"] = 0  # a companion log that never engaged: re-run it all
-            plan["engagement_source"] = "events"
-        else:
-            plan["trigger_on_setpoint"] = True
-    plan["stops"].sort()
-    return plan
+            if not reason.startswith(_OWN_ENDS):
+                stops.append((round(ev["t"] * 1e6), float(ev["time"]), reason))
+    if trigger_us is None and not events:
+        return replace(base, trigger_on_setpoint=True)
+    # with events but no engagement: a companion log that never engaged, re-run it all
+    return replace(base, trigger_us=0 if trigger_us is None else trigger_us,
+                   stops=tuple(sorted(stops)), engagement_source="events")
 
 
 def _run_replay(args) -> int:
@@ -793,7 +907,7 @@ def _run_replay(args) -> int:
     plan = _plan_scan(args, cfg, events)
     progress = None
     if not args.json and sys.stderr.isatty():
-        from tqdm import tqdm
+        from tqdm import tqdm  # only for a terminal
 
         progress = tqdm(desc="replay", unit=" msg", unit_scale=True, file=sys.stderr)
     try:
@@ -803,6 +917,38 @@ def _run_replay(args) -> int:
             progress.close()
     if sc.first_ts is None:
         raise ReplayError(EXIT_USAGE, f"TLOG {path}: no MAVLink record in the file")
+    leader, follower, how, warnings = _sysids(sc, args, plan)
+    tracks = _tracks(sc, leader, follower)
+    rerun = sc.rerun
+    analysis = (_analyse_engagement(tracks, rerun.engaged)
+                if tracks is not None and rerun is not None and rerun.engaged is not None
+                else None)  # fmt: skip
+    comparison = _compare(sc, rerun, tracks)
+    result = _result(sc, cfg, tracks, analysis, comparison, args, leader, follower)
+    result["leader_sysid"], result["follower_sysid"], result["sysid_source"] = (
+        leader, follower, how)  # fmt: skip
+    result["config_source"] = cfg_source
+    result["events_file"] = str(events_path) if events else None
+    result["engagement_source"] = (
+        plan.engagement_source or ("setpoints" if plan.trigger_on_setpoint and rerun
+                                   else None))  # fmt: skip
+    _add_live_summary(result, events)
+    warnings += _no_setpoints_warning(sc, rerun, result, leader, follower)
+    result["warnings"] = warnings
+    rows = _rows(tracks, analysis, comparison)
+    if args.out:
+        files = _write_outputs(Path(args.out), rows, result)
+        result["files"] = [str(f) for f in files]
+    if args.json:
+        print(json.dumps(_clean(result), allow_nan=False))
+    else:
+        print(_report_text(path, result))
+    return EXIT_OK
+
+
+def _sysids(sc: Scan, args, plan: ScanPlan) -> tuple[int, int, str, list[str]]:
+    """Stage 2a: leader and follower (as the re-run used them, else chosen now), checked
+    against the log; the warnings about them."""
     rerun = sc.rerun
     for s, what in ((args.leader_sysid, "leader"), (args.follower_sysid, "follower")):
         if s is not None and s not in sc.tracks:  # before detection: the cause, not a symptom
@@ -814,9 +960,9 @@ def _run_replay(args) -> int:
         else:
             how = sc.sysid_source or "config"
     else:
-        leader, follower, how = _choose(sc, args, cfg)
+        leader, follower, how = _choose(sc, args, plan.cfg)
     warnings: list[str] = []
-    if rerun is None and cfg is not None and plan["engagement_source"] == "start":
+    if rerun is None and plan.cfg is not None and plan.engagement_source == "start":
         raise ReplayError(
             EXIT_UNMET,
             f"--start {args.start:g} s is past the end of the log "
@@ -835,18 +981,14 @@ def _run_replay(args) -> int:
                 f"leader/follower chosen at the engagement start ({leader}/{follower}) would "
                 "be ambiguous or different over the whole log; pass the sysids to be sure"
             )
-    if cfg is None:
+    if plan.cfg is None:
         warnings.append("no config recorded or given: tracks only, no re-run (pass --config)")
-    elif plan["engagement_source"] is None and rerun is None:
+    elif plan.engagement_source is None and rerun is None:
         warnings.append("no engagement recorded (no events, no setpoints): pass --start S")
-    result = _analyse(sc, rerun, cfg, leader, follower, args)
-    result["leader_sysid"], result["follower_sysid"], result["sysid_source"] = (
-        leader, follower, how)  # fmt: skip
-    result["config_source"] = cfg_source
-    result["events_file"] = str(events_path) if events else None
-    result["engagement_source"] = (
-        plan["engagement_source"] or ("setpoints" if plan["trigger_on_setpoint"] and rerun
-                                      else None))  # fmt: skip
+    return leader, follower, how, warnings
+
+
+def _add_live_summary(result: dict[str, Any], events: list[dict[str, Any]]) -> None:
     live = next((e.get("summary") for e in events if e.get("kind") == "end"), None)
     if isinstance(live, dict):
         result["live_engagement_time_actual"] = live.get("engagement_time_actual")
@@ -854,34 +996,19 @@ def _run_replay(args) -> int:
         result["live_setpoints_sent"] = live.get("setpoints_sent")
         a, b = result["engagement_time_actual"], live.get("engagement_time_actual")
         result["arrival_difference_s"] = (a - b) if a is not None and b is not None else None
-    warnings += _no_setpoints_warning(sc, rerun, result, leader, follower)
-    result["warnings"] = warnings + result.pop("_warnings", [])
-    if args.out:
-        out = Path(args.out)
-        files = _write_outputs(out, result.pop("_rows"), result)
-        result["files"] = [str(f) for f in files]
-    else:
-        result.pop("_rows")
-    if args.json:
-        print(json.dumps(_clean(result), allow_nan=False))
-    else:
-        print(_report_text(path, result))
-    return EXIT_OK
 
 
-def _absent(sysid: int, what: str, sc: _Scan) -> str:
+def _absent(sysid: int, what: str, sc: Scan) -> str:
     return (f"no GLOBAL_POSITION_INT from the {what} (sysid {sysid}) in the log; systems with "
             f"positions: {', '.join(map(str, sorted(sc.tracks))) or 'none'}")  # fmt: skip
 
 
-def _no_setpoints_warning(sc: _Scan, rerun: _Rerun | None, result: dict[str, Any],
+def _no_setpoints_warning(sc: Scan, rerun: Rerun | None, result: dict[str, Any],
                           leader: int, follower: int) -> list[str]:  # fmt: skip
     """A re-run that computed no setpoints although the log's companion sent some (to another
     system, or the live run counted them), or that never engaged nor ended, most likely has
     the wrong sysids (swapped ones plan from the wrong vehicle and are refused): say so, and
     where the log's own setpoints went."""
-    from .engagement import State
-
     if rerun is None or result.get("setpoints_computed"):
         return []
     targets = dict(sc.other_sp_targets)
@@ -889,7 +1016,7 @@ def _no_setpoints_warning(sc: _Scan, rerun: _Rerun | None, result: dict[str, Any
         targets[t] = targets.get(t, 0) + n
     elsewhere = {t: n for t, n in targets.items() if t != follower}
     live_sent = result.get("live_setpoints_sent") or 0
-    ended = rerun.core.state in (State.ENDED, State.FAILSAFE)
+    ended = rerun.state in (State.ENDED, State.FAILSAFE)
     if ended and not elsewhere and not live_sent:
         return []  # nothing was sent live either: a refused or stopped engagement
     hint = ""
@@ -899,7 +1026,7 @@ def _no_setpoints_warning(sc: _Scan, rerun: _Rerun | None, result: dict[str, Any
     elif live_sent:
         hint = f"; the live run sent {live_sent}"
     return [
-        f"the re-run computed no setpoints (engagement core {rerun.core.state.value}) with "
+        f"the re-run computed no setpoints (engagement core {rerun.state.value}) with "
         f"leader sysid {leader}, follower sysid {follower}{hint}: check --leader-sysid and "
         "--follower-sysid"
     ]
@@ -920,9 +1047,7 @@ def _clean(o: Any) -> Any:
 # ------------------------------------------------------------------------ analysis
 
 
-def _track(sc: _Scan, sysid: int) -> Any:
-    import numpy as np
-
+def _track(sc: Scan, sysid: int) -> np.ndarray:
     a = np.frombuffer(sc.tracks[sysid], dtype=np.int64).reshape(-1, NF)
     lat, lon, alt = a[:, 2] * 1e-7, a[:, 3] * 1e-7, a[:, 4] * 1e-3
     v = a[:, 6:9] * 0.01
@@ -931,16 +1056,207 @@ def _track(sc: _Scan, sysid: int) -> Any:
         & (alt >= -1000) & (alt <= 30000) & (np.sqrt((v * v).sum(axis=1)) <= 300)
     )  # fmt: skip
     a = a[ok]
-    a = a[np.argsort(a[:, 0], kind="stable")]
-    return a
+    return a[np.argsort(a[:, 0], kind="stable")]
 
 
-def _analyse(sc: _Scan, rerun: _Rerun | None, cfg: Any, leader: int, follower: int,
-             args) -> dict[str, Any]:  # fmt: skip
-    import numpy as np
+def _tracks(sc: Scan, leader: int, follower: int) -> Tracks | None:
+    """Stage 2b: both tracks in the local frame, the leader on the follower's timeline (None
+    without a frame or a follower fix)."""
+    f = _track(sc, follower)
+    lt = _track(sc, leader)
+    first = sc.first_fix.get(follower)
+    rerun = sc.rerun
+    frame = rerun.frame if rerun is not None and rerun.frame else (
+        LocalFrame(first.lat, first.lon, first.alt_msl) if first is not None else None)
+    if frame is None or len(f) == 0:
+        return None
+    fn, fe, fd = frame.to_ned(f[:, 2] * 1e-7, f[:, 3] * 1e-7, f[:, 4] * 1e-3)
+    ft = f[:, 1] / 1000.0
+    fvn, fve = f[:, 6] * 0.01, f[:, 7] * 0.01
+    rows: dict[str, np.ndarray] = {
+        "t_log_s": (f[:, 0] - sc.first_ts) / 1e6, "t_s": ft,
+        "follower_north": fn, "follower_east": fe, "follower_down": fd,
+        "follower_speed": np.hypot(fvn, fve),
+        "follower_course_deg": np.degrees(np.arctan2(fve, fvn)) % 360.0,
+    }  # fmt: skip
+    alignment = None
+    if len(lt):
+        alignment, leader_rows = _leader_on_follower_time(sc, leader, follower, lt, f, frame)
+        rows.update(leader_rows)
+    else:
+        nan = np.full(len(f), np.nan)
+        for k in ("leader_north", "leader_east", "leader_down", "leader_speed",
+                  "leader_course_deg"):  # fmt: skip
+            rows[k] = nan
+    return Tracks(f, frame, alignment, rows)
 
-    from .geo import LocalFrame
 
+def _leader_on_follower_time(sc: Scan, leader: int, follower: int, lt: np.ndarray,
+                             f: np.ndarray, frame: LocalFrame,
+                             ) -> tuple[str, dict[str, np.ndarray]]:  # fmt: skip
+    """Leader time on the follower's timeline: SYSTEM_TIME of both (as clock.py does), else
+    the least-delay receive-time offset; the leader interpolated at the follower's fixes."""
+    ft = f[:, 1] / 1000.0
+    uo = sc.unix_offset
+    if leader in uo and follower in uo:
+        offset = uo[leader] - uo[follower]
+        alignment = "SYSTEM_TIME"
+    else:
+        lt_recv = np.interp(lt[:, 0], f[:, 0], ft)
+        offset = float(np.min(lt_recv - lt[:, 1] / 1000.0))
+        alignment = "receive time"
+    lt_t = lt[:, 1] / 1000.0 + offset
+    order = np.argsort(lt_t, kind="stable")
+    lt, lt_t = lt[order], lt_t[order]
+    ln, le, ld = frame.to_ned(lt[:, 2] * 1e-7, lt[:, 3] * 1e-7, lt[:, 4] * 1e-3)
+    inside = (ft >= lt_t[0]) & (ft <= lt_t[-1] + 1.0)
+
+    def at_f(x: np.ndarray) -> np.ndarray:
+        return np.where(inside, np.interp(ft, lt_t, x), np.nan)
+
+    lvn, lve = at_f(lt[:, 6] * 0.01), at_f(lt[:, 7] * 0.01)
+    return alignment, {
+        "leader_north": at_f(ln), "leader_east": at_f(le), "leader_down": at_f(ld),
+        "leader_speed": np.hypot(lvn, lve),
+        "leader_course_deg": np.degrees(np.arctan2(lve, lvn)) % 360.0,
+    }  # fmt: skip
+
+
+def _analyse_engagement(tr: Tracks, eng: Any) -> EngagementAnalysis:
+    """Stage 3: the recorded follower against the re-run's plan, in the engagement frame."""
+    sc_ = eng.plan.scenario
+    g = sc_.guidance
+    rows, ft = tr.rows, tr.rows["t_s"]
+    x, y = eng.frame.to_frame(rows["follower_north"], rows["follower_east"])
+    lx, ly = eng.frame.to_frame(rows["leader_north"], rows["leader_east"])
+    slot_x = lx - sc_.forward_clearance
+    p = eng.path
+    path_y = p.y_final - (p.y_final - p.y0) * np.exp(-(x - p.x0) / p.k)
+    closing = np.hypot(slot_x - x, eng.plan.y_final - y)
+    out = {"t_engagement_s": ft - eng.t0, "x": x, "y": y, "leader_x": lx, "leader_y": ly,
+           "slot_x": slot_x, "slot_y": np.full(len(ft), eng.plan.y_final), "path_y": path_y,
+           "path_deviation": y - path_y, "closing_distance": closing}  # fmt: skip
+    after = (ft >= eng.t0) & np.isfinite(closing)
+    hit = np.nonzero(after & (closing < g.position_tolerance))[0]
+    during = after & (ft <= (eng.arrival if eng.arrival is not None else ft[-1]))
+    return EngagementAnalysis(
+        start_time=eng.t0,
+        arrival_from_tracks=float(ft[hit[0]] - eng.t0) if len(hit) else None,
+        max_path_deviation=(float(np.nanmax(np.abs(out["path_deviation"][during])))
+                            if during.any() else None),  # fmt: skip
+        position_tolerance=g.position_tolerance,
+        rows=out,
+    )
+
+
+def _by_fix(fms: np.ndarray, ms: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """`values` placed at the follower fixes whose time_boot_ms equals `ms` (NaN elsewhere)."""
+    idx = np.clip(np.searchsorted(fms, ms), 0, max(len(fms) - 1, 0))
+    hit = fms[idx] == ms
+    col = np.full(len(fms), np.nan)
+    col[idx[hit]] = values[hit]
+    return col
+
+
+_COMPUTED = ((1, "v_north"), (2, "v_east"), (3, "v_down"), (4, "course_deg"),
+             (5, "ground_speed"), (6, "airspeed"), (8, "along_track_error"),
+             (9, "cross_track_error"), (10, "closing_distance"))  # fmt: skip
+
+
+def _compare(sc: Scan, rerun: Rerun | None, tr: Tracks | None) -> Comparison | None:
+    """Stage 4: recorded vs computed setpoints: counts, the largest difference, float32
+    agreement. None without tracks (nothing to place them on)."""
+    if tr is None:
+        return None
+    rec = sc.rec_vel
+    plane = rerun is not None and rerun.output != "velocity"
+    recorded = len(sc.rec_plane) if plane else len(rec)
+    if rerun is None:
+        return Comparison(recorded)
+    comp = rerun.setpoints
+    fms = tr.follower[:, 1]
+    rows: list[tuple[str, np.ndarray]] = []
+    if len(comp):
+        cms = np.rint(comp[:, 0] * 1000.0).astype(np.int64)
+        rows += [("computed_" + name, _by_fix(fms, cms, comp[:, j])) for j, name in _COMPUTED]
+    if len(rec):
+        rms = rec[:, 1].astype(np.int64)
+        rows += [("recorded_" + name, _by_fix(fms, rms, rec[:, j]))
+                 for j, name in enumerate(("vx", "vy", "vz"), start=2)]  # fmt: skip
+    fields = (_compare_plane(sc.rec_plane, rerun.plane_cmds) if plane
+              else _compare_velocity(rec, comp))  # fmt: skip
+    return Comparison(recorded, len(rerun.plane_cmds) if plane else len(comp), len(comp),
+                      tuple(fields.items()), tuple(rows))
+
+
+def _compare_velocity(rec: np.ndarray, comp: np.ndarray) -> dict[str, Any]:
+    """Each recorded SET_POSITION_TARGET_LOCAL_NED against the re-run's at the same
+    time_boot_ms, to float32 rounding (the wire format)."""
+    if not len(rec):
+        return {}
+    cms = np.rint(comp[:, 0] * 1000.0).astype(np.int64)
+    if not len(cms):
+        return {"setpoints_matched": 0}
+    rms = rec[:, 1].astype(np.int64)
+    order = np.argsort(cms, kind="stable")
+    pos = np.clip(np.searchsorted(cms[order], rms), 0, len(cms) - 1)
+    m = cms[order][pos] == rms
+    ci = order[pos][m]
+    c = comp[ci][:, 1:4]
+    diff = np.abs(rec[m][:, 2:5] - c)
+    ulp = np.spacing(np.abs(c.astype(np.float32))).astype(np.float64)
+    out: dict[str, Any] = {
+        "setpoints_matched": int(m.sum()),
+        "setpoints_unmatched_recorded": int((~m).sum()),
+        "setpoints_unmatched_computed": int(len(comp) - len(np.unique(ci))),
+    }
+    if not len(diff):
+        return out | {"max_setpoint_difference": None, "setpoints_within_float32": False}
+    return out | {
+        "max_setpoint_difference": float(diff.max()),
+        "max_setpoint_difference_by_axis": {
+            "v_north": float(diff[:, 0].max()), "v_east": float(diff[:, 1].max()),
+            "v_down": float(diff[:, 2].max())},
+        "max_setpoint_difference_ulp": float((diff / ulp).max()),
+        "setpoints_within_float32": bool((diff <= ulp).all()),
+    }  # fmt: skip
+
+
+def _compare_plane(recorded: Any, computed: Any) -> dict[str, Any]:
+    """ArduPlane commands kind by kind, in order (they are sent on change, not per tick)."""
+    worst: dict[str, float] = {}
+    ok, matched, unmatched = True, 0, 0
+    for kind in ("heading", "speed", "altitude"):
+        r = np.array([v for k, v, _ in recorded if k == kind], dtype=np.float64)
+        c = np.array([v for k, v, _ in computed if k == kind], dtype=np.float64)
+        n = min(len(r), len(c))
+        unmatched += abs(len(r) - len(c))
+        if n:
+            d = np.abs(r[:n] - c[:n])
+            ulp = np.spacing(np.abs(c[:n].astype(np.float32))).astype(np.float64)
+            worst[kind] = float(d.max())
+            ok = ok and bool((d <= ulp).all())
+            matched += n
+    return {"setpoints_matched": matched, "setpoints_unmatched": unmatched,
+            "max_setpoint_difference_by_kind": worst,
+            "max_setpoint_difference": max(worst.values()) if worst else None,
+            "setpoints_within_float32": bool(worst) and ok and unmatched == 0}  # fmt: skip
+
+
+def _rows(tr: Tracks | None, an: EngagementAnalysis | None,
+          cmp: Comparison | None) -> dict[str, np.ndarray]:  # fmt: skip
+    """The CSV table: the tracks, the engagement frame, the setpoints, one row per fix."""
+    rows = dict(tr.rows) if tr is not None else {}
+    if an is not None:
+        rows.update(an.rows)
+    if cmp is not None:
+        rows.update(cmp.rows)
+    return rows
+
+
+def _result(sc: Scan, cfg: Config | None, tr: Tracks | None, an: EngagementAnalysis | None,
+            cmp: Comparison | None, args, leader: int, follower: int) -> dict[str, Any]:
+    """Stage 5: the JSON object (the keys the README lists), from the stages' values."""
     st = sc.stats
     kinds = {k: int(v) for k, v in st.counters.items() if v}
     res: dict[str, Any] = {
@@ -960,188 +1276,39 @@ def _analyse(sc: _Scan, rerun: _Rerun | None, cfg: Any, leader: int, follower: i
         "systems": sorted(sc.tracks),
         "output": cfg.mavlink.output if cfg is not None else None,
     }
-    warnings: list[str] = []
-    f = _track(sc, follower)
-    lt = _track(sc, leader)
-    first = sc.first_fix.get(follower)
-    frame = rerun.pipeline.frame if rerun is not None and rerun.pipeline.frame else (
-        LocalFrame(first.lat, first.lon, first.alt_msl) if first is not None else None)
-    rows: dict[str, Any] = {}
-    if frame is None or len(f) == 0:
-        res["_rows"] = rows
-        res["_warnings"] = warnings
+    if tr is None:
         return res
-    ts0 = sc.first_ts
-    fn, fe, fd = frame.to_ned(f[:, 2] * 1e-7, f[:, 3] * 1e-7, f[:, 4] * 1e-3)
-    ft = f[:, 1] / 1000.0
-    fvn, fve = f[:, 6] * 0.01, f[:, 7] * 0.01
-    rows["t_log_s"] = (f[:, 0] - ts0) / 1e6
-    rows["t_s"] = ft
-    rows["follower_north"], rows["follower_east"], rows["follower_down"] = fn, fe, fd
-    rows["follower_speed"] = np.hypot(fvn, fve)
-    rows["follower_course_deg"] = np.degrees(np.arctan2(fve, fvn)) % 360.0
-    nan = np.full(len(f), np.nan)
-    if len(lt):
-        # leader time on the follower's timeline: SYSTEM_TIME of both (as clock.py), else
-        # the least-delay receive-time offset
-        uo = sc.unix_offset
-        if leader in uo and follower in uo:
-            offset = uo[leader] - uo[follower]
-            res["time_alignment"] = "SYSTEM_TIME"
-        else:
-            lt_recv = np.interp(lt[:, 0], f[:, 0], ft)
-            offset = float(np.min(lt_recv - lt[:, 1] / 1000.0))
-            res["time_alignment"] = "receive time"
-        lt_t = lt[:, 1] / 1000.0 + offset
-        order = np.argsort(lt_t, kind="stable")
-        lt, lt_t = lt[order], lt_t[order]
-        ln, le, ld = frame.to_ned(lt[:, 2] * 1e-7, lt[:, 3] * 1e-7, lt[:, 4] * 1e-3)
-        inside = (ft >= lt_t[0]) & (ft <= lt_t[-1] + 1.0)
-
-        def at_f(x):
-            return np.where(inside, np.interp(ft, lt_t, x), np.nan)
-
-        rows["leader_north"], rows["leader_east"], rows["leader_down"] = (
-            at_f(ln), at_f(le), at_f(ld))  # fmt: skip
-        lvn, lve = at_f(lt[:, 6] * 0.01), at_f(lt[:, 7] * 0.01)
-        rows["leader_speed"] = np.hypot(lvn, lve)
-        rows["leader_course_deg"] = np.degrees(np.arctan2(lve, lvn)) % 360.0
-    else:
-        for k in ("leader_north", "leader_east", "leader_down", "leader_speed",
-                  "leader_course_deg"):  # fmt: skip
-            rows[k] = nan
-    core = rerun.core if rerun is not None else None
-    eng = core.engaged if core is not None else None
-    if core is not None:
-        s = core.summary()
+    if tr.time_alignment is not None:
+        res["time_alignment"] = tr.time_alignment
+    rerun = sc.rerun
+    if rerun is not None:
+        s = rerun.summary
         for k in ("state", "k", "engagement_time", "engagement_time_error_s",
                   "engagement_time_error_pct", "terminal_distance", "end_reason",
                   "refusal"):  # fmt: skip
             res[k] = s.get(k)
         res["engagement_time_actual"] = s["engagement_time_actual"]
         res["reached"] = bool(s["reached"])
-        res["transitions"] = rerun.transitions
+        res["transitions"] = list(rerun.transitions)
         if rerun.engage_ts is not None:
-            res["engagement_start_s"] = (rerun.engage_ts - ts0) / 1e6
-        res["rerun_start_s"] = (sc.start_ts - ts0) / 1e6 if sc.start_ts is not None else None
+            res["engagement_start_s"] = (rerun.engage_ts - sc.first_ts) / 1e6
+        res["rerun_start_s"] = ((sc.start_ts - sc.first_ts) / 1e6 if sc.start_ts is not None
+                                else None)  # fmt: skip
     if args.start is not None and res["engagement_start_s"] is None:
         res["engagement_start_s"] = args.start
-    if eng is not None:
-        sc_ = eng.plan.scenario
-        g = sc_.guidance
-        res["engagement_start_time"] = eng.t0
-        x, y = eng.frame.to_frame(fn, fe)
-        rows["t_engagement_s"] = ft - eng.t0
-        rows["x"], rows["y"] = x, y
-        lx, ly = eng.frame.to_frame(rows["leader_north"], rows["leader_east"])
-        rows["leader_x"], rows["leader_y"] = lx, ly
-        rows["slot_x"] = lx - sc_.forward_clearance
-        rows["slot_y"] = np.full(len(f), eng.plan.y_final)
-        p = eng.path
-        rows["path_y"] = p.y_final - (p.y_final - p.y0) * np.exp(-(x - p.x0) / p.k)
-        rows["path_deviation"] = y - rows["path_y"]
-        rows["closing_distance"] = np.hypot(rows["slot_x"] - x, eng.plan.y_final - y)
-        after = (ft >= eng.t0) & np.isfinite(rows["closing_distance"])
-        hit = np.nonzero(after & (rows["closing_distance"] < g.position_tolerance))[0]
-        res["engagement_time_actual_analysis"] = float(ft[hit[0]] - eng.t0) if len(hit) else None
-        during = after & (ft <= (eng.arrival if eng.arrival is not None else ft[-1]))
-        if during.any():
-            res["max_path_deviation"] = float(np.nanmax(np.abs(rows["path_deviation"][during])))
-        res["position_tolerance"] = g.position_tolerance
-    _compare(sc, rerun, res, rows, f, warnings)
-    res["_rows"] = rows
-    res["_warnings"] = warnings
+    if an is not None:
+        res["engagement_start_time"] = an.start_time
+        res["engagement_time_actual_analysis"] = an.arrival_from_tracks
+        if an.max_path_deviation is not None:
+            res["max_path_deviation"] = an.max_path_deviation
+        res["position_tolerance"] = an.position_tolerance
+    if cmp is not None:
+        res["setpoints_recorded"] = cmp.recorded
+        if cmp.ticks is not None:
+            res["setpoints_computed"] = cmp.computed
+            res["ticks_computed"] = cmp.ticks
+        res.update(cmp.fields)
     return res
-
-
-def _compare(sc: _Scan, rerun: _Rerun | None, res: dict, rows: dict, f: Any,
-             warnings: list[str]) -> None:  # fmt: skip
-    """Recorded vs computed setpoints: counts, the largest difference, float32 agreement."""
-    import numpy as np
-
-    rec = np.frombuffer(sc.rec_vel, dtype=np.float64).reshape(-1, 5)
-    plane = rerun is not None and rerun.output != "velocity"
-    res["setpoints_recorded"] = len(sc.rec_plane) if plane else len(rec)
-    if rerun is None:
-        return
-    comp = np.frombuffer(rerun.setpoints, dtype=np.float64).reshape(-1, 11)
-    res["setpoints_computed"] = len(rerun.plane_cmds) if plane else len(comp)
-    res["ticks_computed"] = len(comp)
-    # computed setpoints beside the follower fixes they were computed at
-    if len(comp):
-        fms = f[:, 1]
-        cms = np.rint(comp[:, 0] * 1000.0).astype(np.int64)
-        idx = np.searchsorted(fms, cms)
-        idx = np.clip(idx, 0, max(len(fms) - 1, 0))
-        hit = fms[idx] == cms
-        for j, name in ((1, "v_north"), (2, "v_east"), (3, "v_down"), (4, "course_deg"),
-                        (5, "ground_speed"), (6, "airspeed"), (8, "along_track_error"),
-                        (9, "cross_track_error"), (10, "closing_distance")):  # fmt: skip
-            col = np.full(len(f), np.nan)
-            col[idx[hit]] = comp[hit, j]
-            rows["computed_" + name] = col
-    if len(rec):
-        fms = f[:, 1]
-        ridx = np.clip(np.searchsorted(fms, rec[:, 1].astype(np.int64)), 0, len(fms) - 1)
-        rhit = fms[ridx] == rec[:, 1].astype(np.int64)
-        for j, name in enumerate(("vx", "vy", "vz"), start=2):
-            col = np.full(len(f), np.nan)
-            col[ridx[rhit]] = rec[rhit, j]
-            rows["recorded_" + name] = col
-    if plane:
-        _compare_plane(sc, rerun, res)
-        return
-    if not len(rec):
-        return
-    cms = np.rint(comp[:, 0] * 1000.0).astype(np.int64)
-    rms = rec[:, 1].astype(np.int64)
-    order = np.argsort(cms, kind="stable")
-    pos = np.clip(np.searchsorted(cms[order], rms), 0, max(len(cms) - 1, 0))
-    if not len(cms):
-        res["setpoints_matched"] = 0
-        return
-    m = cms[order][pos] == rms
-    ci = order[pos][m]
-    r = rec[m][:, 2:5]
-    c = comp[ci][:, 1:4]
-    diff = np.abs(r - c)
-    ulp = np.spacing(np.abs(c.astype(np.float32))).astype(np.float64)
-    res["setpoints_matched"] = int(m.sum())
-    res["setpoints_unmatched_recorded"] = int((~m).sum())
-    res["setpoints_unmatched_computed"] = int(len(comp) - len(np.unique(ci)))
-    if len(diff):
-        res["max_setpoint_difference"] = float(diff.max())
-        res["max_setpoint_difference_by_axis"] = {
-            "v_north": float(diff[:, 0].max()), "v_east": float(diff[:, 1].max()),
-            "v_down": float(diff[:, 2].max())}  # fmt: skip
-        res["max_setpoint_difference_ulp"] = float((diff / ulp).max())
-        res["setpoints_within_float32"] = bool((diff <= ulp).all())
-    else:
-        res["max_setpoint_difference"] = None
-        res["setpoints_within_float32"] = False
-
-
-def _compare_plane(sc: _Scan, rerun: _Rerun, res: dict) -> None:
-    import numpy as np
-
-    worst: dict[str, float] = {}
-    ok, matched, unmatched = True, 0, 0
-    for kind in ("heading", "speed", "altitude"):
-        r = np.array([v for k, v, _ in sc.rec_plane if k == kind], dtype=np.float64)
-        c = np.array([v for k, v, _ in rerun.plane_cmds if k == kind], dtype=np.float64)
-        n = min(len(r), len(c))
-        unmatched += abs(len(r) - len(c))
-        if n:
-            d = np.abs(r[:n] - c[:n])
-            ulp = np.spacing(np.abs(c[:n].astype(np.float32))).astype(np.float64)
-            worst[kind] = float(d.max())
-            ok = ok and bool((d <= ulp).all())
-            matched += n
-    res["setpoints_matched"] = matched
-    res["setpoints_unmatched"] = unmatched
-    res["max_setpoint_difference_by_kind"] = worst
-    res["max_setpoint_difference"] = max(worst.values()) if worst else None
-    res["setpoints_within_float32"] = bool(worst) and ok and unmatched == 0
 
 
 # ------------------------------------------------------------------------- outputs
@@ -1190,10 +1357,6 @@ def _report_text(path: Path, r: dict[str, Any]) -> str:
 
 
 def _write_outputs(out: Path, rows: dict[str, Any], r: dict[str, Any]) -> list[Path]:
-    import csv
-
-    import numpy as np
-
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
     csv_path = out / "replay.csv"
@@ -1212,9 +1375,7 @@ def _write_outputs(out: Path, rows: dict[str, Any], r: dict[str, Any]) -> list[P
 
 
 def _figures(out: Path, rows: dict[str, Any], r: dict[str, Any]) -> list[Path]:
-    import numpy as np
-
-    from .report import _figure, _save
+    from .report import _figure, _save  # matplotlib: only with --out
 
     files: list[Path] = []
     eng = "x" in rows
@@ -1293,10 +1454,6 @@ def _figures(out: Path, rows: dict[str, Any], r: dict[str, Any]) -> list[Path]:
 
 def _run_live(args) -> int:
     """Stream the recorded frames to a MAVLink endpoint with their recorded timing/rate."""
-    import time
-
-    from .link._mav import mavutil
-
     path = Path(args.tlog)
     if not path.is_file():
         raise ReplayError(EXIT_USAGE, f"TLOG {path}: no such file")

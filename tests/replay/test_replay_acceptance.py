@@ -39,14 +39,14 @@ def test_demo_setpoints_reproduced_within_float32(demo_flight, capsys):
     # independently: every recorded SET_POSITION_TARGET_LOCAL_NED against the re-run
     import argparse
 
-    from companion.replay import _plan_scan, _read_events, _Rerun, _resolve_config, _scan
+    from companion.replay import Rerun, _plan_scan, _read_events, _resolve_config, _scan
 
     args = argparse.Namespace(config=None, leader_sysid=None, follower_sysid=None, start=None)
     _, events = _read_events(demo_flight["tlog"])
     cfg, _ = _resolve_config(args, events)
     sc = _scan(demo_flight["tlog"], _plan_scan(args, cfg, events), None)
-    assert isinstance(sc.rerun, _Rerun)
-    comp = np.frombuffer(sc.rerun.setpoints, dtype=np.float64).reshape(-1, 11)
+    assert isinstance(sc.rerun, Rerun)
+    comp = sc.rerun.setpoints  # (n, 11): SETPOINT_COLUMNS
     by_ms = {int(round(row[0] * 1000)): row[1:4] for row in comp}
     with TlogReader(demo_flight["tlog"], types=["SET_POSITION_TARGET_LOCAL_NED"]) as r:
         recorded = [(m.time_boot_ms, m.vx, m.vy, m.vz) for _, m in r
