@@ -63,6 +63,7 @@ from .engagement import (
     settings_from_config,
 )
 from .geo import LocalFrame
+from .guidance.path import lateral
 from .link._mav import mavlink2, mavutil
 from .link.frames import IFLAG_SIGNED, SIGNATURE_LEN, V1_HEADER, V2_HEADER, V2_MAGIC
 from .link.recorder import events_path_for
@@ -1131,7 +1132,7 @@ def _analyse_engagement(tr: Tracks, eng: Any) -> EngagementAnalysis:
     lx, ly = eng.frame.to_frame(rows["leader_north"], rows["leader_east"])
     slot_x = lx - sc_.forward_clearance
     p = eng.path
-    path_y = p.y_final - (p.y_final - p.y0) * np.exp(-(x - p.x0) / p.k)
+    path_y = lateral(x, p.k, p.y_final, p.x0, p.y0)
     closing = np.hypot(slot_x - x, eng.plan.y_final - y)
     out = {"t_engagement_s": ft - eng.t0, "x": x, "y": y, "leader_x": lx, "leader_y": ly,
            "slot_x": slot_x, "slot_y": np.full(len(ft), eng.plan.y_final), "path_y": path_y,
@@ -1375,13 +1376,13 @@ def _write_outputs(out: Path, rows: dict[str, Any], r: dict[str, Any]) -> list[P
 
 
 def _figures(out: Path, rows: dict[str, Any], r: dict[str, Any]) -> list[Path]:
-    from .report import _figure, _save  # matplotlib: only with --out
+    from .report import figure, finish, save  # matplotlib: only with --out
 
     files: list[Path] = []
     eng = "x" in rows
     t = rows["t_engagement_s"] if eng else rows["t_log_s"]
     tlabel = "time since engagement (s)" if eng else "time since the first record (s)"
-    fig, ax = _figure()
+    fig, ax = figure()
     if eng:
         ax.plot(rows["leader_x"], rows["leader_y"], color="tab:blue", label="leader")
         ax.plot(rows["x"], rows["y"], color="tab:red", label="follower (recorded)")
@@ -1398,10 +1399,10 @@ def _figures(out: Path, rows: dict[str, Any], r: dict[str, Any]) -> list[Path]:
         ax.set_ylabel("north (m)")
     ax.set_title("replay: tracks" + (" in the engagement frame" if eng else " (local NED)"))
     ax.legend(fontsize=8)
-    files.append(_save(fig, out / "replay_tracks.png"))
+    files.append(save(fig, out / "replay_tracks.png"))
 
     if eng:
-        fig, (a1, a2) = _figure(nrows=2, ncols=1, sharex=True)
+        fig, (a1, a2) = figure(nrows=2, ncols=1, sharex=True)
         sel = t >= 0
         a1.semilogy(t[sel], np.maximum(rows["closing_distance"][sel], 1e-4), color="tab:purple")
         if r.get("position_tolerance"):
@@ -1414,9 +1415,9 @@ def _figures(out: Path, rows: dict[str, Any], r: dict[str, Any]) -> list[Path]:
         a2.set_ylabel("y - planned path y (m)")
         a2.set_xlabel(tlabel)
         a1.set_title("replay: closing distance and deviation from the planned path")
-        files.append(_save(fig, out / "replay_closing_distance.png"))
+        files.append(save(fig, out / "replay_closing_distance.png"))
 
-    fig, (a1, a2) = _figure(nrows=2, ncols=1, sharex=True)
+    fig, (a1, a2) = figure(nrows=2, ncols=1, sharex=True)
     a1.plot(t, rows["follower_speed"], color="tab:red", label="follower")
     a1.plot(t, rows["leader_speed"], color="tab:blue", label="leader")
     a1.set_ylabel("ground speed (m/s)")
@@ -1426,10 +1427,10 @@ def _figures(out: Path, rows: dict[str, Any], r: dict[str, Any]) -> list[Path]:
     a2.set_ylabel("course (deg)")
     a2.set_xlabel(tlabel)
     a1.set_title("replay: speeds and course over ground")
-    files.append(_save(fig, out / "replay_speeds.png"))
+    files.append(save(fig, out / "replay_speeds.png"))
 
     if "computed_v_north" in rows:
-        fig, ax = _figure()
+        fig, ax = figure()
         for name, rec, colour in (("v_north", "recorded_vx", "tab:blue"),
                                   ("v_east", "recorded_vy", "tab:orange"),
                                   ("v_down", "recorded_vz", "tab:green")):  # fmt: skip
@@ -1441,11 +1442,9 @@ def _figures(out: Path, rows: dict[str, Any], r: dict[str, Any]) -> list[Path]:
                 mr = np.isfinite(rv)
                 ax.plot(t[mr], rv[mr], color="k", lw=0.6, ls="--")
         ax.plot([], [], color="k", lw=0.6, ls="--", label="recorded (sent live)")
-        ax.set_xlabel(tlabel)
-        ax.set_ylabel("velocity setpoint (m/s)")
-        ax.set_title("replay: setpoints, open-loop re-run vs recorded")
-        ax.legend(fontsize=8)
-        files.append(_save(fig, out / "replay_setpoints.png"))
+        files.append(finish(fig, ax, out / "replay_setpoints.png", xlabel=tlabel,
+                            ylabel="velocity setpoint (m/s)",
+                            title="replay: setpoints, open-loop re-run vs recorded"))
     return files
 
 

@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .guidance.path import curvature, lateral
+
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
@@ -56,9 +58,10 @@ RUN_COLOURS = (
 # ----------------------------------------------------------------------------- helpers
 
 
-def _figure(
+def figure(
     size: tuple[float, float] = SIZE, nrows: int = 1, ncols: int = 1, **subplot_kw: Any
 ) -> tuple[Figure, Any]:
+    """A new figure (no pyplot state: safe in threads and tests) with gridded axes."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=size, dpi=DPI, layout="constrained")
@@ -68,17 +71,49 @@ def _figure(
     return fig, axes
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def save(fig: Figure, path: Path) -> Path:
     fig.savefig(path, dpi=DPI, format="png")
     fig.clear()  # drop the artists now; the Figure itself goes with its last reference
     return path
 
 
-def _title(ax: Axes, what: str, context: str = "") -> None:
+def finish(
+    fig: Figure,
+    ax: Axes,
+    path: Path,
+    *,
+    xlabel: str | None = None,
+    ylabel: str | None = None,
+    title: str | None = None,
+    suptitle: str | None = None,
+    context: str = "",
+    legend: bool = True,
+) -> Path:
+    """The tail every figure shares: axis labels, a title (`title` on the axes, or a
+    `suptitle` above the figure with the run's `context` under it), the legend, the PNG."""
+    if xlabel is not None:
+        ax.set_xlabel(xlabel)
+    if ylabel is not None:
+        ax.set_ylabel(ylabel)
+    if suptitle is not None:
+        headline(ax, suptitle, context)
+    elif title is not None:
+        ax.set_title(title)
+    if legend:
+        ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def headline(ax: Axes, what: str, context: str = "") -> None:
     """The figure's headline (what and which case) above, the run's details under it."""
     ax.get_figure().suptitle(what, fontsize=10.5)
     if context:
         ax.set_title(context, fontsize=8.5)
+
+
+# the private names: formation_report.py imports them, tests/test_report.py spies on _save (so
+# the figures here save through it)
+_figure, _save, _title = figure, save, headline
 
 
 def _num(v: Any) -> float:
@@ -92,27 +127,6 @@ def _num(v: Any) -> float:
 
 def _array(values: Iterable[Any]) -> np.ndarray:
     return np.array([_num(v) for v in values], dtype=float)
-
-
-def _path_y(x: np.ndarray, k: float | None, y_final: float) -> np.ndarray:
-    """The planned path y(x) = y_f (1 - e^(-x/k)) [1], un-mirrored (no k: the track line)."""
-    if k is None or not math.isfinite(k) or k <= 0.0:
-        return np.full_like(x, y_final, dtype=float)
-    return y_final * (1.0 - np.exp(-x / k))
-
-
-def _path_curvature(x: np.ndarray, k: float | None, y_final: float) -> np.ndarray:
-    """C(x) of [9]."""
-    if k is None or not math.isfinite(k) or k <= 0.0:
-        return np.zeros_like(x, dtype=float)
-    u = abs(y_final) * np.exp(-x / k)
-    return k * u / (k * k + u * u) ** 1.5
-
-
-def _fmt(v: float | None, unit: str = "", digits: int = 2) -> str:
-    if v is None or not math.isfinite(v):
-        return "n/a"
-    return f"{v:.{digits}f}{unit}"
 
 
 def _run_context(plan: Plan, result: SimulationResult) -> str:
@@ -271,7 +285,7 @@ def _trajectories(ax: Axes, plan: Plan, result: SimulationResult) -> None:
     ax.plot(tr.x, tr.y, color=FOLLOWER, lw=1.8, label="follower")
     ax.plot(
         xs,
-        _path_y(xs, result.k, plan.y_final),
+        lateral(xs, result.k, plan.y_final),
         color=DESIRED,
         ls="--",
         lw=1.0,
@@ -338,16 +352,16 @@ def write_flight_figures(
             )
 
     # Trajectories (and, with obstacles, a view zoomed on them: the full flight is long).
-    fig, ax = _figure()
+    fig, ax = figure()
     _trajectories(ax, plan, result)
-    _title(ax, f"{prefix}: leader and follower trajectories", context)
+    headline(ax, f"{prefix}: leader and follower trajectories", context)
     ax.legend(fontsize=8, loc="best")
     paths.append(_save(fig, name("trajectories")))
     if s.obstacles:
-        fig, ax = _figure((9.5, 4.5))
+        fig, ax = figure((9.5, 4.5))
         _trajectories(ax, plan, result)
         _zoom_on_obstacles(ax, plan)
-        _title(
+        headline(
             ax,
             f"{prefix}: trajectories near the obstacles (axes not to scale)",
             f"{context}; {_clearance_text(result)}",
@@ -356,18 +370,24 @@ def write_flight_figures(
         paths.append(_save(fig, name("obstacles")))
 
     # Heading vs time.
-    fig, ax = _figure()
+    fig, ax = figure()
     ax.plot(tr.t, tr.heading_deg, color=FOLLOWER, lw=1.6, label="follower heading ψ")
     ax.axhline(90.0, color=LEADER, ls="--", lw=1.0, label="leader heading ψ_l = 90°")
     arrival_line(ax)
-    ax.set_xlabel("time t (s)")
-    ax.set_ylabel("heading ψ (deg, clockwise from +Y)")
-    _title(ax, f"{prefix}: follower heading", context)
-    ax.legend(fontsize=8)
-    paths.append(_save(fig, name("heading")))
+    paths.append(
+        finish(
+            fig,
+            ax,
+            name("heading"),
+            xlabel="time t (s)",
+            ylabel="heading ψ (deg, clockwise from +Y)",
+            suptitle=f"{prefix}: follower heading",
+            context=context,
+        )
+    )
 
     # Speed vs time (the leader's too: it varies in Case 4).
-    fig, ax = _figure()
+    fig, ax = figure()
     ax.plot(tr.t, tr.speed, color=FOLLOWER, lw=1.6, label="follower ground speed v_f")
     ax.plot(
         tr.t,
@@ -393,14 +413,20 @@ def write_flight_figures(
             label=f"max speed {s.follower.max_speed:g} m/s",
         )
     arrival_line(ax)
-    ax.set_xlabel("time t (s)")
-    ax.set_ylabel("speed (m/s)")
-    _title(ax, f"{prefix}: follower speed", context)
-    ax.legend(fontsize=8)
-    paths.append(_save(fig, name("speed")))
+    paths.append(
+        finish(
+            fig,
+            ax,
+            name("speed"),
+            xlabel="time t (s)",
+            ylabel="speed (m/s)",
+            suptitle=f"{prefix}: follower speed",
+            context=context,
+        )
+    )
 
     # v_fx vs along-track error [19].
-    fig, ax = _figure()
+    fig, ax = figure()
     g = s.guidance
     v_l = np.broadcast_to(plan.leader.velocity(tr.t), tr.t.shape)
     ax.plot(tr.along_track_error, tr.v_fx, color=FOLLOWER, lw=1.6, label="follower v_fx")
@@ -416,7 +442,7 @@ def write_flight_figures(
     ax.axvline(0.0, color=TRACK, lw=0.8)
     ax.set_xlabel("along-track error x_d − x (m)")
     ax.set_ylabel("along-track speed v_fx (m/s)")
-    _title(
+    headline(
         ax,
         f"{prefix}: v_fx vs along-track error (r = {g.speed_advantage:g}, k_v = {g.kv:g})",
         context,
@@ -425,7 +451,7 @@ def write_flight_figures(
     paths.append(_save(fig, name("vfx_vs_error")))
 
     # Curvature along the path, with the turn limit 1/R_min [18].
-    fig, ax = _figure()
+    fig, ax = figure()
     x_end = float(max(np.max(tr.x), 1.0))
     xs = np.linspace(0.0, x_end, 2000)
     c_lim = 1.0 / s.follower.min_turn_radius
@@ -433,7 +459,7 @@ def write_flight_figures(
         ax.plot(tr.x, tr.curvature, color=FOLLOWER, lw=1.2, label="flown |dχ/dt| / v_g")
     ax.plot(
         xs,
-        _path_curvature(xs, result.k, plan.y_final),
+        curvature(xs, result.k, plan.y_final),
         color=DESIRED,
         ls="-" if result.model == "ideal" else "--",
         lw=1.4,
@@ -447,17 +473,23 @@ def write_flight_figures(
         label=f"1/R_min = {c_lim:.4f} 1/m (R_min = {s.follower.min_turn_radius:g} m)",
     )
     _curvature_scale(ax, c_lim)
-    ax.set_xlabel("X (m)")
-    ax.set_ylabel("curvature (1/m), log scale")
-    _title(ax, f"{prefix}: curvature along the path", context)
-    ax.legend(fontsize=8)
-    paths.append(_save(fig, name("curvature")))
+    paths.append(
+        finish(
+            fig,
+            ax,
+            name("curvature"),
+            xlabel="X (m)",
+            ylabel="curvature (1/m), log scale",
+            suptitle=f"{prefix}: curvature along the path",
+            context=context,
+        )
+    )
 
     # Lateral and longitudinal acceleration (two panels, shared time axis).
-    fig, (ax1, ax2) = _figure((7.0, 6.0), 2, 1, sharex=True)
+    fig, (ax1, ax2) = figure((7.0, 6.0), 2, 1, sharex=True)
     ax1.plot(tr.t, tr.lateral_accel, color=FOLLOWER, lw=1.3)
     ax1.set_ylabel("lateral accel. (m/s²)")
-    _title(ax1, f"{prefix}: lateral and longitudinal acceleration", context)
+    headline(ax1, f"{prefix}: lateral and longitudinal acceleration", context)
     ax2.plot(tr.t, tr.longitudinal_accel, color="tab:purple", lw=1.3)
     ax2.set_ylabel("longitudinal accel. (m/s²)")
     ax2.set_xlabel("time t (s)")
@@ -468,7 +500,7 @@ def write_flight_figures(
     paths.append(_save(fig, name("acceleration")))
 
     # Closing distance, log scale, with eps_p.
-    fig, ax = _figure()
+    fig, ax = figure()
     d = np.where(tr.closing_distance > 0.0, tr.closing_distance, np.nan)
     ax.semilogy(tr.t, d, color=FOLLOWER, lw=1.5, label="closing distance to the slot")
     ax.axhline(
@@ -482,7 +514,7 @@ def write_flight_figures(
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("closing distance (m)")
     ax.grid(True, which="minor", alpha=0.15)
-    _title(ax, f"{prefix}: closing distance", context)
+    headline(ax, f"{prefix}: closing distance", context)
     ax.legend(fontsize=8)
     paths.append(_save(fig, name("closing_distance")))
 
@@ -518,7 +550,7 @@ def _kinematic_figures(
     for what, ylabel, desired, actual, l_des, l_act in specs:
         if desired is None or actual is None:
             continue
-        fig, ax = _figure()
+        fig, ax = figure()
         ax.plot(tr.t, desired, color=DESIRED, ls="--", lw=1.2, label=l_des)
         ax.plot(tr.t, actual, color=FOLLOWER, lw=1.5, label=l_act)
         if what == "airspeed":
@@ -532,7 +564,7 @@ def _kinematic_figures(
         arrival_line(ax)
         ax.set_xlabel("time t (s)")
         ax.set_ylabel(ylabel)
-        _title(
+        headline(
             ax,
             f"{prefix}: {what.replace('groundspeed', 'ground speed')}, desired and actual",
             context,
@@ -545,16 +577,22 @@ def _kinematic_figures(
         actual = tr.heading_deg
         # The command is an angle: show it on the same branch as the flown course.
         desired = actual + (np.asarray(course_cmd) - actual + 180.0) % 360.0 - 180.0
-        fig, ax = _figure()
+        fig, ax = figure()
         ax.plot(tr.t, desired, color=DESIRED, ls="--", lw=1.2, label="desired course χ_d")
         ax.plot(tr.t, actual, color=FOLLOWER, lw=1.5, label="actual course χ")
         ax.axhline(90.0, color=LEADER, ls=":", lw=1.0, label="leader course 90°")
         arrival_line(ax)
-        ax.set_xlabel("time t (s)")
-        ax.set_ylabel("course χ (deg, clockwise from +Y)")
-        _title(ax, f"{prefix}: course, desired and actual", context)
-        ax.legend(fontsize=8)
-        paths.append(_save(fig, out_dir / f"{prefix}_course.png"))
+        paths.append(
+            finish(
+                fig,
+                ax,
+                out_dir / f"{prefix}_course.png",
+                xlabel="time t (s)",
+                ylabel="course χ (deg, clockwise from +Y)",
+                suptitle=f"{prefix}: course, desired and actual",
+                context=context,
+            )
+        )
     return paths
 
 
@@ -603,7 +641,7 @@ def write_comparison_figure(
             ax.plot(tr.x, tr.y, color=c, lw=1.7, label=run_label)
             xs = np.linspace(0.0, float(max(np.max(tr.x), 1.0)), 1500)
             ax.plot(
-                xs, _path_y(xs, result.k, run_plan.y_final), color=c, ls="--", lw=0.9, alpha=0.8
+                xs, lateral(xs, result.k, run_plan.y_final), color=c, ls="--", lw=0.9, alpha=0.8
             )
             t_slot, _ = _slot_time(run_plan, result)
             if t_slot is not None and result.reached:
@@ -632,28 +670,26 @@ def write_comparison_figure(
         f"{len(runs)} runs; leader from ({s.leader_x0:g}, {s.leader_y0:g}) m "
         f"at {s.leader_speed:g} m/s"
     )
-    fig, ax = _figure((8.0, 5.0))
+    fig, ax = figure((8.0, 5.0))
     trajectories(ax, zoom=False)
-    _title(ax, f"{name}: trajectories", context)
+    headline(ax, f"{name}: trajectories", context)
     ax.legend(fontsize=8, loc="best")
     paths.append(_save(fig, out_dir / f"{name}_trajectories.png"))
     if s.obstacles:
-        fig, ax = _figure((9.0, 6.5))
+        fig, ax = figure((9.0, 6.5))
         trajectories(ax, zoom=True)
         _zoom_on_obstacles(ax, plan)
-        _title(ax, f"{name}: trajectories near the obstacles (axes not to scale)", context)
+        headline(ax, f"{name}: trajectories near the obstacles (axes not to scale)", context)
         _legend_outside(ax, below=True)
         paths.append(_save(fig, out_dir / f"{name}_obstacles.png"))
 
     # Curvature along the path.
-    fig, ax = _figure()
+    fig, ax = figure()
     for (text, run_plan, result), c in zip(runs, colours, strict=True):
         tr = result.trace
         if result.model == "ideal":
             xs = np.linspace(0.0, float(max(np.max(tr.x), 1.0)), 2000)
-            ax.plot(
-                xs, _path_curvature(xs, result.k, run_plan.y_final), color=c, lw=1.4, label=text
-            )
+            ax.plot(xs, curvature(xs, result.k, run_plan.y_final), color=c, lw=1.4, label=text)
         else:
             ax.plot(tr.x, tr.curvature, color=c, lw=1.2, label=text)
     c_lim = 1.0 / s.follower.min_turn_radius
@@ -661,7 +697,7 @@ def write_comparison_figure(
     _curvature_scale(ax, c_lim)
     ax.set_xlabel("X (m)")
     ax.set_ylabel("curvature (1/m), log scale")
-    _title(ax, f"{name}: curvature along the path")
+    headline(ax, f"{name}: curvature along the path")
     ax.legend(fontsize=8)
     paths.append(_save(fig, out_dir / f"{name}_curvature.png"))
 
@@ -672,7 +708,7 @@ def write_comparison_figure(
         ("turn_rate", "follower turn rate (deg/s)", lambda tr: tr.turn_rate_deg_s),
     ]
     for what, ylabel, get in series:
-        fig, ax = _figure()
+        fig, ax = figure()
         for (text, _run_plan, result), c in zip(runs, colours, strict=True):
             tr = result.trace
             ax.plot(tr.t, get(tr), color=c, lw=1.4, label=label(text, result))
@@ -692,7 +728,7 @@ def write_comparison_figure(
             ax.axhline(90.0, color="black", ls="--", lw=1.0, label="leader heading 90°")
         ax.set_xlabel("time t (s)")
         ax.set_ylabel(ylabel)
-        _title(ax, f"{name}: {what.replace('_', ' ')} (dotted: arrival)")
+        headline(ax, f"{name}: {what.replace('_', ' ')} (dotted: arrival)")
         ax.legend(fontsize=8)
         paths.append(_save(fig, out_dir / f"{name}_{what}.png"))
     return paths
@@ -717,7 +753,7 @@ def write_limiting_paths_figure(out_dir: Path, plan: Plan, name: str) -> Path:
     x_end = max([o.x + o.radius for o in obstacles] + [100.0]) * 1.3
     xs = np.linspace(0.0, x_end, 1200)
 
-    fig, ax = _figure((10.5, 5.0))
+    fig, ax = figure((10.5, 5.0))
     colours = [RUN_COLOURS[i % len(RUN_COLOURS)] for i in range(len(obstacles))]
     tag = (lambda i: f"O{i + 1}") if len(obstacles) > 1 else (lambda i: "obstacle")
     notes: list[str] = []
@@ -733,7 +769,7 @@ def write_limiting_paths_figure(out_dir: Path, plan: Plan, name: str) -> Path:
                 continue
             ax.plot(
                 xs,
-                _path_y(xs, k, plan.y_final),
+                lateral(xs, k, plan.y_final),
                 color=c,
                 lw=1.6,
                 label=f"{tag(i)} {side} = {k:.2f} m (square)",
@@ -743,7 +779,7 @@ def write_limiting_paths_figure(out_dir: Path, plan: Plan, name: str) -> Path:
                 if k is not None:
                     ax.plot(
                         xs,
-                        _path_y(xs, k, plan.y_final),
+                        lateral(xs, k, plan.y_final),
                         color=c,
                         ls="--",
                         lw=1.1,
@@ -752,7 +788,7 @@ def write_limiting_paths_figure(out_dir: Path, plan: Plan, name: str) -> Path:
     if plan.k is not None and plan.feasible:
         ax.plot(
             xs,
-            _path_y(xs, plan.k, plan.y_final),
+            lateral(xs, plan.k, plan.y_final),
             color="black",
             ls=":",
             lw=1.4,
@@ -772,7 +808,7 @@ def write_limiting_paths_figure(out_dir: Path, plan: Plan, name: str) -> Path:
     ax.set_ylabel("Y (m), to the leader's left")
     t_sq = plan.feasible_engagement_time_square.describe(" s")
     t_ex = plan.feasible_engagement_time_exact.describe(" s")
-    _title(
+    headline(
         ax,
         f"{name}: limiting paths per obstacle [52] (axes not to scale)",
         f"achievable t_f ({s.guidance.obstacle_test} test): "
@@ -810,7 +846,7 @@ def write_sweep_figure(
         raise ValueError(f"k_values ({k.size}) and error_pct ({e.size}) differ in length")
     order = np.argsort(k)
     k, e = k[order], e[order]
-    fig, ax = _figure()
+    fig, ax = figure()
     ax.plot(k, e, "o-", color=FOLLOWER, lw=1.4, ms=4, label="e_t = 100 (t_f,actual − t_f)/t_f")
     ax.axhline(0.0, color="0.3", lw=0.8)
     _mark_undefined(ax, k, np.isnan(e), "slot not reached")
@@ -820,7 +856,7 @@ def write_sweep_figure(
     context = f"{reached.size} of {e.size} runs reached the slot" + (
         f"; |e_t| ≤ {np.max(np.abs(reached)):.3g} %" if reached.size else ""
     )
-    _title(ax, f"{name}: engagement-time error vs k", context)
+    headline(ax, f"{name}: engagement-time error vs k", context)
     ax.legend(fontsize=8)
     return _save(fig, out_dir / f"{name}_sweep.png")
 
@@ -879,7 +915,7 @@ def write_feasibility_figures(out_dir: Path, curves: dict) -> list[Path]:
     r = curves.get("r", [])
     paths: list[Path] = []
 
-    fig, (a, b) = _figure(WIDE, 1, 2)
+    fig, (a, b) = figure(WIDE, 1, 2)
     _curve(
         a, r, curves.get("x_l0_max", []), "tab:blue", "x_l0,max (Algorithm 2)", "no feasible x_l0"
     )
@@ -901,7 +937,7 @@ def write_feasibility_figures(out_dir: Path, curves: dict) -> list[Path]:
     )
     paths.append(_save(fig, out_dir / "fig7_leader_x0_max.png"))
 
-    fig, (a, b) = _figure(WIDE, 1, 2)
+    fig, (a, b) = figure(WIDE, 1, 2)
     _curve(
         a,
         r,
@@ -951,7 +987,7 @@ def write_service_figures(out_dir: Path, plan, frame, rows: Sequence, prefix: st
     s = plan.scenario
     files: list[Path] = []
 
-    fig, ax = _figure()
+    fig, ax = figure()
     ax.plot(lx, ly, color="tab:blue", label="leader")
     ax.plot(fx, fy, color="tab:red", label="follower")
     ax.axhline(plan.y_final, color="0.4", ls="--", lw=1, label="track line")
@@ -959,7 +995,7 @@ def write_service_figures(out_dir: Path, plan, frame, rows: Sequence, prefix: st
         xs = np.linspace(0.0, max(float(np.max(fx)), 1.0), 400)
         ax.plot(
             xs,
-            plan.y_final * (1 - np.exp(-xs / plan.k)),
+            lateral(xs, plan.k, plan.y_final),
             color="k",
             ls=":",
             lw=1,
@@ -977,50 +1013,75 @@ def write_service_figures(out_dir: Path, plan, frame, rows: Sequence, prefix: st
         )
     if s.obstacles:
         _draw_obstacles(ax, s.obstacles)
-    ax.set_xlabel("x (m, along the leader's course)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(f"{prefix}: tracks in the engagement frame (axes not to scale)")
-    ax.legend(fontsize=8)
-    files.append(_save(fig, out_dir / f"{prefix}_tracks.png"))
+    files.append(
+        finish(
+            fig,
+            ax,
+            out_dir / f"{prefix}_tracks.png",
+            xlabel="x (m, along the leader's course)",
+            ylabel="y (m)",
+            title=f"{prefix}: tracks in the engagement frame (axes not to scale)",
+        )
+    )
 
-    fig, ax = _figure()
+    fig, ax = figure()
     ax.semilogy(t, np.maximum(col["closing_distance"], 1e-4), color="tab:purple")
     ax.axhline(s.guidance.position_tolerance, color="0.4", ls="--", lw=1, label="eps_p")
     if plan.engagement_time:
         ax.axvline(plan.engagement_time, color="k", ls=":", lw=1, label="planned t_f")
-    ax.set_xlabel("time since engagement (s)")
-    ax.set_ylabel("closing distance (m)")
-    ax.set_title(f"{prefix}: closing distance to the slot")
-    ax.legend(fontsize=8)
-    files.append(_save(fig, out_dir / f"{prefix}_closing_distance.png"))
+    files.append(
+        finish(
+            fig,
+            ax,
+            out_dir / f"{prefix}_closing_distance.png",
+            xlabel="time since engagement (s)",
+            ylabel="closing distance (m)",
+            title=f"{prefix}: closing distance to the slot",
+        )
+    )
 
-    fig, ax = _figure()
+    fig, ax = figure()
     ax.plot(t, col["follower_speed"], color="tab:red", label="follower ground speed")
     ax.plot(t, col["ground_speed"], color="tab:red", ls="--", lw=1, label="commanded [46]")
     ax.plot(t, col["airspeed"], color="tab:orange", ls=":", lw=1, label="airspeed [47]-[48]")
     ax.plot(t, col["leader_speed"], color="tab:blue", label="leader")
-    ax.set_xlabel("time since engagement (s)")
-    ax.set_ylabel("speed (m/s)")
-    ax.set_title(f"{prefix}: speeds")
-    ax.legend(fontsize=8)
-    files.append(_save(fig, out_dir / f"{prefix}_speeds.png"))
+    files.append(
+        finish(
+            fig,
+            ax,
+            out_dir / f"{prefix}_speeds.png",
+            xlabel="time since engagement (s)",
+            ylabel="speed (m/s)",
+            title=f"{prefix}: speeds",
+        )
+    )
 
-    fig, ax = _figure()
+    fig, ax = figure()
     ax.plot(t, col["follower_course_deg"], color="tab:red", label="follower course")
     ax.plot(t, col["course_deg"], color="k", ls="--", lw=1, label="commanded course")
-    ax.set_xlabel("time since engagement (s)")
-    ax.set_ylabel("course over ground (deg from North)")
-    ax.set_title(f"{prefix}: course")
-    ax.legend(fontsize=8)
-    files.append(_save(fig, out_dir / f"{prefix}_course.png"))
+    files.append(
+        finish(
+            fig,
+            ax,
+            out_dir / f"{prefix}_course.png",
+            xlabel="time since engagement (s)",
+            ylabel="course over ground (deg from North)",
+            title=f"{prefix}: course",
+        )
+    )
 
-    fig, ax = _figure()
+    fig, ax = figure()
     ax.plot(t, col["v_north"], label="v_north")
     ax.plot(t, col["v_east"], label="v_east")
     ax.plot(t, col["v_down"], label="v_down")
-    ax.set_xlabel("time since engagement (s)")
-    ax.set_ylabel("velocity setpoint (m/s)")
-    ax.set_title(f"{prefix}: setpoints sent (NED)")
-    ax.legend(fontsize=8)
-    files.append(_save(fig, out_dir / f"{prefix}_setpoints.png"))
+    files.append(
+        finish(
+            fig,
+            ax,
+            out_dir / f"{prefix}_setpoints.png",
+            xlabel="time since engagement (s)",
+            ylabel="velocity setpoint (m/s)",
+            title=f"{prefix}: setpoints sent (NED)",
+        )
+    )
     return files

@@ -17,19 +17,31 @@ SQRT2 = math.sqrt(2.0)
 CURV_CONST = 2.0 / (3.0 * math.sqrt(3.0))  # 2/(3*sqrt(3)), the peak of [9] in units of 1/k
 
 
-def lateral(x, k: float, y_final: float):
-    """y(x) = y_f (1 - e^(-x/k)) [1]."""
-    return y_final * (1.0 - np.exp(-np.asarray(x, dtype=float) / k))
+def _has_path(k: float | None) -> bool:
+    """No k (None, inf, <= 0: no feasible plan, or a plan without a path) means the track line."""
+    return k is not None and math.isfinite(k) and k > 0.0
+
+
+def lateral(x, k: float | None, y_final: float, x0: float | None = None,
+            y0: float | None = None):
+    """The planned path y(x), vectorised: y_f (1 - e^(-x/k)) [1]; anchored at (x0, y0), the
+    re-anchored path of guidance.md section 10, y_f - (y_f - y0) e^(-(x - x0)/k) (what
+    `law.TrackPath.y` evaluates per tick, one scalar at a time). Without a k: y = y_f.
+
+    The one implementation for figures, reports and the replay analysis; [1] is evaluated in
+    its own form when no anchor is given, so results are bit-for-bit those of [1]."""
+    x = np.asarray(x, dtype=float)
+    if not _has_path(k):
+        return np.full_like(x, y_final)
+    if x0 is None and y0 is None:
+        return y_final * (1.0 - np.exp(-x / k))
+    x0, y0 = x0 or 0.0, y0 or 0.0
+    return y_final - (y_final - y0) * np.exp(-(x - x0) / k)
 
 
 def slope(x, k: float, y_final: float):
     """dy/dx = (y_f/k) e^(-x/k) [3]."""
     return (y_final / k) * np.exp(-np.asarray(x, dtype=float) / k)
-
-
-def path_angle(x, k: float, y_final: float):
-    """Path angle gamma from +X in rad: atan((y_f/k) e^(-x/k)); heading psi = pi/2 - gamma [4]."""
-    return np.arctan(slope(x, k, y_final))
 
 
 def initial_heading(k: float, y_final: float) -> float:
@@ -48,9 +60,13 @@ def k_min_heading(position_tolerance: float, heading_tolerance_rad: float) -> fl
     return position_tolerance / math.tan(heading_tolerance_rad)
 
 
-def curvature(x, k: float, y_final: float):
-    """C(x) = k u / (k^2 + u^2)^(3/2) with u = |y_f| e^(-x/k) [9]."""
-    u = abs(y_final) * np.exp(-np.asarray(x, dtype=float) / k)
+def curvature(x, k: float | None, y_final: float):
+    """C(x) = k u / (k^2 + u^2)^(3/2) with u = |y_f| e^(-x/k) [9]; 0 without a k (the track
+    line)."""
+    x = np.asarray(x, dtype=float)
+    if not _has_path(k):
+        return np.zeros_like(x)
+    u = abs(y_final) * np.exp(-x / k)
     return k * u / (k * k + u * u) ** 1.5
 
 

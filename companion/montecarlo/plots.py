@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..report import FOLLOWER, LIMIT, _figure, _save, _title
+from ..report import FOLLOWER, LIMIT, figure, headline, save
 from .campaign import Result
 
 
@@ -22,7 +22,7 @@ def _context(result: Result) -> str:
 def _hist(
     out: Path, values: np.ndarray, label: str, what: str, name: str, ctx: str, log: bool = False
 ) -> Path:
-    fig, ax = _figure()
+    fig, ax = figure()
     v = values[np.isfinite(values)]
     if v.size:
         if log:
@@ -39,8 +39,8 @@ def _hist(
         ax.text(0.5, 0.5, "no runs", transform=ax.transAxes, ha="center")
     ax.set_xlabel(label)
     ax.set_ylabel("runs")
-    _title(ax, what, ctx)
-    return _save(fig, out / f"{name}.png")
+    headline(ax, what, ctx)
+    return save(fig, out / f"{name}.png")
 
 
 def _scatter(
@@ -53,7 +53,7 @@ def _scatter(
     name: str,
     ctx: str,
 ) -> Path:
-    fig, ax = _figure()
+    fig, ax = figure()
     ok = np.isfinite(x) & np.isfinite(y)
     good = ok & ~failed
     bad = ok & failed
@@ -65,9 +65,9 @@ def _scatter(
     ax.axhline(0.0, color="0.3", lw=0.8)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("engagement-time error e_t (%)")
-    _title(ax, what, ctx)
+    headline(ax, what, ctx)
     ax.legend(fontsize=8)
-    return _save(fig, out / f"{name}.png")
+    return save(fig, out / f"{name}.png")
 
 
 def write_figures(out_dir: str | Path, result: Result) -> list[Path]:

@@ -201,6 +201,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="20,000 messages, one run of each")
     ap.add_argument("--skip-all-types", action="store_true",
                     help="skip pymavlink decoding every type (the slowest run)")
+    ap.add_argument("--replay-only", action="store_true",
+                    help="only companion replay (e.g. to compare two versions)")
     a = ap.parse_args()
     n, repeat = (20_000, 1) if a.quick else (a.messages, a.repeat)
     from companion.replay import _DECODED
@@ -215,9 +217,14 @@ def main() -> None:
         ours = best_of([sys.executable, "-m", "companion", "replay", str(path), "--json"],
                        repeat)
         res = json.loads(ours["stdout"])
+        rows = [("companion replay --json", ours, n)]
+        if a.replay_only:
+            print(f"companion replay --json: {n / ours['wall_s']:,.0f} msgs/s, best "
+                  f"{ours['wall_s']:.2f} s of " + ", ".join(f"{w:.2f}" for w in ours["all_s"])
+                  + f" s, peak RSS {ours['rss_mb']:.1f} MB")
+            return
         same = best_of([sys.executable, "-c", BASELINE, str(path), ",".join(_DECODED)], repeat)
-        rows = [("companion replay --json", ours, n),
-                (f"recv_match, replay's {len(_DECODED)} types", same, int(same["stdout"]))]
+        rows.append((f"recv_match, replay's {len(_DECODED)} types", same, int(same["stdout"])))
         if not a.skip_all_types:
             every = best_of([sys.executable, "-c", BASELINE, str(path), ""], repeat)
             rows.append(("recv_match, every type", every, int(every["stdout"])))
