@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -321,6 +322,31 @@ def _trajectories(ax: Axes, plan: Plan, result: SimulationResult) -> None:
     ax.set_ylabel("Y (m), to the leader's left")
 
 
+@dataclass(frozen=True)
+class _Flight:
+    """One flight's figures: what every one of them needs."""
+
+    out_dir: Path
+    plan: Plan
+    result: SimulationResult
+    prefix: str
+    context: str
+
+    def path(self, what: str) -> Path:
+        return self.out_dir / f"{self.prefix}_{what}.png"
+
+    def arrival_line(self, ax: Axes) -> None:
+        r = self.result
+        if r.reached and r.engagement_time_actual is not None:
+            ax.axvline(r.engagement_time_actual, color=SLOT, ls=":", lw=1.2,
+                       label=f"arrival {r.engagement_time_actual:.2f} s")  # fmt: skip
+
+    def done(self, fig: Figure, ax: Axes, what: str, xlabel: str, ylabel: str,
+             headline: str) -> Path:  # fmt: skip
+        return finish(fig, ax, self.path(what), xlabel=xlabel, ylabel=ylabel,
+                      suptitle=f"{self.prefix}: {headline}", context=self.context)  # fmt: skip
+
+
 def write_flight_figures(
     out_dir: Path, plan: Plan, result: SimulationResult, prefix: str
 ) -> list[Path]:
@@ -330,204 +356,133 @@ def write_flight_figures(
     _heading, _speed, _vfx_vs_error, _curvature, _acceleration (two panels), _closing_distance,
     and for the kinematic model also _airspeed, _groundspeed, _course (desired vs actual).
     """
-    from .guidance.speed import along_track_speed
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    s, tr = plan.scenario, result.trace
-    context = _run_context(plan, result)
-    paths: list[Path] = []
+    fl = _Flight(out_dir, plan, result, prefix, _run_context(plan, result))
+    paths = _trajectory_figures(fl)
+    for draw in (_heading_figure, _speed_figure, _vfx_figure, _curvature_figure,
+                 _acceleration_figure, _closing_distance_figure):  # fmt: skip
+        paths.append(draw(fl))
+    if result.model == "kinematic" and result.trace.extra:
+        paths.extend(_kinematic_figures(fl))
+    return paths
 
-    def name(what: str) -> Path:
-        return out_dir / f"{prefix}_{what}.png"
 
-    def arrival_line(ax: Axes) -> None:
-        if result.reached and result.engagement_time_actual is not None:
-            ax.axvline(
-                result.engagement_time_actual,
-                color=SLOT,
-                ls=":",
-                lw=1.2,
-                label=f"arrival {result.engagement_time_actual:.2f} s",
-            )
-
-    # Trajectories (and, with obstacles, a view zoomed on them: the full flight is long).
+def _trajectory_figures(fl: _Flight) -> list[Path]:
+    """Trajectories (and, with obstacles, a view zoomed on them: the full flight is long)."""
+    plan, result = fl.plan, fl.result
     fig, ax = figure()
     _trajectories(ax, plan, result)
-    headline(ax, f"{prefix}: leader and follower trajectories", context)
+    headline(ax, f"{fl.prefix}: leader and follower trajectories", fl.context)
     ax.legend(fontsize=8, loc="best")
-    paths.append(_save(fig, name("trajectories")))
-    if s.obstacles:
+    paths = [_save(fig, fl.path("trajectories"))]
+    if plan.scenario.obstacles:
         fig, ax = figure((9.5, 4.5))
         _trajectories(ax, plan, result)
         _zoom_on_obstacles(ax, plan)
-        headline(
-            ax,
-            f"{prefix}: trajectories near the obstacles (axes not to scale)",
-            f"{context}; {_clearance_text(result)}",
-        )
+        headline(ax, f"{fl.prefix}: trajectories near the obstacles (axes not to scale)",
+                 f"{fl.context}; {_clearance_text(result)}")  # fmt: skip
         _legend_outside(ax)
-        paths.append(_save(fig, name("obstacles")))
+        paths.append(_save(fig, fl.path("obstacles")))
+    return paths
 
-    # Heading vs time.
+
+def _heading_figure(fl: _Flight) -> Path:
+    tr = fl.result.trace
     fig, ax = figure()
     ax.plot(tr.t, tr.heading_deg, color=FOLLOWER, lw=1.6, label="follower heading ψ")
     ax.axhline(90.0, color=LEADER, ls="--", lw=1.0, label="leader heading ψ_l = 90°")
-    arrival_line(ax)
-    paths.append(
-        finish(
-            fig,
-            ax,
-            name("heading"),
-            xlabel="time t (s)",
-            ylabel="heading ψ (deg, clockwise from +Y)",
-            suptitle=f"{prefix}: follower heading",
-            context=context,
-        )
-    )
+    fl.arrival_line(ax)
+    return fl.done(fig, ax, "heading", "time t (s)", "heading ψ (deg, clockwise from +Y)",
+                   "follower heading")  # fmt: skip
 
-    # Speed vs time (the leader's too: it varies in Case 4).
+
+def _speed_figure(fl: _Flight) -> Path:
+    """Speed vs time (the leader's too: it varies in Case 4)."""
+    tr, f = fl.result.trace, fl.plan.scenario.follower
     fig, ax = figure()
     ax.plot(tr.t, tr.speed, color=FOLLOWER, lw=1.6, label="follower ground speed v_f")
-    ax.plot(
-        tr.t,
-        np.broadcast_to(plan.leader.velocity(tr.t), tr.t.shape),
-        color=LEADER,
-        ls="--",
-        lw=1.2,
-        label="leader speed v_l",
-    )
-    ax.axhline(
-        s.follower.stall_speed,
-        color=LIMIT,
-        ls=":",
-        lw=1.2,
-        label=f"stall speed {s.follower.stall_speed:g} m/s",
-    )
-    if float(np.max(tr.speed)) > 0.8 * s.follower.max_speed:
-        ax.axhline(
-            s.follower.max_speed,
-            color=LIMIT,
-            ls="-.",
-            lw=1.2,
-            label=f"max speed {s.follower.max_speed:g} m/s",
-        )
-    arrival_line(ax)
-    paths.append(
-        finish(
-            fig,
-            ax,
-            name("speed"),
-            xlabel="time t (s)",
-            ylabel="speed (m/s)",
-            suptitle=f"{prefix}: follower speed",
-            context=context,
-        )
-    )
+    ax.plot(tr.t, np.broadcast_to(fl.plan.leader.velocity(tr.t), tr.t.shape), color=LEADER,
+            ls="--", lw=1.2, label="leader speed v_l")  # fmt: skip
+    ax.axhline(f.stall_speed, color=LIMIT, ls=":", lw=1.2,
+               label=f"stall speed {f.stall_speed:g} m/s")  # fmt: skip
+    if float(np.max(tr.speed)) > 0.8 * f.max_speed:
+        ax.axhline(f.max_speed, color=LIMIT, ls="-.", lw=1.2,
+                   label=f"max speed {f.max_speed:g} m/s")  # fmt: skip
+    fl.arrival_line(ax)
+    return fl.done(fig, ax, "speed", "time t (s)", "speed (m/s)", "follower speed")
 
-    # v_fx vs along-track error [19].
+
+def _vfx_figure(fl: _Flight) -> Path:
+    """v_fx vs along-track error [19]."""
+    from .guidance.speed import along_track_speed
+
+    tr, g = fl.result.trace, fl.plan.scenario.guidance
     fig, ax = figure()
-    g = s.guidance
-    v_l = np.broadcast_to(plan.leader.velocity(tr.t), tr.t.shape)
+    v_l = np.broadcast_to(fl.plan.leader.velocity(tr.t), tr.t.shape)
     ax.plot(tr.along_track_error, tr.v_fx, color=FOLLOWER, lw=1.6, label="follower v_fx")
-    ax.plot(
-        tr.along_track_error,
-        along_track_speed(tr.along_track_error, v_l, g.speed_advantage, g.kv),
-        color=DESIRED,
-        ls="--",
-        lw=1.0,
-        label="speed profile [19]",
-    )
+    ax.plot(tr.along_track_error,
+            along_track_speed(tr.along_track_error, v_l, g.speed_advantage, g.kv),
+            color=DESIRED, ls="--", lw=1.0, label="speed profile [19]")  # fmt: skip
     ax.plot([tr.along_track_error[0]], [tr.v_fx[0]], "o", color=FOLLOWER, ms=5, label="start")
     ax.axvline(0.0, color=TRACK, lw=0.8)
-    ax.set_xlabel("along-track error x_d − x (m)")
-    ax.set_ylabel("along-track speed v_fx (m/s)")
-    headline(
-        ax,
-        f"{prefix}: v_fx vs along-track error (r = {g.speed_advantage:g}, k_v = {g.kv:g})",
-        context,
-    )
-    ax.legend(fontsize=8)
-    paths.append(_save(fig, name("vfx_vs_error")))
+    what = f"v_fx vs along-track error (r = {g.speed_advantage:g}, k_v = {g.kv:g})"
+    return fl.done(fig, ax, "vfx_vs_error", "along-track error x_d − x (m)",
+                   "along-track speed v_fx (m/s)", what)  # fmt: skip
 
-    # Curvature along the path, with the turn limit 1/R_min [18].
+
+def _curvature_figure(fl: _Flight) -> Path:
+    """Curvature along the path, with the turn limit 1/R_min [18]."""
+    tr, result, f = fl.result.trace, fl.result, fl.plan.scenario.follower
     fig, ax = figure()
-    x_end = float(max(np.max(tr.x), 1.0))
-    xs = np.linspace(0.0, x_end, 2000)
-    c_lim = 1.0 / s.follower.min_turn_radius
+    xs = np.linspace(0.0, float(max(np.max(tr.x), 1.0)), 2000)
+    c_lim = 1.0 / f.min_turn_radius
     if result.model != "ideal":
         ax.plot(tr.x, tr.curvature, color=FOLLOWER, lw=1.2, label="flown |dχ/dt| / v_g")
-    ax.plot(
-        xs,
-        curvature(xs, result.k, plan.y_final),
-        color=DESIRED,
-        ls="-" if result.model == "ideal" else "--",
-        lw=1.4,
-        label="path curvature C(x) [9]",
-    )
-    ax.axhline(
-        c_lim,
-        color=LIMIT,
-        ls="-.",
-        lw=1.2,
-        label=f"1/R_min = {c_lim:.4f} 1/m (R_min = {s.follower.min_turn_radius:g} m)",
-    )
+    ax.plot(xs, curvature(xs, result.k, fl.plan.y_final), color=DESIRED,
+            ls="-" if result.model == "ideal" else "--", lw=1.4,
+            label="path curvature C(x) [9]")  # fmt: skip
+    ax.axhline(c_lim, color=LIMIT, ls="-.", lw=1.2,
+               label=f"1/R_min = {c_lim:.4f} 1/m (R_min = {f.min_turn_radius:g} m)")  # fmt: skip
     _curvature_scale(ax, c_lim)
-    paths.append(
-        finish(
-            fig,
-            ax,
-            name("curvature"),
-            xlabel="X (m)",
-            ylabel="curvature (1/m), log scale",
-            suptitle=f"{prefix}: curvature along the path",
-            context=context,
-        )
-    )
+    return fl.done(fig, ax, "curvature", "X (m)", "curvature (1/m), log scale",
+                   "curvature along the path")  # fmt: skip
 
-    # Lateral and longitudinal acceleration (two panels, shared time axis).
+
+def _acceleration_figure(fl: _Flight) -> Path:
+    """Lateral and longitudinal acceleration (two panels, shared time axis)."""
+    tr = fl.result.trace
     fig, (ax1, ax2) = figure((7.0, 6.0), 2, 1, sharex=True)
     ax1.plot(tr.t, tr.lateral_accel, color=FOLLOWER, lw=1.3)
     ax1.set_ylabel("lateral accel. (m/s²)")
-    headline(ax1, f"{prefix}: lateral and longitudinal acceleration", context)
+    headline(ax1, f"{fl.prefix}: lateral and longitudinal acceleration", fl.context)
     ax2.plot(tr.t, tr.longitudinal_accel, color="tab:purple", lw=1.3)
     ax2.set_ylabel("longitudinal accel. (m/s²)")
     ax2.set_xlabel("time t (s)")
     for ax in (ax1, ax2):
-        arrival_line(ax)
+        fl.arrival_line(ax)
     if ax1.get_legend_handles_labels()[0]:
         ax1.legend(fontsize=8)
-    paths.append(_save(fig, name("acceleration")))
+    return _save(fig, fl.path("acceleration"))
 
-    # Closing distance, log scale, with eps_p.
+
+def _closing_distance_figure(fl: _Flight) -> Path:
+    """Closing distance, log scale, with eps_p."""
+    tr, eps = fl.result.trace, fl.plan.scenario.guidance.position_tolerance
     fig, ax = figure()
     d = np.where(tr.closing_distance > 0.0, tr.closing_distance, np.nan)
     ax.semilogy(tr.t, d, color=FOLLOWER, lw=1.5, label="closing distance to the slot")
-    ax.axhline(
-        g.position_tolerance,
-        color=LIMIT,
-        ls="-.",
-        lw=1.2,
-        label=f"ε_p = {g.position_tolerance:g} m",
-    )
-    arrival_line(ax)
-    ax.set_xlabel("time t (s)")
-    ax.set_ylabel("closing distance (m)")
+    ax.axhline(eps, color=LIMIT, ls="-.", lw=1.2, label=f"ε_p = {eps:g} m")
+    fl.arrival_line(ax)
     ax.grid(True, which="minor", alpha=0.15)
-    headline(ax, f"{prefix}: closing distance", context)
-    ax.legend(fontsize=8)
-    paths.append(_save(fig, name("closing_distance")))
-
-    if result.model == "kinematic" and tr.extra:
-        paths.extend(_kinematic_figures(out_dir, plan, result, prefix, context, arrival_line))
-    return paths
+    return fl.done(fig, ax, "closing_distance", "time t (s)", "closing distance (m)",
+                   "closing distance")  # fmt: skip
 
 
-def _kinematic_figures(
-    out_dir: Path, plan: Plan, result: SimulationResult, prefix: str, context: str, arrival_line
-) -> list[Path]:
+def _kinematic_figures(fl: _Flight) -> list[Path]:
     """The paper's Case 2 figures: airspeed, ground speed and course, desired vs actual."""
-    tr, ex, f = result.trace, result.trace.extra, plan.scenario.follower
+    result, arrival_line = fl.result, fl.arrival_line
+    tr, ex, f = result.trace, result.trace.extra, fl.plan.scenario.follower
     paths: list[Path] = []
     specs = [
         (
@@ -562,15 +517,9 @@ def _kinematic_figures(
                 label=f"stall speed {f.stall_speed:g} m/s",
             )
         arrival_line(ax)
-        ax.set_xlabel("time t (s)")
-        ax.set_ylabel(ylabel)
-        headline(
-            ax,
-            f"{prefix}: {what.replace('groundspeed', 'ground speed')}, desired and actual",
-            context,
-        )
-        ax.legend(fontsize=8)
-        paths.append(_save(fig, out_dir / f"{prefix}_{what}.png"))
+        paths.append(fl.done(fig, ax, what, "time t (s)", ylabel,
+                             f"{what.replace('groundspeed', 'ground speed')}, desired and "
+                             "actual"))  # fmt: skip
 
     course_cmd = ex.get("course_cmd_deg")
     if course_cmd is not None:
@@ -582,17 +531,8 @@ def _kinematic_figures(
         ax.plot(tr.t, actual, color=FOLLOWER, lw=1.5, label="actual course χ")
         ax.axhline(90.0, color=LEADER, ls=":", lw=1.0, label="leader course 90°")
         arrival_line(ax)
-        paths.append(
-            finish(
-                fig,
-                ax,
-                out_dir / f"{prefix}_course.png",
-                xlabel="time t (s)",
-                ylabel="course χ (deg, clockwise from +Y)",
-                suptitle=f"{prefix}: course, desired and actual",
-                context=context,
-            )
-        )
+        paths.append(fl.done(fig, ax, "course", "time t (s)", "course χ (deg, clockwise from +Y)",
+                             "course, desired and actual"))  # fmt: skip
     return paths
 
 
@@ -978,110 +918,64 @@ def write_service_figures(out_dir: Path, plan, frame, rows: Sequence, prefix: st
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     a = np.array([[getattr(r, f) for f in r.__dataclass_fields__] for r in rows])
-    names = list(rows[0].__dataclass_fields__)
-    col = {n: a[:, i] for i, n in enumerate(names)}
-    t0 = col["time"][0]
-    t = col["time"] - t0
-    fx, fy = frame.to_frame(col["follower_north"], col["follower_east"])
-    lx, ly = frame.to_frame(col["leader_north"], col["leader_east"])
+    col = {n: a[:, i] for i, n in enumerate(rows[0].__dataclass_fields__)}
+    t = col["time"] - col["time"][0]
     s = plan.scenario
-    files: list[Path] = []
+    since = "time since engagement (s)"
 
-    fig, ax = figure()
-    ax.plot(lx, ly, color="tab:blue", label="leader")
-    ax.plot(fx, fy, color="tab:red", label="follower")
-    ax.axhline(plan.y_final, color="0.4", ls="--", lw=1, label="track line")
-    if plan.k is not None:
-        xs = np.linspace(0.0, max(float(np.max(fx)), 1.0), 400)
-        ax.plot(
-            xs,
-            lateral(xs, plan.k, plan.y_final),
-            color="k",
-            ls=":",
-            lw=1,
-            label="planned path [1]",
-        )
-    i_tf = int(np.searchsorted(t, plan.engagement_time or 0.0))
-    if i_tf < len(t):
-        ax.plot(
-            [lx[i_tf] - s.forward_clearance],
-            [plan.y_final],
-            "ks",
-            mfc="none",
-            ms=9,
-            label="slot at planned t_f",
-        )
-    if s.obstacles:
-        _draw_obstacles(ax, s.obstacles)
-    files.append(
-        finish(
-            fig,
-            ax,
-            out_dir / f"{prefix}_tracks.png",
-            xlabel="x (m, along the leader's course)",
-            ylabel="y (m)",
-            title=f"{prefix}: tracks in the engagement frame (axes not to scale)",
-        )
-    )
+    def done(fig: Figure, ax: Axes, what: str, xlabel: str, ylabel: str, title: str) -> Path:
+        return finish(fig, ax, out_dir / f"{prefix}_{what}.png", xlabel=xlabel, ylabel=ylabel,
+                      title=f"{prefix}: {title}")  # fmt: skip
+
+    files = [_service_tracks(plan, frame, col, t, done)]
 
     fig, ax = figure()
     ax.semilogy(t, np.maximum(col["closing_distance"], 1e-4), color="tab:purple")
     ax.axhline(s.guidance.position_tolerance, color="0.4", ls="--", lw=1, label="eps_p")
     if plan.engagement_time:
         ax.axvline(plan.engagement_time, color="k", ls=":", lw=1, label="planned t_f")
-    files.append(
-        finish(
-            fig,
-            ax,
-            out_dir / f"{prefix}_closing_distance.png",
-            xlabel="time since engagement (s)",
-            ylabel="closing distance (m)",
-            title=f"{prefix}: closing distance to the slot",
-        )
-    )
+    files.append(done(fig, ax, "closing_distance", since, "closing distance (m)",
+                      "closing distance to the slot"))  # fmt: skip
 
     fig, ax = figure()
     ax.plot(t, col["follower_speed"], color="tab:red", label="follower ground speed")
     ax.plot(t, col["ground_speed"], color="tab:red", ls="--", lw=1, label="commanded [46]")
     ax.plot(t, col["airspeed"], color="tab:orange", ls=":", lw=1, label="airspeed [47]-[48]")
     ax.plot(t, col["leader_speed"], color="tab:blue", label="leader")
-    files.append(
-        finish(
-            fig,
-            ax,
-            out_dir / f"{prefix}_speeds.png",
-            xlabel="time since engagement (s)",
-            ylabel="speed (m/s)",
-            title=f"{prefix}: speeds",
-        )
-    )
+    files.append(done(fig, ax, "speeds", since, "speed (m/s)", "speeds"))
 
     fig, ax = figure()
     ax.plot(t, col["follower_course_deg"], color="tab:red", label="follower course")
     ax.plot(t, col["course_deg"], color="k", ls="--", lw=1, label="commanded course")
-    files.append(
-        finish(
-            fig,
-            ax,
-            out_dir / f"{prefix}_course.png",
-            xlabel="time since engagement (s)",
-            ylabel="course over ground (deg from North)",
-            title=f"{prefix}: course",
-        )
-    )
+    files.append(done(fig, ax, "course", since, "course over ground (deg from North)",
+                      "course"))  # fmt: skip
 
     fig, ax = figure()
-    ax.plot(t, col["v_north"], label="v_north")
-    ax.plot(t, col["v_east"], label="v_east")
-    ax.plot(t, col["v_down"], label="v_down")
-    files.append(
-        finish(
-            fig,
-            ax,
-            out_dir / f"{prefix}_setpoints.png",
-            xlabel="time since engagement (s)",
-            ylabel="velocity setpoint (m/s)",
-            title=f"{prefix}: setpoints sent (NED)",
-        )
-    )
+    for axis in ("v_north", "v_east", "v_down"):
+        ax.plot(t, col[axis], label=axis)
+    files.append(done(fig, ax, "setpoints", since, "velocity setpoint (m/s)",
+                      "setpoints sent (NED)"))  # fmt: skip
     return files
+
+
+def _service_tracks(plan, frame, col: dict[str, np.ndarray], t: np.ndarray, done) -> Path:
+    """Both tracks in the engagement frame, the track line, the planned path [1], the slot."""
+    s = plan.scenario
+    fx, fy = frame.to_frame(col["follower_north"], col["follower_east"])
+    lx, ly = frame.to_frame(col["leader_north"], col["leader_east"])
+    fig, ax = figure()
+    ax.plot(lx, ly, color="tab:blue", label="leader")
+    ax.plot(fx, fy, color="tab:red", label="follower")
+    ax.axhline(plan.y_final, color="0.4", ls="--", lw=1, label="track line")
+    if plan.k is not None:
+        xs = np.linspace(0.0, max(float(np.max(fx)), 1.0), 400)
+        ax.plot(xs, lateral(xs, plan.k, plan.y_final), color="k", ls=":", lw=1,
+                label="planned path [1]")  # fmt: skip
+    i_tf = int(np.searchsorted(t, plan.engagement_time or 0.0))
+    if i_tf < len(t):
+        ax.plot([lx[i_tf] - s.forward_clearance], [plan.y_final], "ks", mfc="none", ms=9,
+                label="slot at planned t_f")  # fmt: skip
+    if s.obstacles:
+        _draw_obstacles(ax, s.obstacles)
+    return done(fig, ax, "tracks", "x (m, along the leader's course)", "y (m)",
+                "tracks in the engagement frame (axes not to scale)")  # fmt: skip
