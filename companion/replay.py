@@ -102,34 +102,25 @@ class ReplayError(Exception):
 # ------------------------------------------------------------------------------ CLI
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(v) or v <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be > 0")
-    return v
+def _arg(convert: Any, ok: Any, not_a: str, must: str) -> Any:
+    """An argparse type: `convert` the text, then check `ok(value)`; one line for each error."""
+
+    def parse(text: str) -> Any:
+        try:
+            v = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {not_a}") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"{text!r}: {must}")
+        return v
+
+    return parse
 
 
-def _nonneg(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not math.isfinite(v) or v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be >= 0 s")
-    return v
-
-
-def _sysid(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 1 <= v <= 255:
-        raise argparse.ArgumentTypeError(f"{text!r}: a MAVLink system id is 1..255")
-    return v
+_positive = _arg(float, lambda v: math.isfinite(v) and v > 0, "a number", "must be > 0")
+_nonneg = _arg(float, lambda v: math.isfinite(v) and v >= 0, "a number of seconds",
+               "must be >= 0 s")  # fmt: skip
+_sysid = _arg(int, lambda v: 1 <= v <= 255, "an integer", "a MAVLink system id is 1..255")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -841,6 +841,25 @@ def _curve(
     _mark_undefined(ax, xa, np.isnan(ya) & ~np.isnan(xa), undefined_label, where=0.96)
 
 
+# (x key, y key, colour, label, gap label, x label, y label, panel title) of each panel
+_FIG7 = (
+    ("r", "x_l0_max", "tab:blue", "x_l0,max (Algorithm 2)", "no feasible x_l0",
+     "speed-advantage factor r", "x_l0,max (m)",
+     "(a) largest leader initial position x_l0,max vs r"),
+    ("r", "follower_max_speed", FOLLOWER, "follower maximum speed", "undefined",
+     "speed-advantage factor r", "follower maximum speed (m/s)",
+     "(b) follower maximum speed vs r"),
+)  # fmt: skip
+_FIG8 = (
+    ("r", "x_l0_min_vs_r", "tab:blue", "x_l0,min (stall bound [38])", "no feasible x_l0",
+     "speed-advantage factor r", "x_l0,min (m)",
+     "(a) smallest leader initial position x_l0,min vs r"),
+    ("v_stall", "x_l0_min_vs_v_stall", "tab:purple", "x_l0,min (stall bound [38])",
+     "no feasible x_l0", "stall speed v_stall (m/s)", "x_l0,min (m)",
+     "(b) x_l0,min vs stall speed"),
+)  # fmt: skip
+
+
 def write_feasibility_figures(out_dir: Path, curves: dict) -> list[Path]:
     """The paper's Figures 7 and 8 (feasible leader initial positions [34]-[38]).
 
@@ -850,64 +869,25 @@ def write_feasibility_figures(out_dir: Path, curves: dict) -> list[Path]:
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    params = dict(curves.get("params") or {})
-    ptext = _params_text(params)
-    r = curves.get("r", [])
+    ptext = _params_text(dict(curves.get("params") or {}))
     paths: list[Path] = []
-
-    fig, (a, b) = figure(WIDE, 1, 2)
-    _curve(
-        a, r, curves.get("x_l0_max", []), "tab:blue", "x_l0,max (Algorithm 2)", "no feasible x_l0"
-    )
-    a.set_xlabel("speed-advantage factor r")
-    a.set_ylabel("x_l0,max (m)")
-    a.set_title("(a) largest leader initial position x_l0,max vs r", fontsize=10)
-    a.legend(fontsize=8)
-    _curve(
-        b, r, curves.get("follower_max_speed", []), FOLLOWER, "follower maximum speed", "undefined"
-    )
-    b.set_xlabel("speed-advantage factor r")
-    b.set_ylabel("follower maximum speed (m/s)")
-    b.set_title("(b) follower maximum speed vs r", fontsize=10)
-    b.legend(fontsize=8)
-    fig.suptitle(
-        "Fig. 7: feasible leader initial positions, upper bound (Algorithm 2)"
-        + (f"\n{ptext}" if ptext else ""),
-        fontsize=10.5,
-    )
-    paths.append(_save(fig, out_dir / "fig7_leader_x0_max.png"))
-
-    fig, (a, b) = figure(WIDE, 1, 2)
-    _curve(
-        a,
-        r,
-        curves.get("x_l0_min_vs_r", []),
-        "tab:blue",
-        "x_l0,min (stall bound [38])",
-        "no feasible x_l0",
-    )
-    a.set_xlabel("speed-advantage factor r")
-    a.set_ylabel("x_l0,min (m)")
-    a.set_title("(a) smallest leader initial position x_l0,min vs r", fontsize=10)
-    a.legend(fontsize=8)
-    _curve(
-        b,
-        curves.get("v_stall", []),
-        curves.get("x_l0_min_vs_v_stall", []),
-        "tab:purple",
-        "x_l0,min (stall bound [38])",
-        "no feasible x_l0",
-    )
-    b.set_xlabel("stall speed v_stall (m/s)")
-    b.set_ylabel("x_l0,min (m)")
-    b.set_title("(b) x_l0,min vs stall speed", fontsize=10)
-    b.legend(fontsize=8)
-    fig.suptitle(
-        "Fig. 8: feasible leader initial positions, lower bound (stall [35]-[38])"
-        + (f"\n{ptext}" if ptext else ""),
-        fontsize=10.5,
-    )
-    paths.append(_save(fig, out_dir / "fig8_leader_x0_min.png"))
+    for panels, title, name in (
+        (_FIG7, "Fig. 7: feasible leader initial positions, upper bound (Algorithm 2)",
+         "fig7_leader_x0_max.png"),
+        (_FIG8, "Fig. 8: feasible leader initial positions, lower bound (stall [35]-[38])",
+         "fig8_leader_x0_min.png"),
+    ):  # fmt: skip
+        fig, axes = figure(WIDE, 1, 2)
+        for ax, (xk, yk, colour, label, gap, xlabel, ylabel, panel) in zip(
+            axes, panels, strict=True
+        ):
+            _curve(ax, curves.get(xk, []), curves.get(yk, []), colour, label, gap)
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel(ylabel)
+            ax.set_title(panel, fontsize=10)
+            ax.legend(fontsize=8)
+        fig.suptitle(title + (f"\n{ptext}" if ptext else ""), fontsize=10.5)
+        paths.append(_save(fig, out_dir / name))
     return paths
 
 
