@@ -539,6 +539,35 @@ def _kinematic_figures(fl: _Flight) -> list[Path]:
 # -------------------------------------------------------------------------- comparisons
 
 
+@dataclass(frozen=True)
+class _Runs:
+    """Several runs to overlay: the common plan, each run with its own plan and colour."""
+
+    out_dir: Path
+    plan: Plan
+    runs: list[tuple[str, Plan, SimulationResult]]
+    name: str
+
+    @property
+    def coloured(self) -> list[tuple[str, Plan, SimulationResult, str]]:
+        return [(t, p, r, RUN_COLOURS[i % len(RUN_COLOURS)])
+                for i, (t, p, r) in enumerate(self.runs)]  # fmt: skip
+
+    @property
+    def longest(self) -> SimulationResult | None:
+        return max((r for _, _, r in self.runs), key=lambda r: float(r.trace.t[-1]),
+                   default=None)  # fmt: skip
+
+    def path(self, what: str) -> Path:
+        return self.out_dir / f"{self.name}_{what}.png"
+
+
+def _run_label(text: str, result: SimulationResult) -> str:
+    if result.reached and result.engagement_time_actual is not None:
+        return f"{text} (arrived {result.engagement_time_actual:.2f} s)"
+    return f"{text} (slot not reached)"
+
+
 def write_comparison_figure(
     out_dir: Path, plan: Plan, runs: list[tuple[str, Plan, SimulationResult]], name: str
 ) -> list[Path]:
@@ -552,125 +581,105 @@ def write_comparison_figure(
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    s = plan.scenario
-    colours = [RUN_COLOURS[i % len(RUN_COLOURS)] for i in range(len(runs))]
-    paths: list[Path] = []
+    rs = _Runs(out_dir, plan, runs, name)
+    return [*_comparison_trajectories(rs), _comparison_curvature(rs), *_comparison_series(rs)]
 
-    def label(text: str, result: SimulationResult) -> str:
-        if result.reached and result.engagement_time_actual is not None:
-            return f"{text} (arrived {result.engagement_time_actual:.2f} s)"
-        return f"{text} (slot not reached)"
 
-    # Trajectories: all followers, their planned paths, one leader, obstacles, track line.
-    longest = max((r for _, _, r in runs), key=lambda r: float(r.trace.t[-1]), default=None)
+def _overlay_trajectories(ax: Axes, rs: _Runs, zoom: bool) -> None:
+    """All followers, their planned paths, one leader, obstacles, track line."""
+    longest = rs.longest
+    if longest is not None:
+        ax.plot(longest.trace.leader_x, longest.trace.leader_y, color="black", lw=1.6,
+                label="leader")  # fmt: skip
+    for text, run_plan, result, c in rs.coloured:
+        tr = result.trace
+        run_label = _run_label(text, result)
+        if zoom and result.min_obstacle_clearance is not None:
+            run_label += f", {_clearance_text(result)}"
+        ax.plot(tr.x, tr.y, color=c, lw=1.7, label=run_label)
+        xs = np.linspace(0.0, float(max(np.max(tr.x), 1.0)), 1500)
+        ax.plot(xs, lateral(xs, result.k, run_plan.y_final), color=c, ls="--", lw=0.9,
+                alpha=0.8)  # fmt: skip
+        t_slot, _ = _slot_time(run_plan, result)
+        if t_slot is not None and result.reached:
+            ax.plot(*_slot(run_plan, t_slot), "*", color=c, ms=12, mec="black", mew=0.5,
+                    zorder=5)  # fmt: skip
+    ax.plot([], [], color="0.3", ls="--", lw=0.9, label="planned paths y(x) [1] (dashed)")
+    if not zoom:
+        ax.plot([], [], "*", color="0.6", ms=10, mec="black", mew=0.5, ls="none",
+                label="slot at arrival")  # fmt: skip
+    _track_line(ax, rs.plan.y_final)
+    _draw_obstacles(ax, rs.plan.scenario.obstacles)
+    ax.set_xlabel("X (m), along the leader's course")
+    ax.set_ylabel("Y (m), to the leader's left")
 
-    def trajectories(ax: Axes, zoom: bool) -> None:
-        if longest is not None:
-            ax.plot(
-                longest.trace.leader_x,
-                longest.trace.leader_y,
-                color="black",
-                lw=1.6,
-                label="leader",
-            )
-        for (text, run_plan, result), c in zip(runs, colours, strict=True):
-            tr = result.trace
-            run_label = label(text, result)
-            if zoom and result.min_obstacle_clearance is not None:
-                run_label += f", {_clearance_text(result)}"
-            ax.plot(tr.x, tr.y, color=c, lw=1.7, label=run_label)
-            xs = np.linspace(0.0, float(max(np.max(tr.x), 1.0)), 1500)
-            ax.plot(
-                xs, lateral(xs, result.k, run_plan.y_final), color=c, ls="--", lw=0.9, alpha=0.8
-            )
-            t_slot, _ = _slot_time(run_plan, result)
-            if t_slot is not None and result.reached:
-                ax.plot(
-                    *_slot(run_plan, t_slot), "*", color=c, ms=12, mec="black", mew=0.5, zorder=5
-                )
-        ax.plot([], [], color="0.3", ls="--", lw=0.9, label="planned paths y(x) [1] (dashed)")
-        if not zoom:
-            ax.plot(
-                [],
-                [],
-                "*",
-                color="0.6",
-                ms=10,
-                mec="black",
-                mew=0.5,
-                ls="none",
-                label="slot at arrival",
-            )
-        _track_line(ax, plan.y_final)
-        _draw_obstacles(ax, s.obstacles)
-        ax.set_xlabel("X (m), along the leader's course")
-        ax.set_ylabel("Y (m), to the leader's left")
 
+def _comparison_trajectories(rs: _Runs) -> list[Path]:
+    s = rs.plan.scenario
     context = (
-        f"{len(runs)} runs; leader from ({s.leader_x0:g}, {s.leader_y0:g}) m "
+        f"{len(rs.runs)} runs; leader from ({s.leader_x0:g}, {s.leader_y0:g}) m "
         f"at {s.leader_speed:g} m/s"
     )
     fig, ax = figure((8.0, 5.0))
-    trajectories(ax, zoom=False)
-    headline(ax, f"{name}: trajectories", context)
+    _overlay_trajectories(ax, rs, zoom=False)
+    headline(ax, f"{rs.name}: trajectories", context)
     ax.legend(fontsize=8, loc="best")
-    paths.append(_save(fig, out_dir / f"{name}_trajectories.png"))
+    paths = [_save(fig, rs.path("trajectories"))]
     if s.obstacles:
         fig, ax = figure((9.0, 6.5))
-        trajectories(ax, zoom=True)
-        _zoom_on_obstacles(ax, plan)
-        headline(ax, f"{name}: trajectories near the obstacles (axes not to scale)", context)
+        _overlay_trajectories(ax, rs, zoom=True)
+        _zoom_on_obstacles(ax, rs.plan)
+        headline(ax, f"{rs.name}: trajectories near the obstacles (axes not to scale)", context)
         _legend_outside(ax, below=True)
-        paths.append(_save(fig, out_dir / f"{name}_obstacles.png"))
+        paths.append(_save(fig, rs.path("obstacles")))
+    return paths
 
-    # Curvature along the path.
+
+def _comparison_curvature(rs: _Runs) -> Path:
+    """Curvature along the path: the planned C(x) [9] for ideal runs, else the flown one."""
     fig, ax = figure()
-    for (text, run_plan, result), c in zip(runs, colours, strict=True):
+    for text, run_plan, result, c in rs.coloured:
         tr = result.trace
         if result.model == "ideal":
             xs = np.linspace(0.0, float(max(np.max(tr.x), 1.0)), 2000)
             ax.plot(xs, curvature(xs, result.k, run_plan.y_final), color=c, lw=1.4, label=text)
         else:
             ax.plot(tr.x, tr.curvature, color=c, lw=1.2, label=text)
-    c_lim = 1.0 / s.follower.min_turn_radius
+    c_lim = 1.0 / rs.plan.scenario.follower.min_turn_radius
     ax.axhline(c_lim, color=LIMIT, ls="-.", lw=1.2, label=f"1/R_min = {c_lim:.4f} 1/m")
     _curvature_scale(ax, c_lim)
-    ax.set_xlabel("X (m)")
-    ax.set_ylabel("curvature (1/m), log scale")
-    headline(ax, f"{name}: curvature along the path")
-    ax.legend(fontsize=8)
-    paths.append(_save(fig, out_dir / f"{name}_curvature.png"))
+    return finish(fig, ax, rs.path("curvature"), xlabel="X (m)",
+                  ylabel="curvature (1/m), log scale",
+                  suptitle=f"{rs.name}: curvature along the path")  # fmt: skip
 
-    # Speed, heading and turn rate vs time.
-    series = [
-        ("speed", "follower ground speed (m/s)", lambda tr: tr.speed),
-        ("heading", "follower heading ψ (deg, clockwise from +Y)", lambda tr: tr.heading_deg),
-        ("turn_rate", "follower turn rate (deg/s)", lambda tr: tr.turn_rate_deg_s),
-    ]
-    for what, ylabel, get in series:
+
+_SERIES = (
+    ("speed", "follower ground speed (m/s)", lambda tr: tr.speed),
+    ("heading", "follower heading ψ (deg, clockwise from +Y)", lambda tr: tr.heading_deg),
+    ("turn_rate", "follower turn rate (deg/s)", lambda tr: tr.turn_rate_deg_s),
+)
+
+
+def _comparison_series(rs: _Runs) -> list[Path]:
+    """Speed, heading and turn rate vs time (dotted: each run's arrival)."""
+    paths: list[Path] = []
+    longest = rs.longest
+    for what, ylabel, get in _SERIES:
         fig, ax = figure()
-        for (text, _run_plan, result), c in zip(runs, colours, strict=True):
+        for text, _run_plan, result, c in rs.coloured:
             tr = result.trace
-            ax.plot(tr.t, get(tr), color=c, lw=1.4, label=label(text, result))
+            ax.plot(tr.t, get(tr), color=c, lw=1.4, label=_run_label(text, result))
             if result.reached and result.engagement_time_actual is not None:
                 ax.axvline(result.engagement_time_actual, color=c, ls=":", lw=1.0)
         if what == "speed" and longest is not None:
             t = longest.trace.t
-            ax.plot(
-                t,
-                np.broadcast_to(plan.leader.velocity(t), t.shape),
-                color="black",
-                ls="--",
-                lw=1.0,
-                label="leader speed",
-            )
+            ax.plot(t, np.broadcast_to(rs.plan.leader.velocity(t), t.shape), color="black",
+                    ls="--", lw=1.0, label="leader speed")  # fmt: skip
         if what == "heading":
             ax.axhline(90.0, color="black", ls="--", lw=1.0, label="leader heading 90°")
-        ax.set_xlabel("time t (s)")
-        ax.set_ylabel(ylabel)
-        headline(ax, f"{name}: {what.replace('_', ' ')} (dotted: arrival)")
-        ax.legend(fontsize=8)
-        paths.append(_save(fig, out_dir / f"{name}_{what}.png"))
+        title = f"{rs.name}: {what.replace('_', ' ')} (dotted: arrival)"
+        paths.append(finish(fig, ax, rs.path(what), xlabel="time t (s)", ylabel=ylabel,
+                            suptitle=title))  # fmt: skip
     return paths
 
 
