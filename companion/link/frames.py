@@ -104,7 +104,7 @@ def walk_records(buf: Any, pos: int, n: int, prefix: int, limit: int) -> tuple[l
     append = out.append
     v2, v1 = V2_MAGIC, V1_MAGIC
     last = n - prefix  # a record starting at or after this cannot hold a magic byte
-    while pos < n and len(out) < limit:
+    for _ in range(limit):  # (a counted loop: cheaper than testing len(out) each time)
         q = pos + prefix
         if q + V2_HEADER > n:
             break
@@ -118,8 +118,12 @@ def walk_records(buf: Any, pos: int, n: int, prefix: int, limit: int) -> tuple[l
             end = q + buf[q + 1] + 8
         else:
             break
-        if end != n and (end >= last or (buf[end + prefix] != v2 and buf[end + prefix] != v1)):
-            break
+        if end != n:
+            if end >= last:
+                break
+            m = buf[end + prefix]
+            if m != v2 and m != v1:
+                break
         append(pos)
         pos = end
     return out, pos
