@@ -92,41 +92,50 @@ def header_at(buf: Any, i: int, n: int) -> Header | None | bool:
     return None
 
 
-def walk_records(buf: Any, pos: int, n: int, prefix: int, limit: int) -> tuple[list[int], int]:
-    """Consecutive records (`prefix` bytes, then one frame) from `pos`, by header only.
+def walk_records(a: np.ndarray, pos: int, n: int, prefix: int,
+                 window: int) -> tuple[np.ndarray, int, bool]:  # fmt: skip
+    """Consecutive records (`prefix` bytes, then one frame) from `pos`, by header only, in the
+    bytes ``a[pos : pos + window]`` (`a`: the buffer as uint8).
 
-    Returns the record offsets and where it stopped: at `n`, after `limit` records, or at the
-    first record it cannot confirm -- a header that is implausible or cut short, or a frame
-    that is not followed by the next record's magic (nor by the end of the buffer exactly):
-    then its length byte or what follows is damaged, and the caller decides (by CRC). This is
-    the hot loop of the tlog reader: a few byte reads per record, no CRC, no decoding."""
-    out: list[int] = []
-    append = out.append
-    v2, v1 = V2_MAGIC, V1_MAGIC
-    last = n - prefix  # a record starting at or after this cannot hold a magic byte
-    for _ in range(limit):  # (a counted loop: cheaper than testing len(out) each time)
-        q = pos + prefix
-        if q + V2_HEADER > n:
-            break
-        m = buf[q]
-        if m == v2:
-            inc = buf[q + 2]
-            if inc & 0xFE:
-                break
-            end = q + buf[q + 1] + (25 if inc else 12)
-        elif m == v1:
-            end = q + buf[q + 1] + 8
-        else:
-            break
-        if end != n:
-            if end >= last:
-                break
-            m = buf[end + prefix]
-            if m != v2 and m != v1:
-                break
-        append(pos)
-        pos = end
-    return out, pos
+    Returns (record offsets, where it stopped, clean). Clean: it stopped at the end of the
+    window (walk on from there) or of the buffer. Not clean: at a record it cannot confirm --
+    a header that is implausible or cut short, or a frame not followed by the next record's
+    magic (nor by the end of the buffer exactly): then its length byte or what follows is
+    damaged, and the caller decides (by CRC).
+
+    This is the tlog reader's hot loop, vectorised: every offset whose magic byte is in place
+    is a candidate, numpy works out each candidate's end and whether the next record lines up
+    there, and the only Python left is following the chain from `pos` (one list look-up a
+    record); the candidates inside payloads are never visited."""
+    hi = min(n, pos + window)
+    seg = a[pos + prefix : min(n, hi + prefix)]
+    r = np.flatnonzero((seg == V2_MAGIC) | (seg == V1_MAGIC)) + pos
+    if not len(r) or r[0] != pos:
+        return r[:0], pos, pos >= n
+    q = r + prefix
+    top = n - 1
+    head_ok = q + V2_HEADER <= n
+    m = a[q]
+    plen = a[np.minimum(q + 1, top)].astype(np.int64)
+    inc = a[np.minimum(q + 2, top)]
+    v2 = m == V2_MAGIC
+    end = q + plen + np.where(v2, np.where(inc & IFLAG_SIGNED, 25, 12), 8)
+    nm = a[np.minimum(end + prefix, top)]
+    lines_up = (end == n) | ((end + prefix < n) & ((nm == V2_MAGIC) | (nm == V1_MAGIC)))
+    ok = head_ok & ~(v2 & ((inc & 0xFE) != 0)) & lines_up  # other incompat flags: no frame
+    j = np.searchsorted(r, end)
+    nxt = np.where((j < len(r)) & (r[np.minimum(j, len(r) - 1)] == end), j, -1)
+    ok_l, nxt_l = ok.tolist(), nxt.tolist()
+    chain: list[int] = []
+    append = chain.append
+    i = 0
+    while ok_l[i]:
+        append(i)
+        i = nxt_l[i]
+        if i < 0:  # the end of the buffer, or a record that starts past the window
+            stop = int(end[chain[-1]])
+            return r[chain], stop, True
+    return r[chain], int(r[i]), False
 
 
 # -------------------------------------------------------------------------------- CRC

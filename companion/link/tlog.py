@@ -5,7 +5,7 @@ A tlog is a sequence of records ``>Q microsecond UNIX time`` + one raw MAVLink f
 
 * memory-maps the file (no full load; pages are file-backed and reclaimable),
 * splits it into records by frame header with `companion.link.frames` (the one MAVLink
-  splitter), a block of records at a time,
+  splitter), a window of 4 MiB at a time, vectorised (`frames.walk_records`),
 * checks the CRC (with CRC_EXTRA) of EVERY frame, vectorised over the block
   (`frames.crc_ok_many`), so a corrupt frame of an id nobody decodes is a bad frame too --
   as for pymavlink's ``mavlogdump.py``, which reports it as BAD_DATA,
@@ -56,7 +56,7 @@ _V2, _V1 = 0xFD, 0xFE
 _SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
 _KNOWN: dict[int, Any] = mavlink2.mavlink_map
 _PROBE_BYTES = 1 << 16  # how far into the file we look for a first valid record
-_BLOCK = 1 << 16  # records walked, then CRC-checked together (bounds the block's arrays)
+_WINDOW = 1 << 22  # bytes walked, then CRC-checked together (bounds the block's arrays)
 
 
 class NotATlogError(ValueError):
@@ -215,27 +215,24 @@ class TlogReader:
         pos = 0
         last_ts: int | None = None
         while pos < n:
-            starts, stop = walk_records(mm, pos, n, 8, _BLOCK)
-            if starts:
-                r = np.array(starts, np.int64)
+            r, stop, clean = walk_records(self._a, pos, n, 8, _WINDOW)
+            if len(r):
                 ts = self._timestamps(r)
                 cut = _first_out_of_window(ts, last_ts)
                 if cut < len(r):  # that record is garbage: _repair resyncs past it (rare)
-                    r, ts, stop = r[:cut], ts[:cut], int(r[cut])
+                    r, ts, stop, clean = r[:cut], ts[:cut], int(r[cut]), False
                 if len(r):
                     yield from self._emit(r, ts, last_ts)
                     last_ts = int(ts[-1])
-                if cut == len(starts) == _BLOCK:
-                    pos = stop  # a full block, nothing wrong: walk on
-                    continue
             pos = stop
-            if pos < n:
-                one, pos = self._repair(pos, last_ts)
-                if one is not None:
-                    r = np.array([one], np.int64)
-                    ts = self._timestamps(r)
-                    yield from self._emit(r, ts, last_ts)
-                    last_ts = int(ts[0])
+            if clean or pos >= n:
+                continue  # the end of a window, nothing wrong: walk on
+            one, pos = self._repair(pos, last_ts)
+            if one is not None:
+                r = np.array([one], np.int64)
+                ts = self._timestamps(r)
+                yield from self._emit(r, ts, last_ts)
+                last_ts = int(ts[0])
 
     def _timestamps(self, r: np.ndarray) -> np.ndarray:
         a = self._a

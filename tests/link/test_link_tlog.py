@@ -196,6 +196,32 @@ def test_all_corruptions_together(tmp_path: Path) -> None:
                                  "unknown_msgid": 1, "truncated": 1}
 
 
+@pytest.mark.parametrize("window", [1, 37, 97, 1000])
+def test_walk_windows_do_not_change_the_result(tmp_path: Path, monkeypatch, window: int) -> None:
+    """The reader walks the file a window of bytes at a time (4 MiB); a record that starts in
+    one window and ends in the next, damage at a window's edge: same messages, same counts."""
+    import companion.link.tlog as tlog
+
+    recs = clean_records(60)
+    r = bytearray(recs[6])
+    r[8 + 12] ^= 0xFF  # CRC
+    recs[6] = bytes(r)
+    r = bytearray(recs[15])
+    r[9] ^= 0x05  # the length byte
+    recs[15] = bytes(r)
+    recs.insert(20, bytes(range(100)))
+    recs.insert(30, rec(T0 + 2_850_000, unknown_frame()))
+    p = write(tmp_path / "w.tlog", recs)
+    p.write_bytes(p.read_bytes()[:-4])
+    ref, ref_st = read_all(p)
+    monkeypatch.setattr(tlog, "_WINDOW", window)
+    out, st = read_all(p)
+    assert [(ts, m.get_msgbuf()) for ts, m in out] == [(ts, m.get_msgbuf()) for ts, m in ref]
+    assert (st.records, st.decoded, st.bad_frames, dict(st.counters)) == (
+        ref_st.records, ref_st.decoded, ref_st.bad_frames, dict(ref_st.counters))
+    assert ref_st.bad_frames >= 4 and len(ref) >= 50
+
+
 def test_not_a_tlog(tmp_path: Path) -> None:
     p = tmp_path / "random.bin"
     p.write_bytes(bytes(random.Random(5).randrange(256) for _ in range(5000)).replace(
