@@ -166,7 +166,8 @@ def run_child(cmd: list[str]) -> dict:
         p.returncode = os.waitstatus_to_exitcode(status)
         out.seek(0)
         err.seek(0)
-        return {"wall_s": wall, "rss_mb": ru.ru_maxrss / 1024.0, "rc": p.returncode,
+        return {"wall_s": wall, "cpu_s": ru.ru_utime + ru.ru_stime,
+                "rss_mb": ru.ru_maxrss / 1024.0, "rc": p.returncode,
                 "stdout": out.read().decode(), "stderr": err.read().decode()}
 
 
@@ -180,6 +181,9 @@ def best_of(cmd: list[str], repeat: int) -> dict:
     best = min(runs, key=lambda r: r["wall_s"])
     best["all_s"] = [r["wall_s"] for r in runs]
     best["rss_mb"] = max(r["rss_mb"] for r in runs)
+    # CPU time (user + sys) of the child: on a shared machine it moves far less than the wall
+    # time, and for a single-threaded process it is what the wall time is on an idle core
+    best["cpu_s"] = min(r["cpu_s"] for r in runs)
     return best
 
 
@@ -221,7 +225,7 @@ def main() -> None:
         if a.replay_only:
             print(f"companion replay --json: {n / ours['wall_s']:,.0f} msgs/s, best "
                   f"{ours['wall_s']:.2f} s of " + ", ".join(f"{w:.2f}" for w in ours["all_s"])
-                  + f" s, peak RSS {ours['rss_mb']:.1f} MB")
+                  + f" s, CPU {ours['cpu_s']:.2f} s, peak RSS {ours['rss_mb']:.1f} MB")
             return
         same = best_of([sys.executable, "-c", BASELINE, str(path), ",".join(_DECODED)], repeat)
         rows.append((f"recv_match, replay's {len(_DECODED)} types", same, int(same["stdout"])))
@@ -229,10 +233,12 @@ def main() -> None:
             every = best_of([sys.executable, "-c", BASELINE, str(path), ""], repeat)
             rows.append(("recv_match, every type", every, int(every["stdout"])))
         rate = {name: n / r["wall_s"] for name, r, _ in rows}
-        print(f"{'benchmark':34} {'wall s':>7} {'msgs/s':>10} {'RSS MB':>7} {'yielded':>9}  runs")
+        print(f"{'benchmark':34} {'wall s':>7} {'msgs/s':>10} {'CPU s':>6} {'msgs/CPU s':>11} "
+              f"{'RSS MB':>7} {'yielded':>9}  runs")
         for name, r, got in rows:
-            print(f"{name:34} {r['wall_s']:7.2f} {rate[name]:10,.0f} {r['rss_mb']:7.1f} "
-                  f"{got:9,}  " + ", ".join(f"{w:.2f}" for w in r["all_s"]))
+            print(f"{name:34} {r['wall_s']:7.2f} {rate[name]:10,.0f} {r['cpu_s']:6.2f} "
+                  f"{n / r['cpu_s']:11,.0f} {r['rss_mb']:7.1f} {got:9,}  "
+                  + ", ".join(f"{w:.2f}" for w in r["all_s"]))
         o = rate[rows[0][0]]
         print(f"ratio vs recv_match of the same types: {o / rate[rows[1][0]]:.2f}x")
         if len(rows) == 3:
@@ -242,9 +248,11 @@ def main() -> None:
               f"{res['setpoints_recorded']} computed {res['setpoints_computed']}, "
               f"bad frames {res['bad_frames']}")
         met = o >= 600_000 and ours["rss_mb"] <= 200
+        cpu_met = n / ours["cpu_s"] >= 600_000 and ours["rss_mb"] <= 200
+        quick = " (--quick: not a measurement)" if a.quick else ""
         print(f"target (1M messages): >= 600,000 msgs/s whole process and <= 200 MB peak RSS: "
-              f"{'MET' if met else 'NOT MET'}" + (" (--quick: not a measurement)" if a.quick
-                                                  else ""))
+              f"{'MET' if met else 'NOT MET'} by wall time, {'MET' if cpu_met else 'NOT MET'} "
+              f"by CPU time{quick}")
 
 
 if __name__ == "__main__":
