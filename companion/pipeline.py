@@ -91,3 +91,101 @@ class Pipeline:
         t = self.clock.to_master("leader", v.time_boot_s, v.receive_time)
         self.counts.leader_fixes += 1
         return self.core.handle(LeaderFix(self._fix(v, t)))
+
+
+# ------------------------------------------------------------------ several followers
+
+
+@dataclass
+class FleetPipeline:
+    """Telemetry -> a formation's cores (fleet.Fleet), on one master timeline.
+
+    The time base is one clock for the whole formation, not one per follower: the separation
+    of two followers is only defined at one instant, and the common arrival instant only on
+    one timeline. The master is the first follower's own time_boot_ms (as with one follower:
+    the one-follower path is this one with N = 1); the leader and every other follower are
+    mapped onto it through SYSTEM_TIME (exact, GPS time on ArduPilot) or, without it, the
+    minimum-latency filter of clock.py. A follower whose fixes would be timed by the filter
+    first and by SYSTEM_TIME later would see its time jump: each waits CLOCK_TIE_WAIT_S for
+    SYSTEM_TIME, as the leader does. Positions: one LocalFrame, anchored at the master's first
+    fix.
+    """
+
+    fleet: object  # fleet.Fleet (not imported: fleet imports nothing of the I/O side)
+    leader_sysid: int
+    follower_sysids: tuple[int, ...]
+    clock: TelemetryClock = field(default_factory=TelemetryClock)
+    frame: LocalFrame | None = None
+    follower_types: dict[int, int] = field(default_factory=dict)
+    counts: PipelineCounts = field(default_factory=PipelineCounts)
+    first_time: float | None = None
+    last_follower_time: float | None = None
+
+    @property
+    def master(self) -> int:
+        return self.follower_sysids[0]
+
+    @property
+    def follower_type(self) -> int | None:
+        return self.follower_types.get(self.master)
+
+    def _source(self, sysid: int) -> str:
+        if sysid == self.master:
+            return "master"
+        return "leader" if sysid == self.leader_sysid else f"follower {sysid}"
+
+    def feed(self, v) -> list:
+        sysid = getattr(v, "sysid", None)
+        if isinstance(v, PositionSample):
+            if sysid == self.master:
+                return self._master_fix(v)
+            if sysid == self.leader_sysid:
+                t = self._mapped(v)
+                if t is None:
+                    return []
+                self.counts.leader_fixes += 1
+                return self.fleet.handle(LeaderFix(self._fix(v, t)))
+            if sysid in self.follower_sysids:
+                t = self._mapped(v)
+                if t is None:
+                    return []
+                self.counts.follower_fixes += 1
+                return self.fleet.follower(sysid, FollowerFix(self._fix(v, t)))
+        elif isinstance(v, VehicleStatus):
+            if sysid in self.follower_sysids and v.compid == 1:
+                self.follower_types[sysid] = v.type
+                now = self.clock.now(v.receive_time)
+                return self.fleet.follower(sysid, FollowerMode(now, v.mode, v.armed))
+        elif isinstance(v, SystemTime):
+            if sysid == self.leader_sysid or sysid in self.follower_sysids:
+                self.clock.observe_unix(self._source(sysid), v.time_boot_s, v.unix_s)
+        elif isinstance(v, WindSample) and sysid in self.follower_sysids:
+            now = self.clock.now(v.receive_time)
+            return self.fleet.follower(sysid, FollowerWind(now, v.air_vn, v.air_ve))
+        return []
+
+    def _fix(self, v: PositionSample, t: float) -> Fix:
+        n, e, d = self.frame.to_ned(v.lat, v.lon, v.alt_msl)
+        return Fix(t, float(n), float(e), float(d), v.vn, v.ve, v.vd)
+
+    def _master_fix(self, v: PositionSample) -> list:
+        if self.frame is None:
+            self.frame = LocalFrame(v.lat, v.lon, v.alt_msl)
+        self.clock.observe_master(v.time_boot_s, v.receive_time)
+        self.counts.follower_fixes += 1
+        if self.first_time is None:
+            self.first_time = v.time_boot_s
+        self.last_follower_time = v.time_boot_s
+        return self.fleet.follower(self.master, FollowerFix(self._fix(v, v.time_boot_s)))
+
+    def _mapped(self, v: PositionSample) -> float | None:
+        if self.frame is None or not self.clock.started:
+            self.counts.dropped_before_origin += 1
+            return None
+        source = self._source(v.sysid)
+        if not self.clock.tied(source) and (
+            self.last_follower_time - self.first_time < CLOCK_TIE_WAIT_S
+        ):
+            self.counts.waiting_for_clock += 1
+            return None
+        return self.clock.to_master(source, v.time_boot_s, v.receive_time)

@@ -727,3 +727,520 @@ class Service:
         if self.failure is not None:
             s["error"] = self.failure
         return s
+
+
+# =========================================================================== a formation
+
+
+MAV_CMD_DO_REPOSITION = 192  # common.xml
+MAV_DO_REPOSITION_FLAGS_CHANGE_MODE = 1
+
+
+def do_reposition(target_system: int, lat: float, lon: float, alt_msl: float, radius: float):
+    """MAV_CMD_DO_REPOSITION as COMMAND_INT (ArduPilot takes it only so): go to and loiter at
+    (lat, lon, alt), radius param3 (ArduPlane, GCS_MAVLink_Plane.cpp
+    handle_command_int_do_reposition; Copter holds the point, GCS_MAVLink_Copter.cpp), staying
+    in or switching to GUIDED (the CHANGE_MODE flag)."""
+    return mavlink2.MAVLink_command_int_message(
+        target_system, 1, mavlink2.MAV_FRAME_GLOBAL, MAV_CMD_DO_REPOSITION, 0, 0,
+        -1.0, float(MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), float(radius), 0.0,
+        int(round(lat * 1e7)), int(round(lon * 1e7)), float(alt_msl),
+    )  # fmt: skip
+
+
+@dataclass
+class _FleetLink:
+    link: Any
+    sender: cmd.CommandSender
+    sysids: set[int]
+
+
+class FleetService(Service):
+    """A formation over MAVLink (guidance.md section 11): one process, one engagement core per
+    follower (fleet.Fleet), one shared leader estimate and one timeline (FleetPipeline), one
+    start for all. Every follower may be on its own link or share one; each has its own output
+    profile. The one-follower Service is untouched: this class only overrides what differs."""
+
+    def __init__(self, cfg: Config, **kw) -> None:
+        from .fleet import Fleet, Member
+        from .pipeline import FleetPipeline
+
+        super().__init__(cfg, **kw)
+        self.members = tuple(
+            Member(f.sysid, f.forward_clearance, f.lateral_clearance, f.limits, f.output)
+            for f in cfg.followers
+        )
+        self.fleet = Fleet(cfg.scenario, self.members, cfg.formation, self.settings)
+        # Service's run-time paths that call `self.core.handle(Stop/Tick)` reach the fleet.
+        self.core = self.fleet  # type: ignore[assignment]
+        sysids = tuple(f.sysid for f in cfg.followers)
+        self.pipeline = FleetPipeline(self.fleet, cfg.mavlink.leader_sysid, sysids)
+        self.follower_cfg = {f.sysid: f for f in cfg.followers}
+        self._planes = {s: PlaneCommands() for s in sysids}
+        self.traces: dict[int, list[TraceRow]] = {s: [] for s in sysids}
+        self.counts_by: dict[int, dict[str, int]] = {s: {"setpoints": 0, "commands": 0}
+                                                    for s in sysids}
+        m = cfg.mavlink
+        targets = [
+            StreamTarget("leader", m.leader_sysid, MSG_GLOBAL_POSITION_INT,
+                         "GLOBAL_POSITION_INT", m.rate_hz),
+            StreamTarget("leader", m.leader_sysid, MSG_SYSTEM_TIME, "SYSTEM_TIME",
+                         1e6 / SYSTEM_TIME_INTERVAL_US),
+        ]
+        for s in sysids:
+            who = f"follower {s}"
+            targets += [
+                StreamTarget(who, s, MSG_GLOBAL_POSITION_INT, "GLOBAL_POSITION_INT", m.rate_hz),
+                StreamTarget(who, s, MSG_SYSTEM_TIME, "SYSTEM_TIME", 1e6 / SYSTEM_TIME_INTERVAL_US),
+                StreamTarget(who, s, MSG_WIND, "WIND", 1e6 / WIND_INTERVAL_US),
+            ]
+        self.streams = StreamKeeper(tuple(targets))
+        self.lag_meters = {"leader": LagMeter(), **{f"follower {s}": LagMeter() for s in sysids}}
+        self._names = {m.leader_sysid: "leader", **{s: f"follower {s}" for s in sysids}}
+        self._links: list[_FleetLink] = []
+        self._link_of: dict[int, _FleetLink] = {}
+
+    # ---------------------------------------------------------------- links
+
+    async def _open(self) -> None:
+        m = self.cfg.mavlink
+        wanted: dict[str, set[int]] = {}
+        wanted.setdefault(m.leader.strip(), set()).add(m.leader_sysid)
+        for f in self.cfg.followers:
+            wanted.setdefault(f.connection.strip(), set()).add(f.sysid)
+        key = parse_key(m.signing_key) if m.signing_key else None
+        master = self.cfg.followers[0].sysid
+        from .link.connection import Link
+
+        try:
+            for i, (text, sysids) in enumerate(wanted.items()):
+                served = sorted(s for s in sysids if s != m.leader_sysid)
+                link = Link(
+                    text,
+                    source_system=m.source_system or (served[0] if served else master),
+                    accept_sysids=sysids,
+                    clock=self._receive_clock,
+                    recorder=self.recorder,
+                    signing_key=key,
+                    require_signing=m.require_signing,
+                    signing_link_id=i,
+                    queue_size=0,
+                )
+                await link.start()
+                fl = _FleetLink(link, cmd.CommandSender(link), sysids)
+                self._links.append(fl)
+                for s in sysids:
+                    self._link_of[s] = fl
+        except BaseException:
+            for fl in self._links:
+                fl.link.close()
+            raise
+
+    def _link_for(self, sysid: int) -> _FleetLink:
+        return self._link_of[sysid]
+
+    async def run(self) -> ServiceReport:
+        m = self.cfg.mavlink
+        if m.record:
+            self.recorder = TlogRecorder(m.record, wall_clock=self._wall)
+            self.events = EventLog.beside(m.record, wall_clock=self._wall)
+        try:
+            await self._open()
+        except (OSError, ValueError) as exc:
+            self._log("error", text=f"cannot open links: {exc}")
+            self._close_records()
+            return ServiceReport(EXIT_ERROR, {"error": str(exc)}, self.event_list)
+        self._log(
+            "start",
+            leader=m.leader,
+            followers=[{"sysid": f.sysid, "connection": f.connection, "output": f.output,
+                        "forward_clearance": f.forward_clearance,
+                        "lateral_clearance": f.lateral_clearance} for f in self.cfg.followers],
+            output=m.output,
+            config=self.cfg.source,
+            config_text=self._config_text(),
+        )
+        loop = asyncio.get_running_loop()
+        if self._install_signals:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                with contextlib.suppress(NotImplementedError, RuntimeError):
+                    loop.add_signal_handler(sig, self.request_stop, f"signal {sig.name}")
+        try:
+            for fl in self._links:
+                fl.link.add_listener(self._on_received)
+                fl.link.add_failure_listener(lambda why: self._fail("link", why))
+            self._spawn(self._watchdog(), "watchdog")
+            self._spawn(self._keep_streams(), "streams")
+            self._spawn(self._measure_lag(), "timesync")
+            if self.recorder is not None:
+                self._spawn(self.recorder.run_periodic_flush(), "tlog flush")
+            if self.events is not None:
+                self._spawn(self.events.run_periodic_flush(), "event log flush")
+            await self._done.wait()
+            await self._finish()
+        finally:
+            if self._install_signals:
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    with contextlib.suppress(NotImplementedError, RuntimeError):
+                        loop.remove_signal_handler(sig)
+            for task in self._tasks:
+                task.cancel()
+            for task in self._tasks:
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
+            for fl in self._links:
+                fl.link.close()
+            self._close_records()
+        summary = self.summary()
+        if self._status is not None:
+            self._status.close()
+        code = EXIT_OK
+        fleet = self.fleet
+        if self.failure is not None:
+            code = EXIT_ERROR
+        elif fleet.refusal is not None:
+            code = EXIT_INFEASIBLE
+        elif fleet.aborted or any(c.state is State.FAILSAFE for c in fleet.cores):
+            code = EXIT_ERROR
+        elif self._stop_reason is None and any(f.out for f in fleet.followers.values()):
+            code = EXIT_ERROR
+        return ServiceReport(code, summary, self.event_list)
+
+    # ------------------------------------------------------------- receive
+
+    def _on_telemetry(self, v) -> None:
+        self._dispatch(self.pipeline.feed(v))
+        sysid = getattr(v, "sysid", None)
+        if isinstance(v, PositionSample) and sysid == self.fleet.master:
+            if self.frame is not None and not self._origin_logged:
+                self._origin_logged = True
+                self._log("origin", lat=self.frame.lat0, lon=self.frame.lon0, alt=self.frame.alt0)
+            self._maybe_status()
+            d = self.cfg.mavlink.duration
+            p = self.pipeline
+            if d is not None and p.last_follower_time - p.first_time >= d:
+                self.request_stop(f"duration {d:g} s reached")
+        elif isinstance(v, CommandAck):
+            fl = self._link_of.get(v.sysid)
+            if fl is not None:
+                fl.sender.handle_ack(v)
+            if v.result not in (0, 5):
+                self.counts["acks_denied"] += 1
+                self._log("ack", follower=v.sysid, command=v.command, result=v.result_name)
+        elif isinstance(v, StatusText) and sysid in self.follower_cfg:
+            self._log("statustext", sysid=v.sysid, follower=v.sysid, text=getattr(v, "text", ""))
+
+    async def _request_stream(self, target: StreamTarget) -> None:
+        sender = self._link_for(target.sysid).sender
+        msg = cmd.set_message_interval(target.sysid, 1, target.msgid, target.interval_us)
+        try:
+            ack = await sender.send(msg)
+            result = ack.result_name.removeprefix("MAV_RESULT_")
+        except cmd.CommandTimeout:
+            result = "TIMEOUT"
+        except LinkClosed:
+            return
+        self._log("stream_ack", who=target.who, message=target.name, result=result)
+        for notice in self.streams.acked(target, result):
+            self._stream_notice(notice)
+
+    async def _measure_lag(self) -> None:
+        m = self.cfg.mavlink
+        use_target = "target_system" in mavlink2.MAVLink_timesync_message.fieldnames
+        vehicles = [("leader", m.leader_sysid)] + [(f"follower {s}", s) for s in self.follower_cfg]
+        while True:
+            await asyncio.sleep(TIMESYNC_PERIOD_S)
+            local = self._monotonic()
+            ts1 = int(local * 1e9)
+            for who, sysid in vehicles:
+                if sysid not in self._heard:
+                    continue
+                self.lag_meters[who].sent(ts1, local)
+                self.lag_meters[who].forget_older_than(local - 30.0)
+                if use_target:
+                    msg = mavlink2.MAVLink_timesync_message(0, ts1, sysid, 1)
+                else:
+                    msg = mavlink2.MAVLink_timesync_message(0, ts1)
+                with contextlib.suppress(LinkClosed):
+                    self._link_for(sysid).link.send(msg)
+
+    def _on_timesync(self, msg, sysid: int) -> None:
+        if msg.tc1 == 0:
+            return
+        who = self._names.get(sysid)
+        if who is None or who not in self.lag_meters:
+            return
+        meter = self.lag_meters[who]
+        if meter.reply(int(msg.ts1), self._monotonic()) is None:
+            return
+        lag = meter.lag(self.clock.rate())
+        if lag is None or not self.clock.started:
+            return
+        now = self.clock.now(self._receive_clock())
+        if who == "leader":
+            self._dispatch(self.fleet.handle(LinkLag(now, "leader", lag)))
+        else:
+            self._dispatch(self.fleet.follower(sysid, LinkLag(now, "follower", lag)))
+
+    async def _keep_streams(self) -> None:
+        last_check = -math.inf
+        warned_silent = False
+        started = self._monotonic()
+        while True:
+            await asyncio.sleep(0.05)
+            self._check_time_rate(started)
+            if not warned_silent and self._monotonic() - started > 3.0:
+                missing = [who for sysid, who in self._names.items() if sysid not in self._heard]
+                if missing:
+                    warned_silent = True
+                    self._notice_console(f"nothing heard yet from the {', '.join(missing)}")
+            now = self.clock.now(self._receive_clock()) if self.clock.started else 0.0
+            first = any(t.sysid in self._heard for t in self.streams.targets)
+            if now - last_check < STREAM_CHECK_S and not (first and last_check == -math.inf):
+                continue
+            last_check = now
+            for action in self.streams.due(now, frozenset(self._heard)):
+                if isinstance(action, Request):
+                    self._log("stream_request", who=action.target.who, message=action.target.name,
+                              rate_hz=action.target.rate_hz, reason=action.reason)
+                    self._spawn_request(action.target)
+                elif isinstance(action, StreamNotice):
+                    self._stream_notice(action)
+
+    # -------------------------------------------------------------- actions
+
+    def _send_follower(self, msg, sysid: int | None = None) -> None:
+        """To one follower's link, or (None) once on every link that carries a follower."""
+        if sysid is not None:
+            with contextlib.suppress(LinkClosed):
+                self._link_for(sysid).link.send(msg)
+            return
+        for fl in self._links:
+            if fl.sysids & set(self.follower_cfg):
+                with contextlib.suppress(LinkClosed):
+                    fl.link.send(msg)
+
+    def _dispatch(self, outputs) -> None:
+        from .fleet import Planned, Reposition, SeparationSample
+
+        for sysid, out in outputs:
+            tag = {} if sysid is None else {"follower": sysid}
+            if isinstance(out, Setpoint):
+                self._send_fleet_setpoint(sysid, out)
+            elif isinstance(out, ModeCommand):
+                self._send_fleet_mode(sysid, out)
+            elif isinstance(out, Reposition):
+                self._send_reposition(sysid, out)
+            elif isinstance(out, SeparationSample):
+                rep = out.report
+                c = rep.closest
+                self._log("separation", time=out.time, distance=c.distance, pair=[c.a, c.b],
+                          ok=rep.ok, limit=rep.min_separation,
+                          pairs={f"{p.a}/{p.b}": round(p.distance, 3) for p in rep.pairs})
+            elif isinstance(out, Planned):
+                self._log_plan(out)
+            elif isinstance(out, Notice):
+                self._log("notice", severity=out.severity, text=out.text, time=out.time, **tag)
+                who = "" if sysid is None else f"f{sysid} "
+                self._send_follower(
+                    cmd.statustext(f"companion: {who}{out.text}"[:50],
+                                   SEVERITY.get(out.severity, 6)),
+                    sysid,
+                )
+                self._notice_console(f"{who}{out.text}")
+            elif isinstance(out, Transition):
+                self._log("transition", old=out.old.value, new=out.new.value, reason=out.reason,
+                          time=out.time, **tag)
+                if sysid is not None and out.new is State.ENGAGING:
+                    self._log_member_engagement(sysid)
+        if self.fleet.done:
+            self._done.set()
+
+    def _log_plan(self, p) -> None:
+        plan = p.plan
+        self._log(
+            "formation_plan",
+            time=p.time,
+            feasible=plan.feasible,
+            refusal=plan.refusal,
+            binding=list(plan.binding),
+            engagement_time=plan.engagement_time,
+            common_set=plan.common_set.to_json(),
+            separation_feasible=plan.separation_feasible.to_json(),
+            planned_separation=plan.planned_separation.to_json()
+            if plan.planned_separation else None,
+            assignment=list(plan.assignment),
+            frame_origin=[p.frame.origin_north, p.frame.origin_east],
+            leader_course_deg=math.degrees(p.frame.leader_course),
+        )
+
+    def _log_member_engagement(self, sysid: int) -> None:
+        core = self.fleet.followers[sysid].core
+        eng = core.engaged
+        if eng is None:
+            return
+        sc = eng.plan.scenario
+        self._log(
+            "engagement",
+            follower=sysid,
+            t0=eng.t0,
+            engagement_time=eng.engagement_time,
+            arrival_due=eng.t0 + eng.engagement_time,
+            k=eng.plan.k,
+            y_final=eng.plan.y_final,
+            leader_course_deg=sc.leader_course_deg,
+            leader_x0=sc.leader_x0,
+            leader_y0=sc.leader_y0,
+            leader_speed=sc.leader_speed,
+            forward_clearance=sc.forward_clearance,
+            lateral_clearance=sc.lateral_clearance,
+            origin_north=eng.frame.origin_north,
+            origin_east=eng.frame.origin_east,
+            frame_lat0=self.frame.lat0,
+            frame_lon0=self.frame.lon0,
+            frame_alt0=self.frame.alt0,
+            position_tolerance=sc.guidance.position_tolerance,
+        )
+
+    def _send_fleet_setpoint(self, sysid: int, sp: Setpoint) -> None:
+        f = self.fleet.followers[sysid]
+        if f.core.state not in ACTIVE or f.loiter is not None:
+            return  # a separated loiter was commanded: nothing may override it
+        counts = self.counts_by[sysid]
+        counts["setpoints"] += 1
+        self.counts["setpoints"] += 1
+        self._trace_member(sysid, sp)
+        if self.follower_cfg[sysid].output == "velocity":
+            self._send_follower(
+                cmd.velocity_ned(sysid, 1, sp.v_north, sp.v_east, sp.v_down,
+                                 time_boot_ms=int(round(sp.time * 1000.0))),
+                sysid,
+            )
+            return
+        for pc in self._planes[sysid].update(sp):
+            counts["commands"] += 1
+            self.counts["commands"] += 1
+            if pc.kind == "heading":
+                msg = cmd.guided_change_heading(sysid, 1, pc.value)
+            elif pc.kind == "speed":
+                msg = cmd.guided_change_speed(sysid, 1, pc.value)
+            else:
+                msg = cmd.guided_change_altitude(
+                    sysid, 1, self.frame.alt0 + pc.value if self.frame else pc.value)
+            self._send_follower(msg, sysid)
+
+    def _trace_member(self, sysid: int, sp: Setpoint) -> None:
+        if not self._tracing:
+            return
+        core = self.fleet.followers[sysid].core
+        f, est = core.follower, core.leader.estimate(sp.time)
+        rows = self.traces[sysid]
+        if f is None or est is None or len(rows) >= TRACE_LIMIT:
+            return
+        rows.append(TraceRow(
+            sp.time, f.north, f.east, est.north, est.east, math.hypot(f.v_north, f.v_east),
+            math.degrees(math.atan2(f.v_east, f.v_north)) % 360.0, est.speed, sp.v_north,
+            sp.v_east, sp.v_down, sp.course_deg, sp.ground_speed, sp.airspeed,
+            sp.closing_distance,
+        ))
+
+    def _send_fleet_mode(self, sysid: int, mc: ModeCommand) -> None:
+        vtype = self.pipeline.follower_types.get(sysid)
+        if vtype is None:
+            self._notice_console(f"cannot command {mc.mode} to follower {sysid}: type unknown")
+            return
+        try:
+            msg = cmd.do_set_mode(sysid, 1, mc.mode, vtype)
+        except ValueError as exc:
+            self._notice_console(str(exc))
+            return
+        self._log("mode_command", follower=sysid, mode=mc.mode, reason=mc.reason)
+        self._mode_tasks.append(asyncio.create_task(self._await_ack(sysid, msg, mc.mode, mc.mode)))
+
+    def _send_reposition(self, sysid: int, r) -> None:
+        f = self.fleet.followers[sysid]
+        alt = self.frame.alt0 - f.fix.down if f.fix is not None else self.frame.alt0
+        lat, lon, _ = self.frame.from_ned(r.north, r.east, 0.0)
+        self._log("mode_command", follower=sysid, mode="GUIDED loiter", reason=r.reason,
+                  north=r.north, east=r.east, radius=r.radius)
+        msg = do_reposition(sysid, float(lat), float(lon), alt, r.radius)
+        self._mode_tasks.append(asyncio.create_task(self._await_ack(sysid, msg, "reposition")))
+
+    async def _await_ack(self, sysid: int, msg, what: str, mode: str | None = None) -> None:
+        try:
+            ack = await self._link_for(sysid).sender.send(msg)
+        except cmd.CommandTimeout:
+            self._notice_console(f"{what}: no COMMAND_ACK from follower {sysid}")
+            self._log("mode_ack", follower=sysid, mode=what, result="timeout")
+            return
+        except LinkClosed:
+            return
+        self._log("mode_ack", follower=sysid, mode=what, result=ack.result_name)
+        if ack.result == 0 and mode is not None and self.clock.started:
+            now = self.clock.now(self._receive_clock())
+            self._dispatch(self.fleet.mode_accepted(sysid, mode, now))
+        if ack.result != 0:
+            self._notice_console(f"follower {sysid} refused {what}: {ack.result_name}")
+
+    # -------------------------------------------------------------- display
+
+    def _maybe_status(self) -> None:
+        if self._status is None:
+            return
+        wall = self._monotonic()
+        if not self._status.due(wall):
+            return
+        fleet = self.fleet
+        states = " ".join(
+            f"{s}:{f.core.state.value[:4]}" for s, f in fleet.followers.items()
+        )
+        now = self.clock.now(self._receive_clock())
+        togo = "-" if fleet.arrival_due is None else f"{fleet.arrival_due - now:.1f}"
+        rep = None
+        if fleet.state.value == "flying":
+            from .guidance.separation import separation_at
+
+            pos = fleet.positions_at(now)
+            if len(pos) >= 2:
+                rep = separation_at(now, pos, self.cfg.formation.min_separation)
+        c = rep.closest if rep is not None else None
+        sep = "-" if c is None else f"{c.distance:.1f} m ({c.a}/{c.b})"
+        mm = fleet.measured_min
+        low = "-" if mm is None else f"{mm[0]:.1f}"
+        self._status.update(
+            f"{fleet.state.value:<8} to go {togo} s  {states}  separation {sep} "
+            f"min {low} m", wall)
+
+    def summary(self) -> dict[str, Any]:
+        s = self.fleet.summary()
+        first = dict(s["followers"][0]) if s["followers"] else {}
+        out: dict[str, Any] = dict(first)
+        out["model"] = "mavlink"
+        for f in s["followers"]:
+            f["counts"] = self.counts_by.get(f["sysid"])
+        out["followers"] = s["followers"]
+        out["formation"] = s["formation"]
+        out["counts"] = dict(self.counts, **vars(self.pipeline.counts))
+        out["telemetry_rejected"] = dict(self.decoder.rejected)
+        out["time_rate"] = self.clock.rate()
+        now = self.clock.now(self._receive_clock()) if self.clock.started else 0.0
+        out["streams"] = self.streams.report(now)
+        out["message_rates_hz"] = self.rates.report(now, self._names)
+        out["telemetry_lag"] = {
+            who: {"max_round_trip_wall_s": round(meter.max_rtt, 6),
+                  "timesync_replies": meter.replies}
+            for who, meter in self.lag_meters.items()
+        }
+        out["links"] = {
+            ",".join(str(s) for s in sorted(fl.sysids)): {
+                "bad_data": fl.link.stats.bad_data,
+                "accepted": fl.link.stats.accepted,
+                "filtered_sysid": dict(fl.link.stats.filtered_sysid),
+                **fl.link.signing_counters(),
+            }
+            for fl in self._links
+        }
+        out["max_telemetry_lag"] = self.cfg.mavlink.max_telemetry_lag
+        if self.failure is not None:
+            out["error"] = self.failure
+        return out

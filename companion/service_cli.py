@@ -57,30 +57,51 @@ def result_line(s: dict) -> str:
     )
 
 
-def _refuse_formation(cfg: Config) -> Config:
-    """Several followers are planned and simulated offline; over MAVLink the service flies one
-    follower. Say so rather than silently fly only the first."""
-    if cfg.followers:
-        raise ConfigError(
-            "followers", f"{len(cfg.followers)} tables",
-            "over MAVLink (run, demo) one follower for now: [[followers]] work with plan and "
-            "simulate",
-        )
-    return cfg
+def formation_result_lines(s: dict) -> str:
+    """One line per follower, then one for the formation (companion run/demo, [[followers]])."""
+
+    def f(v, fmt=".3f"):
+        return "-" if v is None else format(v, fmt)
+
+    form = s.get("formation") or {}
+    if form.get("refusal"):
+        return f"REFUSED: {form['refusal']}"
+    lines = []
+    for fs in s.get("followers", []):
+        lines.append(f"follower {fs['sysid']}: " + result_line(dict(fs, model="mavlink")))
+    sep = (form.get("min_separation") or {}).get("measured") or {}
+    pair = sep.get("pair")
+    lines.append(
+        f"formation: {form.get('reached', 0)} of {form.get('followers')} followers in their "
+        f"slots; arrival spread {f(form.get('arrival_spread_s'))} s; minimum separation "
+        f"{f(sep.get('distance'), '.2f')} m"
+        + (f" ({pair[0]} / {pair[1]} at t = {f(sep.get('time'), '.2f')} s)" if pair else "")
+        + f" (min_separation {f((form.get('min_separation') or {}).get('limit'), 'g')} m)"
+        + (f"; aborted: {form['aborted']}" if form.get("aborted") else "")
+    )
+    return "\n".join(lines)
+
+
+def _service_for(cfg: Config):
+    """The one-follower Service, or the formation's with [[followers]]."""
+    from .service import FleetService, Service
+
+    return FleetService if cfg.followers else Service
 
 
 # ------------------------------------------------------------------------------- run
 
 
 def cmd_run(args) -> int:
-    from .service import Service
-
-    cfg = _refuse_formation(_apply_engagement_time(load(args.config), args.engagement_time))
+    cfg = _apply_engagement_time(load(args.config), args.engagement_time)
+    if cfg.followers and args.engagement_time is not None:
+        cfg = replace(cfg, formation=replace(cfg.formation, engagement_time=args.engagement_time))
     if cfg.mavlink.record:
         Path(cfg.mavlink.record).parent.mkdir(parents=True, exist_ok=True)
-    service = Service(cfg, status=sys.stderr)
+    service = _service_for(cfg)(cfg, status=sys.stderr)
     report = asyncio.run(service.run())
-    _print_summary(report.summary, args.json, result_line(report.summary))
+    line = formation_result_lines if cfg.followers else result_line
+    _print_summary(report.summary, args.json, line(report.summary))
     return report.exit_code
 
 
@@ -158,6 +179,75 @@ east = {s.wind_east!r}
 """
 
 
+def formation_stub_config_text(
+    cfg: Config,
+    leader_port: int,
+    follower_ports: dict[int, int],
+    speedup: float,
+    home: tuple[float, float, float] = DEMO_HOME,
+) -> str:
+    """The stub's TOML for a formation: the leader at (x_l0, y_l0) of the formation frame,
+    each follower at its (x0, y0) of the same frame (the first at home), flying its initial
+    heading and speed in AUTO; ArduPlane's face for the arduplane profile, ArduCopter's (on
+    the fixed-wing model, said explicitly) for velocity."""
+    from .geo import LocalFrame
+    from .guidance.frame import EngagementFrame
+
+    s, m = cfg.scenario, cfg.mavlink
+    frame = EngagementFrame(0.0, 0.0, math.radians(s.leader_course_deg))
+    local = LocalFrame(home[0], home[1], home[2])
+    n, e = frame.to_local(s.leader_x0, s.leader_y0)
+    lat, lon, _ = local.from_ned(n, e, 0.0)
+    text = f"""# written by companion demo (a formation)
+speedup = {speedup!r}
+position_rate_hz = {m.rate_hz!r}
+
+[[vehicle]]
+sysid = {m.leader_sysid}
+role = "leader"
+connection = "udpout:127.0.0.1:{leader_port}"
+lat = {lat!r}
+lon = {lon!r}
+alt = 100.0
+course_deg = {s.leader_course_deg!r}
+speed = {s.leader_speed!r}
+accel = {s.leader_accel!r}
+mode = "AUTO"
+"""
+    for fc in cfg.followers:
+        lim = fc.limits
+        x0 = 0.0 if fc.x0 is None else fc.x0
+        y0 = 0.0 if fc.y0 is None else fc.y0
+        n, e = frame.to_local(x0, y0)
+        lat, lon, _ = local.from_ned(n, e, 0.0)
+        heading = lim.initial_heading_deg if lim.initial_heading_deg is not None else (
+            s.leader_course_deg)
+        speed = lim.initial_speed if lim.initial_speed is not None else s.leader_speed
+        flavour = "arduplane" if fc.output == "arduplane" else "arducopter"
+        text += f"""
+[[vehicle]]
+sysid = {fc.sysid}
+role = "follower"
+connection = "udpout:127.0.0.1:{follower_ports[fc.sysid]}"
+flavour = "{flavour}"
+model = "fixed_wing"
+lat = {float(lat)!r}
+lon = {float(lon)!r}
+alt = 100.0
+course_deg = {heading % 360.0!r}
+speed = {speed!r}
+mode = "AUTO"
+min_turn_radius = {lim.min_turn_radius!r}
+stall_speed = {lim.stall_speed!r}
+max_speed = {lim.max_speed!r}
+"""
+    return text + f"""
+[wind]
+north = {s.wind_north!r}
+east = {s.wind_east!r}
+"""
+
+
 def _stop_process(proc: subprocess.Popen) -> None:
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
@@ -169,21 +259,31 @@ def _stop_process(proc: subprocess.Popen) -> None:
 
 
 def cmd_demo(args) -> int:
-    from .service import Service
-
     path = Path(args.config) if args.config else DEFAULT_DEMO_CONFIG
     if not path.exists():
         raise ConfigError("CONFIG", str(path), "an existing companion config")
     if not (1.0 <= args.speedup <= 200.0):
         raise ConfigError("--speedup", args.speedup, ">= 1 and <= 200")
-    cfg = _refuse_formation(load(path))
+    cfg = load(path)
+    Service = _service_for(cfg)  # noqa: N806 - a class
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    t_f = cfg.scenario.engagement_time
+    t_f = cfg.formation.engagement_time if cfg.followers else cfg.scenario.engagement_time
     horizon = (t_f if isinstance(t_f, float) else 100.0) * 1.5 + 60.0  # telemetry seconds
-    leader_port, follower_port = free_udp_ports(2)
+    ports = free_udp_ports(1 + max(1, len(cfg.followers)))
+    leader_port, follower_port = ports[0], ports[1]
     stub_toml = out / "stub.toml"
-    stub_toml.write_text(stub_config_text(cfg, leader_port, follower_port, args.speedup))
+    if cfg.followers:
+        # Each follower on its own loopback link, as each would be on its own radio.
+        by_sysid = {fc.sysid: p for fc, p in zip(cfg.followers, ports[1:], strict=True)}
+        cfg = replace(cfg, followers=tuple(
+            replace(fc, connection=f"udpin:127.0.0.1:{by_sysid[fc.sysid]}")
+            for fc in cfg.followers
+        ))
+        stub_toml.write_text(
+            formation_stub_config_text(cfg, leader_port, by_sysid, args.speedup))
+    else:
+        stub_toml.write_text(stub_config_text(cfg, leader_port, follower_port, args.speedup))
     tlog = out / "demo.tlog"
     m = replace(
         cfg.mavlink,
@@ -246,17 +346,21 @@ def cmd_demo(args) -> int:
         events=str(tlog.with_suffix(".events.jsonl")),
         out=str(out),
     )
-    files = _demo_figures(out, service)
+    files = _formation_figures(out, service) if cfg.followers else _demo_figures(out, service)
     summary["figures"] = [str(p) for p in files]
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    lines = formation_result_lines(summary) if cfg.followers else result_line(summary)
     _print_summary(
         summary,
         args.json,
-        result_line(summary) + f"; {wall:.1f} s wall at "
+        lines + f"; {wall:.1f} s wall at "
         f"{args.speedup:g}x; tlog {tlog}; {len(files)} figures in {out}",
     )
     if report.exit_code != EXIT_OK:
         return report.exit_code
+    if cfg.followers:
+        form = summary.get("formation") or {}
+        return EXIT_OK if form.get("reached") == len(cfg.followers) else EXIT_ERROR
     return EXIT_OK if summary.get("reached") else EXIT_ERROR
 
 
@@ -267,3 +371,57 @@ def _demo_figures(out: Path, service) -> list[Path]:
     from .report import write_service_figures
 
     return write_service_figures(out, eng.plan, eng.frame, service.trace, "demo")
+
+
+def _formation_figures(out: Path, service) -> list[Path]:
+    """Each follower's figures (as for one follower, prefixed by its sysid), and the
+    formation's: every track in the local frame, and the closest pair's distance over time
+    against min_separation."""
+    if not service.trace and not any(service.traces.values()):
+        pass
+    from .report import write_service_figures
+
+    files: list[Path] = []
+    for sysid, rows in service.traces.items():
+        eng = service.fleet.followers[sysid].core.engaged
+        if eng is not None and rows:
+            files += write_service_figures(out, eng.plan, eng.frame, rows, f"demo-f{sysid}")
+    sep = service.fleet.separation_trace
+    if not sep or not any(service.traces.values()):
+        return files
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 5))
+    leader_done = False
+    for sysid, rows in service.traces.items():
+        if not rows:
+            continue
+        ax1.plot([r.follower_east for r in rows], [r.follower_north for r in rows],
+                 label=f"follower {sysid}")
+        if not leader_done:
+            leader_done = True
+            ax1.plot([r.leader_east for r in rows], [r.leader_north for r in rows], "k--",
+                     label="leader (estimate)")
+    ax1.set_xlabel("east (m)")
+    ax1.set_ylabel("north (m)")
+    ax1.set_aspect("equal", adjustable="datalim")
+    ax1.legend(fontsize=8)
+    ax1.set_title("formation tracks (local frame)")
+    t0 = service.fleet.release_time or sep[0][0]
+    ax2.plot([t - t0 for t, _ in sep], [d for _, d in sep], label="closest pair")
+    d_min = service.cfg.formation.min_separation
+    ax2.axhline(d_min, color="r", ls="--", label=f"min_separation {d_min:g} m")
+    ax2.axhline(service.cfg.formation.abort_distance, color="r", ls=":",
+                label="separation_abort")
+    ax2.set_xlabel("time since release (s)")
+    ax2.set_ylabel("distance (m)")
+    ax2.legend(fontsize=8)
+    ax2.set_title("separation of the closest pair")
+    path = out / "demo-formation.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return files + [path]

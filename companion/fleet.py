@@ -1,0 +1,617 @@
+"""A formation over MAVLink: the live coordination of several engagement cores (guidance.md
+section 11, "In flight"; interfaces.md "Several followers").
+
+Pure, like the engagement core it drives: typed events in, tagged outputs out, no sockets,
+clocks or globals. One `Engagement` per follower is used as a black box; this module adds what
+only the whole formation can decide:
+
+* **One start.** Nothing is commanded until every follower has telemetry and a mode and the
+  leader has a line fit. Then the formation is planned once (guidance/formation.py,
+  `plan_formation`: every follower's plan, the common achievable set T, the separation set S);
+  a refusal refuses all (exit 3, naming the follower or the pair). With `takeover` every
+  follower is switched to GUIDED, and the formation is released when all report GUIDED
+  (without takeover, planning waits until the operator has them all in GUIDED).
+* **One arrival instant.** At release instant t_r the arrival is due at A = t_r + t_f for
+  every follower. The cores hear nothing of their follower's mode before the release (so each
+  stays WAITING); follower i's core is then handed its mode with its next fix, at t_i, and
+  the remaining time A - t_i as its engagement time: the absolute arrival is the same for all
+  whatever the order the fixes come in.
+* **Separation in flight.** At each fix of the first follower (the master timeline, see
+  pipeline.FleetPipeline) every vehicle's latest fix is carried to that instant with its
+  velocity (at most one telemetry period) and `separation_at` gives every pair. Below
+  min_separation: a warning per pair (hysteresis 1 m); below separation_abort: every follower
+  gets failsafe_action.
+* **Loss of one.** A follower lost or leaving GUIDED stops alone (its own core says so), or
+  with on_follower_loss = "abort_all" every other follower gets failsafe_action.
+* **A separated failsafe.** ArduPlane's LOITER circles the current position at WP_LOITER_RAD
+  (ArduPlane/mode_loiter.cpp, `ModeLoiter::_enter` -> `plane.do_loiter_at_location`): for
+  slots 25 m apart and a 60 m radius the circles intersect. Every LOITER the cores ask for
+  (leader lost, lag, separation abort, exit) becomes a GUIDED loiter (MAV_CMD_DO_REPOSITION)
+  round a centre pushed out along the follower's slot offset, c_i = p_i + lambda o_i, with
+  the least lambda >= 0 for which every two centres are at least 2 R + min_separation apart
+  (`separated_loiter_centres`): two circles of radius R whose centres are that far apart keep
+  every point of one at least min_separation from every point of the other.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from enum import Enum
+
+from .engagement import (
+    ACTIVE,
+    Engagement,
+    EngagementSettings,
+    FollowerFix,
+    FollowerMode,
+    LeaderFix,
+    ModeCommand,
+    Notice,
+    Output,
+    State,
+    Stop,
+    Tick,
+    Transition,
+)
+from .estimator import Fix
+from .guidance.formation import (
+    LEADER,
+    FollowerSpec,
+    FormationPlan,
+    FormationSettings,
+    plan_formation,
+)
+from .guidance.frame import EngagementFrame
+from .guidance.scenario import FollowerLimits, Scenario
+from .guidance.separation import SeparationReport, separation_at
+
+# ArduPlane's WP_LOITER_RAD default (ArduPlane/Parameters.cpp); the stub's default too. The
+# service replaces it with each follower's own parameter when the vehicle answers.
+DEFAULT_LOITER_RADIUS = 60.0
+SEPARATION_HYSTERESIS = 1.0  # m above min_separation before a pair's warning is re-armed
+SEPARATION_LOG_PERIOD = 1.0  # s of telemetry time between "separation" events
+# Telemetry seconds the service stays after sending the followers to separated loiters: two
+# circles of 60 m at 12 m/s, enough to fly to the circle and round it once.
+LOITER_WATCH_S = 60.0
+TRACE_LIMIT = 200_000  # closest-pair samples kept for the figures (about 3 h at 20 Hz)
+
+
+class FleetState(Enum):
+    WAITING = "waiting"  # for telemetry from every vehicle (and GUIDED without takeover)
+    TAKEOVER = "takeover"  # planned; every follower asked for GUIDED
+    FLYING = "flying"  # released: the cores fly
+    ENDED = "ended"
+
+
+@dataclass(frozen=True)
+class Member:
+    """One follower of the formation as configured (the service's FollowerConfig, reduced)."""
+
+    sysid: int
+    forward_clearance: float
+    lateral_clearance: float
+    limits: FollowerLimits
+    output: str = "velocity"
+
+    @property
+    def name(self) -> str:
+        return f"follower {self.sysid}"
+
+
+@dataclass(frozen=True)
+class Reposition:
+    """Loiter at (north, east) of the local frame, radius R: MAV_CMD_DO_REPOSITION."""
+
+    time: float
+    north: float
+    east: float
+    radius: float
+    reason: str
+
+
+@dataclass(frozen=True)
+class SeparationSample:
+    """Every pair at one telemetry instant (logged once a SEPARATION_LOG_PERIOD)."""
+
+    time: float
+    report: SeparationReport
+
+
+@dataclass(frozen=True)
+class Planned:
+    """The formation's plan at the start decision (for the event log)."""
+
+    time: float
+    plan: FormationPlan
+    frame: EngagementFrame
+
+
+FleetOutput = Output | Reposition | SeparationSample | Planned
+Tagged = tuple[int | None, FleetOutput]  # (follower sysid, or None for the whole formation)
+
+
+def slot_offset(f_c: float, l_c: float, course: float) -> tuple[float, float]:
+    """The slot relative to the leader in local NED: f_c behind, l_c to the right."""
+    c, s = math.cos(course), math.sin(course)
+    return (-f_c * c - l_c * s, -f_c * s + l_c * c)
+
+
+def separated_loiter_centres(
+    positions: Sequence[tuple[float, float]],
+    offsets: Sequence[tuple[float, float]],
+    radius: float,
+    min_separation: float,
+) -> list[tuple[float, float]]:
+    """Centres c_i = p_i + lambda o_i with the least lambda >= 0 that puts every two centres
+    at least 2 R + d_min apart (and for every larger lambda: |a + lambda b| is convex in
+    lambda, so past the larger root of |a + lambda b| = D it stays above D)."""
+    need = 2.0 * radius + min_separation
+    lam = 0.0
+    n = len(positions)
+    for i in range(n):
+        for j in range(i + 1, n):
+            ax, ay = positions[i][0] - positions[j][0], positions[i][1] - positions[j][1]
+            bx, by = offsets[i][0] - offsets[j][0], offsets[i][1] - offsets[j][1]
+            bb = bx * bx + by * by
+            ab = ax * bx + ay * by
+            aa = ax * ax + ay * ay
+            if bb < 1e-9:
+                continue  # identical slots are refused before anything flies
+            disc = ab * ab - bb * (aa - need * need)
+            if disc <= 0.0:
+                continue  # never closer than `need` along this push
+            lam = max(lam, (-ab + math.sqrt(disc)) / bb)
+    return [
+        (p[0] + lam * o[0], p[1] + lam * o[1]) for p, o in zip(positions, offsets, strict=True)
+    ]
+
+
+def _at(fix: Fix, t: float) -> tuple[float, float]:
+    dt = t - fix.time
+    return (fix.north + fix.v_north * dt, fix.east + fix.v_east * dt)
+
+
+@dataclass
+class _Follower:
+    member: Member
+    core: Engagement
+    fix: Fix | None = None
+    mode: str | None = None
+    armed: bool = False
+    released: bool = False  # the core has been handed its mode: it flies
+    out: bool = False  # stopped alone (lost, left GUIDED, refused): no longer commanded
+    loiter: tuple[float, float] | None = None  # the separated failsafe centre, once given
+    loiter_radius: float = DEFAULT_LOITER_RADIUS
+
+
+@dataclass
+class Fleet:
+    """Feed `handle` (whole-formation events) and `follower` (one follower's); act on the
+    tagged outputs."""
+
+    scenario: Scenario
+    members: Sequence[Member]
+    formation: FormationSettings
+    settings: EngagementSettings = field(default_factory=EngagementSettings)
+
+    def __post_init__(self) -> None:
+        core_settings = replace(self.settings, takeover=False)  # the formation takes over
+        self.followers: dict[int, _Follower] = {}
+        for m in self.members:
+            sc = replace(
+                self.scenario,
+                forward_clearance=m.forward_clearance,
+                lateral_clearance=m.lateral_clearance,
+                follower=m.limits,
+            )
+            self.followers[m.sysid] = _Follower(m, Engagement(sc, core_settings))
+        self.order = [m.sysid for m in self.members]
+        self.master = self.order[0]
+        self.state = FleetState.WAITING
+        self.plan: FormationPlan | None = None
+        self.plan_frame: EngagementFrame | None = None
+        self.refusal: str | None = None
+        self.binding: tuple[str, ...] = ()
+        self.release_time: float | None = None
+        self.arrival_due: float | None = None
+        self.engagement_time: float | None = None
+        self.measured_min: tuple[float, tuple[str, str], float] | None = None  # d, pair, t
+        self.breached: set[tuple[str, str]] = set()
+        self.aborted: str | None = None
+        self.separation_trace: list[tuple[float, float]] = []  # (t, closest pair distance)
+        self._last_sep_log = -math.inf
+        self._waiting_noted = False
+        self._now = 0.0
+        self.end_reason: str | None = None
+        # After a separated loiter was commanded the service stays to watch (monitor and
+        # record) the circles being joined, until this telemetry time.
+        self.watch_until: float | None = None
+
+    # ----------------------------------------------------------------- entry points
+
+    @property
+    def cores(self) -> list[Engagement]:
+        return [self.followers[s].core for s in self.order]
+
+    @property
+    def leader(self):
+        """The leader's line fit: every core is fed the same fixes on the same timeline, so
+        every core's estimate is this one."""
+        return self.followers[self.master].core.leader
+
+    def handle(self, event) -> list[Tagged]:
+        """LeaderFix, Tick, Stop and the leader's LinkLag: for the whole formation."""
+        out: list[Tagged] = []
+        if isinstance(event, LeaderFix):
+            for f in self._each():
+                out += self._run(f, event)
+            if self.state is FleetState.WAITING:
+                out += self._try_start(event.fix.time)
+            return out
+        if isinstance(event, Tick):
+            self._now = max(self._now, event.time)
+        if isinstance(event, Stop):
+            if self.state is not FleetState.FLYING:
+                if self.state is not FleetState.ENDED:
+                    self.end_reason = event.reason
+                self.state = FleetState.ENDED
+            self._stopping = True  # an end asked for is no follower's loss
+        try:
+            for f in self._each():
+                out += self._run(f, event)
+        finally:
+            self._stopping = False
+        return out + self._check_done()
+
+    def follower(self, sysid: int, event) -> list[Tagged]:
+        """FollowerFix, FollowerMode, FollowerWind or that follower's LinkLag."""
+        f = self.followers.get(sysid)
+        if f is None:
+            return []
+        out: list[Tagged] = []
+        if isinstance(event, FollowerMode):
+            f.mode, f.armed = event.mode, event.armed
+            if f.released:
+                out += self._run(f, event)
+            elif self.state is FleetState.TAKEOVER:
+                out += self._try_release(event.time)
+            return out + self._check_done()
+        if isinstance(event, FollowerFix):
+            if f.fix is None or event.fix.time > f.fix.time:
+                f.fix = event.fix
+            self._now = max(self._now, event.fix.time)
+            if self.state is FleetState.FLYING and not f.out:
+                if not f.released:
+                    out += self._hand_over(f, event.fix.time)
+                elif f.core.engaged is None and f.core.state is State.WAITING:
+                    # Not started at the hand-over (the leader's fix a little old): the time
+                    # left to the common arrival instant shrinks with every fix.
+                    f.core.scenario = replace(
+                        f.core.scenario, engagement_time=self.arrival_due - event.fix.time
+                    )
+            out += self._run(f, event)
+            if self.state is FleetState.WAITING:
+                out += self._try_start(event.fix.time)
+            elif sysid == self.master and (
+                self.state is FleetState.FLYING or self.watch_until is not None
+            ):
+                out += self._monitor(event.fix.time)
+            return out + self._check_done()
+        return out + self._run(f, event)
+
+    def mode_accepted(self, sysid: int, mode: str, now: float) -> list[Tagged]:
+        """The follower ACCEPTED a mode change we asked for (ArduPilot accepts DO_SET_MODE
+        only once the mode has changed, GCS_Common.cpp handle_command_do_set_mode): during the
+        takeover the release need not wait for the next HEARTBEAT (1 Hz) to say so, while the
+        first followers to switch already circle in GUIDED without setpoints."""
+        f = self.followers.get(sysid)
+        if f is None or f.released or self.state is not FleetState.TAKEOVER:
+            return []
+        f.mode = mode
+        return self._try_release(now)
+
+    @property
+    def done(self) -> bool:
+        if self.state is not FleetState.ENDED:
+            return False
+        return self.watch_until is None or self._now >= self.watch_until
+
+    # -------------------------------------------------------------------- the start
+
+    def _try_start(self, now: float) -> list[Tagged]:
+        fs = [self.followers[s] for s in self.order]
+        if any(f.fix is None or f.mode is None for f in fs):
+            return []
+        leader = self.leader
+        st = self.settings
+        if len(leader) < st.min_leader_fixes or leader.latest is None:
+            return []
+        if now - leader.latest.time >= st.leader_timeout:
+            return []
+        if not st.takeover and any(f.mode != "GUIDED" for f in fs):
+            if not self._waiting_noted:
+                self._waiting_noted = True
+                n = sum(f.mode == "GUIDED" for f in fs)
+                return [(None, Notice(now, "info", f"waiting for every follower in GUIDED "
+                                                   f"({n} of {len(fs)})"))]
+            return []
+        est = leader.estimate(now)
+        if est is None or not 0.5 <= est.speed:
+            return []
+        first = _at(self.followers[self.master].fix, now)
+        frame = EngagementFrame(first[0], first[1], est.course)
+        x_l, y_l = frame.to_frame(est.north, est.east)
+        base = replace(
+            self.scenario,
+            leader_x0=float(x_l),
+            leader_y0=float(y_l),
+            leader_speed=est.speed,
+            leader_accel=0.0,
+            leader_course_deg=math.degrees(est.course),
+            engagement_time=self.formation.engagement_time,
+        )
+        specs = []
+        for f in fs:
+            x0, y0 = frame.to_frame(*_at(f.fix, now))
+            m = f.member
+            specs.append(FollowerSpec(m.sysid, m.forward_clearance, m.lateral_clearance,
+                                      m.limits, float(x0), float(y0)))
+        plan = plan_formation(base, specs, self.formation)
+        self.plan, self.plan_frame = plan, frame
+        out: list[Tagged] = [(None, Planned(now, plan, frame))]
+        if not plan.feasible:
+            self.refusal, self.binding = plan.refusal, plan.binding
+            self.end_reason = f"refused: {plan.refusal}"
+            self.state = FleetState.ENDED
+            return out + [(None, Notice(now, "critical", self.end_reason))]
+        self.engagement_time = float(plan.engagement_time)
+        # With assign = "auto" the slots are the plan's, not the tables'.
+        for f, fp in zip(fs, plan.followers, strict=True):
+            f.core.scenario = replace(
+                f.core.scenario,
+                forward_clearance=fp.spec.forward_clearance,
+                lateral_clearance=fp.spec.lateral_clearance,
+            )
+        out.append((None, Notice(now, "info", (
+            f"formation planned: {len(fs)} followers, t_f {self.engagement_time:.2f} s, "
+            f"planned minimum separation {self._planned_min_text()}"))))
+        if all(f.mode == "GUIDED" for f in fs):
+            return out + self._release(now)
+        self.state = FleetState.TAKEOVER
+        for f in fs:
+            if f.mode != "GUIDED":
+                out.append((f.member.sysid, ModeCommand(now, "GUIDED", "takeover = true")))
+        return out
+
+    def _planned_min_text(self) -> str:
+        rep = self.plan.planned_separation if self.plan else None
+        if rep is None or rep.closest is None:
+            return "-"
+        c = rep.closest
+        return f"{c.distance:.1f} m ({c.a}, {c.b})"
+
+    def _try_release(self, now: float) -> list[Tagged]:
+        if all(self.followers[s].mode == "GUIDED" for s in self.order):
+            return self._release(now)
+        return []
+
+    def _release(self, now: float) -> list[Tagged]:
+        self.state = FleetState.FLYING
+        self.release_time = now
+        self.arrival_due = now + self.engagement_time
+        return [(None, Notice(now, "info", (
+            f"formation released: every follower due in its slot at t = {self.arrival_due:.2f} s"
+        )))]
+
+    def _hand_over(self, f: _Follower, now: float) -> list[Tagged]:
+        """Follower i's first fix after the release: its core plans for the time left to the
+        common arrival instant, from where that fix puts it."""
+        f.released = True
+        left = self.arrival_due - now
+        f.core.scenario = replace(f.core.scenario, engagement_time=left)
+        return self._run(f, FollowerMode(now, f.mode or "GUIDED", f.armed))
+
+    # ----------------------------------------------------------------- the cores
+
+    def _each(self):
+        return (self.followers[s] for s in self.order)
+
+    def _run(self, f: _Follower, event) -> list[Tagged]:
+        before = f.core.state
+        outs = f.core.handle(event)
+        if not outs:
+            return []
+        sysid = f.member.sysid
+        tagged: list[Tagged] = []
+        for o in outs:
+            flying = self.state is FleetState.FLYING
+            if isinstance(o, ModeCommand) and o.mode == "LOITER" and flying:
+                tagged.append((sysid, self._separated_loiter(f, o)))
+            else:
+                tagged.append((sysid, o))
+        after = f.core.state
+        if before in ACTIVE and after is State.ENDED and not self._arrived_end(f):
+            tagged += self._lost(f, outs)
+        elif before is not State.ENDED and after is State.ENDED and f.core.refusal is not None:
+            f.out = True  # its own plan at the hand-over refused (the formation's did not)
+        return tagged
+
+    def _arrived_end(self, f: _Follower) -> bool:
+        r = f.core.end_reason or ""
+        return r.startswith("station kept") or self._stopping
+
+    _stopping = False
+
+    def _lost(self, f: _Follower, outs) -> list[Tagged]:
+        """A follower that stopped on its own (lost, left GUIDED): alone, or every other one
+        gets failsafe_action (on_follower_loss = "abort_all")."""
+        f.out = True
+        reason = f.core.end_reason or "stopped"
+        if self.formation.on_follower_loss != "abort_all" or self.aborted:
+            return [(None, Notice(self._now, "warning",
+                                  f"{f.member.name} stopped alone ({reason}); the others go on"))]
+        return self.abort(self._now, f"{f.member.name}: {reason} (on_follower_loss = abort_all)")
+
+    def abort(self, now: float, reason: str) -> list[Tagged]:
+        """Every follower still flying gets failsafe_action (a separated loiter for LOITER)."""
+        if self.aborted:
+            return []
+        self.aborted = reason
+        out: list[Tagged] = [(None, Notice(now, "critical", f"formation abort: {reason}"))]
+        action = self.settings.failsafe_action
+        self._stopping = True
+        try:
+            for f in self._each():
+                if f.core.state not in ACTIVE:
+                    continue
+                for o in f.core.handle(Stop(now, f"formation abort: {reason}")):
+                    if isinstance(o, ModeCommand):
+                        if action == "none":
+                            continue
+                        o = ModeCommand(now, action, f"formation abort: {reason}")
+                        if action == "LOITER":
+                            o = self._separated_loiter(f, o)
+                    out.append((f.member.sysid, o))
+        finally:
+            self._stopping = False
+        return out
+
+    def _separated_loiter(self, f: _Follower, mc: ModeCommand) -> Reposition:
+        if f.loiter is None:
+            group = [
+                g for g in self._each() if not g.out and g.fix is not None and g.loiter is None
+            ]
+            if f not in group:
+                group.append(f)
+            est = self.leader.estimate(mc.time) if len(self.leader) else None
+            course = est.course if est is not None else self.plan_frame.leader_course
+            pts = [_at(g.fix, mc.time) for g in group]
+            offs = [slot_offset(g.core.scenario.forward_clearance,
+                                g.core.scenario.lateral_clearance, course) for g in group]
+            radius = max(g.loiter_radius for g in group)
+            # Circles already given keep theirs: push the new ones clear of them as well.
+            fixed = [g for g in self._each() if g.loiter is not None]
+            centres = separated_loiter_centres(
+                pts + [g.loiter for g in fixed], offs + [(0.0, 0.0)] * len(fixed), radius,
+                self.formation.min_separation,
+            )
+            for g, c in zip(group, centres, strict=False):
+                g.loiter = c
+        return Reposition(mc.time, f.loiter[0], f.loiter[1], f.loiter_radius, mc.reason)
+
+    def set_loiter_radius(self, sysid: int, radius: float) -> None:
+        """WP_LOITER_RAD as the vehicle reports it (PARAM_VALUE)."""
+        if sysid in self.followers and math.isfinite(radius) and radius > 0.0:
+            self.followers[sysid].loiter_radius = abs(radius)
+
+    # ------------------------------------------------------------- the monitor
+
+    def positions_at(self, t: float) -> dict[str, tuple[float, float]]:
+        """Every vehicle with fresh telemetry, carried to the instant t."""
+        pos: dict[str, tuple[float, float]] = {}
+        est = self.leader.estimate(t) if len(self.leader) else None
+        latest = self.leader.latest
+        fresh = latest is not None and t - latest.time <= self.settings.leader_timeout
+        if est is not None and fresh:
+            pos[LEADER] = (est.north, est.east)
+        for f in self._each():
+            if f.fix is not None and t - f.fix.time <= self.settings.follower_timeout:
+                pos[f.member.name] = _at(f.fix, t)
+        return pos
+
+    def _monitor(self, t: float) -> list[Tagged]:
+        pos = self.positions_at(t)
+        if len(pos) < 2:
+            return []
+        d_min = self.formation.min_separation
+        rep = separation_at(t, pos, d_min)
+        c = rep.closest
+        if len(self.separation_trace) < TRACE_LIMIT:
+            self.separation_trace.append((t, c.distance))
+        if self.measured_min is None or c.distance < self.measured_min[0]:
+            self.measured_min = (c.distance, (c.a, c.b), t)
+        out: list[Tagged] = []
+        if t - self._last_sep_log >= SEPARATION_LOG_PERIOD:
+            self._last_sep_log = t
+            out.append((None, SeparationSample(t, rep)))
+        for p in rep.pairs:
+            key = (p.a, p.b)
+            if p.distance < d_min and key not in self.breached:
+                self.breached.add(key)
+                out.append((None, SeparationSample(t, rep)))
+                out.append((None, Notice(t, "warning", (
+                    f"separation {p.a}/{p.b} {p.distance:.1f} m below min_separation {d_min:g} m"
+                ))))
+            elif p.distance >= d_min + SEPARATION_HYSTERESIS:
+                self.breached.discard(key)
+        abort_at = self.formation.abort_distance
+        if c.distance < abort_at and not self.aborted and any(
+            f.core.state in ACTIVE for f in self._each()
+        ):
+            out += self.abort(t, (
+                f"{c.a} and {c.b} {c.distance:.1f} m apart, below separation_abort {abort_at:g} m"
+            ))
+        return out
+
+    # ----------------------------------------------------------------- the end
+
+    def _check_done(self) -> list[Tagged]:
+        if self.state is not FleetState.FLYING:
+            return []
+        if all(f.core.state in (State.ENDED, State.FAILSAFE) or f.out for f in self._each()):
+            if all(f.released or f.out for f in self._each()):
+                self.state = FleetState.ENDED
+                reasons = {f.core.end_reason for f in self._each()}
+                self.end_reason = "; ".join(sorted(r for r in reasons if r))
+                if any(f.loiter is not None for f in self._each()):
+                    self.watch_until = self._now + LOITER_WATCH_S
+                return [(None, Transition(self._now, State.ENGAGING, State.ENDED,
+                                          f"formation ended: {self.end_reason}"))]
+        return []
+
+    def summary(self) -> dict:
+        """The formation's keys of interfaces.md ("formation"); per follower: the core's."""
+        arrivals = []
+        per = []
+        for f in self._each():
+            s = f.core.summary()
+            s["sysid"] = f.member.sysid
+            s["output"] = f.member.output
+            eng = f.core.engaged
+            if eng is not None and eng.arrival is not None:
+                arrivals.append(eng.arrival)
+                s["arrival_time"] = eng.arrival
+            s["stopped_alone"] = f.out
+            per.append(s)
+        plan = self.plan
+        planned = plan.planned_separation.to_json() if plan and plan.planned_separation else None
+        measured = None
+        if self.measured_min is not None:
+            d, pair, t = self.measured_min
+            measured = {"distance": d, "pair": list(pair), "time": t}
+        form = {
+            "state": self.state.value,
+            "followers": len(self.order),
+            "engagement_time": self.engagement_time,
+            "release_time": self.release_time,
+            "arrival_due": self.arrival_due,
+            "reached": len(arrivals),
+            "arrival_spread_s": (max(arrivals) - min(arrivals)) if len(arrivals) >= 2 else (
+                0.0 if arrivals else None),
+            "feasible_engagement_time": plan.common_set.to_json() if plan else None,
+            "separation_feasible": plan.separation_feasible.to_json() if plan else None,
+            "min_separation": {
+                "limit": self.formation.min_separation,
+                "abort": self.formation.abort_distance,
+                "planned": planned and {k: planned[k] for k in ("distance", "pair", "time")},
+                "measured": measured,
+            },
+            "assignment": list(plan.assignment) if plan else None,
+            "refusal": self.refusal,
+            "binding": list(self.binding),
+            "aborted": self.aborted,
+            "end_reason": self.end_reason,
+        }
+        return {"followers": per, "formation": form}
