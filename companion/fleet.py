@@ -75,6 +75,7 @@ SEPARATION_LOG_PERIOD = 1.0  # s of telemetry time between "separation" events
 # Telemetry seconds the service stays after sending the followers to separated loiters: two
 # circles of 60 m at 12 m/s, enough to fly to the circle and round it once.
 LOITER_WATCH_S = 60.0
+RESERVE_S = 5.0  # s: loiter centres computed together are kept this long for the others
 TRACE_LIMIT = 200_000  # closest-pair samples kept for the figures (about 3 h at 20 Hz)
 
 
@@ -228,6 +229,8 @@ class Fleet:
         # After a separated loiter was commanded the service stays to watch (monitor and
         # record) the circles being joined, until this telemetry time.
         self.watch_until: float | None = None
+        self._reserved: dict[int, tuple[float, float]] = {}
+        self._reserved_at = -math.inf
 
     # ----------------------------------------------------------------- entry points
 
@@ -479,26 +482,32 @@ class Fleet:
         return out
 
     def _separated_loiter(self, f: _Follower, mc: ModeCommand) -> Reposition:
-        if f.loiter is None:
+        """The follower's separated loiter centre. Followers sent to loiter together (a lost
+        leader, an abort, the common end) get theirs from one computation, made when the first
+        of them asks: it is reserved for the others for RESERVE_S, after which (a follower
+        that flew on) theirs is computed afresh, clear of every circle already given."""
+        if f.member.sysid not in self._reserved or mc.time - self._reserved_at > RESERVE_S:
+            given = [g for g in self._each() if g.loiter is not None]
             group = [
-                g for g in self._each() if not g.out and g.fix is not None and g.loiter is None
+                g for g in self._each()
+                if not g.out and g.fix is not None and g.loiter is None
             ]
             if f not in group:
                 group.append(f)
             est = self.leader.estimate(mc.time) if len(self.leader) else None
             course = est.course if est is not None else self.plan_frame.leader_course
-            pts = [_at(g.fix, mc.time) for g in group]
+            pts = [_at(g.fix, mc.time) if g.fix is not None else (0.0, 0.0) for g in group]
             offs = [slot_offset(g.core.scenario.forward_clearance,
                                 g.core.scenario.lateral_clearance, course) for g in group]
-            radius = max(g.loiter_radius for g in group)
-            # Circles already given keep theirs: push the new ones clear of them as well.
-            fixed = [g for g in self._each() if g.loiter is not None]
+            radius = max(g.loiter_radius for g in group + given)
+            # Circles already given stay where they are (offset 0): only the new ones move.
             centres = separated_loiter_centres(
-                pts + [g.loiter for g in fixed], offs + [(0.0, 0.0)] * len(fixed), radius,
+                pts + [g.loiter for g in given], offs + [(0.0, 0.0)] * len(given), radius,
                 self.formation.min_separation,
             )
-            for g, c in zip(group, centres, strict=False):
-                g.loiter = c
+            self._reserved = {g.member.sysid: c for g, c in zip(group, centres, strict=False)}
+            self._reserved_at = mc.time
+        f.loiter = self._reserved.pop(f.member.sysid)
         return Reposition(mc.time, f.loiter[0], f.loiter[1], f.loiter_radius, mc.reason)
 
     def set_loiter_radius(self, sysid: int, radius: float) -> None:

@@ -1,0 +1,167 @@
+"""The formation's live coordination (companion/fleet.py), pure: events in, tagged outputs out."""
+
+import math
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from companion.config import load
+from companion.engagement import (
+    FollowerFix,
+    FollowerMode,
+    LeaderFix,
+    ModeCommand,
+    Setpoint,
+    State,
+    settings_from_config,
+)
+from companion.estimator import Fix
+from companion.fleet import Fleet, Member, Reposition, separated_loiter_centres
+from companion.guidance.frame import EngagementFrame
+
+from .harness import CROSSING, FORMATION
+
+DT = 0.05
+
+
+def _fleet(path=FORMATION, **formation):
+    from dataclasses import replace
+
+    cfg = load(path)
+    members = [Member(f.sysid, f.forward_clearance, f.lateral_clearance, f.limits, f.output)
+               for f in cfg.followers]
+    fm = replace(cfg.formation, **formation)
+    return cfg, Fleet(cfg.scenario, members, fm, replace(settings_from_config(cfg),
+                                                          takeover=True))
+
+
+class Sky:
+    """Every vehicle flying straight at constant velocity from the config's starts (local NED
+    = the first follower's frame rotated onto north/east)."""
+
+    def __init__(self, cfg):
+        s = cfg.scenario
+        chi = math.radians(s.leader_course_deg)
+        frame = EngagementFrame(0.0, 0.0, chi)
+        self.leader = (*frame.to_local(s.leader_x0, s.leader_y0),
+                       s.leader_speed * math.cos(chi), s.leader_speed * math.sin(chi))
+        self.followers = {}
+        for f in cfg.followers:
+            n, e = frame.to_local(f.x0 or 0.0, f.y0 or 0.0)
+            h = math.radians(f.limits.initial_heading_deg or s.leader_course_deg)
+            v = f.limits.initial_speed or s.leader_speed
+            self.followers[f.sysid] = (n, e, v * math.cos(h), v * math.sin(h))
+
+    @staticmethod
+    def fix(state, t):
+        n, e, vn, ve = state
+        return Fix(t, n + vn * t, e + ve * t, -100.0, vn, ve, 0.0)
+
+
+def _run(fleet, sky, t_end, modes=None, t_start=0.0):
+    out = []
+    modes = modes or {}
+    t = t_start
+    while t < t_end:
+        out += fleet.handle(LeaderFix(sky.fix(sky.leader, t)))
+        for sysid, state in sky.followers.items():
+            if round(t * 20) % 20 == 0 or sysid in modes:
+                out += fleet.follower(sysid, FollowerMode(t, modes.pop(sysid, "AUTO")
+                                                          if sysid in modes else
+                                                          fleet.followers[sysid].mode
+                                                          or "AUTO", True))
+            out += fleet.follower(sysid, FollowerFix(sky.fix(state, t)))
+        t = round(t + DT, 6)
+    return out, t
+
+
+def test_one_start_one_arrival_instant_for_every_follower():
+    cfg, fleet = _fleet()
+    sky = Sky(cfg)
+    out, t = _run(fleet, sky, 0.5)
+    takeovers = [(s, o) for s, o in out if isinstance(o, ModeCommand)]
+    # Nothing is commanded before the formation is planned; then every follower at once.
+    assert sorted(s for s, _ in takeovers) == [2, 3, 4, 5]
+    assert all(o.mode == "GUIDED" for _, o in takeovers)
+    assert not [o for _, o in out if isinstance(o, Setpoint)]
+    assert all(f.core.state is State.WAITING for f in fleet.followers.values())
+    # Three report GUIDED: still nothing flies (one start for the whole formation).
+    for sysid in (2, 3, 4):
+        fleet.follower(sysid, FollowerMode(t, "GUIDED", True))
+    out, t = _run(fleet, sky, t + 0.5, t_start=t)
+    assert not [o for _, o in out if isinstance(o, Setpoint)]
+    out = fleet.follower(5, FollowerMode(t, "GUIDED", True))
+    out, t = _run(fleet, sky, t + 0.5, t_start=t)
+    engaged = {s: f.core.engaged for s, f in fleet.followers.items()}
+    assert all(e is not None for e in engaged.values())
+    arrivals = {s: e.t0 + e.engagement_time for s, e in engaged.items()}
+    assert max(arrivals.values()) - min(arrivals.values()) < 1e-6
+    assert arrivals[2] == fleet.arrival_due
+    assert {s for s, o in out if isinstance(o, Setpoint)} == {2, 3, 4, 5}
+
+
+def test_crossing_refused_names_the_pair_and_commands_nothing():
+    cfg, fleet = _fleet(CROSSING)
+    out, _ = _run(fleet, Sky(cfg), 0.5)
+    assert fleet.refusal is not None and set(fleet.binding) == {"follower 2", "follower 4"}
+    assert not [o for _, o in out if isinstance(o, (ModeCommand, Setpoint))]
+    assert fleet.done
+
+
+def test_below_separation_abort_every_follower_gets_a_separated_loiter():
+    cfg, fleet = _fleet()
+    sky = Sky(cfg)
+    _, t = _run(fleet, sky, 0.5)
+    for sysid in (2, 3, 4, 5):
+        fleet.follower(sysid, FollowerMode(t, "GUIDED", True))
+    _, t = _run(fleet, sky, t + 1.0, t_start=t)
+    # Follower 3 jumps next to follower 2 (3 m apart, below separation_abort = 7.5 m).
+    f2 = fleet.followers[2].fix
+    close = Fix(t, f2.north + 3.0, f2.east, f2.down, f2.v_north, f2.v_east, 0.0)
+    fleet.follower(3, FollowerFix(close))
+    f2_next = Fix(t + DT, f2.north + f2.v_north * (t + DT - f2.time),
+                  f2.east + f2.v_east * (t + DT - f2.time), f2.down, f2.v_north, f2.v_east, 0.0)
+    out = fleet.follower(2, FollowerFix(f2_next))
+    assert fleet.aborted and "follower 2" in fleet.aborted and "follower 3" in fleet.aborted
+    loiters = {s: o for s, o in out if isinstance(o, Reposition)}
+    assert set(loiters) == {2, 3, 4, 5}
+    centres = [(o.north, o.east) for o in loiters.values()]
+    r = max(o.radius for o in loiters.values())
+    for i, a in enumerate(centres):
+        for b in centres[i + 1:]:
+            assert math.dist(a, b) >= 2 * r + cfg.formation.min_separation - 1e-6
+    assert all(f.core.state is State.ENDED for f in fleet.followers.values())
+
+
+def test_a_follower_lost_stops_alone_unless_abort_all():
+    for policy, others_stop in (("continue", False), ("abort_all", True)):
+        cfg, fleet = _fleet(on_follower_loss=policy)
+        sky = Sky(cfg)
+        _, t = _run(fleet, sky, 0.5)
+        for sysid in (2, 3, 4, 5):
+            fleet.follower(sysid, FollowerMode(t, "GUIDED", True))
+        _, t = _run(fleet, sky, t + 1.0, t_start=t)
+        fleet.follower(4, FollowerMode(t, "LOITER", True))  # another client switched it
+        assert fleet.followers[4].core.state is State.ENDED and fleet.followers[4].out
+        others = [fleet.followers[s].core.state for s in (2, 3, 5)]
+        assert all((s is State.ENDED) == others_stop for s in others), (policy, others)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(st.tuples(st.floats(-300, 300), st.floats(-300, 300),
+                       st.floats(-80, 80), st.floats(-80, 80)), min_size=2, max_size=9),
+    st.floats(1.0, 120.0), st.floats(1.0, 50.0),
+)
+def test_separated_loiter_centres_keep_every_two_circles_apart(vehicles, radius, d_min):
+    pos = [(v[0], v[1]) for v in vehicles]
+    off = [(v[2], v[3]) for v in vehicles]
+    # Slots closer than 1 m are refused before anything flies (the static slot check).
+    for i in range(len(off)):
+        for j in range(i + 1, len(off)):
+            if math.dist(off[i], off[j]) < 1.0:
+                return
+    centres = separated_loiter_centres(pos, off, radius, d_min)
+    for i in range(len(centres)):
+        for j in range(i + 1, len(centres)):
+            assert math.dist(centres[i], centres[j]) >= 2 * radius + d_min - 1e-6

@@ -1,0 +1,169 @@
+"""Issue 11 over MAVLink: a formation flown by one service against the stub, on loopback; every
+figure checked from the tlog (not from the service's own summary alone)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from .harness import (
+    CROSSING,
+    FORMATION,
+    ROOT,
+    events,
+    fly,
+    formation_config,
+    send_to_vehicle,
+    slot_distance,
+    tracks_from,
+)
+
+LEADER = 1
+
+
+def _engagements(evs):
+    return {e["follower"]: e for e in evs if e["kind"] == "engagement"}
+
+
+def _arrivals(summary):
+    return {f["sysid"]: f for f in summary["followers"]}
+
+
+def test_demo_formation_at_20x(tmp_path):
+    """companion demo configs/demo/formation.toml: four followers (two ArduCopter faces, two
+    ArduPlane faces) each |e_t| <= 0.2 %, arrival spread <= 0.2 s, and the minimum separation
+    measured from the tlog (every pair and the leader, the whole recording) >= min_separation."""
+    p = subprocess.run(
+        [sys.executable, "-m", "companion", "demo", str(FORMATION), "--json", "--out",
+         str(tmp_path)],
+        capture_output=True, text=True, timeout=240, cwd=ROOT,
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = json.loads(p.stdout)
+    form = out["formation"]
+    assert form["reached"] == 4
+    for f in out["followers"]:
+        assert abs(f["engagement_time_error_pct"]) <= 0.2, f
+    assert form["arrival_spread_s"] <= 0.2
+    evs = events(tmp_path / "demo.events.jsonl")
+    # One tlog for the whole formation; the events name the follower they concern.
+    tracks = tracks_from(tmp_path / "demo.tlog", evs, master=2)
+    assert set(tracks.tracks) == {1, 2, 3, 4, 5}
+    engs = _engagements(evs)
+    assert set(engs) == {2, 3, 4, 5}
+    due = {e["arrival_due"] for e in engs.values()}
+    assert max(due) - min(due) < 1e-6  # one arrival instant for all
+    t_due = due.pop()
+    for sysid, eng in engs.items():
+        # At the common planned arrival instant each follower is in its slot (from the tlog).
+        assert slot_distance(tracks, eng, sysid, LEADER, t_due) <= 1.0, sysid
+    t_start = min(e["t0"] for e in engs.values())
+    d, pair, _ = tracks.closest_approach(t_start, float("inf"))
+    assert d >= 15.0, (d, pair)
+    # The service's own monitor agrees with the tlog to within a metre.
+    measured = form["min_separation"]["measured"]
+    assert measured["distance"] == pytest.approx(d, abs=1.0)
+    figures = {p.split("/")[-1] for p in out["figures"]}
+    assert "demo-formation.png" in figures and "demo-f2_tracks.png" in figures
+
+
+def test_crossing_config_is_refused_naming_the_pair(tmp_path):
+    """The crossing assignment: refused before anything is commanded, exit 3, the pair named."""
+    cfg, stub, _ = formation_config(tmp_path, CROSSING)
+    report, service = fly(tmp_path, cfg, stub)
+    assert report.exit_code == 3
+    form = report.summary["formation"]
+    assert form["refusal"] and set(form["binding"]) == {"follower 2", "follower 4"}
+    evs = events(tmp_path / "flight.events.jsonl")
+    assert not [e for e in evs if e["kind"] == "mode_command"]
+    assert not [e for e in evs if e["kind"] == "engagement"]
+
+
+def test_forced_crossing_flight_is_seen_by_the_monitor(tmp_path):
+    """With the separation check off (test-only FormationSettings.check_separation=False) the
+    crossing flies: the closest approach measured from the tlog is below min_separation, and
+    the service's monitor warned naming that pair."""
+    cfg, stub, _ = formation_config(tmp_path, CROSSING, formation={"check_separation": False},
+                                    failsafe_action="none")
+    report, service = fly(tmp_path, cfg, stub)
+    evs = events(tmp_path / "flight.events.jsonl")
+    engs = _engagements(evs)
+    assert engs, "nothing engaged"
+    tracks = tracks_from(tmp_path, evs, master=2)
+    t_start = min(e["t0"] for e in engs.values())
+    d, pair, t = tracks.closest_approach(t_start, float("inf"), sysids=[2, 3, 4, 5])
+    assert d < cfg.formation.min_separation
+    warned = [e for e in evs if e["kind"] == "notice" and e["text"].startswith("separation ")]
+    assert warned
+    assert any(f"follower {pair[0]}" in e["text"] and f"follower {pair[1]}" in e["text"]
+               for e in warned), (pair, [e["text"] for e in warned])
+
+
+def test_one_followers_link_cut_the_others_arrive_on_time(tmp_path):
+    cfg, stub, proxies = formation_config(tmp_path, proxied=(3,))
+
+    def cut_follower_3(proxies, tmp):
+        proxies[3].cut("both")  # its radio goes out of range
+
+    report, service = fly(tmp_path, cfg, stub, [(40.0, cut_follower_3)], proxies)
+    per = _arrivals(report.summary)
+    assert not per[3]["reached"] and "follower telemetry lost" in per[3]["end_reason"]
+    assert per[3]["stopped_alone"]
+    evs = events(tmp_path / "flight.events.jsonl")
+    tracks = tracks_from(tmp_path, evs, master=2)
+    engs = _engagements(evs)
+    for sysid in (2, 4, 5):
+        assert per[sysid]["reached"], per[sysid]["end_reason"]
+        assert abs(per[sysid]["engagement_time_error_pct"]) <= 0.2
+        eng = engs[sysid]
+        assert slot_distance(tracks, eng, sysid, LEADER, eng["arrival_due"]) <= 1.0
+    notes = [e for e in evs if e["kind"] == "notice" and e.get("follower") == 3]
+    assert any("lost" in e["text"] for e in notes)
+
+
+def test_a_follower_switched_to_loiter_stops_alone(tmp_path):
+    cfg, stub, _ = formation_config(tmp_path)
+
+    def loiter_4(proxies, tmp):
+        # Follower 4 is on ArduPlane's face: LOITER is custom mode 12 (ArduPlane).
+        send_to_vehicle(tmp, 4, lambda mav: mav.command_long_encode(
+            4, 1, 176, 0, 1, 12, 0, 0, 0, 0, 0))
+
+    report, service = fly(tmp_path, cfg, stub, [(30.0, loiter_4)])
+    per = _arrivals(report.summary)
+    assert "left GUIDED" in per[4]["end_reason"] and not per[4]["reached"]
+    for sysid in (2, 3, 5):
+        assert per[sysid]["reached"], per[sysid]["end_reason"]
+    evs = events(tmp_path / "flight.events.jsonl")
+    # It is never taken back, and no one else was sent anywhere because of it.
+    assert not [e for e in evs if e["kind"] == "mode_command" and e["follower"] == 4
+                and e["mode"] == "GUIDED"][1:]
+    assert not report.summary["formation"]["aborted"]
+
+
+def test_leader_lost_every_follower_loiters_separated(tmp_path):
+    """A leader-link cut: every follower in failsafe, each loitering round a centre pushed out
+    along its slot offset; the separation measured from the tlog after the cut (the loiter
+    circles flown for the watch time after it) stays >= min_separation."""
+    cfg, stub, proxies = formation_config(tmp_path, proxied=(1,))
+
+    def silence_leader(proxies, tmp):
+        proxies[1].cut("both")
+
+    report, service = fly(tmp_path, cfg, stub, [(60.0, silence_leader)], proxies)
+    per = _arrivals(report.summary)
+    assert all(f["state"] == "failsafe" for f in per.values()), per
+    evs = events(tmp_path / "flight.events.jsonl")
+    loiters = [e for e in evs if e["kind"] == "mode_command" and e["mode"] == "GUIDED loiter"]
+    assert {e["follower"] for e in loiters} == {2, 3, 4, 5}
+    acks = {e["follower"] for e in evs if e["kind"] == "mode_ack" and e["mode"] == "reposition"
+            and e["result"] == "MAV_RESULT_ACCEPTED"}
+    assert acks == {2, 3, 4, 5}
+    tracks = tracks_from(tmp_path, evs, master=2)
+    t_cut = min(e["time"] for e in evs if e["kind"] == "transition" and e["new"] == "failsafe")
+    d, pair, _ = tracks.closest_approach(t_cut, float("inf"), sysids=[2, 3, 4, 5])
+    assert d >= cfg.formation.min_separation, (d, pair)
+    # The circles were flown: at least 30 s of telemetry recorded after the failsafe.
+    assert tracks.tracks[2][0][-1] - t_cut >= 30.0
+    assert report.exit_code == 1
