@@ -179,6 +179,9 @@ east = {s.wind_east!r}
 """
 
 
+FORMATION_PHYSICS_HZ = 50.0
+
+
 def formation_stub_config_text(
     cfg: Config,
     leader_port: int,
@@ -198,9 +201,13 @@ def formation_stub_config_text(
     local = LocalFrame(home[0], home[1], home[2])
     n, e = frame.to_local(s.leader_x0, s.leader_y0)
     lat, lon, _ = local.from_ned(n, e, 0.0)
+    # Several vehicles in one stub process: at 20x and 100 Hz physics five of them take most of
+    # a core, and a stub that falls behind reads its sockets less often, so commands queue.
+    # 50 Hz physics (20 ms steps) is still 2.5 steps per 20 Hz setpoint.
     text = f"""# written by companion demo (a formation)
 speedup = {speedup!r}
 position_rate_hz = {m.rate_hz!r}
+physics_rate_hz = {FORMATION_PHYSICS_HZ!r}
 
 [[vehicle]]
 sysid = {m.leader_sysid}
