@@ -120,6 +120,13 @@ class FleetPipeline:
     counts: PipelineCounts = field(default_factory=PipelineCounts)
     first_time: float | None = None
     last_follower_time: float | None = None
+    # follower -> (master time - its own boot time) of its latest fix: setpoints go out stamped
+    # with the follower's own time_boot_ms, as with one follower (the fix they answer).
+    own_offset: dict[int, float] = field(default_factory=dict)
+
+    def own_time(self, sysid: int, t: float) -> float:
+        """A master-timeline instant on follower `sysid`'s own boot clock."""
+        return t - self.own_offset.get(sysid, 0.0)
 
     @property
     def master(self) -> int:
@@ -150,6 +157,7 @@ class FleetPipeline:
                 if t is None:
                     return []
                 self.counts.follower_fixes += 1
+                self.own_offset[sysid] = t - v.time_boot_s
                 return self.fleet.follower(sysid, FollowerFix(self._fix(v, t)))
         elif isinstance(v, VehicleStatus):
             if sysid in self.follower_sysids and v.compid == 1:

@@ -1112,8 +1112,10 @@ class FleetService(Service):
         self._trace_member(sysid, sp)
         if self.follower_cfg[sysid].output == "velocity":
             self._send_follower(
-                cmd.velocity_ned(sysid, 1, sp.v_north, sp.v_east, sp.v_down,
-                                 time_boot_ms=int(round(sp.time * 1000.0))),
+                cmd.velocity_ned(
+                    sysid, 1, sp.v_north, sp.v_east, sp.v_down,
+                    time_boot_ms=int(round(self.pipeline.own_time(sysid, sp.time) * 1000.0)),
+                ),
                 sysid,
             )
             return

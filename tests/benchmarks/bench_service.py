@@ -1,6 +1,14 @@
-"""Benchmark: the companion service's latency (telemetry in -> setpoint out) and CPU at 50 Hz.
+"""Benchmark: the companion service's latency (telemetry in -> setpoint out) and CPU at 50 Hz,
+and a formation's: one leader and eight followers at 20 Hz.
 
     python tests/benchmarks/bench_service.py [--duration 20] [--warmup 5] [--repeats 3] [--quick]
+        [--followers 1,8]
+
+Issue 11 targets (--followers 8): one leader and eight followers at 20 Hz, each follower on its
+own loopback link: telemetry-in -> setpoint-out p99 <= 2 ms (every follower's fixes), CPU of the
+service <= 10 % of one core. The floor then echoes one setpoint per fix of each follower, and the
+service runs a formation config (`[[followers]]`, eight slots in a wedge behind the leader,
+every follower in GUIDED, planned by plan_formation at the start).
 
 Issue 7 targets: latency from a follower GLOBAL_POSITION_INT datagram arriving to the
 SET_POSITION_TARGET_LOCAL_NED datagram leaving, over loopback, both vehicles at 50 Hz:
@@ -61,6 +69,12 @@ TYPE_MASK_VELOCITY = 0b0000_1111_1100_0111  # ignore position, acceleration, yaw
 
 P50_TARGET_MS, P99_TARGET_MS, CPU_TARGET_PCT = 0.3, 1.0, 3.0
 FLOOR_ISSUE = "issue: p50 0.14, p99 0.32 ms"
+# Issue 11: one leader and eight followers at 20 Hz.
+FLEET_RATE_HZ, FLEET_P99_TARGET_MS, FLEET_CPU_TARGET_PCT = 20.0, 2.0, 10.0
+
+
+def follower_sysid(i: int) -> int:
+    return FOLLOWER_SYSID + i
 
 
 def machine() -> str:
@@ -84,8 +98,9 @@ def cpu_seconds(pid: int) -> float:
 # ------------------------------------------------------------------------ floor server
 
 
-def floor_server(leader_port: int, follower_port: int, lifetime: float) -> int:
-    """The floor: asyncio + pymavlink, echoing one velocity setpoint per follower fix."""
+def floor_server(leader_port: int, follower_ports: list[int], lifetime: float) -> int:
+    """The floor: asyncio + pymavlink, echoing one velocity setpoint per follower fix (each
+    follower on its own port, answered on it)."""
     import asyncio
 
     from pymavlink import mavutil
@@ -97,7 +112,8 @@ def floor_server(leader_port: int, follower_port: int, lifetime: float) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
         conns = []
-        for port in (leader_port, follower_port):
+        followers = {follower_sysid(i) for i in range(len(follower_ports))}
+        for port in (leader_port, *follower_ports):
             c = mavutil.mavlink_connection(
                 f"udpin:127.0.0.1:{port}", source_system=FOLLOWER_SYSID, source_component=191
             )
@@ -113,12 +129,12 @@ def floor_server(leader_port: int, follower_port: int, lifetime: float) -> int:
                 for m in c.mav.parse_buffer(data) or ():
                     if (
                         m.get_type() == "GLOBAL_POSITION_INT"
-                        and m.get_srcSystem() == FOLLOWER_SYSID
+                        and m.get_srcSystem() in followers
                     ):
                         c.mav.send(
                             mav2.MAVLink_set_position_target_local_ned_message(
                                 m.time_boot_ms,
-                                FOLLOWER_SYSID,
+                                m.get_srcSystem(),
                                 1,
                                 mav2.MAV_FRAME_LOCAL_NED,
                                 TYPE_MASK_VELOCITY,
@@ -155,22 +171,24 @@ def floor_server(leader_port: int, follower_port: int, lifetime: float) -> int:
 
 
 class Vehicles:
-    """Leader and follower on loopback: HEARTBEAT + SYSTEM_TIME at 1 Hz, positions at `rate`.
+    """Leader and followers on loopback: HEARTBEAT + SYSTEM_TIME at 1 Hz, positions at `rate`.
 
-    One sender thread on a fixed schedule; one receiver thread blocked in recv() on the
-    follower's socket, recording when each setpoint arrives (keyed by its time_boot_ms).
+    One sender thread on a fixed schedule; one receiver thread blocked in select() on the
+    followers' sockets, recording when each setpoint arrives (keyed by follower and its
+    time_boot_ms).
     """
 
-    def __init__(self, leader_port: int, follower_port: int, rate_hz: float = 50.0) -> None:
+    def __init__(self, leader_port: int, follower_ports: list[int], rate_hz: float = 50.0) -> None:
         from pymavlink import mavutil
         from pymavlink.dialects.v20 import ardupilotmega as mav2
 
         self._mav2 = mav2
         self.period_ms = int(round(1000.0 / rate_hz))
+        self.n = len(follower_ports)
         self.conns = {}
         for name, sysid, port in (
             ("leader", LEADER_SYSID, leader_port),
-            ("follower", FOLLOWER_SYSID, follower_port),
+            *((f"follower{i}", follower_sysid(i), p) for i, p in enumerate(follower_ports)),
         ):
             c = mavutil.mavlink_connection(
                 f"udpout:127.0.0.1:{port}", source_system=sysid, source_component=1
@@ -178,8 +196,9 @@ class Vehicles:
             c.mav = mav2.MAVLink(c, srcSystem=sysid, srcComponent=1)
             c.port.bind(("127.0.0.1", 0))  # receive from the start, before the first send
             self.conns[name] = c
-        self.sent: dict[int, int] = {}  # follower time_boot_ms -> perf_counter_ns at sendto
-        self.received: dict[int, int] = {}  # setpoint time_boot_ms -> perf_counter_ns at recv
+        # (follower index, time_boot_ms) -> perf_counter_ns at sendto / at recv of the setpoint
+        self.sent: dict[tuple[int, int], int] = {}
+        self.received: dict[tuple[int, int], int] = {}
         self.first_reply = threading.Event()
         self.other_replies = 0
         self.send_errors = 0
@@ -206,12 +225,18 @@ class Vehicles:
         return 100.0, 30.0 + 12.0 * t, 0.0, 12.0, 90.0  # north, east, vn, ve, heading
 
     @staticmethod
-    def _follower_state(t: float) -> tuple[float, float, float, float, float]:
+    def _follower_state(t: float, i: int = 0) -> tuple[float, float, float, float, float]:
+        """Follower i: even ones to the leader's right (south), odd ones to its left (north),
+        each pair 25 m further back and 30 m further out (formation_config's slots)."""
         import math
 
-        h = math.radians(47.0)
+        j = i // 2
+        hdg = 47.0 if i % 2 == 0 else 133.0
+        n0 = -30.0 * j if i % 2 == 0 else 200.0 + 30.0 * j
+        e0 = -25.0 * j
+        h = math.radians(hdg)
         vn, ve = 15.0 * math.cos(h), 15.0 * math.sin(h)
-        return vn * t, ve * t, vn, ve, 47.0
+        return n0 + vn * t, e0 + ve * t, vn, ve, hdg
 
     def _position(self, boot_ms: int, state) -> object:
         import math
@@ -233,7 +258,7 @@ class Vehicles:
 
     def _status(self, name: str, boot_ms: int, t_ms: int) -> list:
         m = self._mav2
-        custom_mode = 4 if name == "follower" else 3  # ArduCopter GUIDED / AUTO
+        custom_mode = 4 if name.startswith("follower") else 3  # ArduCopter GUIDED / AUTO
         return [
             m.MAVLink_heartbeat_message(
                 m.MAV_TYPE_QUADROTOR,
@@ -246,7 +271,7 @@ class Vehicles:
             m.MAVLink_system_time_message(EPOCH_US + t_ms * 1000, boot_ms & 0xFFFFFFFF),
         ]
 
-    def _send(self, name: str, msg, stamp_key: int | None = None) -> None:
+    def _send(self, name: str, msg, stamp_key: tuple[int, int] | None = None) -> None:
         c = self.conns[name]
         buf = msg.pack(c.mav)
         c.mav.seq = (c.mav.seq + 1) % 256
@@ -276,11 +301,14 @@ class Vehicles:
             slot = t0 + t_ms / 1000.0
             if not self._sleep_until(slot - 0.001):
                 return
-            fb = FOLLOWER_BOOT_MS + t_ms
-            msg = self._position(fb, self._follower_state(t_ms / 1000.0))
+            # Each follower booted at its own time (1 s apart).
+            boots = [FOLLOWER_BOOT_MS + 1000 * i + t_ms for i in range(self.n)]
+            fixes = [self._position(fb, self._follower_state(t_ms / 1000.0, i))
+                     for i, fb in enumerate(boots)]
             if not self._sleep_until(slot):
                 return
-            self._send("follower", msg, stamp_key=fb)
+            for i, (fb, msg) in enumerate(zip(boots, fixes, strict=True)):
+                self._send(f"follower{i}", msg, stamp_key=(i, fb))
             lt_ms = t_ms + p // 2
             if not self._sleep_until(t0 + lt_ms / 1000.0 - 0.001):
                 return
@@ -288,7 +316,9 @@ class Vehicles:
             msgs = [("leader", self._position(lb, self._leader_state(lt_ms / 1000.0)))]
             if k % int(round(1000 / p)) == 0:
                 msgs += [("leader", x) for x in self._status("leader", lb, lt_ms)]
-                msgs += [("follower", x) for x in self._status("follower", fb + p // 2, lt_ms)]
+                for i, fb in enumerate(boots):
+                    msgs += [(f"follower{i}", x)
+                             for x in self._status(f"follower{i}", fb + p // 2, lt_ms)]
             if not self._sleep_until(t0 + lt_ms / 1000.0):
                 return
             for name, msg in msgs:
@@ -296,28 +326,34 @@ class Vehicles:
             k += 1
 
     def _receive(self) -> None:
-        sock = self.conns["follower"].port
-        sock.settimeout(0.2)
+        import select
+
+        socks = {self.conns[f"follower{i}"].port: i for i in range(self.n)}
+        for sock in socks:
+            sock.setblocking(False)
         unpack = struct.unpack_from
         while not self._stop.is_set():
-            try:
-                data = sock.recv(2048)
-            except TimeoutError:
-                continue
-            except OSError:  # ECONNREFUSED from an ICMP before the server has bound
-                time.sleep(0.01)
-                continue
-            t = time.perf_counter_ns()
-            # MAVLink 2: magic, len, incompat, compat, seq, sysid, compid, msgid (3 bytes);
-            # SET_POSITION_TARGET_LOCAL_NED's payload starts with time_boot_ms (uint32).
-            if len(data) >= 14 and data[0] == 0xFD:
-                msgid = data[7] | data[8] << 8 | data[9] << 16
-                if msgid == MSG_SET_POSITION_TARGET_LOCAL_NED:
-                    boot = unpack("<I", data, 10)[0]
-                    self.received.setdefault(boot, t)
-                    self.first_reply.set()
-                    continue
-            self.other_replies += 1
+            ready, _, _ = select.select(list(socks), [], [], 0.2)
+            for sock in ready:
+                i = socks[sock]
+                while True:
+                    try:
+                        data = sock.recv(2048)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError:  # ECONNREFUSED from an ICMP before the server has bound
+                        break
+                    t = time.perf_counter_ns()
+                    # MAVLink 2: magic, len, incompat, compat, seq, sysid, compid, msgid (3
+                    # bytes); SET_POSITION_TARGET_LOCAL_NED's payload starts with time_boot_ms.
+                    if len(data) >= 14 and data[0] == 0xFD:
+                        msgid = data[7] | data[8] << 8 | data[9] << 16
+                        if msgid == MSG_SET_POSITION_TARGET_LOCAL_NED:
+                            boot = unpack("<I", data, 10)[0]
+                            self.received.setdefault((i, boot), t)
+                            self.first_reply.set()
+                            continue
+                    self.other_replies += 1
 
 
 # --------------------------------------------------------------------------- one run
@@ -375,6 +411,45 @@ def service_config(leader_port: int, follower_port: int, rate_hz: float) -> str:
     return "\n".join(out)
 
 
+def formation_config(leader_port: int, follower_ports: list[int], rate_hz: float) -> str:
+    """configs/demo/case2.toml's guidance with [[followers]]: eight slots in a wedge, pairs
+    (25 k, +-25 k) behind the leader, each follower on its own port, all in GUIDED already."""
+    out, skipping = [], False
+    for line in DEMO_CONFIG.read_text(encoding="utf-8").splitlines():
+        s = line.strip()
+        if s.startswith("["):
+            skipping = s in ("[mavlink]", "[formation]")
+        if not skipping:
+            out.append(line)
+    out += [
+        "[formation]",
+        "engagement_time = 100.0",
+        "min_separation = 15.0",
+        "[mavlink]",
+        f'leader = "udpin:127.0.0.1:{leader_port}"',
+        f'follower = "udpin:127.0.0.1:{follower_ports[0]}"',
+        f"leader_sysid = {LEADER_SYSID}",
+        f"rate_hz = {rate_hz:g}",
+        'output = "velocity"',
+        "takeover = false",
+        "leader_timeout = 1.0",
+        "failsafe_hold = 3.0",
+        'failsafe_action = "LOITER"',
+        'exit_action = "none"',
+    ]
+    for i, port in enumerate(follower_ports):
+        k = i // 2 + 1
+        side = 1.0 if i % 2 == 0 else -1.0
+        out += [
+            "[[followers]]",
+            f"sysid = {follower_sysid(i)}",
+            f'connection = "udpin:127.0.0.1:{port}"',
+            f"forward_clearance = {25.0 * k}",
+            f"lateral_clearance = {side * 25.0 * k}",
+        ]
+    return "\n".join(out) + "\n"
+
+
 def stop_process(proc: subprocess.Popen, timeout: float = 5.0) -> None:
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
@@ -385,29 +460,33 @@ def stop_process(proc: subprocess.Popen, timeout: float = 5.0) -> None:
             proc.wait(5.0)
 
 
-def run_once(kind: str, a, tmp: Path, index: int) -> Run:
-    lp, fp = free_udp_ports(2)
+def run_once(kind: str, a, tmp: Path, index: int, n: int = 1) -> Run:
+    rate = a.rate if n == 1 else FLEET_RATE_HZ
+    ports = free_udp_ports(1 + n)
+    lp, fps = ports[0], ports[1:]
     lifetime = a.warmup + a.duration + a.startup_timeout + 30.0
+    tag = "" if n == 1 else f", 1 leader + {n} followers"
     if kind == "floor":
-        name = "floor: asyncio + pymavlink echo"
+        name = f"floor: asyncio + pymavlink echo{tag}"
         argv = [
             sys.executable,
             str(Path(__file__).resolve()),
             "--floor-server",
             str(lp),
-            str(fp),
+            ",".join(str(p) for p in fps),
             f"{lifetime:.0f}",
         ]
     else:
-        name = "service: companion run"
-        cfg = tmp / f"service-{index}.toml"
-        cfg.write_text(service_config(lp, fp, a.rate), encoding="utf-8")
+        name = f"service: companion run{tag}"
+        cfg = tmp / f"service-{n}-{index}.toml"
+        text = service_config(lp, fps[0], rate) if n == 1 else formation_config(lp, fps, rate)
+        cfg.write_text(text, encoding="utf-8")
         argv = [sys.executable, "-m", "companion", "run", str(cfg)]
-    out_path, err_path = tmp / f"{kind}-{index}.out", tmp / f"{kind}-{index}.err"
+    out_path, err_path = tmp / f"{kind}-{n}-{index}.out", tmp / f"{kind}-{n}-{index}.err"
     with open(out_path, "w") as out, open(err_path, "w") as err:
         t_start = time.perf_counter()
         proc = subprocess.Popen(argv, stdout=out, stderr=err, cwd=ROOT)
-        veh = Vehicles(lp, fp, a.rate)
+        veh = Vehicles(lp, fps, rate)
         run = Run(name, ok=False)
         try:
             veh.start()
@@ -453,10 +532,10 @@ def run_once(kind: str, a, tmp: Path, index: int) -> Run:
     return run
 
 
-def diagnose(kind: str, tmp: Path, index: int) -> str:
+def diagnose(kind: str, tmp: Path, index: int, n: int = 1) -> str:
     parts = []
     for suffix in ("out", "err"):
-        p = tmp / f"{kind}-{index}.{suffix}"
+        p = tmp / f"{kind}-{n}-{index}.{suffix}"
         text = p.read_text(errors="replace") if p.exists() else ""
         lines = text.splitlines()
         parts.append(f"--- {kind} std{suffix} (last 30 lines) ---\n" + "\n".join(lines[-30:]))
@@ -493,65 +572,71 @@ def main(argv: list[str] | None = None) -> int:
         "--warmup", type=float, default=5.0, help="discarded after the first setpoint, s"
     )
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--rate", type=float, default=50.0, help="position rate of each vehicle, Hz")
+    p.add_argument("--rate", type=float, default=50.0,
+                   help="position rate of each vehicle with one follower, Hz (a formation: 20)")
+    p.add_argument("--followers", default="1,8",
+                   help="comma-separated follower counts to measure (1: issue 7, 8: issue 11)")
     p.add_argument("--startup-timeout", type=float, default=30.0)
     p.add_argument("--only", choices=("floor", "service"), default=None)
     p.add_argument("--quick", action="store_true", help="smoke run: 1 repeat, 2 s + 3 s")
     p.add_argument(
-        "--floor-server", nargs=3, metavar=("LPORT", "FPORT", "LIFETIME"), help=argparse.SUPPRESS
+        "--floor-server", nargs=3, metavar=("LPORT", "FPORTS", "LIFETIME"), help=argparse.SUPPRESS
     )
     a = p.parse_args(argv)
     if a.floor_server:
-        lport, fport, life = a.floor_server
-        return floor_server(int(lport), int(fport), float(life))
+        lport, fports, life = a.floor_server
+        return floor_server(int(lport), [int(x) for x in fports.split(",")], float(life))
     if a.quick:
         a.duration, a.warmup, a.repeats = 3.0, 2.0, 1
+    try:
+        counts = [int(x) for x in a.followers.split(",") if x.strip()]
+    except ValueError:
+        counts = []
+    if not counts or any(not 1 <= c <= 8 for c in counts):
+        p.error(f"--followers {a.followers!r}: comma-separated counts from 1 to 8")
     kinds = [a.only] if a.only else ["floor", "service"]
-    results: dict[str, list[Run]] = {k: [] for k in kinds}
+    results: dict[tuple[int, str], list[Run]] = {(n, k): [] for n in counts for k in kinds}
     failed_diag = []
     with tempfile.TemporaryDirectory(prefix="bench_service-") as td:
         tmp = Path(td)
         for i in range(a.repeats):
-            for kind in kinds:
-                r = run_once(kind, a, tmp, i)
-                results[kind].append(r)
-                if not r.ok:
-                    failed_diag.append(f"{kind} run {i + 1}: {r.note}\n" + diagnose(kind, tmp, i))
+            for n in counts:
+                for kind in kinds:
+                    r = run_once(kind, a, tmp, i, n)
+                    results[(n, kind)].append(r)
+                    if not r.ok:
+                        failed_diag.append(
+                            f"{kind} ({n} followers) run {i + 1}: {r.note}\n"
+                            + diagnose(kind, tmp, i, n)
+                        )
 
     print(f"# bench_service on {machine()}")
     print(
-        f"# two vehicles at {a.rate:g} Hz over loopback; window {a.duration:g} s after "
-        f"{a.warmup:g} s warm-up; each figure the median of {a.repeats} run(s)"
-        f"{' (--quick: figures not meaningful)' if a.quick else ''}"
+        f"# one leader and 1 follower at {a.rate:g} Hz"
+        + (f", and one leader and N followers at {FLEET_RATE_HZ:g} Hz (N = "
+           f"{', '.join(str(n) for n in counts if n > 1)})" if any(n > 1 for n in counts) else "")
+        + f" over loopback; window {a.duration:g} s after {a.warmup:g} s warm-up; each figure "
+        f"the median of {a.repeats} run(s){' (--quick: figures not meaningful)' if a.quick else ''}"
     )
     rows = []
-    for kind in kinds:
-        r = median_run(results[kind])
-        if kind == "floor":
-            rows.append((r.name, r.p50_ms, r.p99_ms, r.cpu_pct, FLOOR_ISSUE, None))
-        else:
-            lat_ok = r.ok and r.p50_ms <= P50_TARGET_MS and r.p99_ms <= P99_TARGET_MS
-            rows.append(
-                (
-                    r.name + " latency",
-                    r.p50_ms,
-                    r.p99_ms,
-                    r.cpu_pct,
-                    f"p50 <= {P50_TARGET_MS:g}, p99 <= {P99_TARGET_MS:g} ms",
-                    lat_ok,
-                )
-            )
-            cpu_ok = r.ok and r.cpu_pct <= CPU_TARGET_PCT
-            rows.append(
-                (
-                    r.name + " CPU",
-                    float("nan"),
-                    float("nan"),
-                    r.cpu_pct,
-                    f"CPU <= {CPU_TARGET_PCT:g} % of a core",
-                    cpu_ok,
-                )
-            )
+    for n in counts:
+        p99_t = P99_TARGET_MS if n == 1 else FLEET_P99_TARGET_MS
+        cpu_t = CPU_TARGET_PCT if n == 1 else FLEET_CPU_TARGET_PCT
+        for kind in kinds:
+            r = median_run(results[(n, kind)])
+            if kind == "floor":
+                rows.append((r.name, r.p50_ms, r.p99_ms, r.cpu_pct,
+                             FLOOR_ISSUE if n == 1 else "(same machine, same run)", None))
+                continue
+            if n == 1:
+                lat_ok = r.ok and r.p50_ms <= P50_TARGET_MS and r.p99_ms <= p99_t
+                lat_target = f"p50 <= {P50_TARGET_MS:g}, p99 <= {p99_t:g} ms"
+            else:
+                lat_ok = r.ok and r.p99_ms <= p99_t
+                lat_target = f"p99 <= {p99_t:g} ms"
+            rows.append((r.name + " latency", r.p50_ms, r.p99_ms, r.cpu_pct, lat_target, lat_ok))
+            rows.append((r.name + " CPU", float("nan"), float("nan"), r.cpu_pct,
+                         f"CPU <= {cpu_t:g} % of a core", r.ok and r.cpu_pct <= cpu_t))
     w = max(len(x[0]) for x in rows)
     tw = max(len(x[4]) for x in rows)
     print(
@@ -565,12 +650,13 @@ def main(argv: list[str] | None = None) -> int:
         )
     print()
     print("# every run: p50 / p99 / max ms, server CPU %, client CPU %, matched/sent, startup s")
-    for kind in kinds:
-        for i, r in enumerate(results[kind]):
+    for (n, kind), runs in results.items():
+        for i, r in enumerate(runs):
             print(
-                f"#   {kind:<7} {i + 1}: {fmt(r.p50_ms)} / {fmt(r.p99_ms)} / {fmt(r.max_ms)} ms, "
-                f"{fmt(r.cpu_pct, '.2f')} %, client {fmt(r.client_cpu_pct, '.2f')} %, "
-                f"{r.matched}/{r.sent}, {fmt(r.startup_s, '.2f')} s {r.note}".rstrip()
+                f"#   {kind:<7} {n} follower(s) {i + 1}: {fmt(r.p50_ms)} / {fmt(r.p99_ms)} / "
+                f"{fmt(r.max_ms)} ms, {fmt(r.cpu_pct, '.2f')} %, client "
+                f"{fmt(r.client_cpu_pct, '.2f')} %, {r.matched}/{r.sent}, "
+                f"{fmt(r.startup_s, '.2f')} s {r.note}".rstrip()
             )
     if failed_diag:
         print("\n".join(failed_diag), file=sys.stderr)
