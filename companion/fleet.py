@@ -81,6 +81,7 @@ TRACE_LIMIT = 200_000  # closest-pair samples kept for the figures (about 3 h at
 
 class FleetState(Enum):
     WAITING = "waiting"  # for telemetry from every vehicle (and GUIDED without takeover)
+    PLANNING = "planning"  # the formation's plan is being made (off the event loop)
     TAKEOVER = "takeover"  # planned; every follower asked for GUIDED
     FLYING = "flying"  # released: the cores fly
     ENDED = "ended"
@@ -129,7 +130,20 @@ class Planned:
     frame: EngagementFrame
 
 
-FleetOutput = Output | Reposition | SeparationSample | Planned
+@dataclass(frozen=True)
+class PlanRequest:
+    """Plan the formation (plan_formation(base, specs, settings)) and hand the result to
+    `Fleet.planned`: planning four followers takes a good part of a second of CPU, which the
+    service spends off its event loop so that telemetry keeps being read meanwhile."""
+
+    time: float
+    base: Scenario
+    specs: tuple[FollowerSpec, ...]
+    settings: FormationSettings
+    frame: EngagementFrame
+
+
+FleetOutput = Output | Reposition | SeparationSample | Planned | PlanRequest
 Tagged = tuple[int | None, FleetOutput]  # (follower sysid, or None for the whole formation)
 
 
@@ -196,6 +210,8 @@ class Fleet:
     members: Sequence[Member]
     formation: FormationSettings
     settings: EngagementSettings = field(default_factory=EngagementSettings)
+    # True: the start asks for the plan (PlanRequest) instead of making it in line.
+    defer_planning: bool = False
 
     def __post_init__(self) -> None:
         core_settings = replace(self.settings, takeover=False)  # the formation takes over
@@ -361,9 +377,21 @@ class Fleet:
             m = f.member
             specs.append(FollowerSpec(m.sysid, m.forward_clearance, m.lateral_clearance,
                                       m.limits, float(x0), float(y0)))
-        plan = plan_formation(base, specs, self.formation)
+        request = PlanRequest(now, base, tuple(specs), self.formation, frame)
+        if self.defer_planning:
+            self.state = FleetState.PLANNING
+            return [(None, request)]
+        return self.planned(request, plan_formation(base, request.specs, self.formation))
+
+    def planned(self, request: PlanRequest, plan: FormationPlan) -> list[Tagged]:
+        """The formation's plan for `request`: refuse all, or take over and release."""
+        if self.state not in (FleetState.WAITING, FleetState.PLANNING):
+            return []  # stopped meanwhile
+        fs = [self.followers[s] for s in self.order]
+        now = max(self._now, request.time)
+        frame = request.frame
         self.plan, self.plan_frame = plan, frame
-        out: list[Tagged] = [(None, Planned(now, plan, frame))]
+        out: list[Tagged] = [(None, Planned(request.time, plan, frame))]
         if not plan.feasible:
             self.refusal, self.binding = plan.refusal, plan.binding
             self.end_reason = f"refused: {plan.refusal}"
@@ -382,6 +410,10 @@ class Fleet:
             f"planned minimum separation {self._planned_min_text()}"))))
         if all(f.mode == "GUIDED" for f in fs):
             return out + self._release(now)
+        if not self.settings.takeover:
+            # Planned while all were in GUIDED; one left meanwhile: start over.
+            self.state = FleetState.WAITING
+            return out
         self.state = FleetState.TAKEOVER
         for f in fs:
             if f.mode != "GUIDED":

@@ -770,7 +770,8 @@ class FleetService(Service):
             Member(f.sysid, f.forward_clearance, f.lateral_clearance, f.limits, f.output)
             for f in cfg.followers
         )
-        self.fleet = Fleet(cfg.scenario, self.members, cfg.formation, self.settings)
+        self.fleet = Fleet(cfg.scenario, self.members, cfg.formation, self.settings,
+                           defer_planning=True)
         # Service's run-time paths that call `self.core.handle(Stop/Tick)` reach the fleet.
         self.core = self.fleet  # type: ignore[assignment]
         sysids = tuple(f.sysid for f in cfg.followers)
@@ -1020,8 +1021,15 @@ class FleetService(Service):
                 with contextlib.suppress(LinkClosed):
                     fl.link.send(msg)
 
+    async def _plan(self, request) -> None:
+        from .guidance.formation import plan_formation
+
+        plan = await asyncio.to_thread(plan_formation, request.base, request.specs,
+                                       request.settings)
+        self._dispatch(self.fleet.planned(request, plan))
+
     def _dispatch(self, outputs) -> None:
-        from .fleet import Planned, Reposition, SeparationSample
+        from .fleet import Planned, PlanRequest, Reposition, SeparationSample
 
         for sysid, out in outputs:
             tag = {} if sysid is None else {"follower": sysid}
@@ -1039,6 +1047,10 @@ class FleetService(Service):
                           pairs={f"{p.a}/{p.b}": round(p.distance, 3) for p in rep.pairs})
             elif isinstance(out, Planned):
                 self._log_plan(out)
+            elif isinstance(out, PlanRequest):
+                task = asyncio.create_task(self._plan(out), name="formation plan")
+                task.add_done_callback(self._request_done)
+                self._mode_tasks.append(task)
             elif isinstance(out, Notice):
                 self._log("notice", severity=out.severity, text=out.text, time=out.time, **tag)
                 who = "" if sysid is None else f"f{sysid} "

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
+import socket
 from collections.abc import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -46,12 +48,40 @@ def bind_host(host: str) -> str:
     return "127.0.0.1" if host.startswith("127.") or host == "localhost" else "0.0.0.0"
 
 
+MAX_DRAIN = 15  # more datagrams read per wake-up than asyncio's one (bounded: physics goes on)
+
+
 class _Udp(asyncio.DatagramProtocol):
     def __init__(self, link: Link) -> None:
         self.link = link
+        self._sock: socket.socket | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        # asyncio's datagram transport reads one datagram per event-loop pass; a stub busy
+        # stepping several vehicles passes seldom, and a companion's commands then queue in
+        # the socket for seconds. Read what is waiting (on a dup of the same socket).
+        fd = transport.get_extra_info("socket").fileno()
+        self._sock = socket.socket(fileno=os.dup(fd))
+        self._sock.setblocking(False)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         self.link._datagram(data, addr)
+        for _ in range(MAX_DRAIN):
+            if self._sock is None:
+                return
+            try:
+                data, addr = self._sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                self.error_received(exc)
+                return
+            self.link._datagram(data, addr)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable while no client listens: normal for udpout

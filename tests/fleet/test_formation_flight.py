@@ -20,6 +20,11 @@ from .harness import (
 )
 
 LEADER = 1
+# The fault flights run the stub at 10x: five vehicles in one stub process, four of them
+# commanded, at 20x on a 2-core machine shared with other work, make the stub fall behind and
+# every link lag past max_telemetry_lag (a failsafe that is the machine's, not the test's).
+# The demo runs at 20x, as issue 11 asks.
+FAULT_SPEEDUP = 10.0
 
 
 def _engagements(evs):
@@ -85,7 +90,7 @@ def test_forced_crossing_flight_is_seen_by_the_monitor(tmp_path):
     crossing flies: the closest approach measured from the tlog is below min_separation, and
     the service's monitor warned naming that pair."""
     cfg, stub, _ = formation_config(tmp_path, CROSSING, formation={"check_separation": False},
-                                    failsafe_action="none")
+                                    failsafe_action="none", speedup=FAULT_SPEEDUP)
     report, service = fly(tmp_path, cfg, stub)
     evs = events(tmp_path / "flight.events.jsonl")
     engs = _engagements(evs)
@@ -101,7 +106,7 @@ def test_forced_crossing_flight_is_seen_by_the_monitor(tmp_path):
 
 
 def test_one_followers_link_cut_the_others_arrive_on_time(tmp_path):
-    cfg, stub, proxies = formation_config(tmp_path, proxied=(3,))
+    cfg, stub, proxies = formation_config(tmp_path, proxied=(3,), speedup=FAULT_SPEEDUP)
 
     def cut_follower_3(proxies, tmp):
         proxies[3].cut("both")  # its radio goes out of range
@@ -123,7 +128,7 @@ def test_one_followers_link_cut_the_others_arrive_on_time(tmp_path):
 
 
 def test_a_follower_switched_to_loiter_stops_alone(tmp_path):
-    cfg, stub, _ = formation_config(tmp_path)
+    cfg, stub, _ = formation_config(tmp_path, speedup=FAULT_SPEEDUP)
 
     def loiter_4(proxies, tmp):
         # Follower 4 is on ArduPlane's face: LOITER is custom mode 12 (ArduPlane).
@@ -146,7 +151,7 @@ def test_leader_lost_every_follower_loiters_separated(tmp_path):
     """A leader-link cut: every follower in failsafe, each loitering round a centre pushed out
     along its slot offset; the separation measured from the tlog after the cut (the loiter
     circles flown for the watch time after it) stays >= min_separation."""
-    cfg, stub, proxies = formation_config(tmp_path, proxied=(1,))
+    cfg, stub, proxies = formation_config(tmp_path, proxied=(1,), speedup=FAULT_SPEEDUP)
 
     def silence_leader(proxies, tmp):
         proxies[1].cut("both")
