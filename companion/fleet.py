@@ -316,9 +316,23 @@ class Fleet:
             elif sysid == self.master and (
                 self.state is FleetState.FLYING or self.watch_until is not None
             ):
+                out += self._tick_silent(event.fix.time)
                 out += self._monitor(event.fix.time)
             return out + self._check_done()
         return out + self._run(f, event)
+
+    def _tick_silent(self, t: float) -> list[Tagged]:
+        """A core whose follower has gone silent hears no time pass from its own fixes, and the
+        service's watchdog ticks only when the master timeline itself stops: the master's
+        fixes carry time to the others (a silent follower is then found lost on time)."""
+        out: list[Tagged] = []
+        stale = 2.0 / self.settings.rate_hz
+        for f in self._each():
+            if f.member.sysid == self.master or f.core.state not in ACTIVE:
+                continue
+            if f.fix is None or t - f.fix.time > stale:
+                out += self._run(f, Tick(t))
+        return out
 
     def mode_accepted(self, sysid: int, mode: str, now: float) -> list[Tagged]:
         """The follower ACCEPTED a mode change we asked for (ArduPilot accepts DO_SET_MODE

@@ -165,3 +165,21 @@ def test_separated_loiter_centres_keep_every_two_circles_apart(vehicles, radius,
     for i in range(len(centres)):
         for j in range(i + 1, len(centres)):
             assert math.dist(centres[i], centres[j]) >= 2 * radius + d_min - 1e-6
+
+
+def test_a_silent_follower_is_found_lost_from_the_masters_time():
+    """Follower 3 stops reporting while the master (follower 2) goes on: the master's fixes
+    carry time to follower 3's core, which stops it (follower_timeout), alone."""
+    cfg, fleet = _fleet()
+    sky = Sky(cfg)
+    _, t = _run(fleet, sky, 0.5)
+    for sysid in (2, 3, 4, 5):
+        fleet.follower(sysid, FollowerMode(t, "GUIDED", True))
+    _, t = _run(fleet, sky, t + 1.0, t_start=t)
+    silent = sky.followers.pop(3)
+    assert silent and fleet.followers[3].core.state in (State.ENGAGING, State.IN_FORMATION)
+    _, t = _run(fleet, sky, t + 2.0, t_start=t)
+    core3 = fleet.followers[3].core
+    assert core3.state is State.ENDED and "follower telemetry lost" in core3.end_reason
+    assert fleet.followers[3].out
+    assert all(fleet.followers[s].core.state is State.ENGAGING for s in (2, 4, 5))
