@@ -225,13 +225,19 @@ class Vehicles:
         return 100.0, 30.0 + 12.0 * t, 0.0, 12.0, 90.0  # north, east, vn, ve, heading
 
     @staticmethod
-    def _follower_state(t: float, i: int = 0) -> tuple[float, float, float, float, float]:
+    def _follower_state(t: float, i: int = 0, fleet: bool = False
+                        ) -> tuple[float, float, float, float, float]:
         """Follower i: even ones to the leader's right (south), odd ones to its left (north),
-        each pair 25 m further back and 30 m further out (formation_config's slots)."""
+        each pair 25 m further back and 30 m further out (formation_config's slots); with more
+        than one follower all fly east, parallel (fake vehicles do not obey: converging tracks
+        would meet, and the separation monitor would rightly abort the formation)."""
         import math
 
         j = i // 2
-        hdg = 47.0 if i % 2 == 0 else 133.0
+        if i == 0 and not fleet:
+            hdg = 47.0
+        else:
+            hdg = 90.0
         n0 = -30.0 * j if i % 2 == 0 else 200.0 + 30.0 * j
         e0 = -25.0 * j
         h = math.radians(hdg)
@@ -303,7 +309,7 @@ class Vehicles:
                 return
             # Each follower booted at its own time (1 s apart).
             boots = [FOLLOWER_BOOT_MS + 1000 * i + t_ms for i in range(self.n)]
-            fixes = [self._position(fb, self._follower_state(t_ms / 1000.0, i))
+            fixes = [self._position(fb, self._follower_state(t_ms / 1000.0, i, self.n > 1))
                      for i, fb in enumerate(boots)]
             if not self._sleep_until(slot):
                 return
