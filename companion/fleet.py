@@ -316,23 +316,21 @@ class Fleet:
             elif sysid == self.master and (
                 self.state is FleetState.FLYING or self.watch_until is not None
             ):
-                out += self._tick_silent(event.fix.time)
                 out += self._monitor(event.fix.time)
             return out + self._check_done()
         return out + self._run(f, event)
 
-    def _tick_silent(self, t: float) -> list[Tagged]:
-        """A core whose follower has gone silent hears no time pass from its own fixes, and the
-        service's watchdog ticks only when the master timeline itself stops: the master's
-        fixes carry time to the others (a silent follower is then found lost on time)."""
+    def tick(self, sysids, t: float) -> list[Tagged]:
+        """Time passes for these followers' cores only: their links are silent while the
+        master timeline goes on (the service's watchdog decides which, in wall time: after a
+        scheduling stall one link's backlog is read before another's). A silent follower is
+        then found lost on time."""
         out: list[Tagged] = []
-        stale = 2.0 / self.settings.rate_hz
-        for f in self._each():
-            if f.member.sysid == self.master or f.core.state not in ACTIVE:
-                continue
-            if f.fix is None or t - f.fix.time > stale:
+        for sysid in sysids:
+            f = self.followers.get(sysid)
+            if f is not None and f.core.state in ACTIVE:
                 out += self._run(f, Tick(t))
-        return out
+        return out + self._check_done()
 
     def mode_accepted(self, sysid: int, mode: str, now: float) -> list[Tagged]:
         """The follower ACCEPTED a mode change we asked for (ArduPilot accepts DO_SET_MODE

@@ -800,6 +800,8 @@ class FleetService(Service):
         self._names = {m.leader_sysid: "leader", **{s: f"follower {s}" for s in sysids}}
         self._links: list[_FleetLink] = []
         self._link_of: dict[int, _FleetLink] = {}
+        self._planning = False
+        self._last_fix_local: dict[int, float] = {}
 
     # ---------------------------------------------------------------- links
 
@@ -909,9 +911,32 @@ class FleetService(Service):
 
     # ------------------------------------------------------------- receive
 
+    async def _watchdog(self) -> None:
+        """As with one follower (Service._watchdog) for the master timeline; and a follower
+        whose own link is silent in wall time while the master's is not is ticked alone."""
+        master = self.fleet.master
+        while True:
+            await asyncio.sleep(WATCHDOG_PERIOD_S)
+            if not self.clock.started:
+                continue
+            local = self._receive_clock()
+            now = self.clock.now(local)
+            if local - self.clock.last_local >= WATCHDOG_MIN_WALL_S:
+                self._dispatch(self.fleet.handle(Tick(now)))
+                continue
+            silent = [
+                s for s in self.follower_cfg
+                if s != master
+                and local - self._last_fix_local.get(s, -math.inf) >= WATCHDOG_MIN_WALL_S
+            ]
+            if silent:
+                self._dispatch(self.fleet.tick(silent, now))
+
     def _on_telemetry(self, v) -> None:
         self._dispatch(self.pipeline.feed(v))
         sysid = getattr(v, "sysid", None)
+        if isinstance(v, PositionSample) and sysid in self.follower_cfg:
+            self._last_fix_local[sysid] = v.receive_time
         if isinstance(v, PositionSample) and sysid == self.fleet.master:
             if self.frame is not None and not self._origin_logged:
                 self._origin_logged = True
@@ -951,6 +976,8 @@ class FleetService(Service):
         vehicles = [("leader", m.leader_sysid)] + [(f"follower {s}", s) for s in self.follower_cfg]
         while True:
             await asyncio.sleep(TIMESYNC_PERIOD_S)
+            if self._planning:
+                continue
             local = self._monotonic()
             ts1 = int(local * 1e9)
             for who, sysid in vehicles:
@@ -1022,10 +1049,19 @@ class FleetService(Service):
                     fl.link.send(msg)
 
     async def _plan(self, request) -> None:
+        """The formation's plan in a worker thread: telemetry keeps being read meanwhile. It
+        still takes the interpreter for a good part of a second, and a TIMESYNC round trip
+        measured across that time is our planning, not the link: none is sent while planning,
+        and the round trips are measured afresh after it."""
         from .guidance.formation import plan_formation
 
-        plan = await asyncio.to_thread(plan_formation, request.base, request.specs,
-                                       request.settings)
+        self._planning = True
+        try:
+            plan = await asyncio.to_thread(plan_formation, request.base, request.specs,
+                                           request.settings)
+        finally:
+            self._planning = False
+            self.lag_meters = {who: LagMeter() for who in self.lag_meters}
         self._dispatch(self.fleet.planned(request, plan))
 
     def _dispatch(self, outputs) -> None:

@@ -168,8 +168,8 @@ def test_separated_loiter_centres_keep_every_two_circles_apart(vehicles, radius,
 
 
 def test_a_silent_follower_is_found_lost_from_the_masters_time():
-    """Follower 3 stops reporting while the master (follower 2) goes on: the master's fixes
-    carry time to follower 3's core, which stops it (follower_timeout), alone."""
+    """Follower 3 stops reporting while the master (follower 2) goes on: ticked (the service
+    ticks a link silent in wall time), its core stops it (follower_timeout), alone."""
     cfg, fleet = _fleet()
     sky = Sky(cfg)
     _, t = _run(fleet, sky, 0.5)
@@ -179,6 +179,8 @@ def test_a_silent_follower_is_found_lost_from_the_masters_time():
     silent = sky.followers.pop(3)
     assert silent and fleet.followers[3].core.state in (State.ENGAGING, State.IN_FORMATION)
     _, t = _run(fleet, sky, t + 2.0, t_start=t)
+    assert fleet.followers[3].core.state is State.ENGAGING  # no time passed for it yet
+    fleet.tick([3], t)
     core3 = fleet.followers[3].core
     assert core3.state is State.ENDED and "follower telemetry lost" in core3.end_reason
     assert fleet.followers[3].out
