@@ -179,7 +179,7 @@ east = {s.wind_east!r}
 """
 
 
-FORMATION_PHYSICS_HZ = 50.0
+FORMATION_PHYSICS_HZ = 100.0  # sitl_stub's default physics_rate_hz
 
 
 def formation_stub_config_text(
@@ -201,9 +201,8 @@ def formation_stub_config_text(
     local = LocalFrame(home[0], home[1], home[2])
     n, e = frame.to_local(s.leader_x0, s.leader_y0)
     lat, lon, _ = local.from_ned(n, e, 0.0)
-    # Several vehicles in one stub process: at 20x and 100 Hz physics five of them take most of
-    # a core, and a stub that falls behind reads its sockets less often, so commands queue.
-    # 50 Hz physics (20 ms steps) is still 2.5 steps per 20 Hz setpoint.
+    # The stub's own physics rate (100 Hz, as for one follower): at 50 Hz the arrival error
+    # of the velocity followers grows several-fold (measured: e_t up to 0.9 %).
     text = f"""# written by companion demo (a formation)
 speedup = {speedup!r}
 position_rate_hz = {m.rate_hz!r}
