@@ -30,7 +30,7 @@ from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import NamedTuple
 
-from .estimator import Fix, LineEstimate, LineFit
+from .estimator import Fix, LineEstimate, LineFit, TurnFit
 from .guidance.frame import EngagementFrame
 from .guidance.law import TrackPath, airspeed_for_ground_velocity, reanchored_k, track_command
 from .guidance.plan import Plan, make_plan
@@ -270,7 +270,7 @@ class Engagement:
 
     def __post_init__(self) -> None:
         self.state = State.WAITING
-        self.leader = LineFit(window=2.0)
+        self.leader = TurnFit(window=2.0)  # a line while straight, an arc on a turn (section 12)
         # Arrival is judged on the follower's fitted track: GLOBAL_POSITION_INT is quantised to
         # 1e-7 deg (~1 cm), and the first dip of a noisy distance under eps_p comes early.
         self.follower_fit = LineFit(window=3.0)

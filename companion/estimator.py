@@ -1,9 +1,16 @@
-"""The leader's state from its telemetry: a non-manoeuvring leader is a line, so fit one.
+"""The leader's state from its telemetry: a line when it flies straight, an arc when it turns.
 
 A least-squares line through the recent fixes (position against telemetry time) gives the
 position and ground velocity at any time with the GPS quantisation (1e-7 deg, about 1 cm)
 averaged out; each fix keeps its own timestamp, so a late or reordered datagram lands where it
 belongs in time and never moves the estimate backwards.
+
+A manoeuvring leader (guidance.md section 12) is a coordinated turn: constant speed, constant
+course rate omega. `TurnFit` fits a quadratic through the same window (its least-squares sums
+kept running beside the line's, so still O(1) a tick), takes omega = (v x a) / |v|^2 at the
+window's centre, and calls the leader straight (the line fit, unchanged) unless |omega| stands
+clear of its own noise; a turning leader is propagated along the arc, also when it is silent
+(dead reckoning along the arc).
 """
 
 from __future__ import annotations
@@ -38,6 +45,7 @@ class LineEstimate(NamedTuple):
     v_north: float
     v_east: float
     latest_fix: float  # time of the newest fix used
+    course_rate: float = 0.0  # omega, rad/s clockwise seen from above; 0: flying straight
 
     @property
     def speed(self) -> float:
@@ -160,3 +168,127 @@ class LineFit:
         e0 = (se - ve * st) / n
         dt = at - last.time
         return LineEstimate(at, n0 + vn * dt, e0 + ve * dt, self._sd / n, vn, ve, last.time)
+
+
+# The least rate called a turn: 0.1 deg/s is 0.2 deg over the 2 s window, a tenth of the
+# manoeuvre test's default 2 deg; below it a straight line is the better model.
+MIN_TURN_RATE = math.radians(0.1)  # rad/s
+TURN_SIGMAS = 5.0  # |omega| must exceed this many of its standard errors to count as a turn
+
+
+def arc_displacement(speed: float, course: float, rate: float, dt: float) -> tuple[float, float]:
+    """(north, east) flown in dt at constant speed and course rate from `course` (a coordinated
+    turn; the straight line when rate is 0)."""
+    turn = rate * dt
+    if abs(turn) < 1e-9:
+        c = course + 0.5 * turn  # chord direction, exact to O(turn^2)
+        return speed * dt * math.cos(c), speed * dt * math.sin(c)
+    r = speed / rate
+    c1 = course + turn
+    return r * (math.sin(c1) - math.sin(course)), r * (math.cos(course) - math.cos(c1))
+
+
+class TurnFit(LineFit):
+    """LineFit plus a coordinated-turn fit over the same window (guidance.md section 12).
+
+    Beside the line's sums it keeps t^3, t^4, t^2 p and p^2 (positions about a reference
+    position, so the squares stay small), all about the same reference time and rebuilt with
+    them. `estimate` is the line's own result while the leader flies straight, so a straight
+    leader is estimated exactly as before.
+    """
+
+    def _zero(self) -> None:
+        super()._zero()
+        self._sttt = self._stttt = self._sttn = self._stte = 0.0
+        self._qn = self._qe = self._qtn = self._qte = self._qnn = self._qee = 0.0
+
+    def _rebuild(self) -> None:
+        last = self._fixes[-1] if self._fixes else None
+        self._pref = (last.north, last.east) if last is not None else (0.0, 0.0)
+        super()._rebuild()
+
+    def _acc(self, f: Fix, sign: float) -> None:
+        super()._acc(f, sign)
+        t = f.time - self._ref
+        n = f.north - self._pref[0]
+        e = f.east - self._pref[1]
+        t2 = t * t
+        self._sttt += sign * t2 * t
+        self._stttt += sign * t2 * t2
+        self._qn += sign * n
+        self._qe += sign * e
+        self._qtn += sign * t * n
+        self._qte += sign * t * e
+        self._sttn += sign * t2 * n
+        self._stte += sign * t2 * e
+        self._qnn += sign * n * n
+        self._qee += sign * e * e
+
+    def turn(self) -> tuple[float, float, float, float, float, float, float] | None:
+        """(t_c, north, east, v_north, v_east, omega, sigma_omega) of the quadratic fit at the
+        window's mean time t_c, or None with too few fixes for a turn to show."""
+        fixes = self._fixes
+        n = len(fixes)
+        if n < 6 or fixes[-1].time - fixes[0].time < 0.5:
+            return None
+        # Shift the sums about self._ref to the mean time: tau = t - d, sum(tau) = 0.
+        s1, s2, s3, s4 = self._st, self._stt, self._sttt, self._stttt
+        d = s1 / n
+        m2 = s2 - 2 * d * s1 + n * d * d
+        m3 = s3 - 3 * d * s2 + 3 * d * d * s1 - n * d**3
+        m4 = s4 - 4 * d * s3 + 6 * d * d * s2 - 4 * d**3 * s1 + n * d**4
+        # Normal equations for p = c0 + c1 tau + c2 tau^2 (sum tau = 0):
+        # [n 0 m2; 0 m2 m3; m2 m3 m4] c = [P0, P1, P2]
+        det = n * (m2 * m4 - m3 * m3) - m2 * m2 * m2
+        if det <= 1e-12 * max(1.0, n * m2 * m4):
+            return None
+        inv22 = (n * m2) / det  # [(X'X)^-1]_22
+        out = []
+        rss = 0.0
+        for p0, p1r, p2r, pp in (
+            (self._qn, self._qtn, self._sttn, self._qnn),
+            (self._qe, self._qte, self._stte, self._qee),
+        ):
+            p1 = p1r - d * p0
+            p2 = p2r - 2 * d * p1r + d * d * p0
+            # Cramer's rule on the 3x3 system.
+            c0 = (p0 * (m2 * m4 - m3 * m3) + m2 * (p1 * m3 - m2 * p2)) / det
+            c1 = (n * (p1 * m4 - m3 * p2) + p0 * m2 * m3 - m2 * m2 * p1) / det
+            c2 = (n * (m2 * p2 - m3 * p1) - m2 * m2 * p0) / det
+            out.append((c0, c1, c2))
+            rss += max(pp - (c0 * p0 + c1 * p1 + c2 * p2), 0.0)
+        (n0, vn, an), (e0, ve, ae) = out
+        v2 = vn * vn + ve * ve
+        if v2 < 0.25:
+            return None
+        sigma2 = rss / max(2 * n - 6, 1)
+        omega = 2.0 * (vn * ae - ve * an) / v2  # (v x a) / |v|^2, a = 2 c2
+        sigma_omega = 2.0 * math.sqrt(sigma2 * inv22 / v2)
+        # On an arc p''' = -omega^2 p', and the quadratic's slope takes up the cubic's share,
+        # (m4 / m2) p'''/6 (the t^3 regressor projected on t over a centred window): undo it.
+        gain = 1.0 - omega * omega * m4 / (6.0 * m2)
+        if gain > 0.5:
+            vn, ve = vn / gain, ve / gain
+        tc = self._ref + d
+        return tc, n0 + self._pref[0], e0 + self._pref[1], vn, ve, omega, sigma_omega
+
+    def estimate(self, at: float) -> LineEstimate | None:
+        """The line's estimate while straight; on a turn, the arc through the quadratic fit's
+        state at the window's centre, flown on to `at` at constant speed and course rate."""
+        line = super().estimate(at)
+        if line is None:
+            return None
+        fit = self.turn()
+        if fit is None:
+            return line
+        tc, n0, e0, vn, ve, omega, sigma = fit
+        if abs(omega) < max(MIN_TURN_RATE, TURN_SIGMAS * sigma):
+            return line
+        speed = math.hypot(vn, ve)
+        course = math.atan2(ve, vn)
+        dn, de = arc_displacement(speed, course, omega, at - tc)
+        c = course + omega * (at - tc)
+        return LineEstimate(
+            at, n0 + dn, e0 + de, line.down, speed * math.cos(c), speed * math.sin(c),
+            line.latest_fix, omega,
+        )
