@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from .guidance.formation import FollowerSpec, FormationSettings
+from .guidance.leader import LeaderTurn
 from .guidance.obstacles import Obstacle
 from .guidance.scenario import FollowerLimits, GuidanceParams, Scenario
 
@@ -105,6 +106,9 @@ KEYS: tuple[Key, ...] = (
     _k("guidance", "k", "float?", None, "m", "override Algorithm 1's k (the engagement time then follows from [32])", 0.0, 1e7, lo_open=True),
     _k("guidance", "arrival_hold", "float", 1.0, "s", "formation counts as reached once position, course and speed stay within tolerance this long (a pass through the slot is no arrival)", 0.0, 60.0),
     _k("guidance", "replan", "bool", False, "-", "re-anchor the exponential at the follower each tick (guidance.md section 10)"),
+    _k("guidance", "manoeuvre_course_deg", "float", 2.0, "deg", "re-plan when the leader's course changed by more than this since the last plan (guidance.md section 12)", 0.0, 180.0, lo_open=True),
+    _k("guidance", "manoeuvre_speed", "float", 0.5, "m/s", "re-plan when the leader's speed changed by more than this since the last plan", 0.0, 100.0, lo_open=True),
+    _k("guidance", "slot_frame", "str", "leader", "-", "leader: the slot rotates with the leader's course (re-planned on a manoeuvre, station kept on the rotating slot); track: fixed at the start", choices=("leader", "track")),
     _k("guidance", "heading_gain", "float", 2.0, "1/s", "follower heading-hold bandwidth b_psi in the kinematic model", 0.0, 100.0, lo_open=True),
     _k("guidance", "airspeed_gain", "float", 1.0, "1/s", "follower airspeed-hold bandwidth b_Va in the kinematic model", 0.0, 100.0, lo_open=True),
     _k("guidance", "lee_k", "float", 175.0, "m", "Lee et al.'s guidance constant (paper: 175 m)", 0.0, 1e7, lo_open=True),
@@ -127,6 +131,9 @@ KEYS: tuple[Key, ...] = (
     _k("followers", "initial_speed", "float?", None, "m/s", "initial airspeed; default: follower.initial_speed", 0.0, 300.0, lo_open=True),
     _k("followers", "x0", "float?", None, "m", "offline (plan/simulate): the follower's start along the leader's course, in the frame of [scenario]; default 0 for the first, required for the others", -1e6, 1e6),
     _k("followers", "y0", "float?", None, "m", "offline (plan/simulate): the follower's start to the left of the leader's course, frame of [scenario]; default 0 for the first, required for the others", -1e6, 1e6),
+    # [leader]: offline leader motion (guidance.md section 12); sitl_stub's keys and meanings
+    _k("leader", "turns", "turns", (), "-", "offline (simulate): scripted leader turns; at `time` s the course changes by `course_change_deg` (positive: right), ramped at turn_rate_deg_s", allowed="a list of {time = S, course_change_deg = DEG} tables"),
+    _k("leader", "turn_rate_deg_s", "float?", None, "deg/s", "offline: the leader's turn rate; default: 0.8 V / 25 m, the stub's", 0.1, 180.0),
     # [wind]
     _k("wind", "north", "float", 0.0, "m/s", "wind toward the north (air-mass velocity)", -100.0, 100.0),
     _k("wind", "east", "float", 0.0, "m/s", "wind toward the east (air-mass velocity)", -100.0, 100.0),
@@ -155,7 +162,8 @@ KEYS: tuple[Key, ...] = (
 # fmt: on
 
 SECTIONS = (
-    "scenario", "formation", "follower", "guidance", "obstacles", "followers", "wind", "mavlink"
+    "scenario", "formation", "follower", "guidance", "obstacles", "followers", "leader", "wind",
+    "mavlink",
 )
 _BY_PATH = {k.path: k for k in KEYS}
 # Keys of the tables a formation adds; the [formation] table's own slot keys stay the Scenario's.
@@ -306,9 +314,12 @@ def from_dict(raw: dict[str, Any], source: str = "<dict>") -> Config:
             f"must exceed stall_speed = {follower.stall_speed:g}",
         )
     guidance = GuidanceParams(**gu)
+    turns, turn_rate = _leader(raw, sc)
     scenario = Scenario(
         **sc,
         **fm,
+        leader_turns=turns,
+        leader_turn_rate_deg_s=turn_rate,
         follower=follower,
         guidance=guidance,
         obstacles=tuple(obstacles),
@@ -329,6 +340,34 @@ def from_dict(raw: dict[str, Any], source: str = "<dict>") -> Config:
     return Config(
         scenario=scenario, mavlink=mavlink, source=source, followers=followers, formation=formation
     )
+
+
+def _leader(raw: dict, sc: dict) -> tuple[tuple[LeaderTurn, ...], float | None]:
+    """`[leader]`: the offline leader's turns, validated as sitl_stub validates its own."""
+    table = raw.get("leader", {})
+    if not isinstance(table, dict):
+        raise ConfigError("leader", table, "a table")
+    table = dict(table)
+    value = table.pop("turns", [])
+    rest = _section({"leader": table}, "leader")
+    shape = "a list of {time = S, course_change_deg = DEG} tables"
+    if not isinstance(value, list):
+        raise ConfigError("leader.turns", value, shape)
+    turns = []
+    for i, item in enumerate(value):
+        where = f"leader.turns[{i}]"
+        if not isinstance(item, dict) or set(item) != {"time", "course_change_deg"}:
+            raise ConfigError(where, item, "a table with exactly time and course_change_deg")
+        for key, lo, hi in (("time", 0.0, 1e7), ("course_change_deg", -3600.0, 3600.0)):
+            v = item[key]
+            if isinstance(v, bool) or not isinstance(v, int | float) or not lo <= v <= hi:
+                raise ConfigError(f"{where}.{key}", v, f"a number in [{lo:g}, {hi:g}]")
+        turns.append(LeaderTurn(float(item["time"]), float(item["course_change_deg"])))
+    if turns and sc.get("leader_accel", 0.0) != 0.0:
+        raise ConfigError(
+            "scenario.leader_accel", sc["leader_accel"], "0 when [leader] turns are given"
+        )
+    return tuple(sorted(turns, key=lambda t: t.time)), rest.get("turn_rate_deg_s")
 
 
 def _formation(

@@ -33,6 +33,7 @@ from typing import NamedTuple
 from .estimator import Fix, LineEstimate, LineFit, TurnFit
 from .guidance.frame import EngagementFrame
 from .guidance.law import TrackPath, airspeed_for_ground_velocity, reanchored_k, track_command
+from .guidance.obstacles import Obstacle
 from .guidance.plan import Plan, make_plan
 from .guidance.scenario import Scenario
 from .guidance.turn_in import MIN_TURN_DEG, TurnIn, predict_turn, wrap
@@ -45,6 +46,11 @@ def earliest_after(times, t: float) -> float | None:
         return min(after)
     best = times.nearest(t)
     return None if math.isnan(best) else best
+
+
+def _has_after(plan: Plan, t: float) -> bool:
+    """Whether the plan's achievable set holds an instant at or after t."""
+    return any(hi >= t for _, hi in plan.feasible_engagement_time.intervals)
 
 
 def _held_velocity(fixes: list[Fix]) -> tuple[float, float] | None:
@@ -88,6 +94,11 @@ MAX_RANGE = 1.0e6  # m from the local origin
 MAX_TELEMETRY_TIME = 1.0e7  # s
 MAX_WIND = 60.0  # m/s; ArduPilot's EKF wind states are limited well below this
 JUMP_SLACK = 5.0  # m: GPS glitches and quantisation between two fixes
+# When a manoeuvre makes the arrival instant unachievable, aim this much after the earliest
+# achievable one (a path at its limits is not flown to the second by an airframe with lag).
+SLIP_MARGIN_S = 1.0  # s
+SLIP_MARGIN = 0.01  # of the time left
+SETTLING_REPLANS = 3  # re-plans, one fit window apart, once a leader manoeuvre has ended
 
 
 @dataclass(frozen=True)
@@ -259,6 +270,12 @@ class _Engaged:
     min_clearance: float = math.inf
     last_course: tuple[float, float] | None = None  # (time, rad)
     last_distance: tuple[float, float] | None = None  # (time, closing distance)
+    slip: float = 0.0  # s the arrival moved past the instant asked for (re-plans)
+    replans: int = 0  # plans made after the start (turn-in end, leader manoeuvres)
+    last_manoeuvre: float = -math.inf  # when the manoeuvre test last fired
+    manoeuvring: bool = False  # re-planned on a manoeuvre, not yet on its final course
+    settling: int = 0  # re-plans made since the manoeuvre ended
+    limits_noted: bool = False
 
 
 @dataclass
@@ -292,6 +309,9 @@ class Engagement:
         self.max_lag: dict[str, float] = {}
         self._lag_warned = False
         self.start_notes: list[str] = []
+        # Obstacles are given in the engagement frame at the start (guidance.md section 1);
+        # every later frame (after the turn-in, after a leader manoeuvre) sees them moved.
+        self._obstacle_frame: EngagementFrame | None = None
 
     # ------------------------------------------------------------------ entry point
 
@@ -419,6 +439,10 @@ class Engagement:
         old, self.state = self.state, new
         return [Transition(time, old, new, reason)]
 
+    @property
+    def _slot_rotates(self) -> bool:
+        return self.scenario.guidance.slot_frame == "leader"
+
     def _leader_age(self, now: float) -> float:
         latest = self.leader.latest
         return math.inf if latest is None else now - latest.time
@@ -445,9 +469,17 @@ class Engagement:
             leader_accel=0.0,
             leader_course_deg=math.degrees(est.course),
         )
+        if self._obstacle_frame is not None and s.obstacles:
+            s = replace(s, obstacles=tuple(self._moved(o, frame) for o in s.obstacles))
         if engagement_time is not None:
             s = replace(s, engagement_time=engagement_time)
         return s, frame, est
+
+    def _moved(self, o: Obstacle, frame: EngagementFrame) -> Obstacle:
+        """An obstacle of the start's frame in `frame`."""
+        north, east = self._obstacle_frame.to_local(o.x, o.y)
+        x, y = frame.to_frame(north, east)
+        return Obstacle(x, y, o.radius)
 
     def _plan_with_turn(self, now: float):
         """Plan on what the follower is doing: from its measured course and speed, with the
@@ -458,6 +490,7 @@ class Engagement:
         if made is None:
             return None
         s, frame, _ = made
+        self._obstacle_frame = frame
         plan = make_plan(s)
         f = self.follower
         speed = math.hypot(f.v_north, f.v_east)
@@ -566,28 +599,91 @@ class Engagement:
 
     def _end_turn(self, eng: _Engaged, now: float) -> list[Output]:
         """The turn is flown: plan again from where the follower really is (the autopilot's
-        turn is no perfect arc, and the wind drifts it) for the time left to the same arrival
-        instant. If that instant is no longer achievable, fly the nearest achievable one."""
+        turn is no perfect arc, and the wind drifts it)."""
         eng.turn = None
+        return self._replan(eng, now, "after the turn-in", manoeuvre=False)
+
+    def _manoeuvre(self, eng: _Engaged, est: LineEstimate) -> str | None:
+        """The manoeuvre test of guidance.md section 12: the leader's course or speed changed
+        by more than manoeuvre_course_deg / manoeuvre_speed since the last plan."""
+        g = self.scenario.guidance
+        s = eng.plan.scenario
+        d_course = math.degrees(wrap(est.course - math.radians(s.leader_course_deg)))
+        d_speed = est.speed - s.leader_speed
+        if abs(d_course) > g.manoeuvre_course_deg or abs(d_speed) > g.manoeuvre_speed:
+            return f"leader manoeuvre (course {d_course:+.1f} deg, speed {d_speed:+.2f} m/s)"
+        return None
+
+    def _replan(
+        self, eng: _Engaged, now: float, why: str, manoeuvre: bool = True
+    ) -> list[Output]:
+        """Plan again for the time left to the same ABSOLUTE arrival instant t0 + t_f: a new
+        frame with its origin at the follower and X along the leader's current course (the
+        instantaneous track line of guidance.md section 12; the path is re-anchored where the
+        follower is, section 10), k by Algorithm 1 with every limit and obstacle re-checked.
+        If that instant is no longer achievable, fly the earliest achievable one after it and
+        say by how much the arrival slips (kept in the summary's arrival_slip_s)."""
         left = eng.t0 + eng.engagement_time - now
         made = self._scenario_now(now, engagement_time=left)
         if made is None:
             return []
         s, frame, _ = made
+        if manoeuvre and s.guidance.k is not None:
+            # A fixed k fixed the instant at the start; after a manoeuvre the instant fixes k.
+            s = replace(s, guidance=replace(s.guidance, k=None))
         plan = make_plan(s)
         out: list[Output] = []
+        if abs(plan.y_final) <= s.guidance.position_tolerance:
+            # The new track line passes through the follower: the path is the X axis and only
+            # the speed profile acts, which sets its own time (guidance.md section 1). Fly it in
+            # the new frame toward the same instant; the next re-plan has a path again.
+            eng.plan, eng.frame, eng.path_start = plan, frame, now
+            eng.path = TrackPath(1e12, plan.y_final)
+            eng.replans += 1
+            return out
+        if not plan.feasible and manoeuvre and not _has_after(plan, left):
+            # Mid-flight the speed bounds of the start ([35]-[38], v_max) can fail for every
+            # k that is not early (on the inside of a turn the rotating slot drops back past
+            # the follower, and [19] asks for less than stall speed). The law clamps its speed
+            # to the limits anyway: plan without them rather than arrive early or keep a stale
+            # frame; the turn-radius, heading and obstacle limits stay checked.
+            loose = replace(s, follower=replace(s.follower, stall_speed=0.0, max_speed=MAX_SPEED))
+            relaxed = make_plan(loose)
+            if relaxed.feasible or _has_after(relaxed, left):
+                s, plan = loose, relaxed
+                if not eng.limits_noted:
+                    eng.limits_noted = True
+                    out.append(
+                        Notice(now, "warning", f"{why}: the follower's speed limits bind "
+                               "for now; flying the limited law toward the same instant")
+                    )
         if not plan.feasible:
             fallback = earliest_after(plan.feasible_engagement_time, left)
             if fallback is None:
-                return out  # keep the plan made at the start
+                return out  # keep the plan there is
+            if manoeuvre and fallback > left:
+                # The earliest achievable instant is a path at its limits (k at a bound), which
+                # an airframe with lag does not fly to the second: aim a little after it.
+                later = fallback + max(SLIP_MARGIN_S, SLIP_MARGIN * fallback)
+                if plan.feasible_engagement_time.contains(later):
+                    fallback = later
             plan = make_plan(replace(s, engagement_time=fallback))
             if not plan.feasible:
                 return out
             slip = fallback - left
             eng.engagement_time += slip
-            out.append(Notice(now, "warning", f"after the turn-in, arrival moves {slip:+.2f} s"))
+            eng.slip += slip
+            out.append(
+                Notice(
+                    now,
+                    "warning",
+                    f"{why}, arrival moves {slip:+.2f} s (now due "
+                    f"{eng.engagement_time:.2f} s after the start)",
+                )
+            )
         eng.plan, eng.frame, eng.path_start = plan, frame, now
         eng.path = TrackPath(plan.k if plan.k is not None else 1e12, plan.y_final)
+        eng.replans += 1
         return out
 
     def _refuse(self, now: float, plan: Plan) -> list[Output]:
@@ -681,6 +777,28 @@ class Engagement:
         out: list[Output] = []
         if eng.turn is not None and now >= eng.path_start:
             out += self._end_turn(eng, now)
+        elif eng.turn is None and eng.arrival is None and self._slot_rotates:
+            why = self._manoeuvre(eng, est)
+            if why is not None:
+                if not eng.manoeuvring:
+                    out.append(Notice(now, "info", f"{why}: re-planning along its course"))
+                eng.manoeuvring = True
+                eng.last_manoeuvre = now
+                out += self._replan(eng, now, why)
+            elif (
+                eng.manoeuvring
+                and est.course_rate == 0.0
+                and now - eng.last_manoeuvre >= self.leader.window
+            ):
+                # The manoeuvre is over (straight again): plan on its final course and speed,
+                # which the last re-plan missed by up to the manoeuvre thresholds; and again a
+                # window later, when the line fit's window holds no arc any more. A course
+                # 0.006 deg off moves the track line 5 cm over 500 m.
+                eng.last_manoeuvre = now
+                eng.settling += 1
+                if eng.settling >= SETTLING_REPLANS:
+                    eng.manoeuvring, eng.settling = False, 0
+                out += self._replan(eng, now, "after the leader's manoeuvre")
         s = eng.plan.scenario
         g = s.guidance
         fl = s.follower
@@ -913,6 +1031,8 @@ class Engagement:
             "feasible_engagement_time": plan.feasible_engagement_time.to_json() if plan else None,
             "turn_in_s": eng.turn_duration if eng else None,
             "passes_through_slot": eng.passes if eng else 0,
+            "arrival_slip_s": eng.slip if eng else 0.0,
+            "replans": eng.replans if eng else 0,
             "start": self.start_notes[0] if self.start_notes else None,
             "telemetry_lag_s": {k: round(v, 4) for k, v in self.max_lag.items()},
         }

@@ -40,6 +40,7 @@ from .engagement import (
 from .estimator import Fix
 from .guidance.frame import EngagementFrame
 from .guidance.law import TrackPath, airspeed_for_ground_velocity, track_command
+from .guidance.leader import LeaderTrack
 from .guidance.path import curvature, lateral, slope
 from .guidance.plan import Plan
 from .guidance.roots import brent_root
@@ -86,6 +87,8 @@ class SimulationResult:
     min_obstacle_clearance: float | None
     trace: Trace
     track_line_time: float | None = None  # first |y_f - y| < eps_p (Lee has no slot control)
+    events: tuple = ()  # the engagement core's Transitions and Notices (kinematic model)
+    core: dict | None = None  # the engagement core's own summary (kinematic model)
 
     @property
     def engagement_time_error_s(self) -> float | None:
@@ -308,9 +311,35 @@ def simulate_kinematic(
     arrival = None
     track_line_time = None
 
+    # A leader flying [leader] turns (guidance/leader.py, the stub's own schedule); without
+    # turns the straight (or accelerating) line of the plan, exactly as before.
+    track = (
+        LeaderTrack(s.leader_x0, s.leader_y0, s.leader_speed, s.leader_turns,
+                    s.leader_turn_rate_deg_s)
+        if s.leader_turns and not lee
+        else None
+    )
+    rotating = g.slot_frame == "leader"
+
+    def leader_xy(t: float) -> tuple[float, float]:
+        if track is None:
+            return leader.x(t), s.leader_y0
+        x_l, y_l, *_ = track.state(t)
+        return x_l, y_l
+
+    def slot_xy(t: float) -> tuple[float, float]:
+        if track is None:
+            return leader.x(t) - fc, y_f
+        return track.slot(t, fc, s.lateral_clearance, rotating)
+
     def leader_fix(t: float) -> Fix:
-        n, e = frame.to_local(leader.x(t), s.leader_y0)
-        vn, ve = frame.vector_to_local(leader.velocity(t), 0.0)
+        if track is None:
+            n, e = frame.to_local(leader.x(t), s.leader_y0)
+            vn, ve = frame.vector_to_local(leader.velocity(t), 0.0)
+        else:
+            x_l, y_l, v_x, v_y, _, _ = track.state(t)
+            n, e = frame.to_local(x_l, y_l)
+            vn, ve = frame.vector_to_local(v_x, v_y)
         return Fix(t, n, e, -100.0, vn, ve)
 
     def frame_state(st: FixedWingState):
@@ -368,23 +397,27 @@ def simulate_kinematic(
                 raise RuntimeError(f"the engagement core did not engage: {events}")
         for j in range(steps_per_tick):
             t0 = t + j * dt
-            prev = (leader.x(t0) - fc - x, y_f - y)
+            sx, sy = slot_xy(t0)
+            prev = (sx - x, sy - y)
             prev_y = y
             state = step(state, command, params, dt, wind_n, wind_e)
             x, y, vx, vy = frame_state(state)
             t1 = t0 + dt
-            cur = (leader.x(t1) - fc - x, y_f - y)
-            if track_line_time is None and abs(y_f - y) < eps:
+            sx, sy = slot_xy(t1)
+            cur = (sx - x, sy - y)
+            if track_line_time is None and track is None and abs(y_f - y) < eps:
                 frac = (abs(y_f - prev_y) - eps) / max(abs(y_f - prev_y) - abs(y_f - y), 1e-300)
                 track_line_time = t0 + min(max(frac, 0.0), 1.0) * dt
             if arrival is None and math.hypot(*cur) < eps:
                 arrival = t0 + _crossing_in_step(prev, cur, eps) * dt
+        slot_error = math.hypot(*cur)
+        lx_now, ly_now = leader_xy(t + tick)
         rows.append(
             (
                 t + tick,
                 x,
                 y,
-                leader.x(t + tick),
+                lx_now,
                 math.atan2(vx, vy),
                 math.hypot(vx, vy),
                 vx,
@@ -396,6 +429,8 @@ def simulate_kinematic(
                 course_cmd_psi,
                 v_fx_cmd,
                 err,
+                ly_now,
+                slot_error,
             )
         )
         if arrival is not None and t + tick > arrival + HOLD_AFTER_ARRIVAL and t_end is None:
@@ -411,23 +446,24 @@ def simulate_kinematic(
 
     xs, ys = col(1, 0.0), col(2, 0.0)
     lx = col(3, leader.x0)
+    ly = col(15, s.leader_y0)
     course = np.unwrap(col(4, math.atan2(vx0, vy0)))
     vg = col(5, math.hypot(vx0, vy0))
     vfx = col(6, vx0)
     turn = col(8, 0.0)
     course_rate = np.gradient(course, t_arr)
     kappa = np.abs(course_rate) / np.maximum(vg, 1e-6)
-    d = np.hypot(lx - fc - xs, y_f - ys)
+    d = np.hypot(lx - fc - xs, y_f - ys) if track is None else col(16, math.hypot(*slot_xy(0.0)))
     trace = Trace(
         t=t_arr,
         x=xs,
         y=ys,
         leader_x=lx,
-        leader_y=np.full_like(t_arr, s.leader_y0),
+        leader_y=ly,
         heading_deg=np.degrees(course),
         speed=vg,
         v_fx=vfx,
-        along_track_error=lx - fc - xs,
+        along_track_error=lx - fc - xs if track is None else col(14, 0.0),
         curvature=kappa,
         turn_rate_deg_s=turn,
         lateral_accel=vg * course_rate,
@@ -456,6 +492,8 @@ def simulate_kinematic(
         min_obstacle_clearance=_obstacle_clearance(plan, xs, ys),
         trace=trace,
         track_line_time=track_line_time,
+        events=tuple(events),
+        core=core.summary() if core is not None else None,
     )
 
 

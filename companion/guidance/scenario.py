@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from .leader import LeaderTurn
 from .obstacles import Obstacle
 
 
@@ -34,6 +35,10 @@ class GuidanceParams:
     lee_speed: float | None = None  # m/s, Lee's constant speed; None: the leader's speed
     replan: bool = False  # re-anchor the exponential each tick (guidance.md section 10)
     arrival_hold: float = 1.0  # s the formation must hold before it counts as reached
+    # guidance.md section 12: re-plan when the leader's course or speed changed this much
+    manoeuvre_course_deg: float = 2.0
+    manoeuvre_speed: float = 0.5  # m/s
+    slot_frame: str = "leader"  # "leader": the slot rotates with its course; "track": fixed
 
 
 @dataclass(frozen=True)
@@ -51,6 +56,10 @@ class Scenario:
     obstacles: tuple[Obstacle, ...] = ()
     wind_north: float = 0.0
     wind_east: float = 0.0
+    # Offline only (plan/simulate): the leader's scripted turns, sitl_stub's key and meaning
+    # (guidance/leader.py); live, the leader's telemetry says what it does.
+    leader_turns: tuple[LeaderTurn, ...] = ()
+    leader_turn_rate_deg_s: float | None = None  # None: the stub's 0.8 V / 25 m
 
     @property
     def y_final(self) -> float:
