@@ -105,7 +105,7 @@ KEYS: tuple[Key, ...] = (
     _k("guidance", "obstacle_test", "str", "square", "-", "square: the paper's bounding square [52]; exact: circle clearance", choices=("square", "exact")),
     _k("guidance", "k", "float?", None, "m", "override Algorithm 1's k (the engagement time then follows from [32])", 0.0, 1e7, lo_open=True),
     _k("guidance", "arrival_hold", "float", 1.0, "s", "formation counts as reached once position, course and speed stay within tolerance this long (a pass through the slot is no arrival)", 0.0, 60.0),
-    _k("guidance", "replan", "bool", False, "-", "re-anchor the exponential at the follower each tick (guidance.md section 10)"),
+    _k("guidance", "replan", "bool", True, "-", "re-anchor the exponential at the follower each tick (guidance.md section 10), each re-anchored path checked against the obstacles, its k corrected for the pursuit's chord and course lag"),
     _k("guidance", "manoeuvre_course_deg", "float", 2.0, "deg", "re-plan when the leader's course changed by more than this since the last plan (guidance.md section 12)", 0.0, 180.0, lo_open=True),
     _k("guidance", "manoeuvre_speed", "float", 0.5, "m/s", "re-plan when the leader's speed changed by more than this since the last plan", 0.0, 100.0, lo_open=True),
     _k("guidance", "slot_frame", "str", "leader", "-", "leader: the slot rotates with the leader's course (re-planned on a manoeuvre, station kept on the rotating slot); track: fixed at the start", choices=("leader", "track")),

@@ -32,8 +32,14 @@ from typing import NamedTuple
 
 from .estimator import Fix, LineEstimate, LineFit, TurnFit
 from .guidance.frame import EngagementFrame
-from .guidance.law import TrackPath, airspeed_for_ground_velocity, reanchored_k, track_command
-from .guidance.obstacles import Obstacle
+from .guidance.law import (
+    TrackPath,
+    airspeed_for_ground_velocity,
+    pursuit_corrected_k,
+    reanchored_k,
+    track_command,
+)
+from .guidance.obstacles import Obstacle, reanchored_allowed
 from .guidance.plan import Plan, make_plan
 from .guidance.scenario import Scenario
 from .guidance.turn_in import MIN_TURN_DEG, TurnIn, predict_turn, wrap
@@ -801,7 +807,7 @@ class Engagement:
                 out += self._replan(eng, now, "after the leader's manoeuvre")
         s = eng.plan.scenario
         g = s.guidance
-        fl = s.follower
+        fl = self.scenario.follower  # the true limits (a re-plan may have relaxed its own)
         frame = eng.frame
         x, y = frame.to_frame(f.north, f.east)
         x_l, _ = frame.to_frame(est.north, est.east)
@@ -812,6 +818,7 @@ class Engagement:
         path = eng.path
         if (
             g.replan
+            and g.k is None  # a k given by the operator is flown as given (sweeps of k)
             and eng.turn is None
             and eng.arrival is None
             and now < t_plan
@@ -819,7 +826,18 @@ class Engagement:
         ):
             x_slot_tf = x_d + v_l * (t_plan - now)
             k = reanchored_k(x_slot_tf, x, y, y_f, g.position_tolerance)
-            path = TrackPath(k, y_f, x, y)
+            # The course hold lags its command by 1 / b_psi (heading_gain, the autopilot's
+            # bandwidth as the kinematic model has it): v tau of chord lag.
+            lag = math.hypot(f.v_north, f.v_east) / g.heading_gain
+            k = pursuit_corrected_k(k, g.lead_distance, lag)
+            # The re-anchored path is a new path: checked against every obstacle before it is
+            # flown ([52] on the shifted exponential), else the nearest k that is clear, else
+            # the planned path (checked when it was planned).
+            k = reanchored_allowed(
+                k, s.obstacles, x, y, y_f, exact=g.obstacle_test == "exact"
+            )
+            if k is not None:
+                path = TrackPath(k, y_f, x, y)
         cmd = track_command(
             path,
             x,

@@ -157,3 +157,32 @@ def reanchored_k(x_slot_at_tf: float, x: float, y: float, y_final: float, eps_p:
     if gap <= eps_p:
         return math.inf
     return max(x_slot_at_tf - x, 1e-6) / math.log(gap / eps_p)
+
+
+def pursuit_decay_length(k: float, lead: float, lag_distance: float = 0.0) -> float:
+    """How fast a pursuing follower really closes the lateral gap of the path k.
+
+    Steering at the virtual target `lead` ahead on y = y_f - a e^(-x/k), it closes the gap
+    along the chord, at (1 - e^(-L/k)) / (L/k) of the path's own rate; and with a course
+    hold that lags its command by tau, on the chord of lag_distance = v tau back, e^(v tau/k)
+    times steeper. The gap decays as e^(-x/k_eff) with
+    k_eff = L e^(-v tau/k) / (1 - e^(-L/k))  (-> k as L and v tau -> 0).
+    """
+    return lead * math.exp(-lag_distance / k) / -math.expm1(-lead / k)
+
+
+def pursuit_corrected_k(k_needed: float, lead: float, lag_distance: float = 0.0) -> float:
+    """The path constant k whose pursuit closes the gap as the path k_needed would:
+    pursuit_decay_length(k) = k_needed, by fixed-point iteration (dk_eff/dk is about 1).
+
+    Without it the follower on the re-anchored path reaches eps_p late (11 % slower closing
+    for L = 30 m, k = 135 m: +0.058 % on the paper's Case 2) or early (the course lag)."""
+    if not math.isfinite(k_needed) or k_needed <= 2.0 * lead:
+        return k_needed
+    k = max(k_needed - 0.5 * lead + lag_distance, 0.5 * k_needed)
+    for _ in range(8):
+        step = k_needed - pursuit_decay_length(k, lead, lag_distance)
+        k = max(k + step, 0.5 * k_needed)
+        if abs(step) < 1e-9 * k_needed:
+            break
+    return k

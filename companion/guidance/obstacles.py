@@ -131,3 +131,42 @@ def exact_limits(obstacle: Obstacle, big_y: float, k_lo: float, k_hi: float) -> 
     k_l = edge(float(grid[first - 1]), float(grid[first])) if first > 0 else None
     k_u = edge(float(grid[last + 1]), float(grid[last])) if last < len(grid) - 1 else None
     return ObstacleLimits(obstacle, k_l, k_u, True, "exact clearance test")
+
+
+def reanchored_allowed(
+    k: float,
+    obstacles: tuple[Obstacle, ...],
+    x_c: float,
+    y_c: float,
+    y_final: float,
+    exact: bool = False,
+) -> float | None:
+    """The k nearest to `k` whose re-anchored path (guidance.md section 10: the exponential
+    from the follower's (x_c, y_c) to the track line y_f, in the engagement frame, un-mirrored)
+    misses every obstacle's bounding square [52] (with `exact`, a k that misses the circle
+    itself is kept too); None when no k does.
+
+    The re-anchored path is the exponential [1] in coordinates shifted to (x_c, y_c) and
+    mirrored so the track line is at Y = |y_f - y_c| > 0, so [52] applies there unchanged.
+    """
+    gap = y_final - y_c
+    big_y = abs(gap)
+    if big_y <= 0.0 or not obstacles:
+        return k
+    sign = 1.0 if gap > 0.0 else -1.0
+    allowed = IntervalSet.from_(0.0)
+    blocked = False
+    for o in obstacles:
+        shifted = Obstacle(o.x - x_c, sign * (o.y - y_c), o.radius)
+        lim = square_limits(shifted, big_y)
+        if not lim.hindrance:
+            continue
+        ok = lim.allowed_k()
+        allowed = allowed.intersect(ok)
+        if not ok.contains(k) and not (exact and clearance(k, shifted, big_y) >= 0.0):
+            blocked = True
+    if not blocked:
+        return k
+    if allowed.empty:
+        return None
+    return allowed.nearest(k)

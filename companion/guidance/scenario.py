@@ -33,7 +33,7 @@ class GuidanceParams:
     lee_k: float = 175.0  # m, Lee et al.'s guidance constant
     lee_kp: float = 1.0  # 1/s, Lee et al.'s heading-rate gain
     lee_speed: float | None = None  # m/s, Lee's constant speed; None: the leader's speed
-    replan: bool = False  # re-anchor the exponential each tick (guidance.md section 10)
+    replan: bool = True  # re-anchor the exponential each tick (guidance.md section 10)
     arrival_hold: float = 1.0  # s the formation must hold before it counts as reached
     # guidance.md section 12: re-plan when the leader's course or speed changed this much
     manoeuvre_course_deg: float = 2.0

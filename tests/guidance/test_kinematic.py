@@ -54,7 +54,7 @@ def test_case2_keeps_station_after_arrival(case2):
 
 def test_replanning_extension_reduces_the_error():
     s = load(f"{CONFIGS}/case2.toml").scenario
-    base = simulate_kinematic(make_plan(s))
+    base = simulate_kinematic(make_plan(replace(s, guidance=replace(s.guidance, replan=False))))
     replanned = simulate_kinematic(make_plan(replace(s, guidance=replace(s.guidance, replan=True))))
     assert abs(replanned.engagement_time_error_pct) < abs(base.engagement_time_error_pct)
 
