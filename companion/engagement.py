@@ -42,6 +42,7 @@ from .guidance.law import (
 from .guidance.obstacles import Obstacle, reanchored_allowed
 from .guidance.plan import Plan, make_plan
 from .guidance.scenario import Scenario
+from .guidance.slot import rotating_slot, slot_limits, station_keeping_velocity
 from .guidance.turn_in import MIN_TURN_DEG, TurnIn, predict_turn, wrap
 
 
@@ -282,6 +283,12 @@ class _Engaged:
     manoeuvring: bool = False  # re-planned on a manoeuvre, not yet on its final course
     settling: int = 0  # re-plans made since the manoeuvre ended
     limits_noted: bool = False
+    slot_n: int = 0  # station keeping on the rotating slot: samples, sum of squares, max
+    slot_sq: float = 0.0
+    slot_max: float = 0.0
+    slot_limit: str | None = None  # the first limit the slot's own motion broke
+    slot_limited_max: float = 0.0  # the largest slot error while a limit was broken
+    notices: list = field(default_factory=list)  # to emit with the next setpoint
 
 
 @dataclass
@@ -869,6 +876,13 @@ class Engagement:
         if smooth is not None:
             xs, ys = frame.to_frame(smooth.north, smooth.east)
             distance = math.hypot(x_d - xs, y_f - ys)
+        if self.state is State.IN_FORMATION and self._slot_rotates:
+            # Station keeping on the slot in the leader's frame (guidance/slot.py): its own
+            # velocity, turn term included, plus a correction on its error.
+            vn, ve, ground_speed, airspeed, along, cross, distance = self._keep_slot(
+                eng, now, est, f
+            )
+            course = math.atan2(ve, vn)
         self._track_flight(eng, f, x, y)
         eng.min_distance = min(eng.min_distance, distance)
         if eng.distance_at_tf is None and now >= t_plan:
@@ -883,6 +897,9 @@ class Engagement:
         ):
             self.end_reason = "station kept for hold_after_arrival"
             return out + self._go(State.ENDED, now, self.end_reason)
+        if eng.notices:
+            out += eng.notices
+            eng.notices = []
         self._last_setpoint = now
         self.setpoints_sent += 1
         out.append(
@@ -901,6 +918,38 @@ class Engagement:
             )
         )
         return out
+
+    def _keep_slot(self, eng: _Engaged, now: float, est: LineEstimate, f: Fix):
+        """(v_north, v_east, ground speed, airspeed, along, cross, slot error) of station
+        keeping on the rotating slot; the slot error and any limit the slot's motion breaks are
+        kept for the summary."""
+        s, fl = self.scenario, self.scenario.follower
+        slot = rotating_slot(
+            est.north, est.east, est.v_north, est.v_east, est.course, est.course_rate,
+            s.forward_clearance, s.lateral_clearance,
+        )
+        vn, ve = station_keeping_velocity(slot, f.north, f.east)
+        course = math.atan2(ve, vn)
+        ground_speed = min(max(math.hypot(vn, ve), fl.stall_speed), fl.max_speed)
+        vn, ve = ground_speed * math.cos(course), ground_speed * math.sin(course)
+        airspeed = airspeed_for_ground_velocity(ground_speed, course, *self.wind)
+        airspeed = min(max(airspeed, fl.stall_speed), fl.max_speed)
+        dn, de = slot.north - f.north, slot.east - f.east
+        c, sn = math.cos(slot.course), math.sin(slot.course)
+        along, cross = dn * c + de * sn, -dn * sn + de * c  # cross > 0: slot to the right
+        error = math.hypot(dn, de)
+        eng.slot_n += 1
+        eng.slot_sq += error * error
+        eng.slot_max = max(eng.slot_max, error)
+        why = slot_limits(slot, fl.stall_speed, fl.max_speed, fl.min_turn_radius)
+        if why is not None:
+            eng.slot_limited_max = max(eng.slot_limited_max, error)
+            if eng.slot_limit is None:
+                eng.slot_limit = why
+                eng.notices.append(
+                    Notice(now, "warning", f"slot not flyable: {why}; the slot error grows")
+                )
+        return vn, ve, ground_speed, airspeed, along, cross, error
 
     def _arrival_test(
         self, eng: _Engaged, now: float, f: Fix, est: LineEstimate, distance: float
@@ -1051,6 +1100,16 @@ class Engagement:
             "passes_through_slot": eng.passes if eng else 0,
             "arrival_slip_s": eng.slip if eng else 0.0,
             "replans": eng.replans if eng else 0,
+            # station keeping on the slot in the leader's frame (slot_frame = "leader")
+            "slot_error_rms": (
+                math.sqrt(eng.slot_sq / eng.slot_n) if eng and eng.slot_n else None
+            ),
+            "slot_error_max": eng.slot_max if eng and eng.slot_n else None,
+            "slot_limit": (
+                f"{eng.slot_limit} (slot error up to {eng.slot_limited_max:.2f} m meanwhile)"
+                if eng and eng.slot_limit
+                else None
+            ),
             "start": self.start_notes[0] if self.start_notes else None,
             "telemetry_lag_s": {k: round(v, 4) for k, v in self.max_lag.items()},
         }
