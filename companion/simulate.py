@@ -26,6 +26,7 @@ from sitl_stub.models.fixed_wing import (
     step,
 )
 
+from .config import ConfigError
 from .engagement import (
     Engagement,
     EngagementSettings,
@@ -124,6 +125,13 @@ class SimulationResult:
             "max_speed": num(self.max_speed),
             "min_obstacle_clearance": num(self.min_obstacle_clearance),
             "track_line_time": num(self.track_line_time),
+            # A manoeuvring leader (guidance.md section 12): the core's re-plans and slip, and
+            # its own slot error after arrival (the trace's closing_distance is the simulator's)
+            "arrival_slip_s": num(self.core["arrival_slip_s"]) if self.core else None,
+            "replans": self.core["replans"] if self.core else None,
+            "slot_error_rms": num(self.core["slot_error_rms"]) if self.core else None,
+            "slot_error_max": num(self.core["slot_error_max"]) if self.core else None,
+            "slot_limit": self.core["slot_limit"] if self.core else None,
         }
 
 
@@ -500,6 +508,14 @@ def simulate_kinematic(
 def simulate(
     plan: Plan, model: str = "ideal", guidance: str = "track", rate_hz: float = 20.0
 ) -> SimulationResult:
+    if plan.scenario.leader_turns and (model == "ideal" or guidance == "lee"):
+        # The ideal follower and Lee's law fly a fixed line; a turning leader is followed by
+        # the engagement core only (guidance.md section 12).
+        raise ConfigError(
+            "leader.turns",
+            [[t.time, t.course_change_deg] for t in plan.scenario.leader_turns],
+            "flown with --model kinematic and --guidance track only",
+        )
     if guidance == "lee":
         return simulate_kinematic(plan, rate_hz=rate_hz, guidance="lee")
     if model == "ideal":
