@@ -283,6 +283,7 @@ class _Engaged:
     manoeuvring: bool = False  # re-planned on a manoeuvre, not yet on its final course
     settling: int = 0  # re-plans made since the manoeuvre ended
     limits_noted: bool = False
+    k_ratio: float | None = None  # last tick's pursuit-corrected k' / k' (a warm start)
     slot_n: int = 0  # station keeping on the rotating slot: samples, sum of squares, max
     slot_sq: float = 0.0
     slot_max: float = 0.0
@@ -836,7 +837,10 @@ class Engagement:
             # The course hold lags its command by 1 / b_psi (heading_gain, the autopilot's
             # bandwidth as the kinematic model has it): v tau of chord lag.
             lag = math.hypot(f.v_north, f.v_east) / g.heading_gain
-            k = pursuit_corrected_k(k, g.lead_distance, lag)
+            guess = k * eng.k_ratio if eng.k_ratio is not None else None
+            k_needed = k
+            k = pursuit_corrected_k(k, g.lead_distance, lag, guess)
+            eng.k_ratio = k / k_needed if math.isfinite(k) and k_needed > 0.0 else None
             # The re-anchored path is a new path: checked against every obstacle before it is
             # flown ([52] on the shifted exponential), else the nearest k that is clear, else
             # the planned path (checked when it was planned).

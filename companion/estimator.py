@@ -194,7 +194,8 @@ class TurnFit(LineFit):
     Beside the line's sums it keeps t^3, t^4, t^2 p and p^2 (positions about a reference
     position, so the squares stay small), all about the same reference time and rebuilt with
     them. `estimate` is the line's own result while the leader flies straight, so a straight
-    leader is estimated exactly as before.
+    leader is estimated exactly as before; the rate test costs a few dozen operations on the
+    running sums.
     """
 
     def _zero(self) -> None:
@@ -208,25 +209,36 @@ class TurnFit(LineFit):
         super()._rebuild()
 
     def _acc(self, f: Fix, sign: float) -> None:
-        super()._acc(f, sign)
+        # The line's sums and the quadratic's in one pass (this runs on every leader fix).
         t = f.time - self._ref
-        n = f.north - self._pref[0]
-        e = f.east - self._pref[1]
-        t2 = t * t
-        self._sttt += sign * t2 * t
-        self._stttt += sign * t2 * t2
+        fn, fe = f.north, f.east
+        st, t2 = sign * t, t * t
+        st2 = sign * t2
+        self._st += st
+        self._stt += st2
+        self._sn += sign * fn
+        self._se += sign * fe
+        self._sd += sign * f.down
+        self._stn += st * fn
+        self._ste += st * fe
+        n = fn - self._pref[0]
+        e = fe - self._pref[1]
+        self._sttt += st2 * t
+        self._stttt += st2 * t2
         self._qn += sign * n
         self._qe += sign * e
-        self._qtn += sign * t * n
-        self._qte += sign * t * e
-        self._sttn += sign * t2 * n
-        self._stte += sign * t2 * e
+        self._qtn += st * n
+        self._qte += st * e
+        self._sttn += st2 * n
+        self._stte += st2 * e
         self._qnn += sign * n * n
         self._qee += sign * e * e
 
-    def turn(self) -> tuple[float, float, float, float, float, float, float] | None:
+    def turn(self, full: bool = True):
         """(t_c, north, east, v_north, v_east, omega, sigma_omega) of the quadratic fit at the
-        window's mean time t_c, or None with too few fixes for a turn to show."""
+        window's mean time t_c, or None with too few fixes for a turn to show. With
+        full=False and |omega| below MIN_TURN_RATE: (t_c, nan, nan, v_north, v_east, omega,
+        inf), without the position and the residuals (a straight leader's cheap answer)."""
         fixes = self._fixes
         n = len(fixes)
         if n < 6 or fixes[-1].time - fixes[0].time < 0.5:
@@ -234,56 +246,55 @@ class TurnFit(LineFit):
         # Shift the sums about self._ref to the mean time: tau = t - d, sum(tau) = 0.
         s1, s2, s3, s4 = self._st, self._stt, self._sttt, self._stttt
         d = s1 / n
-        m2 = s2 - 2 * d * s1 + n * d * d
-        m3 = s3 - 3 * d * s2 + 3 * d * d * s1 - n * d**3
-        m4 = s4 - 4 * d * s3 + 6 * d * d * s2 - 4 * d**3 * s1 + n * d**4
-        # Normal equations for p = c0 + c1 tau + c2 tau^2 (sum tau = 0):
+        dd = d * d
+        m2 = s2 - d * s1
+        m3 = s3 - 3.0 * d * s2 + 2.0 * dd * s1
+        m4 = s4 - 4.0 * d * s3 + 6.0 * dd * s2 - 3.0 * dd * d * s1
+        # Normal equations for p = c0 + c1 tau + c2 tau^2 (sum tau = 0), by Cramer's rule:
         # [n 0 m2; 0 m2 m3; m2 m3 m4] c = [P0, P1, P2]
-        det = n * (m2 * m4 - m3 * m3) - m2 * m2 * m2
+        a22 = m2 * m4 - m3 * m3
+        m22 = m2 * m2
+        det = n * a22 - m22 * m2
         if det <= 1e-12 * max(1.0, n * m2 * m4):
             return None
-        inv22 = (n * m2) / det  # [(X'X)^-1]_22
-        out = []
-        rss = 0.0
-        for p0, p1r, p2r, pp in (
-            (self._qn, self._qtn, self._sttn, self._qnn),
-            (self._qe, self._qte, self._stte, self._qee),
-        ):
-            p1 = p1r - d * p0
-            p2 = p2r - 2 * d * p1r + d * d * p0
-            # Cramer's rule on the 3x3 system.
-            c0 = (p0 * (m2 * m4 - m3 * m3) + m2 * (p1 * m3 - m2 * p2)) / det
-            c1 = (n * (p1 * m4 - m3 * p2) + p0 * m2 * m3 - m2 * m2 * p1) / det
-            c2 = (n * (m2 * p2 - m3 * p1) - m2 * m2 * p0) / det
-            out.append((c0, c1, c2))
-            rss += max(pp - (c0 * p0 + c1 * p1 + c2 * p2), 0.0)
-        (n0, vn, an), (e0, ve, ae) = out
+        qn, qe = self._qn, self._qe
+        p1n = self._qtn - d * qn
+        p1e = self._qte - d * qe
+        p2n = self._sttn - 2.0 * d * self._qtn + dd * qn
+        p2e = self._stte - 2.0 * d * self._qte + dd * qe
+        vn = (n * (p1n * m4 - m3 * p2n) + qn * m2 * m3 - m22 * p1n) / det
+        ve = (n * (p1e * m4 - m3 * p2e) + qe * m2 * m3 - m22 * p1e) / det
+        hn = (n * (m2 * p2n - m3 * p1n) - m22 * qn) / det  # c2 = a / 2
+        he = (n * (m2 * p2e - m3 * p1e) - m22 * qe) / det
         v2 = vn * vn + ve * ve
         if v2 < 0.25:
             return None
+        omega = 2.0 * (vn * he - ve * hn) / v2  # (v x a) / |v|^2, a = 2 c2
+        tc = self._ref + d
+        if not full and abs(omega) < MIN_TURN_RATE:
+            return tc, math.nan, math.nan, vn, ve, omega, math.inf
+        n0 = (qn * a22 + m2 * (p1n * m3 - m2 * p2n)) / det
+        e0 = (qe * a22 + m2 * (p1e * m3 - m2 * p2e)) / det
+        rss = max(self._qnn - (n0 * qn + vn * p1n + hn * p2n), 0.0) + max(
+            self._qee - (e0 * qe + ve * p1e + he * p2e), 0.0
+        )
         sigma2 = rss / max(2 * n - 6, 1)
-        omega = 2.0 * (vn * ae - ve * an) / v2  # (v x a) / |v|^2, a = 2 c2
-        sigma_omega = 2.0 * math.sqrt(sigma2 * inv22 / v2)
+        sigma_omega = 2.0 * math.sqrt(sigma2 * (n * m2) / det / v2)  # [(X'X)^-1]_22 = n m2/det
         # On an arc p''' = -omega^2 p', and the quadratic's slope takes up the cubic's share,
         # (m4 / m2) p'''/6 (the t^3 regressor projected on t over a centred window): undo it.
         gain = 1.0 - omega * omega * m4 / (6.0 * m2)
         if gain > 0.5:
             vn, ve = vn / gain, ve / gain
-        tc = self._ref + d
         return tc, n0 + self._pref[0], e0 + self._pref[1], vn, ve, omega, sigma_omega
 
     def estimate(self, at: float) -> LineEstimate | None:
         """The line's estimate while straight; on a turn, the arc through the quadratic fit's
         state at the window's centre, flown on to `at` at constant speed and course rate."""
+        fit = self.turn(full=False)
+        if fit is None or abs(fit[5]) < max(MIN_TURN_RATE, TURN_SIGMAS * fit[6]):
+            return super().estimate(at)
         line = super().estimate(at)
-        if line is None:
-            return None
-        fit = self.turn()
-        if fit is None:
-            return line
-        tc, n0, e0, vn, ve, omega, sigma = fit
-        if abs(omega) < max(MIN_TURN_RATE, TURN_SIGMAS * sigma):
-            return line
+        tc, n0, e0, vn, ve, omega, _ = fit
         speed = math.hypot(vn, ve)
         course = math.atan2(ve, vn)
         dn, de = arc_displacement(speed, course, omega, at - tc)

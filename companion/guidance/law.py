@@ -171,7 +171,9 @@ def pursuit_decay_length(k: float, lead: float, lag_distance: float = 0.0) -> fl
     return lead * math.exp(-lag_distance / k) / -math.expm1(-lead / k)
 
 
-def pursuit_corrected_k(k_needed: float, lead: float, lag_distance: float = 0.0) -> float:
+def pursuit_corrected_k(
+    k_needed: float, lead: float, lag_distance: float = 0.0, guess: float | None = None
+) -> float:
     """The path constant k whose pursuit closes the gap as the path k_needed would:
     pursuit_decay_length(k) = k_needed, by fixed-point iteration (dk_eff/dk is about 1).
 
@@ -179,10 +181,12 @@ def pursuit_corrected_k(k_needed: float, lead: float, lag_distance: float = 0.0)
     for L = 30 m, k = 135 m: +0.058 % on the paper's Case 2) or early (the course lag)."""
     if not math.isfinite(k_needed) or k_needed <= 2.0 * lead:
         return k_needed
-    k = max(k_needed - 0.5 * lead + lag_distance, 0.5 * k_needed)
-    for _ in range(8):
+    # k_eff is about k + L/2 - v tau; `guess` (last tick's answer, scaled) starts closer.
+    k = guess if guess is not None else k_needed - 0.5 * lead + lag_distance
+    k = max(k, 0.5 * k_needed)
+    for _ in range(12):
         step = k_needed - pursuit_decay_length(k, lead, lag_distance)
         k = max(k + step, 0.5 * k_needed)
-        if abs(step) < 1e-9 * k_needed:
+        if abs(step) < 1e-10 * k_needed:
             break
     return k
