@@ -31,6 +31,9 @@ from sitl_stub.config import Turn, VehicleConfig
 from sitl_stub.flavours import make_flavour
 from sitl_stub.flavours.base import BEHAVIOUR
 from sitl_stub.links import Link
+from sitl_stub.mission_face import MissionFace
+from sitl_stub.mission_runner import MissionRunner
+from sitl_stub.models import l1_control
 from sitl_stub.models.fixed_wing import (
     CourseReference,
     FixedWingCommand,
@@ -42,13 +45,14 @@ from sitl_stub.models.fixed_wing import (
 from sitl_stub.navigation import (
     Course,
     GuidedTarget,
+    Leg,
     Loiter,
     Velocity,
     air_vector_for_ground,
     orbit_course,
     velocity_command,
 )
-from sitl_stub.params import COMMON, GUID_TIMEOUT, Params
+from sitl_stub.params import COMMON, COPTER, PLANE, Params
 from sitl_stub.signing import configure as configure_signing
 from sitl_stub.signing import key_bytes
 from sitl_stub.telemetry import Telemetry
@@ -85,7 +89,7 @@ class AutoPlan:
         return max(0.0, self.speed0 + self.accel * (t - self.t0))
 
 
-class Vehicle(Telemetry, Commands):
+class Vehicle(Telemetry, Commands, MissionFace):
     def __init__(self, cfg: VehicleConfig, world: World) -> None:
         self.cfg = cfg
         self.world = world
@@ -96,9 +100,22 @@ class Vehicle(Telemetry, Commands):
         # EKF origin = home = start point; LOCAL_POSITION_NED is relative to the origin
         self.origin = (cfg.lat, cfg.lon, cfg.alt)
         self.home_ned = (0.0, 0.0, 0.0)
-        specs = COMMON + ((GUID_TIMEOUT,) if self.flavour.has_guided_timeout else ())
+        specs = COMMON + (COPTER if self.flavour.name == "arducopter" else PLANE)
+        self.stream_rates = streams.default_group_rates(world.position_rate_hz)
         values = {
             "SYSID_THISMAV": float(cfg.sysid),
+            "ARMING_CHECK": 1.0,  # AP_Arming default: all checks
+            "WPNAV_SPEED": 1000.0,  # AC_WPNav defaults (cm, cm/s, cm/s/s)
+            "WPNAV_RADIUS": 200.0,
+            "WPNAV_SPEED_UP": 250.0,
+            "WPNAV_SPEED_DN": 150.0,
+            "WPNAV_ACCEL": 250.0,
+            "LAND_SPEED": 50.0,
+            "RTL_ALT": 1500.0,
+            "WP_RADIUS": 90.0,  # ArduPlane default
+            "NAVL1_PERIOD": 17.0,  # ArduPlane's default (AP_L1_Control's own is 20)
+            "NAVL1_DAMPING": 0.75,
+            "TKOFF_ALT": 50.0,
             "AIRSPEED_MIN": cfg.stall_speed,
             "AIRSPEED_MAX": cfg.max_speed,
             "AIRSPEED_CRUISE": min(max(cfg.speed, cfg.stall_speed), cfg.max_speed),
@@ -110,6 +127,9 @@ class Vehicle(Telemetry, Commands):
             "SIM_WIND_DIR": (world.wind_direction, world.set_wind_direction),
             "SIM_SPEEDUP": (lambda: world.speedup, world.set_speedup),
         }
+        for group in self.stream_rates:
+            hooks[f"SR0_{group}"] = (lambda g=group: self.stream_rates[g],
+                                     lambda hz, g=group: self.set_stream_rate(g, hz))
         self.params = Params(specs, values, hooks)
         self._model_params_key: tuple[float, float] | None = None
         self._model_params = self.model_params()
@@ -135,21 +155,28 @@ class Vehicle(Telemetry, Commands):
         self.course_override: Course | None = None
         self.airspeed_override: float | None = None
         self.last_setpoint_t = 0.0
+        self.landed = False  # on the ground (after a landing): no motion until a take-off
+        self.landing: tuple[float, float] | None = None  # NAV_LAND point (north, east)
+        self.runner = MissionRunner()
+        self.mav = mavlink.MAVLink(None, srcSystem=cfg.sysid, srcComponent=COMPONENT)
+        self.init_missions()
         self._enter_mode(self.mode, initial=True)
 
-        self.mav = mavlink.MAVLink(None, srcSystem=cfg.sysid, srcComponent=COMPONENT)
         self._signing_key = key_bytes(cfg.signing_key) if cfg.signing_key else None
         if self._signing_key is not None:
             configure_signing(self.mav, self._signing_key, cfg.require_signing)
-        rates = streams.default_rates(world.position_rate_hz)
-        self.default_intervals = {m: 1.0 / hz for m, hz in rates.items()}
-        self.intervals: dict[int, float] = dict(self.default_intervals)  # s; absent: disabled
-        self.explicit: set[int] = set()  # set by SET_MESSAGE_INTERVAL: data streams leave them
-        self.next_due: dict[int, float] = {m: 0.0 for m in self.intervals}
+        self.intervals: dict[int, float] = {}  # s; absent: disabled
+        self.next_due: dict[int, float] = {}
+        for msg_id, hz in streams.UNGROUPED.items():
+            self.intervals[msg_id] = 1.0 / hz
+            self.next_due[msg_id] = 0.0
+        for group in self.stream_rates:
+            self.initialise_intervals_for_stream(group)
         self._geo_cache_t = -1.0
         self._geo = (cfg.lat, cfg.lon, cfg.alt)
         self.link = Link(cfg.connection, self.handle_messages, self._parser)
         self._handlers = {
+            **self._mission_handlers,
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
             mavlink.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
             mavlink.MAVLINK_MSG_ID_COMMAND_INT: self._on_command_int,
@@ -162,7 +189,6 @@ class Vehicle(Telemetry, Commands):
             mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_position_target_local,
             mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_position_target_global,
             mavlink.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL: self._on_ftp,
-            mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: self._on_mission_request_list,
         }
 
     # ------------------------------------------------------------------ model and modes
@@ -174,7 +200,12 @@ class Vehicle(Telemetry, Commands):
         return parser
 
     def model_params(self) -> FixedWingParams:
-        key = (self.params["AIRSPEED_MIN"], self.params["AIRSPEED_MAX"])
+        # any finite value is stored (params.py); the model constrains what it cannot fly, as
+        # ArduPlane constrains its airspeed limits where it uses them
+        lo, hi = self.params["AIRSPEED_MIN"], self.params["AIRSPEED_MAX"]
+        lo = min(max(lo, 0.5), 200.0)
+        hi = min(max(hi, lo + 0.5), 250.0)
+        key = (lo, hi)
         if key != self._model_params_key:
             self._model_params_key = key
             self._model_params = FixedWingParams(
@@ -183,7 +214,7 @@ class Vehicle(Telemetry, Commands):
         return self._model_params
 
     def loiter_radius(self) -> float:
-        return abs(self.params["WP_LOITER_RAD"])
+        return max(abs(self.params["WP_LOITER_RAD"]), 1.0)
 
     def loiter_direction(self) -> int:
         return -1 if self.params["WP_LOITER_RAD"] < 0 else 1  # ArduPlane: negative = ccw
@@ -191,6 +222,10 @@ class Vehicle(Telemetry, Commands):
     def cruise_airspeed(self) -> float:
         p = self.model_params()
         return min(max(self.params["AIRSPEED_CRUISE"], p.stall_speed), p.max_speed)
+
+    def guided_timeout(self) -> float:
+        # ModeGuided::get_timeout_ms: constrain_float(g2.guided_timeout, 0.1, 5) * 1000
+        return min(max(self.params["GUID_TIMEOUT"], 0.1), 5.0)
 
     def mode_number(self) -> int:
         return self.flavour.mode_numbers[self.mode]
@@ -211,11 +246,16 @@ class Vehicle(Telemetry, Commands):
         elif behaviour == "RTL":
             hn, he, _ = self.home_ned
             self.target = Loiter(hn, he, self.loiter_radius(), self.loiter_direction())
+        elif behaviour == "AUTO" and self.runner.active(self):
+            self.landing = None
+            self.runner.enter(self)  # the mission: resume or start at its first item
         elif behaviour == "AUTO" and not initial:
             # back on the schedule (course and speed as planned), turning from the current course
             vn, ve = self.state.ground_velocity(*self.world.wind)
             desired = self.auto.course(self.t)
             self.auto_course_cmd = desired + wrap_pi(math.atan2(ve, vn) - desired)
+        if behaviour != "AUTO":
+            self.landing = None
         if not initial and old != mode:
             log.info("sysid %d: mode %s -> %s (custom_mode %d)", self.sysid, old, mode,
                      self.mode_number())
@@ -235,6 +275,8 @@ class Vehicle(Telemetry, Commands):
             # GUIDED_CHANGE_ALTITUDE param3: climb no faster than the requested rate
             span = self.alt_rate / p.altitude_gain
             alt = self.state.altitude + max(-span, min(span, alt - self.state.altitude))
+        if self.mode == "AUTO" and self.runner.active(self):
+            return self.mission_command(alt, p, wn, we)
         if self.mode == "AUTO":
             desired = self.auto.course(self.t)
             limit = (math.radians(self.cfg.turn_rate_deg_s) if self.cfg.turn_rate_deg_s
@@ -263,15 +305,97 @@ class Vehicle(Telemetry, Commands):
         airspeed = self.airspeed_override or self.cruise_airspeed()
         return FixedWingCommand(course, airspeed, alt, CourseReference.COURSE)
 
+    def mission_command(self, alt: float, p: FixedWingParams, wn: float,
+                        we: float) -> FixedWingCommand:
+        """AUTO over a mission: legs by L1 guidance (models/l1_control.py), circles by the
+        orbit field; the airspeed is DO_CHANGE_SPEED's or the cruise speed."""
+        airspeed = self.airspeed_override or self.cruise_airspeed()
+        target = self.target
+        if self.landing is not None:
+            n, e, _ = self.position_ned()
+            if math.hypot(self.landing[0] - n, self.landing[1] - e) <= self.waypoint_radius():
+                # on the glide: aim a metre below the ground so the touch-down is decisive
+                alt = self.alt_target = self.ground_altitude() - 1.0
+        if isinstance(target, Leg):
+            vn, ve = self.state.ground_velocity(wn, we)
+            out = l1_control.update_waypoint(
+                self.state.north, self.state.east, vn, ve, target.a_north, target.a_east,
+                target.b_north, target.b_east, self.params["NAVL1_PERIOD"]
+                if "NAVL1_PERIOD" in self.params else l1_control.DEFAULT_PERIOD,
+                self.params["NAVL1_DAMPING"] if "NAVL1_DAMPING" in self.params
+                else l1_control.DEFAULT_DAMPING)
+            # the heading loop (rate b_psi * error) then turns at a_lat / V
+            rate = out.lateral_accel / max(self.state.airspeed, 0.1)
+            return FixedWingCommand(self.state.heading + rate / p.heading_gain, airspeed, alt,
+                                    CourseReference.HEADING)
+        if isinstance(target, Loiter):
+            course = orbit_course(self.state.north, self.state.east, target)
+            return FixedWingCommand(course, airspeed, alt, CourseReference.COURSE)
+        return FixedWingCommand(self.state.heading, airspeed, alt, CourseReference.HEADING)
+
+    # mission hooks (mission_runner.py) --------------------------------------------------
+    def waypoint_radius(self) -> float:
+        if "WP_RADIUS" in self.params:
+            return max(abs(self.params["WP_RADIUS"]), 1.0)
+        return max(self.params["WPNAV_RADIUS"] * 0.01, 0.05)  # cm
+
+    def is_fixed_wing(self) -> bool:
+        return True
+
+    def auto_speed(self, speed: float) -> None:
+        """DO_CHANGE_SPEED from the mission (airspeed, in the model's envelope)."""
+        p = self.model_params()
+        self.airspeed_override = min(max(speed, p.stall_speed), p.max_speed)
+
+    def ground_altitude(self) -> float:
+        """The ground is at home's altitude (model altitude above the origin)."""
+        return -self.home_ned[2]
+
+    def takeoff_target(self, altitude: float) -> None:
+        self.landed = False
+        self.alt_target = altitude
+        h = self.state.heading
+        n, e, _ = self.position_ned()
+        self.target = Leg(n, e, n + 1e4 * math.cos(h), e + 1e4 * math.sin(h))
+
+    def land_at(self, north: float, east: float) -> None:
+        self.landing = (north, east)
+
+    def touch_down(self) -> None:
+        """On the ground: motors off, as ArduCopter's auto-disarm after landing does."""
+        self.landed = True
+        self.landing = None
+        self.armed = False
+        self.state = FixedWingState(self.state.north, self.state.east,
+                                    -self.ground_altitude(), self.state.heading,
+                                    self.state.airspeed)
+        log.info("sysid %d: landed and disarmed", self.sysid)
+        self.statustext(mavlink.MAV_SEVERITY_INFO, "Landed, disarmed")
+
+    def mission_finished(self) -> None:
+        if self.flavour.name == "arduplane" and not self.landed:
+            self.set_mode("RTL")  # exit_mission_callback: "changing mode to RTL"
+        elif not self.landed:
+            n, e, _ = self.position_ned()  # ArduCopter: hold where the mission ended
+            self.target = Loiter(n, e, self.loiter_radius(), self.loiter_direction())
+
+    def statustext(self, severity: int, text: str) -> None:
+        self.send(self.mav.statustext_encode(severity, text.encode()[:50]))
+
     def tick(self, t: float, dt: float) -> None:
         """Advance to simulation time t (one physics step of dt), then emit due messages."""
         self.t = t
+        self.missions_update()
+        if self.mode == "AUTO" and self.armed and self.runner.active(self):
+            self.runner.update(self, t)
+        if self.landing is not None and self.state.altitude <= self.ground_altitude() + 0.3:
+            self.touch_down()
         if (self.flavour.has_guided_timeout and self.mode == "GUIDED"
                 and isinstance(self.target, Velocity)
-                and t - self.last_setpoint_t > self.params["GUID_TIMEOUT"]):
+                and t - self.last_setpoint_t > self.guided_timeout()):
             # ModeGuided::velaccel_control_run: setpoint older than GUID_TIMEOUT -> stop
             log.info("sysid %d: GUIDED velocity setpoint timed out after %.1f s; holding",
-                     self.sysid, self.params["GUID_TIMEOUT"])
+                     self.sysid, self.guided_timeout())
             self.counters["guided_timeouts"] += 1
             self.target = Loiter(self.state.north, self.state.east, self.loiter_radius(),
                                  self.loiter_direction())
@@ -408,11 +532,13 @@ class Vehicle(Telemetry, Commands):
             return
         target = getattr(m, "target_system", 0)
         if target not in (0, self.sysid):
+            # normal on a shared link (the companion's setpoints for the follower reach the
+            # leader too): MAVLink_routing::handle_targeted just does not process them here
             self.counters["other_system"] += 1
             return
         comp = getattr(m, "target_component", 0)
         if comp not in (0, COMPONENT):
-            self.counters["other_component"] += 1
+            self.counters["other_component"] += 1  # for a camera, gimbal ... of this system
             return
         handler = self._handlers.get(m.get_msgId())
         if handler is None:
@@ -439,11 +565,6 @@ class Vehicle(Telemetry, Commands):
 
     def _on_position_target_global(self, m: mavlink.MAVLink_message) -> None:
         self.flavour.handle_position_target_global(self, m)
-
-    def _on_mission_request_list(self, m: mavlink.MAVLink_message) -> None:
-        # no mission stored: an empty list (clients stop asking)
-        self.send(self.mav.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(), 0,
-                                                getattr(m, "mission_type", 0)))
 
     def _on_ftp(self, m: mavlink.MAVLink_message) -> None:
         # MAVFTP is not offered: NAK every request so MAVProxy falls back to PARAM_REQUEST_LIST
@@ -484,19 +605,21 @@ class Vehicle(Telemetry, Commands):
             self.counters["unknown_params"] += 1
             log.info("sysid %d: PARAM_SET of unknown parameter %r ignored", self.sysid, name)
             return
-        reason = self.params.set(name, float(m.param_value))
-        if reason is not None:
+        if not self.params.set(name, float(m.param_value)):
+            # GCS_Param.cpp handle_param_set: NaN / inf dropped, no PARAM_VALUE
             self.counters["params_refused"] += 1
-            log.info("sysid %d: PARAM_SET %s = %r refused: %s", self.sysid, name, m.param_value,
-                     reason)
+            log.info("sysid %d: PARAM_SET %s = %r dropped (not finite)", self.sysid, name,
+                     m.param_value)
+            return
         self.send(self._param_value(self.params.index[name]))
 
     # ------------------------------------------------------------------ bookkeeping
     def bad_input_summary(self) -> str | None:
         """One log line of the bad-input counters, when they changed since the last call."""
-        keys = ("bad_crc", "unknown_id", "bad_data", "other_system", "other_component",
-                "rejected_setpoints", "ignored_setpoints", "commands_refused", "params_refused",
-                "unknown_params", "handler_errors", "bad_ftp")
+        # frames for other systems / components are ordinary routing, not bad input
+        keys = ("bad_crc", "unknown_id", "bad_data", "rejected_setpoints", "ignored_setpoints",
+                "commands_refused", "params_refused", "unknown_params", "handler_errors",
+                "bad_ftp")
         now = {k: self.counters[k] for k in keys if self.counters[k]}
         if now == {k: self._reported[k] for k in now} and len(now) == sum(
                 1 for k in keys if self._reported[k]):

@@ -39,8 +39,11 @@ def _fly_behind_mavproxy(tmp: Path, speedup: float, duration: float | None):
 
     master, out = free_udp_ports(2)
     cfg = load(DEMO)
+    # Behind a router written in Python on a shared 2-core machine, a router pause of 0.2 s
+    # wall is 1 s of telemetry at 5x: the link timeouts a user would set behind MAVProxy.
     m = replace(cfg.mavlink, leader=f"udpin:127.0.0.1:{out}", follower=f"udpin:127.0.0.1:{out}",
-                record=str(tmp / "flight.tlog"), duration=duration if duration else 200.0)
+                record=str(tmp / "flight.tlog"), duration=duration if duration else 200.0,
+                leader_timeout=2.0, follower_timeout=2.0)
     cfg = replace(cfg, mavlink=m)
     stub_toml = stub_config_text(cfg, master, master, speedup=speedup)
     (tmp / "stub.toml").write_text(stub_toml)
@@ -80,6 +83,23 @@ def test_behind_mavproxy_the_position_rate_holds(tmp_path, speedup, duration):
         # Held: measured at the end within 20 % of the 20 Hz asked; else a warning says why.
         assert (s["held"] and s["measured_hz"] >= 16.0) or warnings, (who, s)
         assert s["held"], (who, s, warnings)
+    # MAVProxy's own REQUEST_DATA_STREAMs (on connect, then every 15 s of wall time) are in its
+    # tlog; each one after the companion's request reset the stub's intervals (as ArduPilot's
+    # GCS_Common.cpp does), and the companion asked again.
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(tmp_path / "mavproxy.tlog"))
+    resets = 0
+    while log.recv_match(type="REQUEST_DATA_STREAM") is not None:
+        resets += 1
+    log.close()
+    if resets >= 2:
+        for who in ("leader", "follower"):
+            s = _held_at(report, who)
+            assert s["low_episodes"] >= 1 and s["requests"] >= 2, (who, s)
+            again = [e for e in evs if e["kind"] == "stream_request" and e["who"] == who
+                     and e["reason"].startswith("measured")]
+            assert again, who
     lag = report.summary["telemetry_lag"]
     assert lag["leader"]["timesync_replies"] > 5 and lag["follower"]["timesync_replies"] > 5
     if duration is None:
