@@ -291,6 +291,7 @@ class _Engaged:
     manoeuvring: bool = False  # re-planned on a manoeuvre, not yet on its final course
     settling: int = 0  # re-plans made since the manoeuvre ended
     limits_noted: bool = False
+    on_slot: bool = False  # station keeping on the rotating slot (the leader manoeuvred)
     k_ratio: float | None = None  # last tick's pursuit-corrected k' / k' (a warm start)
     slot_n: int = 0  # station keeping on the rotating slot: samples, sum of squares, max
     slot_sq: float = 0.0
@@ -899,7 +900,11 @@ class Engagement:
         if smooth is not None:
             xs, ys = frame.to_frame(smooth.north, smooth.east)
             distance = math.hypot(x_d - xs, y_f - ys)
-        if self.state is State.IN_FORMATION and self._slot_rotates:
+        if self.state is State.IN_FORMATION and self._slot_rotates and not eng.on_slot:
+            # A straight leader: the track line of the last plan is the slot's line, and the
+            # same law keeps station as before. Once the leader manoeuvres, that line is stale.
+            eng.on_slot = est.course_rate != 0.0 or self._manoeuvre(eng, est) is not None
+        if eng.on_slot:
             # Station keeping on the slot in the leader's frame (guidance/slot.py): its own
             # velocity, turn term included, plus a correction on its error.
             vn, ve, ground_speed, airspeed, along, cross, distance = self._keep_slot(

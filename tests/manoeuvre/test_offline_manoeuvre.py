@@ -8,6 +8,7 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from companion.config import ConfigError, from_dict, load
@@ -76,11 +77,14 @@ def test_leader_track_is_the_integral_of_its_velocity():
 
 
 def test_straight_leader_unchanged_by_the_leader_slot_frame():
-    """Without a manoeuvre `slot_frame = "leader"` flies exactly what "track" (today) flies."""
+    """Without a manoeuvre `slot_frame = "leader"` flies exactly what "track" (today) flies,
+    station keeping after the arrival included."""
     a = simulate_kinematic(make_plan(scenario(slot_frame="leader")))
     b = simulate_kinematic(make_plan(scenario(slot_frame="track")))
     assert a.engagement_time_actual == b.engagement_time_actual
     assert a.core["replans"] == b.core["replans"]
+    assert np.array_equal(a.trace.x, b.trace.x) and np.array_equal(a.trace.y, b.trace.y)
+    assert a.core["slot_error_rms"] is None  # never on the rotating slot
 
 
 def test_turn_keeps_the_absolute_arrival_instant():
