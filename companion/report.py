@@ -14,10 +14,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from .guidance.path import curvature, lateral
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from matplotlib.axes import Axes
@@ -56,9 +59,10 @@ RUN_COLOURS = (
 # ----------------------------------------------------------------------------- helpers
 
 
-def _figure(
+def figure(
     size: tuple[float, float] = SIZE, nrows: int = 1, ncols: int = 1, **subplot_kw: Any
 ) -> tuple[Figure, Any]:
+    """A new figure (no pyplot state: safe in threads and tests) with gridded axes."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=size, dpi=DPI, layout="constrained")
@@ -68,17 +72,49 @@ def _figure(
     return fig, axes
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def save(fig: Figure, path: Path) -> Path:
     fig.savefig(path, dpi=DPI, format="png")
     fig.clear()  # drop the artists now; the Figure itself goes with its last reference
     return path
 
 
-def _title(ax: Axes, what: str, context: str = "") -> None:
+def finish(
+    fig: Figure,
+    ax: Axes,
+    path: Path,
+    *,
+    xlabel: str | None = None,
+    ylabel: str | None = None,
+    title: str | None = None,
+    suptitle: str | None = None,
+    context: str = "",
+    legend: bool = True,
+) -> Path:
+    """The tail every figure shares: axis labels, a title (`title` on the axes, or a
+    `suptitle` above the figure with the run's `context` under it), the legend, the PNG."""
+    if xlabel is not None:
+        ax.set_xlabel(xlabel)
+    if ylabel is not None:
+        ax.set_ylabel(ylabel)
+    if suptitle is not None:
+        headline(ax, suptitle, context)
+    elif title is not None:
+        ax.set_title(title)
+    if legend:
+        ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def headline(ax: Axes, what: str, context: str = "") -> None:
     """The figure's headline (what and which case) above, the run's details under it."""
     ax.get_figure().suptitle(what, fontsize=10.5)
     if context:
         ax.set_title(context, fontsize=8.5)
+
+
+# the private names: formation_report.py imports them, tests/test_report.py spies on _save (so
+# the figures here save through it)
+_figure, _save, _title = figure, save, headline
 
 
 def _num(v: Any) -> float:
@@ -92,27 +128,6 @@ def _num(v: Any) -> float:
 
 def _array(values: Iterable[Any]) -> np.ndarray:
     return np.array([_num(v) for v in values], dtype=float)
-
-
-def _path_y(x: np.ndarray, k: float | None, y_final: float) -> np.ndarray:
-    """The planned path y(x) = y_f (1 - e^(-x/k)) [1], un-mirrored (no k: the track line)."""
-    if k is None or not math.isfinite(k) or k <= 0.0:
-        return np.full_like(x, y_final, dtype=float)
-    return y_final * (1.0 - np.exp(-x / k))
-
-
-def _path_curvature(x: np.ndarray, k: float | None, y_final: float) -> np.ndarray:
-    """C(x) of [9]."""
-    if k is None or not math.isfinite(k) or k <= 0.0:
-        return np.zeros_like(x, dtype=float)
-    u = abs(y_final) * np.exp(-x / k)
-    return k * u / (k * k + u * u) ** 1.5
-
-
-def _fmt(v: float | None, unit: str = "", digits: int = 2) -> str:
-    if v is None or not math.isfinite(v):
-        return "n/a"
-    return f"{v:.{digits}f}{unit}"
 
 
 def _run_context(plan: Plan, result: SimulationResult) -> str:
@@ -271,7 +286,7 @@ def _trajectories(ax: Axes, plan: Plan, result: SimulationResult) -> None:
     ax.plot(tr.x, tr.y, color=FOLLOWER, lw=1.8, label="follower")
     ax.plot(
         xs,
-        _path_y(xs, result.k, plan.y_final),
+        lateral(xs, result.k, plan.y_final),
         color=DESIRED,
         ls="--",
         lw=1.0,
@@ -307,6 +322,31 @@ def _trajectories(ax: Axes, plan: Plan, result: SimulationResult) -> None:
     ax.set_ylabel("Y (m), to the leader's left")
 
 
+@dataclass(frozen=True)
+class _Flight:
+    """One flight's figures: what every one of them needs."""
+
+    out_dir: Path
+    plan: Plan
+    result: SimulationResult
+    prefix: str
+    context: str
+
+    def path(self, what: str) -> Path:
+        return self.out_dir / f"{self.prefix}_{what}.png"
+
+    def arrival_line(self, ax: Axes) -> None:
+        r = self.result
+        if r.reached and r.engagement_time_actual is not None:
+            ax.axvline(r.engagement_time_actual, color=SLOT, ls=":", lw=1.2,
+                       label=f"arrival {r.engagement_time_actual:.2f} s")  # fmt: skip
+
+    def done(self, fig: Figure, ax: Axes, what: str, xlabel: str, ylabel: str,
+             headline: str) -> Path:  # fmt: skip
+        return finish(fig, ax, self.path(what), xlabel=xlabel, ylabel=ylabel,
+                      suptitle=f"{self.prefix}: {headline}", context=self.context)  # fmt: skip
+
+
 def write_flight_figures(
     out_dir: Path, plan: Plan, result: SimulationResult, prefix: str
 ) -> list[Path]:
@@ -316,186 +356,133 @@ def write_flight_figures(
     _heading, _speed, _vfx_vs_error, _curvature, _acceleration (two panels), _closing_distance,
     and for the kinematic model also _airspeed, _groundspeed, _course (desired vs actual).
     """
-    from .guidance.speed import along_track_speed
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    s, tr = plan.scenario, result.trace
-    context = _run_context(plan, result)
-    paths: list[Path] = []
+    fl = _Flight(out_dir, plan, result, prefix, _run_context(plan, result))
+    paths = _trajectory_figures(fl)
+    for draw in (_heading_figure, _speed_figure, _vfx_figure, _curvature_figure,
+                 _acceleration_figure, _closing_distance_figure):  # fmt: skip
+        paths.append(draw(fl))
+    if result.model == "kinematic" and result.trace.extra:
+        paths.extend(_kinematic_figures(fl))
+    return paths
 
-    def name(what: str) -> Path:
-        return out_dir / f"{prefix}_{what}.png"
 
-    def arrival_line(ax: Axes) -> None:
-        if result.reached and result.engagement_time_actual is not None:
-            ax.axvline(
-                result.engagement_time_actual,
-                color=SLOT,
-                ls=":",
-                lw=1.2,
-                label=f"arrival {result.engagement_time_actual:.2f} s",
-            )
-
-    # Trajectories (and, with obstacles, a view zoomed on them: the full flight is long).
-    fig, ax = _figure()
+def _trajectory_figures(fl: _Flight) -> list[Path]:
+    """Trajectories (and, with obstacles, a view zoomed on them: the full flight is long)."""
+    plan, result = fl.plan, fl.result
+    fig, ax = figure()
     _trajectories(ax, plan, result)
-    _title(ax, f"{prefix}: leader and follower trajectories", context)
+    headline(ax, f"{fl.prefix}: leader and follower trajectories", fl.context)
     ax.legend(fontsize=8, loc="best")
-    paths.append(_save(fig, name("trajectories")))
-    if s.obstacles:
-        fig, ax = _figure((9.5, 4.5))
+    paths = [_save(fig, fl.path("trajectories"))]
+    if plan.scenario.obstacles:
+        fig, ax = figure((9.5, 4.5))
         _trajectories(ax, plan, result)
         _zoom_on_obstacles(ax, plan)
-        _title(
-            ax,
-            f"{prefix}: trajectories near the obstacles (axes not to scale)",
-            f"{context}; {_clearance_text(result)}",
-        )
+        headline(ax, f"{fl.prefix}: trajectories near the obstacles (axes not to scale)",
+                 f"{fl.context}; {_clearance_text(result)}")  # fmt: skip
         _legend_outside(ax)
-        paths.append(_save(fig, name("obstacles")))
+        paths.append(_save(fig, fl.path("obstacles")))
+    return paths
 
-    # Heading vs time.
-    fig, ax = _figure()
+
+def _heading_figure(fl: _Flight) -> Path:
+    tr = fl.result.trace
+    fig, ax = figure()
     ax.plot(tr.t, tr.heading_deg, color=FOLLOWER, lw=1.6, label="follower heading ψ")
     ax.axhline(90.0, color=LEADER, ls="--", lw=1.0, label="leader heading ψ_l = 90°")
-    arrival_line(ax)
-    ax.set_xlabel("time t (s)")
-    ax.set_ylabel("heading ψ (deg, clockwise from +Y)")
-    _title(ax, f"{prefix}: follower heading", context)
-    ax.legend(fontsize=8)
-    paths.append(_save(fig, name("heading")))
+    fl.arrival_line(ax)
+    return fl.done(fig, ax, "heading", "time t (s)", "heading ψ (deg, clockwise from +Y)",
+                   "follower heading")  # fmt: skip
 
-    # Speed vs time (the leader's too: it varies in Case 4).
-    fig, ax = _figure()
+
+def _speed_figure(fl: _Flight) -> Path:
+    """Speed vs time (the leader's too: it varies in Case 4)."""
+    tr, f = fl.result.trace, fl.plan.scenario.follower
+    fig, ax = figure()
     ax.plot(tr.t, tr.speed, color=FOLLOWER, lw=1.6, label="follower ground speed v_f")
-    ax.plot(
-        tr.t,
-        np.broadcast_to(plan.leader.velocity(tr.t), tr.t.shape),
-        color=LEADER,
-        ls="--",
-        lw=1.2,
-        label="leader speed v_l",
-    )
-    ax.axhline(
-        s.follower.stall_speed,
-        color=LIMIT,
-        ls=":",
-        lw=1.2,
-        label=f"stall speed {s.follower.stall_speed:g} m/s",
-    )
-    if float(np.max(tr.speed)) > 0.8 * s.follower.max_speed:
-        ax.axhline(
-            s.follower.max_speed,
-            color=LIMIT,
-            ls="-.",
-            lw=1.2,
-            label=f"max speed {s.follower.max_speed:g} m/s",
-        )
-    arrival_line(ax)
-    ax.set_xlabel("time t (s)")
-    ax.set_ylabel("speed (m/s)")
-    _title(ax, f"{prefix}: follower speed", context)
-    ax.legend(fontsize=8)
-    paths.append(_save(fig, name("speed")))
+    ax.plot(tr.t, np.broadcast_to(fl.plan.leader.velocity(tr.t), tr.t.shape), color=LEADER,
+            ls="--", lw=1.2, label="leader speed v_l")  # fmt: skip
+    ax.axhline(f.stall_speed, color=LIMIT, ls=":", lw=1.2,
+               label=f"stall speed {f.stall_speed:g} m/s")  # fmt: skip
+    if float(np.max(tr.speed)) > 0.8 * f.max_speed:
+        ax.axhline(f.max_speed, color=LIMIT, ls="-.", lw=1.2,
+                   label=f"max speed {f.max_speed:g} m/s")  # fmt: skip
+    fl.arrival_line(ax)
+    return fl.done(fig, ax, "speed", "time t (s)", "speed (m/s)", "follower speed")
 
-    # v_fx vs along-track error [19].
-    fig, ax = _figure()
-    g = s.guidance
-    v_l = np.broadcast_to(plan.leader.velocity(tr.t), tr.t.shape)
+
+def _vfx_figure(fl: _Flight) -> Path:
+    """v_fx vs along-track error [19]."""
+    from .guidance.speed import along_track_speed
+
+    tr, g = fl.result.trace, fl.plan.scenario.guidance
+    fig, ax = figure()
+    v_l = np.broadcast_to(fl.plan.leader.velocity(tr.t), tr.t.shape)
     ax.plot(tr.along_track_error, tr.v_fx, color=FOLLOWER, lw=1.6, label="follower v_fx")
-    ax.plot(
-        tr.along_track_error,
-        along_track_speed(tr.along_track_error, v_l, g.speed_advantage, g.kv),
-        color=DESIRED,
-        ls="--",
-        lw=1.0,
-        label="speed profile [19]",
-    )
+    ax.plot(tr.along_track_error,
+            along_track_speed(tr.along_track_error, v_l, g.speed_advantage, g.kv),
+            color=DESIRED, ls="--", lw=1.0, label="speed profile [19]")  # fmt: skip
     ax.plot([tr.along_track_error[0]], [tr.v_fx[0]], "o", color=FOLLOWER, ms=5, label="start")
     ax.axvline(0.0, color=TRACK, lw=0.8)
-    ax.set_xlabel("along-track error x_d − x (m)")
-    ax.set_ylabel("along-track speed v_fx (m/s)")
-    _title(
-        ax,
-        f"{prefix}: v_fx vs along-track error (r = {g.speed_advantage:g}, k_v = {g.kv:g})",
-        context,
-    )
-    ax.legend(fontsize=8)
-    paths.append(_save(fig, name("vfx_vs_error")))
+    what = f"v_fx vs along-track error (r = {g.speed_advantage:g}, k_v = {g.kv:g})"
+    return fl.done(fig, ax, "vfx_vs_error", "along-track error x_d − x (m)",
+                   "along-track speed v_fx (m/s)", what)  # fmt: skip
 
-    # Curvature along the path, with the turn limit 1/R_min [18].
-    fig, ax = _figure()
-    x_end = float(max(np.max(tr.x), 1.0))
-    xs = np.linspace(0.0, x_end, 2000)
-    c_lim = 1.0 / s.follower.min_turn_radius
+
+def _curvature_figure(fl: _Flight) -> Path:
+    """Curvature along the path, with the turn limit 1/R_min [18]."""
+    tr, result, f = fl.result.trace, fl.result, fl.plan.scenario.follower
+    fig, ax = figure()
+    xs = np.linspace(0.0, float(max(np.max(tr.x), 1.0)), 2000)
+    c_lim = 1.0 / f.min_turn_radius
     if result.model != "ideal":
         ax.plot(tr.x, tr.curvature, color=FOLLOWER, lw=1.2, label="flown |dχ/dt| / v_g")
-    ax.plot(
-        xs,
-        _path_curvature(xs, result.k, plan.y_final),
-        color=DESIRED,
-        ls="-" if result.model == "ideal" else "--",
-        lw=1.4,
-        label="path curvature C(x) [9]",
-    )
-    ax.axhline(
-        c_lim,
-        color=LIMIT,
-        ls="-.",
-        lw=1.2,
-        label=f"1/R_min = {c_lim:.4f} 1/m (R_min = {s.follower.min_turn_radius:g} m)",
-    )
+    ax.plot(xs, curvature(xs, result.k, fl.plan.y_final), color=DESIRED,
+            ls="-" if result.model == "ideal" else "--", lw=1.4,
+            label="path curvature C(x) [9]")  # fmt: skip
+    ax.axhline(c_lim, color=LIMIT, ls="-.", lw=1.2,
+               label=f"1/R_min = {c_lim:.4f} 1/m (R_min = {f.min_turn_radius:g} m)")  # fmt: skip
     _curvature_scale(ax, c_lim)
-    ax.set_xlabel("X (m)")
-    ax.set_ylabel("curvature (1/m), log scale")
-    _title(ax, f"{prefix}: curvature along the path", context)
-    ax.legend(fontsize=8)
-    paths.append(_save(fig, name("curvature")))
+    return fl.done(fig, ax, "curvature", "X (m)", "curvature (1/m), log scale",
+                   "curvature along the path")  # fmt: skip
 
-    # Lateral and longitudinal acceleration (two panels, shared time axis).
-    fig, (ax1, ax2) = _figure((7.0, 6.0), 2, 1, sharex=True)
+
+def _acceleration_figure(fl: _Flight) -> Path:
+    """Lateral and longitudinal acceleration (two panels, shared time axis)."""
+    tr = fl.result.trace
+    fig, (ax1, ax2) = figure((7.0, 6.0), 2, 1, sharex=True)
     ax1.plot(tr.t, tr.lateral_accel, color=FOLLOWER, lw=1.3)
     ax1.set_ylabel("lateral accel. (m/s²)")
-    _title(ax1, f"{prefix}: lateral and longitudinal acceleration", context)
+    headline(ax1, f"{fl.prefix}: lateral and longitudinal acceleration", fl.context)
     ax2.plot(tr.t, tr.longitudinal_accel, color="tab:purple", lw=1.3)
     ax2.set_ylabel("longitudinal accel. (m/s²)")
     ax2.set_xlabel("time t (s)")
     for ax in (ax1, ax2):
-        arrival_line(ax)
+        fl.arrival_line(ax)
     if ax1.get_legend_handles_labels()[0]:
         ax1.legend(fontsize=8)
-    paths.append(_save(fig, name("acceleration")))
+    return _save(fig, fl.path("acceleration"))
 
-    # Closing distance, log scale, with eps_p.
-    fig, ax = _figure()
+
+def _closing_distance_figure(fl: _Flight) -> Path:
+    """Closing distance, log scale, with eps_p."""
+    tr, eps = fl.result.trace, fl.plan.scenario.guidance.position_tolerance
+    fig, ax = figure()
     d = np.where(tr.closing_distance > 0.0, tr.closing_distance, np.nan)
     ax.semilogy(tr.t, d, color=FOLLOWER, lw=1.5, label="closing distance to the slot")
-    ax.axhline(
-        g.position_tolerance,
-        color=LIMIT,
-        ls="-.",
-        lw=1.2,
-        label=f"ε_p = {g.position_tolerance:g} m",
-    )
-    arrival_line(ax)
-    ax.set_xlabel("time t (s)")
-    ax.set_ylabel("closing distance (m)")
+    ax.axhline(eps, color=LIMIT, ls="-.", lw=1.2, label=f"ε_p = {eps:g} m")
+    fl.arrival_line(ax)
     ax.grid(True, which="minor", alpha=0.15)
-    _title(ax, f"{prefix}: closing distance", context)
-    ax.legend(fontsize=8)
-    paths.append(_save(fig, name("closing_distance")))
-
-    if result.model == "kinematic" and tr.extra:
-        paths.extend(_kinematic_figures(out_dir, plan, result, prefix, context, arrival_line))
-    return paths
+    return fl.done(fig, ax, "closing_distance", "time t (s)", "closing distance (m)",
+                   "closing distance")  # fmt: skip
 
 
-def _kinematic_figures(
-    out_dir: Path, plan: Plan, result: SimulationResult, prefix: str, context: str, arrival_line
-) -> list[Path]:
+def _kinematic_figures(fl: _Flight) -> list[Path]:
     """The paper's Case 2 figures: airspeed, ground speed and course, desired vs actual."""
-    tr, ex, f = result.trace, result.trace.extra, plan.scenario.follower
+    result, arrival_line = fl.result, fl.arrival_line
+    tr, ex, f = result.trace, result.trace.extra, fl.plan.scenario.follower
     paths: list[Path] = []
     specs = [
         (
@@ -518,7 +505,7 @@ def _kinematic_figures(
     for what, ylabel, desired, actual, l_des, l_act in specs:
         if desired is None or actual is None:
             continue
-        fig, ax = _figure()
+        fig, ax = figure()
         ax.plot(tr.t, desired, color=DESIRED, ls="--", lw=1.2, label=l_des)
         ax.plot(tr.t, actual, color=FOLLOWER, lw=1.5, label=l_act)
         if what == "airspeed":
@@ -530,35 +517,55 @@ def _kinematic_figures(
                 label=f"stall speed {f.stall_speed:g} m/s",
             )
         arrival_line(ax)
-        ax.set_xlabel("time t (s)")
-        ax.set_ylabel(ylabel)
-        _title(
-            ax,
-            f"{prefix}: {what.replace('groundspeed', 'ground speed')}, desired and actual",
-            context,
-        )
-        ax.legend(fontsize=8)
-        paths.append(_save(fig, out_dir / f"{prefix}_{what}.png"))
+        paths.append(fl.done(fig, ax, what, "time t (s)", ylabel,
+                             f"{what.replace('groundspeed', 'ground speed')}, desired and "
+                             "actual"))  # fmt: skip
 
     course_cmd = ex.get("course_cmd_deg")
     if course_cmd is not None:
         actual = tr.heading_deg
         # The command is an angle: show it on the same branch as the flown course.
         desired = actual + (np.asarray(course_cmd) - actual + 180.0) % 360.0 - 180.0
-        fig, ax = _figure()
+        fig, ax = figure()
         ax.plot(tr.t, desired, color=DESIRED, ls="--", lw=1.2, label="desired course χ_d")
         ax.plot(tr.t, actual, color=FOLLOWER, lw=1.5, label="actual course χ")
         ax.axhline(90.0, color=LEADER, ls=":", lw=1.0, label="leader course 90°")
         arrival_line(ax)
-        ax.set_xlabel("time t (s)")
-        ax.set_ylabel("course χ (deg, clockwise from +Y)")
-        _title(ax, f"{prefix}: course, desired and actual", context)
-        ax.legend(fontsize=8)
-        paths.append(_save(fig, out_dir / f"{prefix}_course.png"))
+        paths.append(fl.done(fig, ax, "course", "time t (s)", "course χ (deg, clockwise from +Y)",
+                             "course, desired and actual"))  # fmt: skip
     return paths
 
 
 # -------------------------------------------------------------------------- comparisons
+
+
+@dataclass(frozen=True)
+class _Runs:
+    """Several runs to overlay: the common plan, each run with its own plan and colour."""
+
+    out_dir: Path
+    plan: Plan
+    runs: list[tuple[str, Plan, SimulationResult]]
+    name: str
+
+    @property
+    def coloured(self) -> list[tuple[str, Plan, SimulationResult, str]]:
+        return [(t, p, r, RUN_COLOURS[i % len(RUN_COLOURS)])
+                for i, (t, p, r) in enumerate(self.runs)]  # fmt: skip
+
+    @property
+    def longest(self) -> SimulationResult | None:
+        return max((r for _, _, r in self.runs), key=lambda r: float(r.trace.t[-1]),
+                   default=None)  # fmt: skip
+
+    def path(self, what: str) -> Path:
+        return self.out_dir / f"{self.name}_{what}.png"
+
+
+def _run_label(text: str, result: SimulationResult) -> str:
+    if result.reached and result.engagement_time_actual is not None:
+        return f"{text} (arrived {result.engagement_time_actual:.2f} s)"
+    return f"{text} (slot not reached)"
 
 
 def write_comparison_figure(
@@ -574,127 +581,105 @@ def write_comparison_figure(
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    s = plan.scenario
-    colours = [RUN_COLOURS[i % len(RUN_COLOURS)] for i in range(len(runs))]
-    paths: list[Path] = []
+    rs = _Runs(out_dir, plan, runs, name)
+    return [*_comparison_trajectories(rs), _comparison_curvature(rs), *_comparison_series(rs)]
 
-    def label(text: str, result: SimulationResult) -> str:
-        if result.reached and result.engagement_time_actual is not None:
-            return f"{text} (arrived {result.engagement_time_actual:.2f} s)"
-        return f"{text} (slot not reached)"
 
-    # Trajectories: all followers, their planned paths, one leader, obstacles, track line.
-    longest = max((r for _, _, r in runs), key=lambda r: float(r.trace.t[-1]), default=None)
+def _overlay_trajectories(ax: Axes, rs: _Runs, zoom: bool) -> None:
+    """All followers, their planned paths, one leader, obstacles, track line."""
+    longest = rs.longest
+    if longest is not None:
+        ax.plot(longest.trace.leader_x, longest.trace.leader_y, color="black", lw=1.6,
+                label="leader")  # fmt: skip
+    for text, run_plan, result, c in rs.coloured:
+        tr = result.trace
+        run_label = _run_label(text, result)
+        if zoom and result.min_obstacle_clearance is not None:
+            run_label += f", {_clearance_text(result)}"
+        ax.plot(tr.x, tr.y, color=c, lw=1.7, label=run_label)
+        xs = np.linspace(0.0, float(max(np.max(tr.x), 1.0)), 1500)
+        ax.plot(xs, lateral(xs, result.k, run_plan.y_final), color=c, ls="--", lw=0.9,
+                alpha=0.8)  # fmt: skip
+        t_slot, _ = _slot_time(run_plan, result)
+        if t_slot is not None and result.reached:
+            ax.plot(*_slot(run_plan, t_slot), "*", color=c, ms=12, mec="black", mew=0.5,
+                    zorder=5)  # fmt: skip
+    ax.plot([], [], color="0.3", ls="--", lw=0.9, label="planned paths y(x) [1] (dashed)")
+    if not zoom:
+        ax.plot([], [], "*", color="0.6", ms=10, mec="black", mew=0.5, ls="none",
+                label="slot at arrival")  # fmt: skip
+    _track_line(ax, rs.plan.y_final)
+    _draw_obstacles(ax, rs.plan.scenario.obstacles)
+    ax.set_xlabel("X (m), along the leader's course")
+    ax.set_ylabel("Y (m), to the leader's left")
 
-    def trajectories(ax: Axes, zoom: bool) -> None:
-        if longest is not None:
-            ax.plot(
-                longest.trace.leader_x,
-                longest.trace.leader_y,
-                color="black",
-                lw=1.6,
-                label="leader",
-            )
-        for (text, run_plan, result), c in zip(runs, colours, strict=True):
-            tr = result.trace
-            run_label = label(text, result)
-            if zoom and result.min_obstacle_clearance is not None:
-                run_label += f", {_clearance_text(result)}"
-            ax.plot(tr.x, tr.y, color=c, lw=1.7, label=run_label)
-            xs = np.linspace(0.0, float(max(np.max(tr.x), 1.0)), 1500)
-            ax.plot(
-                xs, _path_y(xs, result.k, run_plan.y_final), color=c, ls="--", lw=0.9, alpha=0.8
-            )
-            t_slot, _ = _slot_time(run_plan, result)
-            if t_slot is not None and result.reached:
-                ax.plot(
-                    *_slot(run_plan, t_slot), "*", color=c, ms=12, mec="black", mew=0.5, zorder=5
-                )
-        ax.plot([], [], color="0.3", ls="--", lw=0.9, label="planned paths y(x) [1] (dashed)")
-        if not zoom:
-            ax.plot(
-                [],
-                [],
-                "*",
-                color="0.6",
-                ms=10,
-                mec="black",
-                mew=0.5,
-                ls="none",
-                label="slot at arrival",
-            )
-        _track_line(ax, plan.y_final)
-        _draw_obstacles(ax, s.obstacles)
-        ax.set_xlabel("X (m), along the leader's course")
-        ax.set_ylabel("Y (m), to the leader's left")
 
+def _comparison_trajectories(rs: _Runs) -> list[Path]:
+    s = rs.plan.scenario
     context = (
-        f"{len(runs)} runs; leader from ({s.leader_x0:g}, {s.leader_y0:g}) m "
+        f"{len(rs.runs)} runs; leader from ({s.leader_x0:g}, {s.leader_y0:g}) m "
         f"at {s.leader_speed:g} m/s"
     )
-    fig, ax = _figure((8.0, 5.0))
-    trajectories(ax, zoom=False)
-    _title(ax, f"{name}: trajectories", context)
+    fig, ax = figure((8.0, 5.0))
+    _overlay_trajectories(ax, rs, zoom=False)
+    headline(ax, f"{rs.name}: trajectories", context)
     ax.legend(fontsize=8, loc="best")
-    paths.append(_save(fig, out_dir / f"{name}_trajectories.png"))
+    paths = [_save(fig, rs.path("trajectories"))]
     if s.obstacles:
-        fig, ax = _figure((9.0, 6.5))
-        trajectories(ax, zoom=True)
-        _zoom_on_obstacles(ax, plan)
-        _title(ax, f"{name}: trajectories near the obstacles (axes not to scale)", context)
+        fig, ax = figure((9.0, 6.5))
+        _overlay_trajectories(ax, rs, zoom=True)
+        _zoom_on_obstacles(ax, rs.plan)
+        headline(ax, f"{rs.name}: trajectories near the obstacles (axes not to scale)", context)
         _legend_outside(ax, below=True)
-        paths.append(_save(fig, out_dir / f"{name}_obstacles.png"))
+        paths.append(_save(fig, rs.path("obstacles")))
+    return paths
 
-    # Curvature along the path.
-    fig, ax = _figure()
-    for (text, run_plan, result), c in zip(runs, colours, strict=True):
+
+def _comparison_curvature(rs: _Runs) -> Path:
+    """Curvature along the path: the planned C(x) [9] for ideal runs, else the flown one."""
+    fig, ax = figure()
+    for text, run_plan, result, c in rs.coloured:
         tr = result.trace
         if result.model == "ideal":
             xs = np.linspace(0.0, float(max(np.max(tr.x), 1.0)), 2000)
-            ax.plot(
-                xs, _path_curvature(xs, result.k, run_plan.y_final), color=c, lw=1.4, label=text
-            )
+            ax.plot(xs, curvature(xs, result.k, run_plan.y_final), color=c, lw=1.4, label=text)
         else:
             ax.plot(tr.x, tr.curvature, color=c, lw=1.2, label=text)
-    c_lim = 1.0 / s.follower.min_turn_radius
+    c_lim = 1.0 / rs.plan.scenario.follower.min_turn_radius
     ax.axhline(c_lim, color=LIMIT, ls="-.", lw=1.2, label=f"1/R_min = {c_lim:.4f} 1/m")
     _curvature_scale(ax, c_lim)
-    ax.set_xlabel("X (m)")
-    ax.set_ylabel("curvature (1/m), log scale")
-    _title(ax, f"{name}: curvature along the path")
-    ax.legend(fontsize=8)
-    paths.append(_save(fig, out_dir / f"{name}_curvature.png"))
+    return finish(fig, ax, rs.path("curvature"), xlabel="X (m)",
+                  ylabel="curvature (1/m), log scale",
+                  suptitle=f"{rs.name}: curvature along the path")  # fmt: skip
 
-    # Speed, heading and turn rate vs time.
-    series = [
-        ("speed", "follower ground speed (m/s)", lambda tr: tr.speed),
-        ("heading", "follower heading ψ (deg, clockwise from +Y)", lambda tr: tr.heading_deg),
-        ("turn_rate", "follower turn rate (deg/s)", lambda tr: tr.turn_rate_deg_s),
-    ]
-    for what, ylabel, get in series:
-        fig, ax = _figure()
-        for (text, _run_plan, result), c in zip(runs, colours, strict=True):
+
+_SERIES = (
+    ("speed", "follower ground speed (m/s)", lambda tr: tr.speed),
+    ("heading", "follower heading ψ (deg, clockwise from +Y)", lambda tr: tr.heading_deg),
+    ("turn_rate", "follower turn rate (deg/s)", lambda tr: tr.turn_rate_deg_s),
+)
+
+
+def _comparison_series(rs: _Runs) -> list[Path]:
+    """Speed, heading and turn rate vs time (dotted: each run's arrival)."""
+    paths: list[Path] = []
+    longest = rs.longest
+    for what, ylabel, get in _SERIES:
+        fig, ax = figure()
+        for text, _run_plan, result, c in rs.coloured:
             tr = result.trace
-            ax.plot(tr.t, get(tr), color=c, lw=1.4, label=label(text, result))
+            ax.plot(tr.t, get(tr), color=c, lw=1.4, label=_run_label(text, result))
             if result.reached and result.engagement_time_actual is not None:
                 ax.axvline(result.engagement_time_actual, color=c, ls=":", lw=1.0)
         if what == "speed" and longest is not None:
             t = longest.trace.t
-            ax.plot(
-                t,
-                np.broadcast_to(plan.leader.velocity(t), t.shape),
-                color="black",
-                ls="--",
-                lw=1.0,
-                label="leader speed",
-            )
+            ax.plot(t, np.broadcast_to(rs.plan.leader.velocity(t), t.shape), color="black",
+                    ls="--", lw=1.0, label="leader speed")  # fmt: skip
         if what == "heading":
             ax.axhline(90.0, color="black", ls="--", lw=1.0, label="leader heading 90°")
-        ax.set_xlabel("time t (s)")
-        ax.set_ylabel(ylabel)
-        _title(ax, f"{name}: {what.replace('_', ' ')} (dotted: arrival)")
-        ax.legend(fontsize=8)
-        paths.append(_save(fig, out_dir / f"{name}_{what}.png"))
+        title = f"{rs.name}: {what.replace('_', ' ')} (dotted: arrival)"
+        paths.append(finish(fig, ax, rs.path(what), xlabel="time t (s)", ylabel=ylabel,
+                            suptitle=title))  # fmt: skip
     return paths
 
 
@@ -717,7 +702,7 @@ def write_limiting_paths_figure(out_dir: Path, plan: Plan, name: str) -> Path:
     x_end = max([o.x + o.radius for o in obstacles] + [100.0]) * 1.3
     xs = np.linspace(0.0, x_end, 1200)
 
-    fig, ax = _figure((10.5, 5.0))
+    fig, ax = figure((10.5, 5.0))
     colours = [RUN_COLOURS[i % len(RUN_COLOURS)] for i in range(len(obstacles))]
     tag = (lambda i: f"O{i + 1}") if len(obstacles) > 1 else (lambda i: "obstacle")
     notes: list[str] = []
@@ -733,7 +718,7 @@ def write_limiting_paths_figure(out_dir: Path, plan: Plan, name: str) -> Path:
                 continue
             ax.plot(
                 xs,
-                _path_y(xs, k, plan.y_final),
+                lateral(xs, k, plan.y_final),
                 color=c,
                 lw=1.6,
                 label=f"{tag(i)} {side} = {k:.2f} m (square)",
@@ -743,7 +728,7 @@ def write_limiting_paths_figure(out_dir: Path, plan: Plan, name: str) -> Path:
                 if k is not None:
                     ax.plot(
                         xs,
-                        _path_y(xs, k, plan.y_final),
+                        lateral(xs, k, plan.y_final),
                         color=c,
                         ls="--",
                         lw=1.1,
@@ -752,7 +737,7 @@ def write_limiting_paths_figure(out_dir: Path, plan: Plan, name: str) -> Path:
     if plan.k is not None and plan.feasible:
         ax.plot(
             xs,
-            _path_y(xs, plan.k, plan.y_final),
+            lateral(xs, plan.k, plan.y_final),
             color="black",
             ls=":",
             lw=1.4,
@@ -772,7 +757,7 @@ def write_limiting_paths_figure(out_dir: Path, plan: Plan, name: str) -> Path:
     ax.set_ylabel("Y (m), to the leader's left")
     t_sq = plan.feasible_engagement_time_square.describe(" s")
     t_ex = plan.feasible_engagement_time_exact.describe(" s")
-    _title(
+    headline(
         ax,
         f"{name}: limiting paths per obstacle [52] (axes not to scale)",
         f"achievable t_f ({s.guidance.obstacle_test} test): "
@@ -810,7 +795,7 @@ def write_sweep_figure(
         raise ValueError(f"k_values ({k.size}) and error_pct ({e.size}) differ in length")
     order = np.argsort(k)
     k, e = k[order], e[order]
-    fig, ax = _figure()
+    fig, ax = figure()
     ax.plot(k, e, "o-", color=FOLLOWER, lw=1.4, ms=4, label="e_t = 100 (t_f,actual − t_f)/t_f")
     ax.axhline(0.0, color="0.3", lw=0.8)
     _mark_undefined(ax, k, np.isnan(e), "slot not reached")
@@ -820,7 +805,7 @@ def write_sweep_figure(
     context = f"{reached.size} of {e.size} runs reached the slot" + (
         f"; |e_t| ≤ {np.max(np.abs(reached)):.3g} %" if reached.size else ""
     )
-    _title(ax, f"{name}: engagement-time error vs k", context)
+    headline(ax, f"{name}: engagement-time error vs k", context)
     ax.legend(fontsize=8)
     return _save(fig, out_dir / f"{name}_sweep.png")
 
@@ -865,6 +850,25 @@ def _curve(
     _mark_undefined(ax, xa, np.isnan(ya) & ~np.isnan(xa), undefined_label, where=0.96)
 
 
+# (x key, y key, colour, label, gap label, x label, y label, panel title) of each panel
+_FIG7 = (
+    ("r", "x_l0_max", "tab:blue", "x_l0,max (Algorithm 2)", "no feasible x_l0",
+     "speed-advantage factor r", "x_l0,max (m)",
+     "(a) largest leader initial position x_l0,max vs r"),
+    ("r", "follower_max_speed", FOLLOWER, "follower maximum speed", "undefined",
+     "speed-advantage factor r", "follower maximum speed (m/s)",
+     "(b) follower maximum speed vs r"),
+)  # fmt: skip
+_FIG8 = (
+    ("r", "x_l0_min_vs_r", "tab:blue", "x_l0,min (stall bound [38])", "no feasible x_l0",
+     "speed-advantage factor r", "x_l0,min (m)",
+     "(a) smallest leader initial position x_l0,min vs r"),
+    ("v_stall", "x_l0_min_vs_v_stall", "tab:purple", "x_l0,min (stall bound [38])",
+     "no feasible x_l0", "stall speed v_stall (m/s)", "x_l0,min (m)",
+     "(b) x_l0,min vs stall speed"),
+)  # fmt: skip
+
+
 def write_feasibility_figures(out_dir: Path, curves: dict) -> list[Path]:
     """The paper's Figures 7 and 8 (feasible leader initial positions [34]-[38]).
 
@@ -874,64 +878,25 @@ def write_feasibility_figures(out_dir: Path, curves: dict) -> list[Path]:
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    params = dict(curves.get("params") or {})
-    ptext = _params_text(params)
-    r = curves.get("r", [])
+    ptext = _params_text(dict(curves.get("params") or {}))
     paths: list[Path] = []
-
-    fig, (a, b) = _figure(WIDE, 1, 2)
-    _curve(
-        a, r, curves.get("x_l0_max", []), "tab:blue", "x_l0,max (Algorithm 2)", "no feasible x_l0"
-    )
-    a.set_xlabel("speed-advantage factor r")
-    a.set_ylabel("x_l0,max (m)")
-    a.set_title("(a) largest leader initial position x_l0,max vs r", fontsize=10)
-    a.legend(fontsize=8)
-    _curve(
-        b, r, curves.get("follower_max_speed", []), FOLLOWER, "follower maximum speed", "undefined"
-    )
-    b.set_xlabel("speed-advantage factor r")
-    b.set_ylabel("follower maximum speed (m/s)")
-    b.set_title("(b) follower maximum speed vs r", fontsize=10)
-    b.legend(fontsize=8)
-    fig.suptitle(
-        "Fig. 7: feasible leader initial positions, upper bound (Algorithm 2)"
-        + (f"\n{ptext}" if ptext else ""),
-        fontsize=10.5,
-    )
-    paths.append(_save(fig, out_dir / "fig7_leader_x0_max.png"))
-
-    fig, (a, b) = _figure(WIDE, 1, 2)
-    _curve(
-        a,
-        r,
-        curves.get("x_l0_min_vs_r", []),
-        "tab:blue",
-        "x_l0,min (stall bound [38])",
-        "no feasible x_l0",
-    )
-    a.set_xlabel("speed-advantage factor r")
-    a.set_ylabel("x_l0,min (m)")
-    a.set_title("(a) smallest leader initial position x_l0,min vs r", fontsize=10)
-    a.legend(fontsize=8)
-    _curve(
-        b,
-        curves.get("v_stall", []),
-        curves.get("x_l0_min_vs_v_stall", []),
-        "tab:purple",
-        "x_l0,min (stall bound [38])",
-        "no feasible x_l0",
-    )
-    b.set_xlabel("stall speed v_stall (m/s)")
-    b.set_ylabel("x_l0,min (m)")
-    b.set_title("(b) x_l0,min vs stall speed", fontsize=10)
-    b.legend(fontsize=8)
-    fig.suptitle(
-        "Fig. 8: feasible leader initial positions, lower bound (stall [35]-[38])"
-        + (f"\n{ptext}" if ptext else ""),
-        fontsize=10.5,
-    )
-    paths.append(_save(fig, out_dir / "fig8_leader_x0_min.png"))
+    for panels, title, name in (
+        (_FIG7, "Fig. 7: feasible leader initial positions, upper bound (Algorithm 2)",
+         "fig7_leader_x0_max.png"),
+        (_FIG8, "Fig. 8: feasible leader initial positions, lower bound (stall [35]-[38])",
+         "fig8_leader_x0_min.png"),
+    ):  # fmt: skip
+        fig, axes = figure(WIDE, 1, 2)
+        for ax, (xk, yk, colour, label, gap, xlabel, ylabel, panel) in zip(
+            axes, panels, strict=True
+        ):
+            _curve(ax, curves.get(xk, []), curves.get(yk, []), colour, label, gap)
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel(ylabel)
+            ax.set_title(panel, fontsize=10)
+            ax.legend(fontsize=8)
+        fig.suptitle(title + (f"\n{ptext}" if ptext else ""), fontsize=10.5)
+        paths.append(_save(fig, out_dir / name))
     return paths
 
 
@@ -942,85 +907,64 @@ def write_service_figures(out_dir: Path, plan, frame, rows: Sequence, prefix: st
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     a = np.array([[getattr(r, f) for f in r.__dataclass_fields__] for r in rows])
-    names = list(rows[0].__dataclass_fields__)
-    col = {n: a[:, i] for i, n in enumerate(names)}
-    t0 = col["time"][0]
-    t = col["time"] - t0
+    col = {n: a[:, i] for i, n in enumerate(rows[0].__dataclass_fields__)}
+    t = col["time"] - col["time"][0]
+    s = plan.scenario
+    since = "time since engagement (s)"
+
+    def done(fig: Figure, ax: Axes, what: str, xlabel: str, ylabel: str, title: str) -> Path:
+        return finish(fig, ax, out_dir / f"{prefix}_{what}.png", xlabel=xlabel, ylabel=ylabel,
+                      title=f"{prefix}: {title}")  # fmt: skip
+
+    files = [_service_tracks(plan, frame, col, t, done)]
+
+    fig, ax = figure()
+    ax.semilogy(t, np.maximum(col["closing_distance"], 1e-4), color="tab:purple")
+    ax.axhline(s.guidance.position_tolerance, color="0.4", ls="--", lw=1, label="eps_p")
+    if plan.engagement_time:
+        ax.axvline(plan.engagement_time, color="k", ls=":", lw=1, label="planned t_f")
+    files.append(done(fig, ax, "closing_distance", since, "closing distance (m)",
+                      "closing distance to the slot"))  # fmt: skip
+
+    fig, ax = figure()
+    ax.plot(t, col["follower_speed"], color="tab:red", label="follower ground speed")
+    ax.plot(t, col["ground_speed"], color="tab:red", ls="--", lw=1, label="commanded [46]")
+    ax.plot(t, col["airspeed"], color="tab:orange", ls=":", lw=1, label="airspeed [47]-[48]")
+    ax.plot(t, col["leader_speed"], color="tab:blue", label="leader")
+    files.append(done(fig, ax, "speeds", since, "speed (m/s)", "speeds"))
+
+    fig, ax = figure()
+    ax.plot(t, col["follower_course_deg"], color="tab:red", label="follower course")
+    ax.plot(t, col["course_deg"], color="k", ls="--", lw=1, label="commanded course")
+    files.append(done(fig, ax, "course", since, "course over ground (deg from North)",
+                      "course"))  # fmt: skip
+
+    fig, ax = figure()
+    for axis in ("v_north", "v_east", "v_down"):
+        ax.plot(t, col[axis], label=axis)
+    files.append(done(fig, ax, "setpoints", since, "velocity setpoint (m/s)",
+                      "setpoints sent (NED)"))  # fmt: skip
+    return files
+
+
+def _service_tracks(plan, frame, col: dict[str, np.ndarray], t: np.ndarray, done) -> Path:
+    """Both tracks in the engagement frame, the track line, the planned path [1], the slot."""
+    s = plan.scenario
     fx, fy = frame.to_frame(col["follower_north"], col["follower_east"])
     lx, ly = frame.to_frame(col["leader_north"], col["leader_east"])
-    s = plan.scenario
-    files: list[Path] = []
-
-    fig, ax = _figure()
+    fig, ax = figure()
     ax.plot(lx, ly, color="tab:blue", label="leader")
     ax.plot(fx, fy, color="tab:red", label="follower")
     ax.axhline(plan.y_final, color="0.4", ls="--", lw=1, label="track line")
     if plan.k is not None:
         xs = np.linspace(0.0, max(float(np.max(fx)), 1.0), 400)
-        ax.plot(
-            xs,
-            plan.y_final * (1 - np.exp(-xs / plan.k)),
-            color="k",
-            ls=":",
-            lw=1,
-            label="planned path [1]",
-        )
+        ax.plot(xs, lateral(xs, plan.k, plan.y_final), color="k", ls=":", lw=1,
+                label="planned path [1]")  # fmt: skip
     i_tf = int(np.searchsorted(t, plan.engagement_time or 0.0))
     if i_tf < len(t):
-        ax.plot(
-            [lx[i_tf] - s.forward_clearance],
-            [plan.y_final],
-            "ks",
-            mfc="none",
-            ms=9,
-            label="slot at planned t_f",
-        )
+        ax.plot([lx[i_tf] - s.forward_clearance], [plan.y_final], "ks", mfc="none", ms=9,
+                label="slot at planned t_f")  # fmt: skip
     if s.obstacles:
         _draw_obstacles(ax, s.obstacles)
-    ax.set_xlabel("x (m, along the leader's course)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(f"{prefix}: tracks in the engagement frame (axes not to scale)")
-    ax.legend(fontsize=8)
-    files.append(_save(fig, out_dir / f"{prefix}_tracks.png"))
-
-    fig, ax = _figure()
-    ax.semilogy(t, np.maximum(col["closing_distance"], 1e-4), color="tab:purple")
-    ax.axhline(s.guidance.position_tolerance, color="0.4", ls="--", lw=1, label="eps_p")
-    if plan.engagement_time:
-        ax.axvline(plan.engagement_time, color="k", ls=":", lw=1, label="planned t_f")
-    ax.set_xlabel("time since engagement (s)")
-    ax.set_ylabel("closing distance (m)")
-    ax.set_title(f"{prefix}: closing distance to the slot")
-    ax.legend(fontsize=8)
-    files.append(_save(fig, out_dir / f"{prefix}_closing_distance.png"))
-
-    fig, ax = _figure()
-    ax.plot(t, col["follower_speed"], color="tab:red", label="follower ground speed")
-    ax.plot(t, col["ground_speed"], color="tab:red", ls="--", lw=1, label="commanded [46]")
-    ax.plot(t, col["airspeed"], color="tab:orange", ls=":", lw=1, label="airspeed [47]-[48]")
-    ax.plot(t, col["leader_speed"], color="tab:blue", label="leader")
-    ax.set_xlabel("time since engagement (s)")
-    ax.set_ylabel("speed (m/s)")
-    ax.set_title(f"{prefix}: speeds")
-    ax.legend(fontsize=8)
-    files.append(_save(fig, out_dir / f"{prefix}_speeds.png"))
-
-    fig, ax = _figure()
-    ax.plot(t, col["follower_course_deg"], color="tab:red", label="follower course")
-    ax.plot(t, col["course_deg"], color="k", ls="--", lw=1, label="commanded course")
-    ax.set_xlabel("time since engagement (s)")
-    ax.set_ylabel("course over ground (deg from North)")
-    ax.set_title(f"{prefix}: course")
-    ax.legend(fontsize=8)
-    files.append(_save(fig, out_dir / f"{prefix}_course.png"))
-
-    fig, ax = _figure()
-    ax.plot(t, col["v_north"], label="v_north")
-    ax.plot(t, col["v_east"], label="v_east")
-    ax.plot(t, col["v_down"], label="v_down")
-    ax.set_xlabel("time since engagement (s)")
-    ax.set_ylabel("velocity setpoint (m/s)")
-    ax.set_title(f"{prefix}: setpoints sent (NED)")
-    ax.legend(fontsize=8)
-    files.append(_save(fig, out_dir / f"{prefix}_setpoints.png"))
-    return files
+    return done(fig, ax, "tracks", "x (m, along the leader's course)", "y (m)",
+                "tracks in the engagement frame (axes not to scale)")  # fmt: skip

@@ -119,15 +119,15 @@ def test_cli_exit_1_when_endpoint_cannot_open(tmp_path):
 
 
 def test_benchmark_smoke():
-    sys.path.insert(0, str(ROOT / "tests" / "benchmarks"))
-    try:
-        import bench_stub
-    finally:
-        sys.path.pop(0)
-    r = bench_stub.bench(duration=60.0, speedup=20.0, vehicles=2)
-    # The figures (3.0 s wall, RTF 20) are the benchmark's to report, not a test's to assert
-    # (a shared CI machine makes timings flaky): here only that it ran, paced, to the end.
-    assert r["wall_s"] > 0.0 and r["rtf"] > 1.0
+    """bench_stub.py --quick runs and prints its table; timings are the benchmark's business
+    (issue 10: a test only bounds a hang)."""
+    r = subprocess.run([sys.executable, str(ROOT / "tests" / "benchmarks" / "bench_stub.py"),
+                        "--quick"], capture_output=True, text=True, timeout=180, cwd=ROOT)
+    assert r.returncode == 0, r.stdout + r.stderr
+    for row in ("paced 20x, 2 vehicles", "unpaced, 2 vehicles, fixed_wing",
+                "unpaced, 5 vehicles, fixed_wing", "unpaced, 5 vehicles, multirotor"):
+        assert row in r.stdout, r.stdout
+    assert "CPUs" in r.stdout and "RTF" in r.stdout
 
 
 def test_readme_reference_is_generated():
