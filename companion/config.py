@@ -132,7 +132,7 @@ KEYS: tuple[Key, ...] = (
     _k("followers", "x0", "float?", None, "m", "offline (plan/simulate): the follower's start along the leader's course, in the frame of [scenario]; default 0 for the first, required for the others", -1e6, 1e6),
     _k("followers", "y0", "float?", None, "m", "offline (plan/simulate): the follower's start to the left of the leader's course, frame of [scenario]; default 0 for the first, required for the others", -1e6, 1e6),
     # [leader]: offline leader motion (guidance.md section 12); sitl_stub's keys and meanings
-    _k("leader", "turns", "turns", (), "-", "offline (simulate): scripted leader turns; at `time` s the course changes by `course_change_deg` (positive: right), ramped at turn_rate_deg_s", allowed="a list of {time = S, course_change_deg = DEG} tables"),
+    _k("leader", "turns", "turns", [], "-", "offline (simulate): scripted leader turns; at `time` s the course changes by `course_change_deg` (positive: right), ramped at turn_rate_deg_s", allowed="a list of {time = S, course_change_deg = DEG} tables"),
     _k("leader", "turn_rate_deg_s", "float?", None, "deg/s", "offline: the leader's turn rate; default: 0.8 V / 25 m, the stub's", 0.1, 180.0),
     # [wind]
     _k("wind", "north", "float", 0.0, "m/s", "wind toward the north (air-mass velocity)", -100.0, 100.0),
