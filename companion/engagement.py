@@ -30,11 +30,19 @@ from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import NamedTuple
 
-from .estimator import Fix, LineEstimate, LineFit
+from .estimator import Fix, LineEstimate, LineFit, TurnFit
 from .guidance.frame import EngagementFrame
-from .guidance.law import TrackPath, airspeed_for_ground_velocity, reanchored_k, track_command
+from .guidance.law import (
+    TrackPath,
+    airspeed_for_ground_velocity,
+    pursuit_corrected_k,
+    reanchored_k,
+    track_command,
+)
+from .guidance.obstacles import Obstacle, reanchored_allowed
 from .guidance.plan import Plan, make_plan
 from .guidance.scenario import Scenario
+from .guidance.slot import rotating_slot, slot_limits, station_keeping_velocity
 from .guidance.turn_in import MIN_TURN_DEG, TurnIn, predict_turn, wrap
 
 
@@ -45,6 +53,11 @@ def earliest_after(times, t: float) -> float | None:
         return min(after)
     best = times.nearest(t)
     return None if math.isnan(best) else best
+
+
+def _has_after(plan: Plan, t: float) -> bool:
+    """Whether the plan's achievable set holds an instant at or after t."""
+    return any(hi >= t for _, hi in plan.feasible_engagement_time.intervals)
 
 
 def _geometry(plan: Plan) -> dict:
@@ -95,6 +108,11 @@ MAX_RANGE = 1.0e6  # m from the local origin
 MAX_TELEMETRY_TIME = 1.0e7  # s
 MAX_WIND = 60.0  # m/s; ArduPilot's EKF wind states are limited well below this
 JUMP_SLACK = 5.0  # m: GPS glitches and quantisation between two fixes
+# When a manoeuvre makes the arrival instant unachievable, aim this much after the earliest
+# achievable one (a path at its limits is not flown to the second by an airframe with lag).
+SLIP_MARGIN_S = 1.0  # s
+SLIP_MARGIN = 0.01  # of the time left
+SETTLING_REPLANS = 3  # re-plans, one fit window apart, once a leader manoeuvre has ended
 
 
 @dataclass(frozen=True)
@@ -267,6 +285,20 @@ class _Engaged:
     min_clearance: float = math.inf
     last_course: tuple[float, float] | None = None  # (time, rad)
     last_distance: tuple[float, float] | None = None  # (time, closing distance)
+    slip: float = 0.0  # s the arrival moved past the instant asked for (re-plans)
+    replans: int = 0  # plans made after the start (turn-in end, leader manoeuvres)
+    last_manoeuvre: float = -math.inf  # when the manoeuvre test last fired
+    manoeuvring: bool = False  # re-planned on a manoeuvre, not yet on its final course
+    settling: int = 0  # re-plans made since the manoeuvre ended
+    limits_noted: bool = False
+    on_slot: bool = False  # station keeping on the rotating slot (the leader manoeuvred)
+    k_ratio: float | None = None  # last tick's pursuit-corrected k' / k' (a warm start)
+    slot_n: int = 0  # station keeping on the rotating slot: samples, sum of squares, max
+    slot_sq: float = 0.0
+    slot_max: float = 0.0
+    slot_limit: str | None = None  # the first limit the slot's own motion broke
+    slot_limited_max: float = 0.0  # the largest slot error while a limit was broken
+    notices: list = field(default_factory=list)  # to emit with the next setpoint
 
 
 @dataclass
@@ -278,7 +310,7 @@ class Engagement:
 
     def __post_init__(self) -> None:
         self.state = State.WAITING
-        self.leader = LineFit(window=2.0)
+        self.leader = TurnFit(window=2.0)  # a line while straight, an arc on a turn (section 12)
         # Arrival is judged on the follower's fitted track: GLOBAL_POSITION_INT is quantised to
         # 1e-7 deg (~1 cm), and the first dip of a noisy distance under eps_p comes early.
         self.follower_fit = LineFit(window=3.0)
@@ -301,6 +333,9 @@ class Engagement:
         self._lag_warned = False
         self._lag_since: float | None = None
         self.start_notes: list[str] = []
+        # Obstacles are given in the engagement frame at the start (guidance.md section 1);
+        # every later frame (after the turn-in, after a leader manoeuvre) sees them moved.
+        self._obstacle_frame: EngagementFrame | None = None
 
     # ------------------------------------------------------------------ entry point
 
@@ -436,6 +471,10 @@ class Engagement:
         old, self.state = self.state, new
         return [Transition(time, old, new, reason)]
 
+    @property
+    def _slot_rotates(self) -> bool:
+        return self.scenario.guidance.slot_frame == "leader"
+
     def _leader_age(self, now: float) -> float:
         latest = self.leader.latest
         return math.inf if latest is None else now - latest.time
@@ -462,9 +501,17 @@ class Engagement:
             leader_accel=0.0,
             leader_course_deg=math.degrees(est.course),
         )
+        if self._obstacle_frame is not None and s.obstacles:
+            s = replace(s, obstacles=tuple(self._moved(o, frame) for o in s.obstacles))
         if engagement_time is not None:
             s = replace(s, engagement_time=engagement_time)
         return s, frame, est
+
+    def _moved(self, o: Obstacle, frame: EngagementFrame) -> Obstacle:
+        """An obstacle of the start's frame in `frame`."""
+        north, east = self._obstacle_frame.to_local(o.x, o.y)
+        x, y = frame.to_frame(north, east)
+        return Obstacle(x, y, o.radius)
 
     def _plan_with_turn(self, now: float):
         """Plan on what the follower is doing: from its measured course and speed, with the
@@ -476,6 +523,7 @@ class Engagement:
         if made is None:
             return None
         s, frame, _ = made
+        self._obstacle_frame = frame
         plan = make_plan(s)
         f = self.follower
         speed = math.hypot(f.v_north, f.v_east)
@@ -585,28 +633,91 @@ class Engagement:
 
     def _end_turn(self, eng: _Engaged, now: float) -> list[Output]:
         """The turn is flown: plan again from where the follower really is (the autopilot's
-        turn is no perfect arc, and the wind drifts it) for the time left to the same arrival
-        instant. If that instant is no longer achievable, fly the nearest achievable one."""
+        turn is no perfect arc, and the wind drifts it)."""
         eng.turn = None
+        return self._replan(eng, now, "after the turn-in", manoeuvre=False)
+
+    def _manoeuvre(self, eng: _Engaged, est: LineEstimate) -> str | None:
+        """The manoeuvre test of guidance.md section 12: the leader's course or speed changed
+        by more than manoeuvre_course_deg / manoeuvre_speed since the last plan."""
+        g = self.scenario.guidance
+        s = eng.plan.scenario
+        d_course = math.degrees(wrap(est.course - math.radians(s.leader_course_deg)))
+        d_speed = est.speed - s.leader_speed
+        if abs(d_course) > g.manoeuvre_course_deg or abs(d_speed) > g.manoeuvre_speed:
+            return f"leader manoeuvre (course {d_course:+.1f} deg, speed {d_speed:+.2f} m/s)"
+        return None
+
+    def _replan(
+        self, eng: _Engaged, now: float, why: str, manoeuvre: bool = True
+    ) -> list[Output]:
+        """Plan again for the time left to the same ABSOLUTE arrival instant t0 + t_f: a new
+        frame with its origin at the follower and X along the leader's current course (the
+        instantaneous track line of guidance.md section 12; the path is re-anchored where the
+        follower is, section 10), k by Algorithm 1 with every limit and obstacle re-checked.
+        If that instant is no longer achievable, fly the earliest achievable one after it and
+        say by how much the arrival slips (kept in the summary's arrival_slip_s)."""
         left = eng.t0 + eng.engagement_time - now
         made = self._scenario_now(now, engagement_time=left)
         if made is None:
             return []
         s, frame, _ = made
+        if manoeuvre and s.guidance.k is not None:
+            # A fixed k fixed the instant at the start; after a manoeuvre the instant fixes k.
+            s = replace(s, guidance=replace(s.guidance, k=None))
         plan = make_plan(s)
         out: list[Output] = []
+        if abs(plan.y_final) <= s.guidance.position_tolerance:
+            # The new track line passes through the follower: the path is the X axis and only
+            # the speed profile acts, which sets its own time (guidance.md section 1). Fly it in
+            # the new frame toward the same instant; the next re-plan has a path again.
+            eng.plan, eng.frame, eng.path_start = plan, frame, now
+            eng.path = TrackPath(1e12, plan.y_final)
+            eng.replans += 1
+            return out
+        if not plan.feasible and manoeuvre and not _has_after(plan, left):
+            # Mid-flight the speed bounds of the start ([35]-[38], v_max) can fail for every
+            # k that is not early (on the inside of a turn the rotating slot drops back past
+            # the follower, and [19] asks for less than stall speed). The law clamps its speed
+            # to the limits anyway: plan without them rather than arrive early or keep a stale
+            # frame; the turn-radius, heading and obstacle limits stay checked.
+            loose = replace(s, follower=replace(s.follower, stall_speed=0.0, max_speed=MAX_SPEED))
+            relaxed = make_plan(loose)
+            if relaxed.feasible or _has_after(relaxed, left):
+                s, plan = loose, relaxed
+                if not eng.limits_noted:
+                    eng.limits_noted = True
+                    out.append(
+                        Notice(now, "warning", f"{why}: the follower's speed limits bind "
+                               "for now; flying the limited law toward the same instant")
+                    )
         if not plan.feasible:
             fallback = earliest_after(plan.feasible_engagement_time, left)
             if fallback is None:
-                return out  # keep the plan made at the start
+                return out  # keep the plan there is
+            if manoeuvre and fallback > left:
+                # The earliest achievable instant is a path at its limits (k at a bound), which
+                # an airframe with lag does not fly to the second: aim a little after it.
+                later = fallback + max(SLIP_MARGIN_S, SLIP_MARGIN * fallback)
+                if plan.feasible_engagement_time.contains(later):
+                    fallback = later
             plan = make_plan(replace(s, engagement_time=fallback))
             if not plan.feasible:
                 return out
             slip = fallback - left
             eng.engagement_time += slip
-            out.append(Notice(now, "warning", f"after the turn-in, arrival moves {slip:+.2f} s"))
+            eng.slip += slip
+            out.append(
+                Notice(
+                    now,
+                    "warning",
+                    f"{why}, arrival moves {slip:+.2f} s (now due "
+                    f"{eng.engagement_time:.2f} s after the start)",
+                )
+            )
         eng.plan, eng.frame, eng.path_start = plan, frame, now
         eng.path = TrackPath(plan.k if plan.k is not None else 1e12, plan.y_final)
+        eng.replans += 1
         return out
 
     def _refuse(self, now: float, plan: Plan) -> list[Output]:
@@ -700,9 +811,31 @@ class Engagement:
         out: list[Output] = []
         if eng.turn is not None and now >= eng.path_start:
             out += self._end_turn(eng, now)
+        elif eng.turn is None and eng.arrival is None and self._slot_rotates:
+            why = self._manoeuvre(eng, est)
+            if why is not None:
+                if not eng.manoeuvring:
+                    out.append(Notice(now, "info", f"{why}: re-planning along its course"))
+                eng.manoeuvring = True
+                eng.last_manoeuvre = now
+                out += self._replan(eng, now, why)
+            elif (
+                eng.manoeuvring
+                and est.course_rate == 0.0
+                and now - eng.last_manoeuvre >= self.leader.window
+            ):
+                # The manoeuvre is over (straight again): plan on its final course and speed,
+                # which the last re-plan missed by up to the manoeuvre thresholds; and again a
+                # window later, when the line fit's window holds no arc any more. A course
+                # 0.006 deg off moves the track line 5 cm over 500 m.
+                eng.last_manoeuvre = now
+                eng.settling += 1
+                if eng.settling >= SETTLING_REPLANS:
+                    eng.manoeuvring, eng.settling = False, 0
+                out += self._replan(eng, now, "after the leader's manoeuvre")
         s = eng.plan.scenario
         g = s.guidance
-        fl = s.follower
+        fl = self.scenario.follower  # the true limits (a re-plan may have relaxed its own)
         frame = eng.frame
         x, y = frame.to_frame(f.north, f.east)
         x_l, _ = frame.to_frame(est.north, est.east)
@@ -713,6 +846,7 @@ class Engagement:
         path = eng.path
         if (
             g.replan
+            and g.k is None  # a k given by the operator is flown as given (sweeps of k)
             and eng.turn is None
             and eng.arrival is None
             and now < t_plan
@@ -720,7 +854,21 @@ class Engagement:
         ):
             x_slot_tf = x_d + v_l * (t_plan - now)
             k = reanchored_k(x_slot_tf, x, y, y_f, g.position_tolerance)
-            path = TrackPath(k, y_f, x, y)
+            # The course hold lags its command by 1 / b_psi (heading_gain, the autopilot's
+            # bandwidth as the kinematic model has it): v tau of chord lag.
+            lag = math.hypot(f.v_north, f.v_east) / g.heading_gain
+            guess = k * eng.k_ratio if eng.k_ratio is not None else None
+            k_needed = k
+            k = pursuit_corrected_k(k, g.lead_distance, lag, guess)
+            eng.k_ratio = k / k_needed if math.isfinite(k) and k_needed > 0.0 else None
+            # The re-anchored path is a new path: checked against every obstacle before it is
+            # flown ([52] on the shifted exponential), else the nearest k that is clear, else
+            # the planned path (checked when it was planned).
+            k = reanchored_allowed(
+                k, s.obstacles, x, y, y_f, exact=g.obstacle_test == "exact"
+            )
+            if k is not None:
+                path = TrackPath(k, y_f, x, y)
         cmd = track_command(
             path,
             x,
@@ -752,6 +900,17 @@ class Engagement:
         if smooth is not None:
             xs, ys = frame.to_frame(smooth.north, smooth.east)
             distance = math.hypot(x_d - xs, y_f - ys)
+        if self.state is State.IN_FORMATION and self._slot_rotates and not eng.on_slot:
+            # A straight leader: the track line of the last plan is the slot's line, and the
+            # same law keeps station as before. Once the leader manoeuvres, that line is stale.
+            eng.on_slot = est.course_rate != 0.0 or self._manoeuvre(eng, est) is not None
+        if eng.on_slot:
+            # Station keeping on the slot in the leader's frame (guidance/slot.py): its own
+            # velocity, turn term included, plus a correction on its error.
+            vn, ve, ground_speed, airspeed, along, cross, distance = self._keep_slot(
+                eng, now, est, f
+            )
+            course = math.atan2(ve, vn)
         self._track_flight(eng, f, x, y)
         eng.min_distance = min(eng.min_distance, distance)
         if eng.distance_at_tf is None and now >= t_plan:
@@ -766,6 +925,9 @@ class Engagement:
         ):
             self.end_reason = "station kept for hold_after_arrival"
             return out + self._go(State.ENDED, now, self.end_reason)
+        if eng.notices:
+            out += eng.notices
+            eng.notices = []
         self._last_setpoint = now
         self.setpoints_sent += 1
         out.append(
@@ -784,6 +946,38 @@ class Engagement:
             )
         )
         return out
+
+    def _keep_slot(self, eng: _Engaged, now: float, est: LineEstimate, f: Fix):
+        """(v_north, v_east, ground speed, airspeed, along, cross, slot error) of station
+        keeping on the rotating slot; the slot error and any limit the slot's motion breaks are
+        kept for the summary."""
+        s, fl = self.scenario, self.scenario.follower
+        slot = rotating_slot(
+            est.north, est.east, est.v_north, est.v_east, est.course, est.course_rate,
+            s.forward_clearance, s.lateral_clearance,
+        )
+        vn, ve = station_keeping_velocity(slot, f.north, f.east)
+        course = math.atan2(ve, vn)
+        ground_speed = min(max(math.hypot(vn, ve), fl.stall_speed), fl.max_speed)
+        vn, ve = ground_speed * math.cos(course), ground_speed * math.sin(course)
+        airspeed = airspeed_for_ground_velocity(ground_speed, course, *self.wind)
+        airspeed = min(max(airspeed, fl.stall_speed), fl.max_speed)
+        dn, de = slot.north - f.north, slot.east - f.east
+        c, sn = math.cos(slot.course), math.sin(slot.course)
+        along, cross = dn * c + de * sn, -dn * sn + de * c  # cross > 0: slot to the right
+        error = math.hypot(dn, de)
+        eng.slot_n += 1
+        eng.slot_sq += error * error
+        eng.slot_max = max(eng.slot_max, error)
+        why = slot_limits(slot, fl.stall_speed, fl.max_speed, fl.min_turn_radius)
+        if why is not None:
+            eng.slot_limited_max = max(eng.slot_limited_max, error)
+            if eng.slot_limit is None:
+                eng.slot_limit = why
+                eng.notices.append(
+                    Notice(now, "warning", f"slot not flyable: {why}; the slot error grows")
+                )
+        return vn, ve, ground_speed, airspeed, along, cross, error
 
     def _arrival_test(
         self, eng: _Engaged, now: float, f: Fix, est: LineEstimate, distance: float
@@ -933,6 +1127,18 @@ class Engagement:
             "start_geometry": _geometry(eng.start_plan) if eng and eng.start_plan else None,
             "turn_in_s": eng.turn_duration if eng else None,
             "passes_through_slot": eng.passes if eng else 0,
+            "arrival_slip_s": eng.slip if eng else 0.0,
+            "replans": eng.replans if eng else 0,
+            # station keeping on the slot in the leader's frame (slot_frame = "leader")
+            "slot_error_rms": (
+                math.sqrt(eng.slot_sq / eng.slot_n) if eng and eng.slot_n else None
+            ),
+            "slot_error_max": eng.slot_max if eng and eng.slot_n else None,
+            "slot_limit": (
+                f"{eng.slot_limit} (slot error up to {eng.slot_limited_max:.2f} m meanwhile)"
+                if eng and eng.slot_limit
+                else None
+            ),
             "start": self.start_notes[0] if self.start_notes else None,
             "telemetry_lag_s": {k: round(v, 4) for k, v in self.max_lag.items()},
         }

@@ -1,9 +1,16 @@
-"""The leader's state from its telemetry: a non-manoeuvring leader is a line, so fit one.
+"""The leader's state from its telemetry: a line when it flies straight, an arc when it turns.
 
 A least-squares line through the recent fixes (position against telemetry time) gives the
 position and ground velocity at any time with the GPS quantisation (1e-7 deg, about 1 cm)
 averaged out; each fix keeps its own timestamp, so a late or reordered datagram lands where it
 belongs in time and never moves the estimate backwards.
+
+A manoeuvring leader (guidance.md section 12) is a coordinated turn: constant speed, constant
+course rate omega. `TurnFit` fits a quadratic through the same window (its least-squares sums
+kept running beside the line's, so still O(1) a tick), takes omega = (v x a) / |v|^2 at the
+window's centre, and calls the leader straight (the line fit, unchanged) unless |omega| stands
+clear of its own noise; a turning leader is propagated along the arc, also when it is silent
+(dead reckoning along the arc).
 """
 
 from __future__ import annotations
@@ -38,6 +45,7 @@ class LineEstimate(NamedTuple):
     v_north: float
     v_east: float
     latest_fix: float  # time of the newest fix used
+    course_rate: float = 0.0  # omega, rad/s clockwise seen from above; 0: flying straight
 
     @property
     def speed(self) -> float:
@@ -160,3 +168,138 @@ class LineFit:
         e0 = (se - ve * st) / n
         dt = at - last.time
         return LineEstimate(at, n0 + vn * dt, e0 + ve * dt, self._sd / n, vn, ve, last.time)
+
+
+# The least rate called a turn: 0.1 deg/s is 0.2 deg over the 2 s window, a tenth of the
+# manoeuvre test's default 2 deg; below it a straight line is the better model.
+MIN_TURN_RATE = math.radians(0.1)  # rad/s
+TURN_SIGMAS = 5.0  # |omega| must exceed this many of its standard errors to count as a turn
+
+
+def arc_displacement(speed: float, course: float, rate: float, dt: float) -> tuple[float, float]:
+    """(north, east) flown in dt at constant speed and course rate from `course` (a coordinated
+    turn; the straight line when rate is 0)."""
+    turn = rate * dt
+    if abs(turn) < 1e-9:
+        c = course + 0.5 * turn  # chord direction, exact to O(turn^2)
+        return speed * dt * math.cos(c), speed * dt * math.sin(c)
+    r = speed / rate
+    c1 = course + turn
+    return r * (math.sin(c1) - math.sin(course)), r * (math.cos(course) - math.cos(c1))
+
+
+class TurnFit(LineFit):
+    """LineFit plus a coordinated-turn fit over the same window (guidance.md section 12).
+
+    Beside the line's sums it keeps t^3, t^4, t^2 p and p^2 (positions about a reference
+    position, so the squares stay small), all about the same reference time and rebuilt with
+    them. `estimate` is the line's own result while the leader flies straight, so a straight
+    leader is estimated exactly as before; the rate test costs a few dozen operations on the
+    running sums.
+    """
+
+    def _zero(self) -> None:
+        super()._zero()
+        self._sttt = self._stttt = self._sttn = self._stte = 0.0
+        self._qn = self._qe = self._qtn = self._qte = self._qnn = self._qee = 0.0
+
+    def _rebuild(self) -> None:
+        last = self._fixes[-1] if self._fixes else None
+        self._pref = (last.north, last.east) if last is not None else (0.0, 0.0)
+        super()._rebuild()
+
+    def _acc(self, f: Fix, sign: float) -> None:
+        # The line's sums and the quadratic's in one pass (this runs on every leader fix).
+        t = f.time - self._ref
+        fn, fe = f.north, f.east
+        st, t2 = sign * t, t * t
+        st2 = sign * t2
+        self._st += st
+        self._stt += st2
+        self._sn += sign * fn
+        self._se += sign * fe
+        self._sd += sign * f.down
+        self._stn += st * fn
+        self._ste += st * fe
+        n = fn - self._pref[0]
+        e = fe - self._pref[1]
+        self._sttt += st2 * t
+        self._stttt += st2 * t2
+        self._qn += sign * n
+        self._qe += sign * e
+        self._qtn += st * n
+        self._qte += st * e
+        self._sttn += st2 * n
+        self._stte += st2 * e
+        self._qnn += sign * n * n
+        self._qee += sign * e * e
+
+    def turn(self, full: bool = True):
+        """(t_c, north, east, v_north, v_east, omega, sigma_omega) of the quadratic fit at the
+        window's mean time t_c, or None with too few fixes for a turn to show. With
+        full=False and |omega| below MIN_TURN_RATE: (t_c, nan, nan, v_north, v_east, omega,
+        inf), without the position and the residuals (a straight leader's cheap answer)."""
+        fixes = self._fixes
+        n = len(fixes)
+        if n < 6 or fixes[-1].time - fixes[0].time < 0.5:
+            return None
+        # Shift the sums about self._ref to the mean time: tau = t - d, sum(tau) = 0.
+        s1, s2, s3, s4 = self._st, self._stt, self._sttt, self._stttt
+        d = s1 / n
+        dd = d * d
+        m2 = s2 - d * s1
+        m3 = s3 - 3.0 * d * s2 + 2.0 * dd * s1
+        m4 = s4 - 4.0 * d * s3 + 6.0 * dd * s2 - 3.0 * dd * d * s1
+        # Normal equations for p = c0 + c1 tau + c2 tau^2 (sum tau = 0), by Cramer's rule:
+        # [n 0 m2; 0 m2 m3; m2 m3 m4] c = [P0, P1, P2]
+        a22 = m2 * m4 - m3 * m3
+        m22 = m2 * m2
+        det = n * a22 - m22 * m2
+        if det <= 1e-12 * max(1.0, n * m2 * m4):
+            return None
+        qn, qe = self._qn, self._qe
+        p1n = self._qtn - d * qn
+        p1e = self._qte - d * qe
+        p2n = self._sttn - 2.0 * d * self._qtn + dd * qn
+        p2e = self._stte - 2.0 * d * self._qte + dd * qe
+        vn = (n * (p1n * m4 - m3 * p2n) + qn * m2 * m3 - m22 * p1n) / det
+        ve = (n * (p1e * m4 - m3 * p2e) + qe * m2 * m3 - m22 * p1e) / det
+        hn = (n * (m2 * p2n - m3 * p1n) - m22 * qn) / det  # c2 = a / 2
+        he = (n * (m2 * p2e - m3 * p1e) - m22 * qe) / det
+        v2 = vn * vn + ve * ve
+        if v2 < 0.25:
+            return None
+        omega = 2.0 * (vn * he - ve * hn) / v2  # (v x a) / |v|^2, a = 2 c2
+        tc = self._ref + d
+        if not full and abs(omega) < MIN_TURN_RATE:
+            return tc, math.nan, math.nan, vn, ve, omega, math.inf
+        n0 = (qn * a22 + m2 * (p1n * m3 - m2 * p2n)) / det
+        e0 = (qe * a22 + m2 * (p1e * m3 - m2 * p2e)) / det
+        rss = max(self._qnn - (n0 * qn + vn * p1n + hn * p2n), 0.0) + max(
+            self._qee - (e0 * qe + ve * p1e + he * p2e), 0.0
+        )
+        sigma2 = rss / max(2 * n - 6, 1)
+        sigma_omega = 2.0 * math.sqrt(sigma2 * (n * m2) / det / v2)  # [(X'X)^-1]_22 = n m2/det
+        # On an arc p''' = -omega^2 p', and the quadratic's slope takes up the cubic's share,
+        # (m4 / m2) p'''/6 (the t^3 regressor projected on t over a centred window): undo it.
+        gain = 1.0 - omega * omega * m4 / (6.0 * m2)
+        if gain > 0.5:
+            vn, ve = vn / gain, ve / gain
+        return tc, n0 + self._pref[0], e0 + self._pref[1], vn, ve, omega, sigma_omega
+
+    def estimate(self, at: float) -> LineEstimate | None:
+        """The line's estimate while straight; on a turn, the arc through the quadratic fit's
+        state at the window's centre, flown on to `at` at constant speed and course rate."""
+        fit = self.turn(full=False)
+        if fit is None or abs(fit[5]) < max(MIN_TURN_RATE, TURN_SIGMAS * fit[6]):
+            return super().estimate(at)
+        line = super().estimate(at)
+        tc, n0, e0, vn, ve, omega, _ = fit
+        speed = math.hypot(vn, ve)
+        course = math.atan2(ve, vn)
+        dn, de = arc_displacement(speed, course, omega, at - tc)
+        c = course + omega * (at - tc)
+        return LineEstimate(
+            at, n0 + dn, e0 + de, line.down, speed * math.cos(c), speed * math.sin(c),
+            line.latest_fix, omega,
+        )
