@@ -69,7 +69,7 @@ STREAM_CHECK_S = 1.0
 TIMESYNC_PERIOD_S = 0.25
 # The stub's (or a SITL's) clock must keep up with the asked speed-up: measured after this much
 # wall time, below this fraction the run is stopped (its telemetry would arrive late).
-RATE_CHECK_WALL_S = 2.0
+RATE_CHECK_WALL_S = 0.5
 RATE_MIN_FRACTION = 0.9
 TRACE_LIMIT = 200_000  # rows kept for the end-of-run figures (about 3 h at 20 Hz)
 
@@ -284,6 +284,8 @@ class Service:
         pending = [t for t in self._mode_tasks if not t.done()]
         if pending:
             await asyncio.wait(pending, timeout=2.0)
+        if self._expected_rate is not None:
+            self._check_time_rate(-math.inf)  # a short run ends before the check in the loop
         try:
             self._log("end", summary=self.summary())
         except Exception as exc:  # the event log itself failed: still say so

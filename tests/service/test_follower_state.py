@@ -46,7 +46,7 @@ def test_a_follower_already_circling_in_guided_is_planned_with_its_turn(tmp_path
 
 def test_a_speedup_the_stub_cannot_hold_is_named(tmp_path):
     """`demo --speedup 200` is beyond this stub (unpaced it runs about 70x here): the demo warns
-    with the rate it measured, and either reaches formation for real or stops on the lag."""
+    with the rate it measured, and either reaches formation for real or stops on stale data."""
     out = tmp_path / "out"
     proc = subprocess.run(
         [sys.executable, "-m", "companion", "demo", "--speedup", "200", "--out", str(out),
@@ -58,6 +58,9 @@ def test_a_speedup_the_stub_cannot_hold_is_named(tmp_path):
     slow = [e for e in notices if e["kind"] == "notice" and "below the 200x asked" in e["text"]]
     assert slow, "no warning that the simulator cannot keep up"
     if proc.returncode != 0:
-        assert "telemetry lag" in summary["end_reason"], summary["end_reason"]
+        # Stopped on stale data (the lag limit, or the leader's samples too late: lost), never
+        # flown on it.
+        assert summary["end_reason"].startswith("failsafe:"), summary["end_reason"]
+        assert "lag" in summary["end_reason"] or "lost" in summary["end_reason"]
     else:
         assert summary["reached"] and summary["passes_through_slot"] == 0
