@@ -155,6 +155,7 @@ class Service:
         self.failure: str | None = None
         self._expected_rate = expected_time_rate
         self._rate_warned = False
+        self._fix_span: tuple[tuple[float, float], tuple[float, float]] | None = None
         self._heard: set[int] = set()
         m = cfg.mavlink
         self.streams = StreamKeeper(
@@ -365,6 +366,8 @@ class Service:
     def _on_telemetry(self, v) -> None:
         self._dispatch(self.pipeline.feed(v))
         if isinstance(v, PositionSample) and v.sysid == self.cfg.mavlink.follower_sysid:
+            first = self._fix_span[0] if self._fix_span else (v.receive_time, v.time_boot_s)
+            self._fix_span = (first, (v.receive_time, v.time_boot_s))
             if self.frame is not None and not self._origin_logged:
                 self._origin_logged = True
                 self._log("origin", lat=self.frame.lat0, lon=self.frame.lon0, alt=self.frame.alt0)
@@ -476,9 +479,14 @@ class Service:
         lag limit (max_telemetry_lag) decide whether commanding can go on."""
         if self._expected_rate is None or self._rate_warned:
             return
-        if self._monotonic() - started < RATE_CHECK_WALL_S or not self.clock.started:
+        if self._monotonic() - started < RATE_CHECK_WALL_S or self._fix_span is None:
             return
-        rate = self.clock.rate()
+        # Over the whole run, not the clock's short window: a simulator that falls behind
+        # catches up in bursts, and a burst looks faster than asked.
+        (w0, t0), (w1, t1) = self._fix_span
+        if w1 - w0 < 0.05:
+            return
+        rate = (t1 - t0) / (w1 - w0)
         if rate < RATE_MIN_FRACTION * self._expected_rate:
             self._rate_warned = True
             text = (
