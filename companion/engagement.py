@@ -691,6 +691,16 @@ class Engagement:
                         Notice(now, "warning", f"{why}: the follower's speed limits bind "
                                "for now; flying the limited law toward the same instant")
                     )
+        if not plan.feasible and not manoeuvre:
+            # After the turn-in: the start's plan (made from the predicted end of the turn and
+            # checked against every limit and obstacle) is still the one to fly. The follower
+            # is within a few metres of that point and the obstacle-checked re-anchoring
+            # (section 10) absorbs the difference; a slip is for a leader that changed what it
+            # does, not for the turn's few metres (paper Case 3 at 200 s: +0.04 % kept this
+            # way, an 8 s slip otherwise).
+            out.append(Notice(now, "info", f"{why}: the same instant is not achievable from "
+                              "exactly here; keeping the plan made at the start"))
+            return out
         if not plan.feasible:
             fallback = earliest_after(plan.feasible_engagement_time, left)
             if fallback is None:
