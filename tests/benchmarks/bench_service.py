@@ -584,7 +584,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="comma-separated follower counts to measure (1: issue 7, 8: issue 11)")
     p.add_argument("--startup-timeout", type=float, default=30.0)
     p.add_argument("--only", choices=("floor", "service"), default=None)
-    p.add_argument("--quick", action="store_true", help="smoke run: 1 repeat, 2 s + 3 s")
+    p.add_argument("--quick", action="store_true", help="smoke run: 1 repeat, 1 s + 1 s")
     p.add_argument(
         "--floor-server", nargs=3, metavar=("LPORT", "FPORTS", "LIFETIME"), help=argparse.SUPPRESS
     )
@@ -593,7 +593,7 @@ def main(argv: list[str] | None = None) -> int:
         lport, fports, life = a.floor_server
         return floor_server(int(lport), [int(x) for x in fports.split(",")], float(life))
     if a.quick:
-        a.duration, a.warmup, a.repeats = 3.0, 2.0, 1
+        a.duration, a.warmup, a.repeats = 1.0, 1.0, 1
     try:
         counts = [int(x) for x in a.followers.split(",") if x.strip()]
     except ValueError:
