@@ -81,6 +81,13 @@ def unsupported(s: Scenario) -> str | None:
         return "an accelerating leader (scenario.leader_accel != 0)"
     if s.guidance.k is not None:
         return "a fixed k (guidance.k)"
+    g = s.guidance
+    if g.slot_frame == "leader" and min(g.manoeuvre_course_deg, g.manoeuvre_speed) < 1e-6:
+        # A straight leader's fitted course and speed change between ticks by rounding only
+        # (~1e-12), which never fires the manoeuvre test (Engagement._manoeuvre: re-plan along
+        # the leader's course, station keeping on the rotating slot) unless its thresholds are
+        # about that small; this loop does not replicate either.
+        return "manoeuvre thresholds below 1e-6 (guidance.manoeuvre_course_deg / _speed)"
     return None
 
 
@@ -186,6 +193,77 @@ def reanchored_k(x_slot_tf, x, y, yf, eps):
     with np.errstate(divide="ignore", invalid="ignore"):
         k = np.maximum(x_slot_tf - x, 1e-6) / np.log(gap / eps)
     return np.where(gap <= eps, np.inf, k)
+
+
+def pursuit_decay_length(k, lead, lag):
+    """law.pursuit_decay_length per sample: k_eff = L e^(-v tau / k) / (1 - e^(-L / k))."""
+    return lead * np.exp(-lag / k) / -np.expm1(-lead / k)
+
+
+def pursuit_corrected_k(k_needed, lead: float, lag, guess):
+    """law.pursuit_corrected_k per sample: the k whose pursuit closes the gap as k_needed
+    would (pursuit_decay_length(k) = k_needed), by the same fixed-point iteration from the same
+    start (guess: last tick's k' ratio times k_needed, nan for the core's None), each sample
+    stopping at the step where the scalar one breaks; k_needed itself where it is infinite or
+    at most 2 L."""
+    out = np.array(k_needed, dtype=float, copy=True)
+    sel = np.nonzero(np.isfinite(out) & ~(out <= 2.0 * lead))[0]
+    if sel.size == 0:
+        return out
+    kn, lg, gs = out[sel], lag[sel], guess[sel]
+    k = np.where(np.isnan(gs), (kn - 0.5 * lead) + lg, gs)
+    k = np.maximum(k, 0.5 * kn)
+    live = np.ones(sel.size, dtype=bool)
+    for _ in range(12):
+        step = kn - pursuit_decay_length(k, lead, lg)
+        k = np.where(live, np.maximum(k + step, 0.5 * kn), k)
+        live &= ~(np.abs(step) < 1e-10 * kn)
+        if not live.any():
+            break
+    out[sel] = k
+    return out
+
+
+def reanchored_allowed(k, obstacles, x_c, y_c, y_final, exact: bool):
+    """obstacles.reanchored_allowed per sample: (k, clear). `obstacles`: (x, y, radius) of
+    each obstacle in the core's current frame, arrays per sample. The test of every sample
+    is vectorised ([52] on the shifted, mirrored bounding squares, IntervalSet.contains'
+    tolerance at the closed ends); where a k is blocked (rare) the core's own function gives
+    the nearest clear k (or None: clear False, the planned path is flown)."""
+    from ..guidance import obstacles as core_obstacles
+
+    k = np.array(k, dtype=float, copy=True)
+    clear = np.ones(k.shape, dtype=bool)
+    gap = y_final - y_c
+    big_y = np.abs(gap)
+    if not obstacles:
+        return k, clear
+    sign = np.where(gap > 0.0, 1.0, -1.0)
+    tol = 1e-9 * np.maximum(1.0, np.abs(k))
+    blocked = np.zeros(k.shape, dtype=bool)
+    for ox, oy, r_o in obstacles:
+        sx, sy = ox - x_c, sign * (oy - y_c)
+        left, right, bottom, top = sx - r_o, sx + r_o, sy - r_o, sy + r_o
+        hind = ~(bottom >= big_y) & ~(right <= 0.0) & ~(top <= 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            k_l = -left / np.log(1.0 - top / big_y)
+            k_u = -right / np.log(1.0 - bottom / big_y)
+        below = (left > 0.0) & (top < big_y) & (k <= k_l + tol)
+        above = (bottom > 0.0) & (k >= k_u - tol)
+        blocked |= hind & ~below & ~above
+    blocked &= big_y > 0.0
+    for i in np.nonzero(blocked)[0].tolist():
+        moved = tuple(
+            core_obstacles.Obstacle(float(ox[i]), float(oy[i]), r_o) for ox, oy, r_o in obstacles
+        )
+        got = core_obstacles.reanchored_allowed(
+            float(k[i]), moved, float(x_c[i]), float(y_c[i]), float(y_final[i]), exact=exact
+        )
+        if got is None:
+            clear[i] = False
+        else:
+            k[i] = got
+    return k, clear
 
 
 def crossing_in_step(p0x, p0y, p1x, p1y, eps):
@@ -709,6 +787,7 @@ def fly(
     vx, vy = vn0 * c + ve0 * sn, vn0 * sn - ve0 * c
     vg_prev = np.hypot(vx, vy)
     replan = g.replan
+    obstacles = [(o.x, o.y, o.radius) for o in s.obstacles]
 
     state = {
         "x_l0": x_l0, "y_l0": y_l0, "v_l": v_l, "fc": fc, "lc": lc, "y_f": y_f, "t_f": t_f,
@@ -728,6 +807,8 @@ def fly(
         # The core's arrival test (replan only: it ends the re-anchoring).
         "core_done": np.zeros(m, dtype=bool), "cand": np.full(m, np.nan),
         "hold_start": np.full(m, -1, dtype=np.int64), "last_d": np.full(m, np.nan),
+        # eng.k_ratio: last re-anchoring's pursuit-corrected k' / k' (nan: None), a warm start.
+        "k_ratio": np.full(m, np.nan),
     }
     cs = (c, sn)
     _use_plan(
@@ -802,7 +883,25 @@ def fly(
                 redo &= ~turning
             if redo.any():
                 x_slot_tf = x_d + v_l * (t_plan - t)
-                k_re = reanchored_k(x_slot_tf, x, y, path_yf, eps)
+                k_needed = reanchored_k(x_slot_tf, x, y, path_yf, eps)
+                # The fix's ground velocity (FixedWingState.ground_velocity): v tau of lag.
+                lag = np.hypot(
+                    airspeed * np.cos(heading) + wn, airspeed * np.sin(heading) + we
+                ) / b_psi
+                k_re = pursuit_corrected_k(k_needed, lead, lag, k_needed * st["k_ratio"])
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ratio = np.where(
+                        np.isfinite(k_re) & (k_needed > 0.0), k_re / k_needed, np.nan
+                    )
+                st["k_ratio"] = np.where(redo, ratio, st["k_ratio"])
+                if obstacles:
+                    # In the core's frame: the start's obstacles moved to its origin.
+                    o_x, o_y = st["o_x"], st["o_n"] * sn - st["o_e"] * c
+                    moved = [(ox - o_x, oy - o_y, r_o) for ox, oy, r_o in obstacles]
+                    k_re, clear = reanchored_allowed(
+                        k_re, moved, x, y, path_yf, g.obstacle_test == "exact"
+                    )
+                    redo &= clear
                 path_k = np.where(redo, k_re, path_k)
                 path_x0 = np.where(redo, x, 0.0)
                 path_y0 = np.where(redo, y, 0.0)
