@@ -5,7 +5,12 @@ the flight comparison of test_vectorised_kinematic.py sees them only through arr
 - engagement_start / plan_with_turn / engage_times against Engagement._engage fed as
   simulate_kinematic feeds it (the turn-in onto the path's initial heading, or none);
 - arrival_test / held_velocity against Engagement._arrival_test on synthetic approaches
-  (candidates, passes through the slot, windows slid on a course or speed mismatch).
+  (candidates, passes through the slot, windows slid on a course or speed mismatch);
+- pursuit_corrected_k against law.pursuit_corrected_k (cold and warm starts, the k left as
+  given at or below 2 L and when infinite), tick after tick with the warm start kept as
+  Engagement._setpoint keeps it (eng.k_ratio);
+- reanchored_allowed against obstacles.reanchored_allowed (clear, blocked and replaced by the
+  nearest clear k, blocked with no clear k).
 """
 
 import math
@@ -22,6 +27,8 @@ from companion.engagement import (
     _Engaged,
 )
 from companion.estimator import Fix, LineEstimate
+from companion.guidance import law
+from companion.guidance import obstacles as core_obstacles
 from companion.guidance.frame import EngagementFrame
 from companion.guidance.law import TrackPath
 from companion.guidance.plan import make_plan
@@ -31,6 +38,8 @@ from companion.montecarlo.kinematic import (
     arrival_test,
     end_turn,
     engagement_start,
+    pursuit_corrected_k,
+    reanchored_allowed,
     start_state,
 )
 from companion.montecarlo.settings import draw, parse_section, sample_scenario
@@ -271,3 +280,77 @@ def test_end_turn_is_the_cores():
             seen["slip"] += 1
         assert math.isclose(st["t_plan"][j], eng.t0 + eng.engagement_time, abs_tol=1e-6)
     assert all(count > 0 for count in seen.values()), seen
+
+
+def test_pursuit_corrected_k_is_the_laws():
+    rng = np.random.default_rng(5)
+    lead = 30.0
+    n = 400
+    k_needed = rng.uniform(20.0, 800.0, n)  # below 2 L = 60 m too: returned as given
+    k_needed[:5] = [math.inf, 60.0, 2.0 * lead + 1e-9, 1e4, 1e6]
+    lag = rng.uniform(0.0, 12.0, n)  # v tau: up to 24 m/s with b_psi = 2 / s
+    guess = np.where(rng.random(n) < 0.5, np.nan, k_needed * rng.uniform(0.6, 1.4, n))
+    got = pursuit_corrected_k(k_needed, lead, lag, guess)
+    want = np.array([
+        law.pursuit_corrected_k(
+            float(kn), lead, float(lg), None if math.isnan(gs) else float(gs)
+        )
+        for kn, lg, gs in zip(k_needed, lag, guess, strict=True)
+    ])
+    assert np.isinf(got[0]) and got[1] == 60.0 and (k_needed <= 2 * lead).sum() > 10
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=0.0)
+    # The correction is no identity where it applies: the pursuit's chord and lag matter.
+    corrected = np.isfinite(k_needed) & (k_needed > 2 * lead)
+    assert np.all(np.abs(got[corrected] - k_needed[corrected]) > 1e-6)
+    # What it solves: the corrected path's pursuit decays the gap as k_needed would.
+    back = [law.pursuit_decay_length(float(k), lead, float(lg)) for k, lg in
+            zip(got[corrected], lag[corrected], strict=True)]
+    np.testing.assert_allclose(back, k_needed[corrected], rtol=1e-8)
+
+
+def test_pursuit_corrected_k_warm_started_tick_after_tick_as_the_core_does():
+    # k' shrinks as the follower closes in; the warm start is last tick's k_corrected / k'
+    # (eng.k_ratio), None before the first re-anchoring.
+    lead, ticks, m = 30.0, 200, 8
+    rng = np.random.default_rng(6)
+    k_needed = np.linspace(400.0, 40.0, ticks)[None, :] * rng.uniform(0.5, 2.0, (m, 1))
+    lag = rng.uniform(2.0, 8.0, (m, ticks))
+    want = np.empty((m, ticks))
+    for i in range(m):
+        ratio = None
+        for j in range(ticks):
+            kn, lg = float(k_needed[i, j]), float(lag[i, j])
+            k = law.pursuit_corrected_k(kn, lead, lg, kn * ratio if ratio is not None else None)
+            ratio = k / kn if math.isfinite(k) and kn > 0.0 else None
+            want[i, j] = k
+    got = np.empty((m, ticks))
+    ratio_vec = np.full(m, np.nan)
+    for j in range(ticks):
+        got[:, j] = pursuit_corrected_k(k_needed[:, j], lead, lag[:, j], k_needed[:, j] * ratio_vec)
+        ratio_vec = got[:, j] / k_needed[:, j]
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=0.0)
+
+
+def test_reanchored_allowed_is_the_obstacles_module():
+    rng = np.random.default_rng(7)
+    n = 300
+    x_c = rng.uniform(-50.0, 300.0, n)
+    y_c = rng.uniform(-40.0, 40.0, n)
+    y_f = np.where(rng.random(n) < 0.5, 60.0, -60.0)
+    k = rng.uniform(20.0, 400.0, n)
+    obstacles = [(150.0, 20.0, 12.0), (260.0, -35.0, 15.0), (400.0, 0.0, 30.0)]
+    cols = [(np.full(n, ox), np.full(n, oy), r) for ox, oy, r in obstacles]
+    got_k, clear = reanchored_allowed(k, cols, x_c, y_c, y_f, exact=False)
+    outcomes = {"as given": 0, "replaced": 0, "none": 0}
+    for i in range(n):
+        want = core_obstacles.reanchored_allowed(
+            float(k[i]), tuple(core_obstacles.Obstacle(*o) for o in obstacles),
+            float(x_c[i]), float(y_c[i]), float(y_f[i]),
+        )
+        assert clear[i] == (want is not None), i
+        if want is None:
+            outcomes["none"] += 1
+            continue
+        assert math.isclose(float(got_k[i]), want, rel_tol=1e-12), i
+        outcomes["as given" if want == k[i] else "replaced"] += 1
+    assert min(outcomes.values()) > 0, outcomes
