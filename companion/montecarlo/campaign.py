@@ -168,7 +168,7 @@ def run_chunk(
 
             fl = kinematic.fly(s, p, part, rate_hz)
             arrays["min_airspeed"] = fl["min_airspeed"]
-            scalar = p["scalar"].copy()
+            scalar = p["scalar"] | fl["scalar"]  # and what fly() leaves to the scalar path
         for name in ("engagement_time", "feasible", "reason"):
             arrays[name] = p[name].copy() if name != "reason" else p[name].astype(object)
         for name in (

@@ -450,6 +450,7 @@ def plan_with_turn(
     duration, d_north, d_east = np.zeros(m), np.zeros(m), np.zeros(m)
     t_f0 = straight["engagement_time"]
     active = (speed >= 1.0) & plan["feasible"] & ~np.isnan(plan["heading_deg"])
+    after_turn = np.zeros(m, dtype=bool)  # planned from an arc's end at least once
 
     def set_turn(sel, target):
         dur, dn, de = predict_turn(course0[sel], target, speed[sel], radius)
@@ -471,6 +472,7 @@ def plan_with_turn(
         sel, target, left = sel[~over], target[~over], left[~over]
         if sel.size == 0:
             break
+        after_turn[sel] = True
         q = plan_from(
             s, d_north[sel], d_east[sel], duration[sel], *(a[sel] for a in leader), left
         )
@@ -495,6 +497,7 @@ def plan_with_turn(
         plan[key][back] = straight[key][back]
     has_turn &= ~back
     duration[~has_turn] = 0.0
+    plan["after_turn"] = after_turn
     return plan, (has_turn, course1, duration, d_north, d_east)
 
 
@@ -740,7 +743,17 @@ def fly(
     n_all = part["leader_x0"].size
     out = {name: np.full(n_all, np.nan) for name in OUT_FIELDS}
     out["reached"] = np.zeros(n_all, dtype=bool)
+    out["scalar"] = np.zeros(n_all, dtype=bool)
     idx = np.nonzero(p["feasible"] & ~p["scalar"])[0]
+    if idx.size and s.obstacles:
+        # The core moves the obstacles into the frame of every plan it makes after the start
+        # (Engagement._scenario_now: from the arc's end of a turn-in, at the turn's end);
+        # ideal.plan takes one scenario's obstacles for the whole chunk, so the samples planned
+        # from an arc's end are flown by the scalar path.
+        heading, airspeed = start_state(s, p, part, idx)
+        plan0 = engagement_start(s, p, part, idx, heading, airspeed)[0]
+        out["scalar"][idx[plan0["after_turn"]]] = True
+        idx = idx[~plan0["after_turn"]]
     if idx.size == 0:
         return out
 

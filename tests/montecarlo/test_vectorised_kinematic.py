@@ -39,10 +39,14 @@ SHORT = dict(
 )
 
 
-def _config(replan=False, path_defaults=False, **sections):
+def _config(replan=False, path_defaults=False, obstacles=(), still_air=False, **sections):
     raw = tomllib.loads(CASE2.read_text(encoding="utf-8"))
     raw.pop("montecarlo")
     mc = dict(SHORT)
+    if obstacles:
+        raw["obstacles"] = [dict(x=x, y=y, radius=r) for x, y, r in obstacles]
+    if still_air:
+        mc["wind_speed"] = 0.0
     # A looser heading tolerance lowers k_min_heading (eps_p / tan eps_psi) so that short
     # engagements are feasible.
     raw["guidance"]["heading_tolerance_deg"] = 0.05
@@ -61,6 +65,14 @@ VARIANTS = {
     # confirms arrivals before t_plan (ending re-anchoring early) and slides its window.
     "replan": (dict(replan=True, guidance=dict(arrival_hold=0.5, speed_tolerance=0.001)), 150, 8),
     "path_defaults": (dict(path_defaults=True), 100, 9),
+    # Re-anchoring among obstacles: in still air from the path's own heading there is no
+    # turn-in (turn-ins among obstacles go to the scalar path, tested below), and this
+    # obstacle blocks some re-anchored paths (the nearest clear k flown, or the planned path).
+    "replan_obstacles": (
+        dict(replan=True, path_defaults=True, still_air=True, obstacles=[(60.0, 15.0, 5.0)]),
+        60,
+        1,
+    ),
 }
 
 
@@ -135,6 +147,25 @@ def test_samples_the_plan_does_not_vectorise_go_to_the_scalar_path():
     assert res.vectorised and res.scalar_samples == 4
     ref = _scalar_arrays(cfg, campaign, res.samples, 4)
     assert list(res.arrays["reason"]) == list(ref["reason"])
+
+
+def test_turn_ins_among_obstacles_go_to_the_scalar_path():
+    # The core moves the obstacles into the frame of the plan from the arc's end; samples
+    # planned so fly by the scalar path, the others stay vectorised.
+    cfg, campaign = _config(replan=True, obstacles=[(60.0, 15.0, 5.0)])
+    res = run_campaign(cfg, campaign, 16, 11, "kinematic", workers=1)
+    assert res.vectorised and 0 < res.scalar_samples
+    ref = _scalar_arrays(cfg, campaign, res.samples, 16)
+    assert list(res.arrays["reason"]) == list(ref["reason"])
+    np.testing.assert_array_equal(res.arrays["reached"], ref["reached"])
+    arrived = ref["reached"]
+    assert arrived.sum() > 0
+    np.testing.assert_allclose(
+        res.arrays["engagement_time_actual"][arrived],
+        ref["engagement_time_actual"][arrived],
+        rtol=0.0,
+        atol=1e-6,
+    )
 
 
 def test_fit_weights_reproduce_the_line_fit():
