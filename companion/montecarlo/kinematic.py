@@ -14,7 +14,12 @@ arrival within 1e-6 s and the same verdict on 550 random samples):
   speed [46] clamped to [stall, max], the wind triangle [47]-[48] for the airspeed command,
   the course through degrees % 360 as the Setpoint carries it; re-anchoring of the path
   (guidance.md section 10) while `replan` is set, after the turn-in and until the core's own
-  (confirmed) arrival or t_plan. Each frame the core makes is held as its origin.
+  (confirmed) arrival or t_plan: k' (law.reanchored_k) corrected for the pursuit's chord and
+  the course lag (law.pursuit_corrected_k, warm-started from last tick's ratio as the core
+  keeps it in eng.k_ratio), then checked against the obstacles' squares
+  (obstacles.reanchored_allowed: the nearest clear k, else the planned path). Each frame the
+  core makes is held as its origin. The core's manoeuvre re-plan and rotating slot never fire
+  for a straight constant-speed leader (see `unsupported`); a fixed k goes to the scalar path.
 - The leader's line fit: the leader of a campaign flies a straight line at constant speed, so
   the core's least-squares line through its fixes *is* that line (to rounding); the guidance
   uses x_l(t) = x_l0 + v_l t directly.
@@ -738,7 +743,8 @@ def fly(
 ) -> dict[str, np.ndarray]:
     """Fly every feasible, non-scalar sample of the plan `p` (ideal.plan of the chunk `part`)
     through the kinematic closed loop. Returns arrays of OUT_FIELDS and `reached` (nan / False
-    for samples not flown)."""
+    for samples not flown), and `scalar`: the samples left to the scalar path (turn-ins among
+    obstacles)."""
     g, f = s.guidance, s.follower
     n_all = part["leader_x0"].size
     out = {name: np.full(n_all, np.nan) for name in OUT_FIELDS}
