@@ -6,7 +6,7 @@ guidance/law.py, and sitl_stub's Beard-McLain model (sitl_stub/models/fixed_wing
 the follower between ticks. This module runs the same closed loop for a whole chunk of
 engagements at once, one numpy operation per step of the scalar code, so that every sample
 gives the same answer as its scalar flight (tests/montecarlo/test_vectorised_kinematic.py:
-arrival within 1e-6 s and the same verdict on 550 random samples):
+arrival within 1e-6 s and the same verdict on 610 random samples):
 
 - Guidance, per tick and per sample, as Engagement._setpoint does it: the virtual target on the
   exponential path [1] at lead distance R (law.project and law.virtual_target, with their
@@ -30,11 +30,11 @@ arrival within 1e-6 s and the same verdict on 550 random samples):
   the turn is infeasible; none within MIN_TURN_DEG or below 1 m/s), the times of _engage
   (`engage_times`); while turning, the constant course turn.course1 at the law's ground speed
   on the planned path; at the first tick at or after path_start, Engagement._end_turn
-  (`end_turn`: re-planned from the follower's actual position, earliest_after if that is
-  infeasible, the first plan kept if nothing is achievable). Plans are ideal.plan's (make_plan
-  vectorised) in a frame with the core's origin (`plan_from`); make_plan itself runs, one
-  sample at a time, only where ideal.plan has no answer (`plan_one`: a degenerate plan after
-  the turn, the achievable set of an infeasible re-plan).
+  (`end_turn`: re-planned from the follower's actual position for the same instant, the
+  first plan kept where that instant is not achievable from exactly there). Plans are
+  ideal.plan's (make_plan vectorised) in a frame with the core's origin (`plan_from`);
+  make_plan itself runs, one sample at a time, only where ideal.plan has no answer
+  (`plan_one`: a degenerate plan after the turn, an infeasible re-plan at the turn's end).
 - The core's arrival, which only matters with `replan` (re-anchoring runs until the core's
   CONFIRMED arrival): the closing distance on the raw fix, and below 10 eps_p + 1 m on the
   follower's fitted track (LineFit, 3 s window, evaluated at the newest fix)
@@ -586,16 +586,13 @@ def _use_plan(st, sel, k, y_final, origin_n, origin_e, t, cs):
 
 def end_turn(st, ending, t, s: Scenario, part: dict, cs) -> None:
     """Engagement._end_turn for the samples `ending` (the first tick at or after path_start):
-    plan again from where the follower is for the time left to the same arrival instant; if
-    that is infeasible, the earliest achievable time after it (engagement.earliest_after) and
-    the arrival moved by the slip; if none, the plan made at the start is kept. The feasible
-    re-plans go through ideal.plan at once; the others (rare) through make_plan one by one,
-    as the core does, for make_plan's achievable set."""
-    from dataclasses import replace
-
-    from ..engagement import earliest_after
-    from ..guidance.plan import make_plan
-
+    plan again from where the follower is for the time left to the same arrival instant
+    (Engagement._replan with manoeuvre=False); the new track line through the follower
+    (|y_f| <= eps_p): that plan, the X axis as the path; if the instant is not achievable
+    from exactly there, the plan made at the start is kept (no slip after a turn-in). The
+    feasible re-plans go through ideal.plan at once; the others (rare) through make_plan one
+    by one, as the core does."""
+    eps = s.guidance.position_tolerance
     sel = np.nonzero(ending)[0]
     st["turning"][sel] = False
     left = st["t_plan"][sel] - t
@@ -610,14 +607,14 @@ def end_turn(st, ending, t, s: Scenario, part: dict, cs) -> None:
         pl = plan_one(
             s, part, int(st["idx"][i]), q["leader_x0"][j], q["leader_y0"][j], st["v_l"][i], lf
         )
+        if abs(pl.y_final) <= eps:
+            # The track line passes through the follower: the X axis, whatever the plan says.
+            _use_plan(st, i, 1e12, pl.y_final, q["origin_n"][j], q["origin_e"][j], t, cs)
+            continue
         if not pl.feasible:
-            fallback = earliest_after(pl.feasible_engagement_time, lf)
-            if fallback is None:
-                continue  # keep the plan made at the start
-            pl = make_plan(replace(pl.scenario, engagement_time=fallback))
-            if not pl.feasible:
-                continue
-            st["t_plan"][i] += fallback - lf
+            # The same instant is not achievable from exactly here: the plan made at the start
+            # is kept (re-anchoring absorbs the turn's few metres; no slip after a turn-in).
+            continue
         k = pl.k if pl.k is not None else 1e12
         _use_plan(st, i, k, pl.y_final, q["origin_n"][j], q["origin_e"][j], t, cs)
 

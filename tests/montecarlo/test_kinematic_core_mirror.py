@@ -215,8 +215,9 @@ def test_arrival_test_is_the_cores():
 
 def test_end_turn_is_the_cores():
     """After the turn the follower is not where the arc was predicted (the autopilot's turn is
-    no perfect arc, the wind drifts it): both re-plan from where it is, moving the arrival to
-    the earliest achievable time (a slip) or keeping the first plan where none is left."""
+    no perfect arc, the wind drifts it): both re-plan from where it is, or keep the first
+    plan where the same instant is not achievable from exactly there (no slip after a
+    turn-in: the arrival instant never moves)."""
     cfg, campaign = _config()
     samples, idx, heading, airspeed, plan, turn, t_plan, path_start = _start_cases(
         cfg, campaign, 60, 23
@@ -248,7 +249,7 @@ def test_end_turn_is_the_cores():
         "o_x": np.zeros(sel.size),
         "path_start": path_start[sel].copy(),
     }
-    seen = {"replanned": 0, "slip": 0, "kept": 0}
+    seen = {"replanned": 0, "kept": 0}
     for t in np.unique(t_end):
         end_turn(st, t_end == t, float(t), s, samples, (math.cos(chi), math.sin(chi)))
     for j, jj in enumerate(sel):
@@ -276,8 +277,7 @@ def test_end_turn_is_the_cores():
             assert math.isclose(st["path_yf"][j], eng.plan.y_final, abs_tol=1e-9)
             assert math.isclose(st["o_n"][j], eng.frame.origin_north, abs_tol=1e-9)
             assert math.isclose(st["o_e"][j], eng.frame.origin_east, abs_tol=1e-9)
-        if eng.t0 + eng.engagement_time != before[0]:
-            seen["slip"] += 1
+        assert eng.t0 + eng.engagement_time == before[0]
         assert math.isclose(st["t_plan"][j], eng.t0 + eng.engagement_time, abs_tol=1e-6)
     assert all(count > 0 for count in seen.values()), seen
 

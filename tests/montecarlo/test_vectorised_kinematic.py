@@ -1,6 +1,6 @@
 """The vectorised kinematic closed loop against the scalar flight through the engagement core
 (scalar.run_one -> simulate_kinematic -> Engagement), sample by sample: arrival within 1e-6 s
-and the same verdict (reached / not reached / stall / turn-rate / infeasible) on 550 random
+and the same verdict (reached / not reached / stall / turn-rate / infeasible) on 610 random
 engagements, with wind, arbitrary start headings (so the core's turn-in onto the path, its
 re-plan at the turn's end and its fall-back to the straight plan), re-anchoring until the
 core's held arrival (confirmed before t_plan in some samples, its window slid in others) and
