@@ -6,7 +6,7 @@ guidance/law.py, and sitl_stub's Beard-McLain model (sitl_stub/models/fixed_wing
 the follower between ticks. This module runs the same closed loop for a whole chunk of
 engagements at once, one numpy operation per step of the scalar code, so that every sample
 gives the same answer as its scalar flight (tests/montecarlo/test_vectorised_kinematic.py:
-arrival within 1e-6 s and the same verdict on 550 random samples):
+arrival within 1e-6 s and the same verdict on 610 random samples):
 
 - Guidance, per tick and per sample, as Engagement._setpoint does it: the virtual target on the
   exponential path [1] at lead distance R (law.project and law.virtual_target, with their
@@ -14,7 +14,12 @@ arrival within 1e-6 s and the same verdict on 550 random samples):
   speed [46] clamped to [stall, max], the wind triangle [47]-[48] for the airspeed command,
   the course through degrees % 360 as the Setpoint carries it; re-anchoring of the path
   (guidance.md section 10) while `replan` is set, after the turn-in and until the core's own
-  (confirmed) arrival or t_plan. Each frame the core makes is held as its origin.
+  (confirmed) arrival or t_plan: k' (law.reanchored_k) corrected for the pursuit's chord and
+  the course lag (law.pursuit_corrected_k, warm-started from last tick's ratio as the core
+  keeps it in eng.k_ratio), then checked against the obstacles' squares
+  (obstacles.reanchored_allowed: the nearest clear k, else the planned path). Each frame the
+  core makes is held as its origin. The core's manoeuvre re-plan and rotating slot never fire
+  for a straight constant-speed leader (see `unsupported`); a fixed k goes to the scalar path.
 - The leader's line fit: the leader of a campaign flies a straight line at constant speed, so
   the core's least-squares line through its fixes *is* that line (to rounding); the guidance
   uses x_l(t) = x_l0 + v_l t directly.
@@ -25,11 +30,11 @@ arrival within 1e-6 s and the same verdict on 550 random samples):
   the turn is infeasible; none within MIN_TURN_DEG or below 1 m/s), the times of _engage
   (`engage_times`); while turning, the constant course turn.course1 at the law's ground speed
   on the planned path; at the first tick at or after path_start, Engagement._end_turn
-  (`end_turn`: re-planned from the follower's actual position, earliest_after if that is
-  infeasible, the first plan kept if nothing is achievable). Plans are ideal.plan's (make_plan
-  vectorised) in a frame with the core's origin (`plan_from`); make_plan itself runs, one
-  sample at a time, only where ideal.plan has no answer (`plan_one`: a degenerate plan after
-  the turn, the achievable set of an infeasible re-plan).
+  (`end_turn`: re-planned from the follower's actual position for the same instant, the
+  first plan kept where that instant is not achievable from exactly there). Plans are
+  ideal.plan's (make_plan vectorised) in a frame with the core's origin (`plan_from`);
+  make_plan itself runs, one sample at a time, only where ideal.plan has no answer
+  (`plan_one`: a degenerate plan after the turn, an infeasible re-plan at the turn's end).
 - The core's arrival, which only matters with `replan` (re-anchoring runs until the core's
   CONFIRMED arrival): the closing distance on the raw fix, and below 10 eps_p + 1 m on the
   follower's fitted track (LineFit, 3 s window, evaluated at the newest fix)
@@ -81,6 +86,13 @@ def unsupported(s: Scenario) -> str | None:
         return "an accelerating leader (scenario.leader_accel != 0)"
     if s.guidance.k is not None:
         return "a fixed k (guidance.k)"
+    g = s.guidance
+    if g.slot_frame == "leader" and min(g.manoeuvre_course_deg, g.manoeuvre_speed) < 1e-6:
+        # A straight leader's fitted course and speed change between ticks by rounding only
+        # (~1e-12), which never fires the manoeuvre test (Engagement._manoeuvre: re-plan along
+        # the leader's course, station keeping on the rotating slot) unless its thresholds are
+        # about that small; this loop does not replicate either.
+        return "manoeuvre thresholds below 1e-6 (guidance.manoeuvre_course_deg / _speed)"
     return None
 
 
@@ -186,6 +198,77 @@ def reanchored_k(x_slot_tf, x, y, yf, eps):
     with np.errstate(divide="ignore", invalid="ignore"):
         k = np.maximum(x_slot_tf - x, 1e-6) / np.log(gap / eps)
     return np.where(gap <= eps, np.inf, k)
+
+
+def pursuit_decay_length(k, lead, lag):
+    """law.pursuit_decay_length per sample: k_eff = L e^(-v tau / k) / (1 - e^(-L / k))."""
+    return lead * np.exp(-lag / k) / -np.expm1(-lead / k)
+
+
+def pursuit_corrected_k(k_needed, lead: float, lag, guess):
+    """law.pursuit_corrected_k per sample: the k whose pursuit closes the gap as k_needed
+    would (pursuit_decay_length(k) = k_needed), by the same fixed-point iteration from the same
+    start (guess: last tick's k' ratio times k_needed, nan for the core's None), each sample
+    stopping at the step where the scalar one breaks; k_needed itself where it is infinite or
+    at most 2 L."""
+    out = np.array(k_needed, dtype=float, copy=True)
+    sel = np.nonzero(np.isfinite(out) & ~(out <= 2.0 * lead))[0]
+    if sel.size == 0:
+        return out
+    kn, lg, gs = out[sel], lag[sel], guess[sel]
+    k = np.where(np.isnan(gs), (kn - 0.5 * lead) + lg, gs)
+    k = np.maximum(k, 0.5 * kn)
+    live = np.ones(sel.size, dtype=bool)
+    for _ in range(12):
+        step = kn - pursuit_decay_length(k, lead, lg)
+        k = np.where(live, np.maximum(k + step, 0.5 * kn), k)
+        live &= ~(np.abs(step) < 1e-10 * kn)
+        if not live.any():
+            break
+    out[sel] = k
+    return out
+
+
+def reanchored_allowed(k, obstacles, x_c, y_c, y_final, exact: bool):
+    """obstacles.reanchored_allowed per sample: (k, clear). `obstacles`: (x, y, radius) of
+    each obstacle in the core's current frame, arrays per sample. The test of every sample
+    is vectorised ([52] on the shifted, mirrored bounding squares, IntervalSet.contains'
+    tolerance at the closed ends); where a k is blocked (rare) the core's own function gives
+    the nearest clear k (or None: clear False, the planned path is flown)."""
+    from ..guidance import obstacles as core_obstacles
+
+    k = np.array(k, dtype=float, copy=True)
+    clear = np.ones(k.shape, dtype=bool)
+    gap = y_final - y_c
+    big_y = np.abs(gap)
+    if not obstacles:
+        return k, clear
+    sign = np.where(gap > 0.0, 1.0, -1.0)
+    tol = 1e-9 * np.maximum(1.0, np.abs(k))
+    blocked = np.zeros(k.shape, dtype=bool)
+    for ox, oy, r_o in obstacles:
+        sx, sy = ox - x_c, sign * (oy - y_c)
+        left, right, bottom, top = sx - r_o, sx + r_o, sy - r_o, sy + r_o
+        hind = ~(bottom >= big_y) & ~(right <= 0.0) & ~(top <= 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            k_l = -left / np.log(1.0 - top / big_y)
+            k_u = -right / np.log(1.0 - bottom / big_y)
+        below = (left > 0.0) & (top < big_y) & (k <= k_l + tol)
+        above = (bottom > 0.0) & (k >= k_u - tol)
+        blocked |= hind & ~below & ~above
+    blocked &= big_y > 0.0
+    for i in np.nonzero(blocked)[0].tolist():
+        moved = tuple(
+            core_obstacles.Obstacle(float(ox[i]), float(oy[i]), r_o) for ox, oy, r_o in obstacles
+        )
+        got = core_obstacles.reanchored_allowed(
+            float(k[i]), moved, float(x_c[i]), float(y_c[i]), float(y_final[i]), exact=exact
+        )
+        if got is None:
+            clear[i] = False
+        else:
+            k[i] = got
+    return k, clear
 
 
 def crossing_in_step(p0x, p0y, p1x, p1y, eps):
@@ -372,6 +455,7 @@ def plan_with_turn(
     duration, d_north, d_east = np.zeros(m), np.zeros(m), np.zeros(m)
     t_f0 = straight["engagement_time"]
     active = (speed >= 1.0) & plan["feasible"] & ~np.isnan(plan["heading_deg"])
+    after_turn = np.zeros(m, dtype=bool)  # planned from an arc's end at least once
 
     def set_turn(sel, target):
         dur, dn, de = predict_turn(course0[sel], target, speed[sel], radius)
@@ -393,6 +477,7 @@ def plan_with_turn(
         sel, target, left = sel[~over], target[~over], left[~over]
         if sel.size == 0:
             break
+        after_turn[sel] = True
         q = plan_from(
             s, d_north[sel], d_east[sel], duration[sel], *(a[sel] for a in leader), left
         )
@@ -417,6 +502,7 @@ def plan_with_turn(
         plan[key][back] = straight[key][back]
     has_turn &= ~back
     duration[~has_turn] = 0.0
+    plan["after_turn"] = after_turn
     return plan, (has_turn, course1, duration, d_north, d_east)
 
 
@@ -500,16 +586,13 @@ def _use_plan(st, sel, k, y_final, origin_n, origin_e, t, cs):
 
 def end_turn(st, ending, t, s: Scenario, part: dict, cs) -> None:
     """Engagement._end_turn for the samples `ending` (the first tick at or after path_start):
-    plan again from where the follower is for the time left to the same arrival instant; if
-    that is infeasible, the earliest achievable time after it (engagement.earliest_after) and
-    the arrival moved by the slip; if none, the plan made at the start is kept. The feasible
-    re-plans go through ideal.plan at once; the others (rare) through make_plan one by one,
-    as the core does, for make_plan's achievable set."""
-    from dataclasses import replace
-
-    from ..engagement import earliest_after
-    from ..guidance.plan import make_plan
-
+    plan again from where the follower is for the time left to the same arrival instant
+    (Engagement._replan with manoeuvre=False); the new track line through the follower
+    (|y_f| <= eps_p): that plan, the X axis as the path; if the instant is not achievable
+    from exactly there, the plan made at the start is kept (no slip after a turn-in). The
+    feasible re-plans go through ideal.plan at once; the others (rare) through make_plan one
+    by one, as the core does."""
+    eps = s.guidance.position_tolerance
     sel = np.nonzero(ending)[0]
     st["turning"][sel] = False
     left = st["t_plan"][sel] - t
@@ -524,14 +607,14 @@ def end_turn(st, ending, t, s: Scenario, part: dict, cs) -> None:
         pl = plan_one(
             s, part, int(st["idx"][i]), q["leader_x0"][j], q["leader_y0"][j], st["v_l"][i], lf
         )
+        if abs(pl.y_final) <= eps:
+            # The track line passes through the follower: the X axis, whatever the plan says.
+            _use_plan(st, i, 1e12, pl.y_final, q["origin_n"][j], q["origin_e"][j], t, cs)
+            continue
         if not pl.feasible:
-            fallback = earliest_after(pl.feasible_engagement_time, lf)
-            if fallback is None:
-                continue  # keep the plan made at the start
-            pl = make_plan(replace(pl.scenario, engagement_time=fallback))
-            if not pl.feasible:
-                continue
-            st["t_plan"][i] += fallback - lf
+            # The same instant is not achievable from exactly here: the plan made at the start
+            # is kept (re-anchoring absorbs the turn's few metres; no slip after a turn-in).
+            continue
         k = pl.k if pl.k is not None else 1e12
         _use_plan(st, i, k, pl.y_final, q["origin_n"][j], q["origin_e"][j], t, cs)
 
@@ -657,12 +740,23 @@ def fly(
 ) -> dict[str, np.ndarray]:
     """Fly every feasible, non-scalar sample of the plan `p` (ideal.plan of the chunk `part`)
     through the kinematic closed loop. Returns arrays of OUT_FIELDS and `reached` (nan / False
-    for samples not flown)."""
+    for samples not flown), and `scalar`: the samples left to the scalar path (turn-ins among
+    obstacles)."""
     g, f = s.guidance, s.follower
     n_all = part["leader_x0"].size
     out = {name: np.full(n_all, np.nan) for name in OUT_FIELDS}
     out["reached"] = np.zeros(n_all, dtype=bool)
+    out["scalar"] = np.zeros(n_all, dtype=bool)
     idx = np.nonzero(p["feasible"] & ~p["scalar"])[0]
+    if idx.size and s.obstacles:
+        # The core moves the obstacles into the frame of every plan it makes after the start
+        # (Engagement._scenario_now: from the arc's end of a turn-in, at the turn's end);
+        # ideal.plan takes one scenario's obstacles for the whole chunk, so the samples planned
+        # from an arc's end are flown by the scalar path.
+        heading, airspeed = start_state(s, p, part, idx)
+        plan0 = engagement_start(s, p, part, idx, heading, airspeed)[0]
+        out["scalar"][idx[plan0["after_turn"]]] = True
+        idx = idx[~plan0["after_turn"]]
     if idx.size == 0:
         return out
 
@@ -709,6 +803,7 @@ def fly(
     vx, vy = vn0 * c + ve0 * sn, vn0 * sn - ve0 * c
     vg_prev = np.hypot(vx, vy)
     replan = g.replan
+    obstacles = [(o.x, o.y, o.radius) for o in s.obstacles]
 
     state = {
         "x_l0": x_l0, "y_l0": y_l0, "v_l": v_l, "fc": fc, "lc": lc, "y_f": y_f, "t_f": t_f,
@@ -728,6 +823,8 @@ def fly(
         # The core's arrival test (replan only: it ends the re-anchoring).
         "core_done": np.zeros(m, dtype=bool), "cand": np.full(m, np.nan),
         "hold_start": np.full(m, -1, dtype=np.int64), "last_d": np.full(m, np.nan),
+        # eng.k_ratio: last re-anchoring's pursuit-corrected k' / k' (nan: None), a warm start.
+        "k_ratio": np.full(m, np.nan),
     }
     cs = (c, sn)
     _use_plan(
@@ -802,7 +899,25 @@ def fly(
                 redo &= ~turning
             if redo.any():
                 x_slot_tf = x_d + v_l * (t_plan - t)
-                k_re = reanchored_k(x_slot_tf, x, y, path_yf, eps)
+                k_needed = reanchored_k(x_slot_tf, x, y, path_yf, eps)
+                # The fix's ground velocity (FixedWingState.ground_velocity): v tau of lag.
+                lag = np.hypot(
+                    airspeed * np.cos(heading) + wn, airspeed * np.sin(heading) + we
+                ) / b_psi
+                k_re = pursuit_corrected_k(k_needed, lead, lag, k_needed * st["k_ratio"])
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ratio = np.where(
+                        np.isfinite(k_re) & (k_needed > 0.0), k_re / k_needed, np.nan
+                    )
+                st["k_ratio"] = np.where(redo, ratio, st["k_ratio"])
+                if obstacles:
+                    # In the core's frame: the start's obstacles moved to its origin.
+                    o_x, o_y = st["o_x"], st["o_n"] * sn - st["o_e"] * c
+                    moved = [(ox - o_x, oy - o_y, r_o) for ox, oy, r_o in obstacles]
+                    k_re, clear = reanchored_allowed(
+                        k_re, moved, x, y, path_yf, g.obstacle_test == "exact"
+                    )
+                    redo &= clear
                 path_k = np.where(redo, k_re, path_k)
                 path_x0 = np.where(redo, x, 0.0)
                 path_y0 = np.where(redo, y, 0.0)
