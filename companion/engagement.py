@@ -112,6 +112,9 @@ JUMP_SLACK = 5.0  # m: GPS glitches and quantisation between two fixes
 # achievable one (a path at its limits is not flown to the second by an airframe with lag).
 SLIP_MARGIN_S = 1.0  # s
 SLIP_MARGIN = 0.01  # of the time left
+# At most two manoeuvre re-plans a second: a steady 3 deg/s turn crosses the 2 deg threshold
+# every 0.67 s, and a noisy or hostile leader stream must not make every tick a re-plan.
+MIN_REPLAN_INTERVAL_S = 0.5
 SETTLING_REPLANS = 3  # re-plans, one fit window apart, once a leader manoeuvre has ended
 
 
@@ -363,6 +366,9 @@ class Engagement:
             if self._plausible_wind(event):
                 self.wind = (event.north, event.east)
         elif isinstance(event, Tick):
+            if not math.isfinite(event.time) or abs(event.time) > MAX_TELEMETRY_TIME:
+                self._reject("tick_not_finite")
+                return out
             self._now = max(self._now, event.time)
             out += self._watchdog(event.time)
         elif isinstance(event, LinkLag):
@@ -823,6 +829,11 @@ class Engagement:
             out += self._end_turn(eng, now)
         elif eng.turn is None and eng.arrival is None and self._slot_rotates:
             why = self._manoeuvre(eng, est)
+            if why is not None and now - eng.last_manoeuvre < MIN_REPLAN_INTERVAL_S:
+                why = None  # bounded cost: a re-plan is milliseconds (more among obstacles)
+                held = True
+            else:
+                held = False
             if why is not None:
                 if not eng.manoeuvring:
                     out.append(Notice(now, "info", f"{why}: re-planning along its course"))
@@ -830,7 +841,8 @@ class Engagement:
                 eng.last_manoeuvre = now
                 out += self._replan(eng, now, why)
             elif (
-                eng.manoeuvring
+                not held
+                and eng.manoeuvring
                 and est.course_rate == 0.0
                 and now - eng.last_manoeuvre >= self.leader.window
             ):

@@ -180,7 +180,9 @@ def arc_displacement(speed: float, course: float, rate: float, dt: float) -> tup
     """(north, east) flown in dt at constant speed and course rate from `course` (a coordinated
     turn; the straight line when rate is 0)."""
     turn = rate * dt
-    if abs(turn) < 1e-9:
+    if not math.isfinite(turn) or abs(turn) < 1e-9:
+        # (a non-finite turn: an estimate asked for an absurd time; the straight line's
+        # answer, inf or nan, says so without raising)
         c = course + 0.5 * turn  # chord direction, exact to O(turn^2)
         return speed * dt * math.cos(c), speed * dt * math.sin(c)
     r = speed / rate

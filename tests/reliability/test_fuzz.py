@@ -63,6 +63,10 @@ event = st.one_of(
                  LeaderFix(_fix(0.1, 100.0, 1.6e16, 0.0, 12.0)),
                  FollowerMode(0.3, "LOITER", True), FollowerMode(0.31, "GUIDED", True),
                  FollowerFix(_fix(0.3, 0.0, 0.0, 0.0, 10.0))], takeover=True)
+# Found by CI's run after the coordinated-turn leader fit landed: Tick(inf) made the status's
+# arc extrapolation take sin(inf).
+@example(events=[LeaderFix(_fix(0.3, 100.0, 30.0, 0.0, 12.0)), Tick(math.inf),
+                 LeaderFix(_fix(7.0, 100.0, 34.0, 20.0, -973.0))], takeover=False)
 def test_engagement_core_never_raises(events, takeover):
     core = Engagement(Scenario(engagement_time="min"),
                       EngagementSettings(takeover=takeover, min_leader_fixes=3))

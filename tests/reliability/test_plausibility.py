@@ -10,6 +10,7 @@ from companion.engagement import (
     FollowerWind,
     LeaderFix,
     State,
+    Tick,
 )
 from companion.estimator import Fix
 from companion.guidance.law import airspeed_for_ground_velocity
@@ -67,3 +68,12 @@ def test_kv_min_for_a_fast_leader_does_not_divide_by_zero():
     assert kv_min(0.01, 0.0, 10.0, 12.0) == math.inf
     assert kv_min(0.01, 0.01, 10.0, 0.0) == math.inf
     assert math.isclose(kv_min(0.01, 0.01, 10.0, 12.0), -0.01 / math.log(1 - 0.1 / 12.0))
+
+
+def test_a_tick_at_an_absurd_time_is_rejected_and_status_never_raises():
+    core = _engaged_core()
+    core.handle(Tick(math.inf))
+    core.handle(Tick(1e300))
+    assert core.rejected["tick_not_finite"] == 2
+    core.status()
+    core.summary()

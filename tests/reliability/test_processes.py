@@ -108,18 +108,19 @@ def _rss_kb(pid: int) -> int:
 
 
 @pytest.mark.slow
-def test_soak_station_keeping_30_simulated_minutes_with_loss(tmp_path):
-    """30 simulated minutes of station keeping at 20x with 5 % loss: resident memory grows by
-    <= 10 MB, no errors. About 95 s wall."""
+def test_soak_station_keeping_15_simulated_minutes_with_loss(tmp_path):
+    """15 simulated minutes of station keeping at 20x with 5 % loss: resident memory grows by
+    <= 10 MB, no errors. About 50 s wall (the 30-minute figure in the README was measured with
+    duration=1800; CI keeps to its 15-minute budget)."""
     lp, fp = free_udp_ports(2)
     plp, pfp = free_udp_ports(2)
-    svc = _service_config(tmp_path, lp, fp, duration=1800.0, hold_after_arrival=None)
+    svc = _service_config(tmp_path, lp, fp, duration=900.0, hold_after_arrival=None)
     proxy = [sys.executable, "-m", "companion.testing.faultproxy", "--loss", "0.05",
              "--seed", "5", "--time-scale", str(1 / SPEEDUP), "--max-duration", "200"]
     cmds = [
         proxy + ["--listen", f"127.0.0.1:{plp}", "--target", f"127.0.0.1:{lp}"],
         proxy + ["--listen", f"127.0.0.1:{pfp}", "--target", f"127.0.0.1:{fp}"],
-        _stub_cmd(tmp_path, svc, plp, pfp, 2000.0),
+        _stub_cmd(tmp_path, svc, plp, pfp, 1100.0),
         [sys.executable, "-m", "companion", "run", str(svc), "--json"],
     ]
     samples = []
@@ -136,7 +137,7 @@ def test_soak_station_keeping_30_simulated_minutes_with_loss(tmp_path):
     out = json.loads((tmp_path / "proc3.log").read_text().strip().splitlines()[-1])
     assert run.returncode == 0, out
     assert out["reached"] and "duration" in out["end_reason"]
-    assert out["setpoints_sent"] > 30_000
+    assert out["setpoints_sent"] > 15_000
     # From 5 simulated minutes (warm: imports, buffers, plan) to the end.
     warm = [kb for t, kb in samples if t >= 15.0]
     growth_mb = (warm[-1] - warm[0]) / 1024
