@@ -56,7 +56,11 @@ def test_a_speedup_the_stub_cannot_hold_is_named(tmp_path):
     summary = json.loads(proc.stdout)
     notices = [json.loads(x) for x in (out / "demo.events.jsonl").read_text().splitlines()]
     slow = [e for e in notices if e["kind"] == "notice" and "below the 200x asked" in e["text"]]
-    assert slow, "no warning that the simulator cannot keep up"
+    stale = proc.returncode != 0 and summary["end_reason"].startswith("failsafe:")
+    # A run that stops on stale data within a fraction of a second of wall time may end before
+    # the whole-run rate is measurable (its telemetry arrives in bursts): then the stop itself
+    # is what names the problem. Otherwise the warning must be there.
+    assert slow or stale, ("no warning that the simulator cannot keep up", summary["end_reason"])
     if proc.returncode != 0:
         # Stopped on stale data (the lag limit, or the leader's samples too late: lost), never
         # flown on it.
