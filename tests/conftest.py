@@ -2,6 +2,7 @@
 
 import os
 
+import pytest
 from hypothesis import HealthCheck, settings
 
 # CI must be reproducible: derandomised hypothesis there (a fixed example sequence), random
@@ -11,3 +12,46 @@ settings.register_profile(
 )
 if os.environ.get("CI"):
     settings.load_profile("ci")
+
+
+# Under pytest-xdist (CI runs `-n 3 --dist loadgroup`) the suite splits in two kinds of test.
+# A *flight* runs paced vehicles and a service in real time: it mostly sleeps (about a quarter
+# of one core), but at 20x one second of telemetry is only 50 ms of wall time, so it must not
+# share the machine with another CPU-bound test. Every other test is CPU-bound and they all
+# run in one xdist group, one after another on a single worker, while flights share the
+# other workers. Two cores then hold one CPU-bound test plus two flights.
+# A module that flies is listed here, or marks itself `pytest.mark.flight`.
+FLIGHT_MODULES = frozenset({
+    "faults/test_faultproxy_stub.py",
+    "fleet/test_formation_flight.py",
+    "manoeuvre/test_replay_manoeuvre.py",
+    "manoeuvre/test_stub_manoeuvre.py",
+    "reliability/test_faults.py",
+    "reliability/test_processes.py",
+    "reliability/test_signing.py",
+    "replay/test_replay_acceptance.py",
+    "service/test_failures.py",
+    "service/test_follower_state.py",
+    "service/test_mavproxy_router.py",
+    "service/test_multirotor_follower.py",
+    "service/test_service_stub.py",
+    "stub/test_mavproxy.py",
+    "stub/test_mavproxy_mission.py",
+    "stub/test_mavsdk.py",
+    "stub/test_mavsdk_mission.py",
+    "test_demo_geometry.py",
+})
+_TESTS = os.path.dirname(os.path.abspath(__file__))
+
+
+def _is_flight(item) -> bool:
+    rel = os.path.relpath(str(item.path), _TESTS).replace(os.sep, "/")
+    return rel in FLIGHT_MODULES or item.get_closest_marker("flight") is not None
+
+
+def pytest_collection_modifyitems(config, items):
+    # xdist schedules its largest unit first (loadscope reorder), so the CPU group starts at
+    # once on one worker and the flights, one unit each, share the others.
+    for item in items:
+        if not _is_flight(item):
+            item.add_marker(pytest.mark.xdist_group("cpu"))

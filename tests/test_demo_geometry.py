@@ -21,7 +21,9 @@ PAPER_X0, PAPER_Y0, PAPER_Y_FINAL, PAPER_K = 30.0, 100.0, 75.0, 135.049
 # The start is ~1 s of telemetry after the stub's (the follower's next HEARTBEAT in GUIDED):
 # the leader is placed for that, and the stall bound [38] (x_l0 >= 23.4 m) keeps it from
 # starting further back, so x_l0 lands ~2.3 m ahead of the paper's; y is placed exactly.
-TOL_X, TOL_Y = 3.0, 1.0
+# Where along the track it starts also depends on the takeover's round trip in *wall* time
+# (at 10x, 10 ms of a busy host is 1.2 m of the leader's flight): hence 6 m in x, 1 m in y.
+TOL_X, TOL_Y = 6.0, 1.0
 
 
 def engagement_event(out: Path) -> dict:

@@ -470,6 +470,7 @@ class FaultProxy:
         self._out_side: dict[Direction, str] = {d: ("b" if s == "a" else "a")
                                                 for s, d in self._in_dir.items()}
         self._transports: dict[str, asyncio.DatagramTransport] = {}
+        self._bound: Address | None = None
         self._peers: dict[Address, None] = {}  # insertion-ordered set, last heard = last
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread_id: int | None = None
@@ -494,6 +495,9 @@ class FaultProxy:
         try:
             self._transports["a"], _ = await loop.create_datagram_endpoint(
                 lambda: _Side(self, "a"), local_addr=self.listen)
+            # Kept after the proxy stops: a sender still holding it gets no reply, not EINVAL
+            # from a port-0 address.
+            self._bound = self._transports["a"].get_extra_info("sockname")[:2]
             self._transports["b"], _ = await loop.create_datagram_endpoint(
                 lambda: _Side(self, "b"), local_addr=("127.0.0.1", 0))
         except OSError:
@@ -538,10 +542,7 @@ class FaultProxy:
     @property
     def listen_address(self) -> Address:
         """The bound listen address (port resolved when 0 was asked)."""
-        t = self._transports.get("a")
-        if t is not None and not t.is_closing():
-            return t.get_extra_info("sockname")[:2]
-        return self.listen
+        return self._bound if self._bound is not None else self.listen
 
     @property
     def target_address(self) -> Address:

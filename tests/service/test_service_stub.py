@@ -65,7 +65,10 @@ def test_leader_link_cut_runs_the_failsafe_sequence(tmp_path):
     evs = events(tmp_path)
     last_leader = max(m.time_boot_ms / 1e3 for _, m in tlog_messages(tmp_path, ["GLOBAL_POSITION_INT"])
                       if m.get_srcSystem() == 1)
-    dr = next(e for e in evs if e["kind"] == "notice" and "holding its last course" in e["text"])
+    # The first dead-reckoning notice after the cut (a busy host can delay telemetry past
+    # leader_timeout earlier too: that notice is true, but not this one).
+    dr = next(e for e in evs if e["kind"] == "notice" and "holding its last course" in e["text"]
+              and e["time"] >= last_leader)
     fs = next(e for e in evs if e["kind"] == "transition" and e["new"] == "failsafe")
     assert dr["time"] - last_leader == pytest.approx(1.0, abs=0.15)
     assert fs["time"] - last_leader == pytest.approx(4.0, abs=0.15)
