@@ -20,7 +20,6 @@ import math
 import struct
 from collections import Counter
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -58,9 +57,7 @@ from sitl_stub.params import COMMON, COPTER, PLANE, Params
 from sitl_stub.signing import configure as configure_signing
 from sitl_stub.signing import key_bytes
 from sitl_stub.telemetry import Telemetry
-
-if TYPE_CHECKING:
-    from sitl_stub.world import World
+from sitl_stub.world_view import WorldView
 
 log = logging.getLogger("sitl_stub.vehicle")
 
@@ -94,7 +91,7 @@ class AutoPlan:
 
 
 class Vehicle(Telemetry, Commands, MissionFace, MultirotorFlight):
-    def __init__(self, cfg: VehicleConfig, world: World) -> None:
+    def __init__(self, cfg: VehicleConfig, world: WorldView) -> None:
         self.cfg = cfg
         self.world = world
         self.sysid = cfg.sysid
