@@ -91,10 +91,11 @@ KEYS: tuple[Key, ...] = (
     _k("formation", "on_follower_loss", "str", "continue", "-", "with [[followers]]: a follower lost or leaving GUIDED stops alone (continue) or every follower gets failsafe_action (abort_all)", choices=("continue", "abort_all")),
     # [follower]
     _k("follower", "min_turn_radius", "float", 25.0, "m", "R_min: C_UAV = 1/R_min bounds k [18]", 0.0, 1e5, lo_open=True),
-    _k("follower", "stall_speed", "float", 8.0, "m/s", "v_stall: lower speed bound [35]-[38]", 0.0, 200.0),
+    _k("follower", "stall_speed", "float", 8.0, "m/s", 'v_stall: lower speed bound [35]-[38]; with model = "multirotor" the default is 0 (it can hover)', 0.0, 200.0),
     _k("follower", "max_speed", "float", 30.0, "m/s", "upper speed bound of the follower", 0.0, 300.0, lo_open=True),
     _k("follower", "initial_heading_deg", "float?", None, "deg", "initial heading, clockwise from North; default: the path's psi_0 [5]", -360.0, 360.0),
     _k("follower", "initial_speed", "float?", None, "m/s", "initial airspeed; default: the speed the ideal path needs", 0.0, 300.0, lo_open=True),
+    _k("follower", "model", "str", "fixed_wing", "-", "airframe flown by simulate --model kinematic (the stub's model key): fixed_wing (course and airspeed, cannot stop) or multirotor (velocity setpoints, can hover)", choices=("fixed_wing", "multirotor")),
     # [guidance]
     _k("guidance", "speed_advantage", "float", 10.0, "-", "r of [19]: v_fx < v_l (r+1)/r", 0.0, 1e4, lo_open=True),
     _k("guidance", "kv", "float", 1.0, "m", "k_v of [19]; [21] gives its lower bound", 0.0, 1e5, lo_open=True),
@@ -306,6 +307,10 @@ def from_dict(raw: dict[str, Any], source: str = "<dict>") -> Config:
             if key not in vals:
                 raise ConfigError(f"obstacles[{i}].{key}", None, "required")
         obstacles.append(Obstacle(vals["x"], vals["y"], vals["radius"]))
+    if fo.get("model") == "multirotor":
+        # A multirotor can hover: no lower speed bound unless one is given (the stub's
+        # multirotor flies any ground speed from 0 up to WPNAV_SPEED).
+        fo.setdefault("stall_speed", 0.0)
     follower = FollowerLimits(**fo)
     if follower.max_speed <= follower.stall_speed:
         raise ConfigError(
@@ -327,6 +332,11 @@ def from_dict(raw: dict[str, Any], source: str = "<dict>") -> Config:
         wind_east=wi.get("east", 0.0),
     )
     mavlink = MavlinkConfig(**mv)
+    if follower.model == "multirotor" and mavlink.output == "arduplane":
+        raise ConfigError(
+            "follower.model", follower.model,
+            'flown with mavlink.output = "velocity" (ArduPlane\'s GUIDED commands steer a fixed wing)',
+        )
     followers, formation = _formation(raw, fm, fm_multi, follower, guidance, mavlink)
     if mavlink.signing_key is not None:
         from .link.signing import parse_key

@@ -3,8 +3,10 @@
 Three followers:
 - `ideal`: the ideal dynamics [22]-[23], integrated in closed form (speed.error_after is the
   exact solution), with the spatial path [1] followed exactly;
-- `kinematic`: sitl_stub's Beard-McLain fixed-wing model (the very model the stub flies over
-  MAVLink) steered by the per-tick law of guidance/law.py with wind, [39]-[50];
+- `kinematic`: the airframe `follower.model` names (companion/airframe.py): sitl_stub's
+  Beard-McLain fixed-wing model (the very model the stub flies over MAVLink) fed course and
+  airspeed, or its multirotor fed the velocity setpoints, steered by the service's engagement
+  core with wind, [39]-[50];
 - `lee`: the comparison method of Lee et al. (constant speed, heading from cross-track error,
   proportional heading-rate loop), on the same airframe model.
 
@@ -18,14 +20,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sitl_stub.models.fixed_wing import (
-    CourseReference,
-    FixedWingCommand,
-    FixedWingParams,
-    FixedWingState,
-    step,
-)
+from sitl_stub.models.fixed_wing import CourseReference, FixedWingCommand
 
+from .airframe import Multirotor, airframe_for
 from .config import ConfigError
 from .engagement import (
     Engagement,
@@ -90,6 +87,7 @@ class SimulationResult:
     track_line_time: float | None = None  # first |y_f - y| < eps_p (Lee has no slot control)
     events: tuple = ()  # the engagement core's Transitions and Notices (kinematic model)
     core: dict | None = None  # the engagement core's own summary (kinematic model)
+    airframe: str | None = None  # follower.model flown by the kinematic model; None: ideal
 
     @property
     def engagement_time_error_s(self) -> float | None:
@@ -112,6 +110,7 @@ class SimulationResult:
         return {
             "model": self.model,
             "guidance": self.guidance,
+            "airframe": self.airframe,
             "k": num(self.k),
             "engagement_time": num(self.engagement_time),
             "reached": self.reached,
@@ -234,17 +233,6 @@ def simulate_ideal(
 # ------------------------------------------------------------------------- kinematic
 
 
-def _params(plan: Plan, heading_gain: float | None = None) -> FixedWingParams:
-    f, g = plan.scenario.follower, plan.scenario.guidance
-    return FixedWingParams(
-        min_turn_radius=f.min_turn_radius,
-        stall_speed=f.stall_speed,
-        max_speed=f.max_speed,
-        heading_gain=heading_gain if heading_gain is not None else g.heading_gain,
-        airspeed_gain=g.airspeed_gain,
-    )
-
-
 def _crossing_in_step(p0: tuple[float, float], p1: tuple[float, float], eps: float) -> float:
     """Fraction s in [0, 1] where |p0 + s (p1 - p0)| = eps (relative position linear in-step)."""
     dx, dy = p1[0] - p0[0], p1[1] - p0[1]
@@ -263,10 +251,11 @@ def simulate_kinematic(
     t_end: float | None = None,
     guidance: str = "track",
 ) -> SimulationResult:
-    """Closed loop on the Beard-McLain model with wind [39]-[50].
+    """Closed loop on the Beard-McLain model with wind [39]-[50], or on the multirotor.
 
     The guidance runs at rate_hz with its command held between ticks (as over MAVLink); the
-    airframe integrates at PHYSICS_DT. `guidance="lee"` flies Lee et al.'s law instead.
+    airframe (`follower.model`, companion/airframe.py) integrates at PHYSICS_DT.
+    `guidance="lee"` flies Lee et al.'s law instead (a heading law: the fixed wing only).
     """
     s, g, f = plan.scenario, plan.scenario.guidance, plan.scenario.follower
     leader = plan.leader
@@ -274,7 +263,12 @@ def simulate_kinematic(
     lee = guidance == "lee"
     wind_n, wind_e = (0.0, 0.0) if lee else (s.wind_north, s.wind_east)
     frame = EngagementFrame(0.0, 0.0, math.radians(s.leader_course_deg))
-    params = _params(plan, g.lee_kp if lee else None)
+    if lee and f.model != "fixed_wing":
+        raise ConfigError("follower.model", f.model, 'Lee et al.\'s law flies "fixed_wing" only')
+    airframe = airframe_for(f, g, g.lee_kp if lee else None)
+    # The fixed wing is steered by airspeed, the multirotor by ground velocity: its start
+    # speed is the ground speed the path needs, and it may be anything down to a hover.
+    over_ground = isinstance(airframe, Multirotor)
     k = plan.k if plan.k is not None else 1e9
     path = TrackPath(k, y_f)
     t_plan = plan.engagement_time if plan.engagement_time is not None else 100.0
@@ -305,11 +299,12 @@ def simulate_kinematic(
                 g.kv,
                 g.lead_distance,
             )
-            speed0 = airspeed_for_ground_velocity(
+            speed0 = cmd0.ground_speed if over_ground else airspeed_for_ground_velocity(
                 cmd0.ground_speed, frame.psi_to_geographic(cmd0.course), wind_n, wind_e
             )
-    speed0 = min(max(speed0, f.stall_speed), f.max_speed)
-    state = FixedWingState(0.0, 0.0, -100.0, heading0, speed0)
+    state = airframe.start(heading0, speed0, 100.0)
+    state0 = state
+    speed0 = state.airspeed if not over_ground else math.hypot(*state.ground_velocity(0, 0))
 
     tick = 1.0 / rate_hz
     steps_per_tick = max(1, round(tick / PHYSICS_DT))
@@ -350,7 +345,7 @@ def simulate_kinematic(
             vn, ve = frame.vector_to_local(v_x, v_y)
         return Fix(t, n, e, -100.0, vn, ve)
 
-    def frame_state(st: FixedWingState):
+    def frame_state(st):
         x, y = frame.to_frame(st.north, st.east)
         vn, ve = st.ground_velocity(wind_n, wind_e)
         vx, vy = frame.vector_to_frame(vn, ve)
@@ -396,9 +391,7 @@ def simulate_kinematic(
                     vg_cmd, va_cmd = out.ground_speed, out.airspeed
                     v_fx_cmd = vg_cmd * math.sin(course_cmd_psi)
                     err = out.along_track_error
-                    command = FixedWingCommand(
-                        course_geo, va_cmd, out.altitude, CourseReference.COURSE
-                    )
+                    command = airframe.command(out)
                 elif isinstance(out, Transition | Notice):
                     events.append(out)
             if command is None:
@@ -408,7 +401,7 @@ def simulate_kinematic(
             sx, sy = slot_xy(t0)
             prev = (sx - x, sy - y)
             prev_y = y
-            state = step(state, command, params, dt, wind_n, wind_e)
+            state = airframe.step(state, command, dt, wind_n, wind_e)
             x, y, vx, vy = frame_state(state)
             t1 = t0 + dt
             sx, sy = slot_xy(t1)
@@ -447,7 +440,7 @@ def simulate_kinematic(
     a = np.array(rows)
     t_arr = np.concatenate([[0.0], a[:, 0]])
     # The first row is the start state, before any command.
-    x0, y0, vx0, vy0 = frame_state(FixedWingState(0.0, 0.0, -100.0, heading0, speed0))
+    x0, y0, vx0, vy0 = frame_state(state0)
 
     def col(i, first):
         return np.concatenate([[first], a[:, i]])
@@ -478,7 +471,7 @@ def simulate_kinematic(
         longitudinal_accel=np.gradient(vg, t_arr),
         closing_distance=d,
         extra={
-            "airspeed": col(9, speed0),
+            "airspeed": col(9, state0.airspeed),
             "airspeed_cmd": col(10, speed0),
             "groundspeed_cmd": col(11, vg[0]),
             "course_cmd_deg": np.degrees(col(12, course[0])),
@@ -502,6 +495,7 @@ def simulate_kinematic(
         track_line_time=track_line_time,
         events=tuple(events),
         core=core.summary() if core is not None else None,
+        airframe=airframe.name,
     )
 
 

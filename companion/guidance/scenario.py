@@ -16,6 +16,7 @@ class FollowerLimits:
     max_speed: float = 30.0
     initial_heading_deg: float | None = None  # geographic; None: the path's psi_0
     initial_speed: float | None = None  # None: the speed the ideal path needs
+    model: str = "fixed_wing"  # the offline simulator's airframe (companion/airframe.py)
 
 
 @dataclass(frozen=True)

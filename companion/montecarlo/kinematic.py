@@ -80,6 +80,10 @@ FIT_NEAR = 10.0  # the core fits the follower's track within FIT_NEAR eps_p + 1 
 
 def unsupported(s: Scenario) -> str | None:
     """Why the whole campaign cannot be vectorised (None: it can)."""
+    if s.follower.model != "fixed_wing":
+        # This loop is the fixed wing's RK4 written over arrays; another airframe is flown by
+        # the scalar simulator (companion/airframe.py), one engagement at a time.
+        return f"a {s.follower.model} follower (follower.model)"
     if s.leader_accel != 0.0:
         # The core plans a constant-speed leader from a 2 s line fit through accelerating
         # fixes: that fit lags the parabola, and only the scalar core reproduces it.
