@@ -8,15 +8,11 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl_stub import streams
 from sitl_stub.flavours.base import ACCEPTED, DENIED, FAILED, UNSUPPORTED, Command
-
-if TYPE_CHECKING:
-    pass
 
 log = logging.getLogger("sitl_stub.vehicle")
 

@@ -27,18 +27,69 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import Counter
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl_stub.mission import MissionItem
-from sitl_stub.navigation import Leg, Loiter
-
-if TYPE_CHECKING:
-    from sitl_stub.vehicle import Vehicle
+from sitl_stub.mission import MissionItem, WaypointStore
+from sitl_stub.navigation import GuidedTarget, Leg, Loiter
 
 log = logging.getLogger("sitl_stub.mission")
+
+
+class _Altitude(Protocol):
+    @property
+    def altitude(self) -> float: ...
+
+
+class Vehicle(Protocol):
+    """What the runner reads and sets of the vehicle flying the mission (vehicle.Vehicle
+    satisfies it; a structural type, so that this module does not import vehicle.py, which
+    owns the runner: no import cycle)."""
+
+    sysid: int
+    mode: str
+    armed: bool
+    landed: bool
+    mav: mavlink.MAVLink
+    counters: Counter[str]
+    waypoints: WaypointStore
+    home_ned: tuple[float, float, float]
+    target: GuidedTarget
+    alt_target: float
+
+    @property
+    def state(self) -> _Altitude: ...
+
+    def send(self, msg: mavlink.MAVLink_message) -> None: ...
+
+    def statustext(self, severity: int, text: str) -> None: ...
+
+    def mission_current_message(self) -> mavlink.MAVLink_message: ...
+
+    def mission_finished(self) -> None: ...
+
+    def position_ned(self) -> tuple[float, float, float]: ...
+
+    def local_from_global(self, lat: float, lon: float) -> tuple[float, float]: ...
+
+    def altitude_from(self, alt: float, frame: str) -> float | None: ...
+
+    def loiter_radius(self) -> float: ...
+
+    def loiter_direction(self) -> int: ...
+
+    def waypoint_radius(self) -> float: ...
+
+    def is_fixed_wing(self) -> bool: ...
+
+    def auto_speed(self, speed: float) -> None: ...
+
+    def takeoff_target(self, altitude: float) -> None: ...
+
+    def land_at(self, north: float, east: float) -> None: ...
 
 NAV_WAYPOINT = mavlink.MAV_CMD_NAV_WAYPOINT
 NAV_LOITER_UNLIM = mavlink.MAV_CMD_NAV_LOITER_UNLIM

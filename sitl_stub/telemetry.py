@@ -8,12 +8,8 @@ send_sys_status, send_global_position_int, send_vfr_hud, send_home_position, sen
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-
-if TYPE_CHECKING:
-    pass
 
 GRAVITY = 9.80665
 # a version MAVSDK and MAVProxy print: 4.5.7 official (AP_Common/AP_FWVersion encoding)

@@ -91,14 +91,9 @@ def test_a_cycle_is_found_when_there_is_one():
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 
-# A type-only cycle left as it is (mission_runner annotates its `v: Vehicle` under
-# TYPE_CHECKING; the vehicle owns the runner). Issue 15 names vehicle <-> world, which is gone.
-KNOWN = [["sitl_stub.mission_runner", "sitl_stub.vehicle"]]
-
-
 def test_no_import_cycles_in_the_stub():
     assert "sitl_stub.world" not in _graph()["sitl_stub.vehicle"]
-    assert [c for c in _cycles(_graph()) if c not in KNOWN] == []
+    assert _cycles(_graph()) == []
 
 
 def test_the_stub_never_imports_companion():
