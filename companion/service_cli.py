@@ -153,6 +153,9 @@ def stub_config_text(
     speed = f.initial_speed if f.initial_speed is not None else s.leader_speed
     flavour = "arduplane" if cfg.mavlink.output == "arduplane" else "arducopter"
     m = cfg.mavlink
+    # follower.model flies the same airframe as `simulate --model kinematic`; the stub's
+    # AIRSPEED_MIN floor is 0.5 m/s, which a multirotor (flown by velocity) never uses.
+    stall = f.stall_speed if f.model == "fixed_wing" else max(f.stall_speed, 0.5)
     return f"""# written by companion demo
 speedup = {speedup!r}
 position_rate_hz = {m.rate_hz!r}
@@ -175,7 +178,7 @@ sysid = {m.follower_sysid}
 role = "follower"
 connection = "udpout:127.0.0.1:{follower_port}"
 flavour = "{flavour}"
-model = "fixed_wing"
+model = "{f.model}"
 lat = {home[0]!r}
 lon = {home[1]!r}
 alt = 100.0
@@ -183,7 +186,7 @@ course_deg = {heading % 360.0!r}
 speed = {speed!r}
 mode = "AUTO"
 min_turn_radius = {f.min_turn_radius!r}
-stall_speed = {f.stall_speed!r}
+stall_speed = {stall!r}
 max_speed = {f.max_speed!r}
 
 [wind]

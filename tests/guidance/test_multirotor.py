@@ -176,3 +176,18 @@ def test_replace_keeps_the_model():
     # the Monte Carlo draws and the engagement's own copies replace other fields only
     f = from_dict(_case2(model="multirotor")).scenario.follower
     assert replace(f, max_speed=20.0).model == "multirotor"
+
+
+def test_demo_stub_flies_the_same_airframe():
+    # `companion demo` with the same config flies the stub's multirotor (its config parses)
+    from companion.service_cli import stub_config_text
+    from sitl_stub.config import parse_config
+
+    raw = _case2(model="multirotor")
+    del raw["follower"]["stall_speed"]
+    stub = parse_config(tomllib.loads(stub_config_text(from_dict(raw), 14550, 14551, 20.0)))
+    follower = next(v for v in stub.vehicles if v.role == "follower")
+    assert follower.model == "multirotor" and follower.max_speed == 30.0
+    stub = parse_config(tomllib.loads(stub_config_text(from_dict(_case2()), 14550, 14551, 20.0)))
+    follower = next(v for v in stub.vehicles if v.role == "follower")
+    assert follower.model == "fixed_wing" and follower.stall_speed == 8.0
