@@ -39,15 +39,19 @@ from .stub_flights import _tracks, rotating_slot_errors
 SPEEDUP = 10.0
 ENGAGEMENT_TIME = 45.0  # s, the demo geometry's t_f,min is ~27 s
 LEADER_TURN_RADIUS = 150.0  # m: 12 m/s at 4.6 deg/s (bank ~5 deg), a formation leader's turn
-TURN_AT = 900.0  # m east of the leader's start: the arc starts ~15 s after the arrival
+# m ahead of the leader at the upload: the arc (from the acceptance radius on) starts about
+# 16 s after the arrival at t_f (the service starts right after the upload, and the engagement
+# ~1-2 s later)
+TURN_AHEAD = 880.0
 LEG_SOUTH = 600.0  # m
 HOLD = 45.0  # s of station keeping after the arrival: the whole turn and ~10 s after it
 EPS = 0.25  # the demo config's position_tolerance
 GCS_TIMEOUT = 5.0  # s (wall) for every reply of the upload
 
 
-def _mission(frame: LocalFrame, alt_amsl: float) -> list[tuple]:
-    """MISSION_ITEM_INT fields (after target system/component) of the four items."""
+def _mission(frame: LocalFrame, alt_amsl: float, turn_at: float) -> list[tuple]:
+    """MISSION_ITEM_INT fields (after target system/component) of the four items; the leader
+    flies east along north = 0 of its own frame, the turn's waypoint `turn_at` m east."""
 
     def at(seq, command, north, east, p1=0.0, p2=0.0):
         lat, lon, _ = frame.from_ned(north, east, 0.0)
@@ -58,9 +62,9 @@ def _mission(frame: LocalFrame, alt_amsl: float) -> list[tuple]:
     wp, loiter = mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_LOITER_UNLIM
     return [
         at(0, wp, 0.0, 0.0),  # home: ArduPilot keeps item 0 for it, uploads overwrite nothing
-        at(1, wp, 0.0, TURN_AT, p2=LEADER_TURN_RADIUS),  # param2: acceptance radius, m
-        at(2, wp, -LEG_SOUTH, TURN_AT),
-        at(3, loiter, -10.0 * LEG_SOUTH, TURN_AT),
+        at(1, wp, 0.0, turn_at, p2=LEADER_TURN_RADIUS),  # param2: acceptance radius, m
+        at(2, wp, -LEG_SOUTH, turn_at),
+        at(3, loiter, -10.0 * LEG_SOUTH, turn_at),
     ]
 
 
@@ -72,12 +76,12 @@ def _recv(gcs, types: tuple[str, ...], deadline: float):
     raise AssertionError(f"no {types} from the leader")
 
 
-def upload_and_start(port: int, frame: LocalFrame, alt_amsl: float) -> None:
+def upload_and_start(port: int, frame: LocalFrame, alt_amsl: float, turn_at: float) -> None:
     """The ground station's side: upload the mission, then AUTO (ArduPlane's mode 10)."""
     gcs = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=255,
                                      source_component=190, autoreconnect=False)
     try:
-        items = _mission(frame, alt_amsl)
+        items = _mission(frame, alt_amsl, turn_at)
         deadline = time.monotonic() + GCS_TIMEOUT
         gcs.mav.mission_count_send(1, 1, len(items), mavlink.MAV_MISSION_TYPE_MISSION)
         while True:
@@ -118,7 +122,9 @@ def fly_mission(tmp: Path):
     with BackgroundWorld(world):
         leader = world.vehicle(1)
         _, port = leader.link.local_address
-        upload_and_start(port, LocalFrame(*leader.origin), leader.origin[2])
+        # the leader's progress along its line so far (read across threads: one float)
+        turn_at = leader.state.east + TURN_AHEAD
+        upload_and_start(port, LocalFrame(*leader.origin), leader.origin[2], turn_at)
         m = replace(cfg0.mavlink, leader=f"tcp:127.0.0.1:{port}",
                     follower=f"udpin:127.0.0.1:{follower_port}",
                     record=str(tmp / "flight.tlog"), duration=200.0, hold_after_arrival=HOLD)
@@ -130,8 +136,15 @@ def fly_mission(tmp: Path):
 
 
 def load_demo():
+    """The demo's Case 2 with the follower flying beside the leader until the engagement (the
+    leader's course and speed, no wind): the geometry at the start is then the same however
+    long the upload takes (the demo's own start, 20 deg at 10 m/s, closes on the leader's
+    line at ~9 m/s, and a slow upload on a loaded machine made it infeasible)."""
     cfg = load(DEMO)
-    s = replace(cfg.scenario, engagement_time=ENGAGEMENT_TIME, wind_north=0.0, wind_east=0.0)
+    s = cfg.scenario
+    f = replace(s.follower, initial_heading_deg=s.leader_course_deg, initial_speed=s.leader_speed)
+    s = replace(s, leader_x0=30.0, leader_y0=100.0, engagement_time=ENGAGEMENT_TIME,
+                wind_north=0.0, wind_east=0.0, follower=f)
     return replace(cfg, scenario=s)
 
 
