@@ -10,9 +10,12 @@ the slot rotated with the leader's recorded course through the turn.
 The shortest mission with a real turn: a leg east along the leader's line, a 90 deg right turn
 at a waypoint whose acceptance radius equals the leader's turn radius (so the L1 arc starts at
 the tangent point), a leg south, and a loiter far beyond it that is never reached. The
-engagement is Case 2's demo geometry with t_f = 45 s and no wind (so the leader's cruise
-airspeed is its ground speed, 12 m/s, as on the scripted line). About 100 s of stub time at
-10x: some 10-15 s of wall time on an idle machine.
+engagement is the demo config's (Case 2's tolerances and limits) from the paper's (30, 100) m,
+the follower flying beside the leader until it starts, with t_f = 45 s and no wind (so the
+leader's cruise airspeed is its ground speed, 12 m/s, as on the scripted line). The leader's
+link is a TCP server (`tcpin`): the ground station and the companion are both its clients, as
+behind a real vehicle's telemetry server. About 100 s of stub time at 10x: 11 s of wall time
+measured on the shared machine.
 """
 
 from __future__ import annotations
