@@ -453,6 +453,10 @@ def simulate_kinematic(
     vfx = col(6, vx0)
     turn = col(8, 0.0)
     course_rate = np.gradient(course, t_arr)
+    if over_ground:
+        # A multirotor's heading is only where it faces (its yaw swings at up to 90 deg/s
+        # while the path barely bends): its turn is the rate of its course over ground.
+        turn = np.degrees(course_rate)
     kappa = np.abs(course_rate) / np.maximum(vg, 1e-6)
     d = np.hypot(lx - fc - xs, y_f - ys) if track is None else col(16, math.hypot(*slot_xy(0.0)))
     trace = Trace(

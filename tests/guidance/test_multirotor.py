@@ -81,6 +81,8 @@ def test_case2_multirotor_stays_within_its_speed_and_acceleration_limits(case2_m
     accel = np.hypot(np.diff(vx), np.diff(vy)) / np.diff(t.t)
     assert np.max(accel) <= MAX_ACCEL * (1 + 1e-6)
     assert np.max(accel) > 0.5 * MAX_ACCEL  # the turn-in uses it: the bound is not idle
+    # its turn is the course's rate (its yaw only faces the travel): at most a_max / v
+    assert res.max_turn_rate_deg_s <= math.degrees(MAX_ACCEL / res.min_speed) * 1.01
 
 
 def test_fixed_wing_case2_is_unchanged_by_the_key():
