@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
 
 from sitl_stub.models import fixed_wing as fw
 from sitl_stub.models import multirotor as mr
@@ -29,23 +28,7 @@ from sitl_stub.models import multirotor as mr
 from .engagement import Setpoint
 from .guidance.scenario import FollowerLimits, GuidanceParams
 
-MODELS = ("fixed_wing", "multirotor")  # the stub's `model` values (sitl_stub/config.py)
 FACE_SPEED = 1.0  # m/s: above it the multirotor turns to face its travel (multirotor_flight.py)
-
-
-class State(Protocol):
-    """What the simulator reads of either model's state."""
-
-    north: float
-    east: float
-    down: float
-    heading: float
-    airspeed: float
-
-    @property
-    def turn_rate(self) -> float: ...
-
-    def ground_velocity(self, wind_north: float, wind_east: float) -> tuple[float, float]: ...
 
 
 @dataclass(frozen=True)
@@ -54,7 +37,6 @@ class FixedWing:
 
     params: fw.FixedWingParams
     name: str = "fixed_wing"
-    can_hover: bool = False
 
     def start(self, heading: float, airspeed: float, altitude: float) -> fw.FixedWingState:
         speed = min(max(airspeed, self.params.stall_speed), self.params.max_speed)
@@ -65,7 +47,8 @@ class FixedWing:
             math.radians(sp.course_deg), sp.airspeed, sp.altitude, fw.CourseReference.COURSE
         )
 
-    def step(self, state, command, dt: float, wind_north: float, wind_east: float):
+    def step(self, state: fw.FixedWingState, command: fw.FixedWingCommand, dt: float,
+             wind_north: float, wind_east: float) -> fw.FixedWingState:
         return fw.step(state, command, self.params, dt, wind_north, wind_east)
 
 
@@ -75,7 +58,6 @@ class Multirotor:
 
     params: mr.MultirotorParams
     name: str = "multirotor"
-    can_hover: bool = True
 
     def start(self, heading: float, ground_speed: float, altitude: float) -> mr.MultirotorState:
         speed = min(max(ground_speed, 0.0), self.params.max_speed)
@@ -92,7 +74,8 @@ class Multirotor:
         )
         return mr.MultirotorCommand(sp.v_north, sp.v_east, sp.v_down, face)
 
-    def step(self, state, command, dt: float, wind_north: float, wind_east: float):
+    def step(self, state: mr.MultirotorState, command: mr.MultirotorCommand, dt: float,
+             wind_north: float, wind_east: float) -> mr.MultirotorState:
         return mr.step(state, command, self.params, dt, wind_north, wind_east)
 
 

@@ -17,7 +17,7 @@ from typing import Any
 from .guidance.formation import FollowerSpec, FormationSettings
 from .guidance.leader import LeaderTurn
 from .guidance.obstacles import Obstacle
-from .guidance.scenario import FollowerLimits, GuidanceParams, Scenario
+from .guidance.scenario import AIRFRAMES, FollowerLimits, GuidanceParams, Scenario
 
 
 class ConfigError(ValueError):
@@ -95,7 +95,7 @@ KEYS: tuple[Key, ...] = (
     _k("follower", "max_speed", "float", 30.0, "m/s", "upper speed bound of the follower", 0.0, 300.0, lo_open=True),
     _k("follower", "initial_heading_deg", "float?", None, "deg", "initial heading, clockwise from North; default: the path's psi_0 [5]", -360.0, 360.0),
     _k("follower", "initial_speed", "float?", None, "m/s", "initial airspeed; default: the speed the ideal path needs", 0.0, 300.0, lo_open=True),
-    _k("follower", "model", "str", "fixed_wing", "-", "airframe of simulate --model kinematic and of the demo's stub follower (the stub's model key): fixed_wing (course and airspeed, cannot stop) or multirotor (velocity setpoints, can hover)", choices=("fixed_wing", "multirotor")),
+    _k("follower", "model", "str", "fixed_wing", "-", "airframe of simulate --model kinematic and of the demo's stub follower (the stub's model key): fixed_wing (course and airspeed, cannot stop) or multirotor (velocity setpoints, can hover)", choices=AIRFRAMES),
     # [guidance]
     _k("guidance", "speed_advantage", "float", 10.0, "-", "r of [19]: v_fx < v_l (r+1)/r", 0.0, 1e4, lo_open=True),
     _k("guidance", "kv", "float", 1.0, "m", "k_v of [19]; [21] gives its lower bound", 0.0, 1e5, lo_open=True),

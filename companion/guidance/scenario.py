@@ -8,6 +8,9 @@ from dataclasses import dataclass, field
 from .leader import LeaderTurn
 from .obstacles import Obstacle
 
+# The follower's airframe models: the values of sitl_stub's own `model` key (companion/airframe.py)
+AIRFRAMES = ("fixed_wing", "multirotor")
+
 
 @dataclass(frozen=True)
 class FollowerLimits:

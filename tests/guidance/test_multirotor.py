@@ -45,6 +45,13 @@ def case2_multirotor():
     return plan, simulate_kinematic(plan)
 
 
+def test_the_key_takes_the_stubs_model_names():
+    from companion.guidance.scenario import AIRFRAMES
+    from sitl_stub.config import MODELS
+
+    assert set(AIRFRAMES) == set(MODELS)
+
+
 def test_the_config_key_selects_the_airframe():
     assert from_dict(_case2()).scenario.follower.model == "fixed_wing"  # as before
     f = from_dict(_case2(model="multirotor")).scenario.follower
