@@ -338,6 +338,10 @@ def from_dict(raw: dict[str, Any], source: str = "<dict>") -> Config:
             'flown with mavlink.output = "velocity" (ArduPlane\'s GUIDED commands steer a fixed wing)',
         )
     followers, formation = _formation(raw, fm, fm_multi, follower, guidance, mavlink)
+    if followers and follower.model != "fixed_wing":
+        # each [[followers]] table's limits start from [follower]'s, but not its airframe yet:
+        # refused rather than flown silently on the fixed wing
+        raise ConfigError("follower.model", follower.model, '"fixed_wing" with [[followers]]')
     if mavlink.signing_key is not None:
         from .link.signing import parse_key
 

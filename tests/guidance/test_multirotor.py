@@ -140,6 +140,17 @@ def test_lee_law_and_arduplane_output_are_refused_for_a_multirotor():
     assert err.value.key == "follower.model" and "velocity" in err.value.allowed
 
 
+def test_a_formation_refuses_the_multirotor_rather_than_fly_a_fixed_wing():
+    raw = _case2(model="multirotor")
+    raw["formation"] = {"engagement_time": 100.0}  # the clearances are per follower
+    raw["followers"] = [{"sysid": 2, "forward_clearance": 25.0, "lateral_clearance": 25.0}]
+    with pytest.raises(ConfigError) as err:
+        from_dict(raw)
+    assert err.value.key == "follower.model"
+    raw["follower"]["model"] = "fixed_wing"
+    assert from_dict(raw).followers[0].sysid == 2
+
+
 def test_monte_carlo_flies_a_multirotor_on_the_scalar_path():
     # the vectorised loop is the fixed wing's RK4 over arrays: it hands a multirotor over
     cfg = from_dict(_case2(model="multirotor"))
