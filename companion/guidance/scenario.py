@@ -8,6 +8,9 @@ from dataclasses import dataclass, field
 from .leader import LeaderTurn
 from .obstacles import Obstacle
 
+# The follower's airframe models: the values of sitl_stub's own `model` key (companion/airframe.py)
+AIRFRAMES = ("fixed_wing", "multirotor")
+
 
 @dataclass(frozen=True)
 class FollowerLimits:
@@ -16,6 +19,7 @@ class FollowerLimits:
     max_speed: float = 30.0
     initial_heading_deg: float | None = None  # geographic; None: the path's psi_0
     initial_speed: float | None = None  # None: the speed the ideal path needs
+    model: str = "fixed_wing"  # the offline simulator's airframe (companion/airframe.py)
 
 
 @dataclass(frozen=True)
