@@ -24,6 +24,7 @@ if os.environ.get("CI"):
 FLIGHT_MODULES = frozenset({
     "faults/test_faultproxy_stub.py",
     "fleet/test_formation_flight.py",
+    "manoeuvre/test_mission_leader.py",
     "manoeuvre/test_replay_manoeuvre.py",
     "manoeuvre/test_stub_manoeuvre.py",
     "reliability/test_faults.py",
