@@ -55,6 +55,14 @@ def earliest_after(times, t: float) -> float | None:
     return None if math.isnan(best) else best
 
 
+def slip_target(achievable, earliest: float) -> float:
+    """Where to aim when the arrival must slip to `earliest` (the earliest achievable instant
+    after the one asked for): a path at its limits (k at a bound) is not flown to the second
+    by an airframe with lag, so a little after it when that is achievable too."""
+    later = earliest + max(SLIP_MARGIN_S, SLIP_MARGIN * earliest)
+    return later if achievable.contains(later) else earliest
+
+
 def _has_after(plan: Plan, t: float) -> bool:
     """Whether the plan's achievable set holds an instant at or after t."""
     return any(hi >= t for _, hi in plan.feasible_engagement_time.intervals)
@@ -263,6 +271,19 @@ class Status:
     leader_dead_reckoning: bool
 
 
+@dataclass(frozen=True)
+class ReplanCandidate:
+    """A manoeuvre re-plan made at `time` for `left` s to go, not yet flown."""
+
+    time: float
+    left: float
+    plan: Plan
+    frame: EngagementFrame
+    scenario: Scenario  # what `plan` was made from (speed limits possibly relaxed)
+    flat: bool  # the new track line passes through the follower: no path, the X axis
+    notices: tuple = ()
+
+
 @dataclass
 class _Engaged:
     t0: float  # the engagement's start instant; the arrival is due at t0 + engagement_time
@@ -339,6 +360,9 @@ class Engagement:
         # Obstacles are given in the engagement frame at the start (guidance.md section 1);
         # every later frame (after the turn-in, after a leader manoeuvre) sees them moved.
         self._obstacle_frame: EngagementFrame | None = None
+        # A formation (fleet.Fleet) makes every manoeuvre re-plan itself, all followers together
+        # with their separation re-checked: replanner(core, now, why) -> outputs.
+        self.replanner = None
 
     # ------------------------------------------------------------------ entry point
 
@@ -654,34 +678,25 @@ class Engagement:
             return f"leader manoeuvre (course {d_course:+.1f} deg, speed {d_speed:+.2f} m/s)"
         return None
 
-    def _replan(
-        self, eng: _Engaged, now: float, why: str, manoeuvre: bool = True
-    ) -> list[Output]:
-        """Plan again for the time left to the same ABSOLUTE arrival instant t0 + t_f: a new
-        frame with its origin at the follower and X along the leader's current course (the
-        instantaneous track line of guidance.md section 12; the path is re-anchored where the
-        follower is, section 10), k by Algorithm 1 with every limit and obstacle re-checked.
-        If that instant is no longer achievable, fly the earliest achievable one after it and
-        say by how much the arrival slips (kept in the summary's arrival_slip_s)."""
-        left = eng.t0 + eng.engagement_time - now
-        made = self._scenario_now(now, engagement_time=left)
+    def replan_candidate(
+        self, now: float, left: float, why: str, at: tuple[float, float] | None = None
+    ) -> ReplanCandidate | None:
+        """The manoeuvre re-plan of guidance.md section 12 for `left` s to go, from the follower
+        at `at` (north, east; default: its last fix), NOT adopted: the single follower adopts it
+        at once (`_replan`), a formation first re-checks every follower's separation
+        (fleet.Fleet). None when there is nothing to plan on."""
+        made = self._scenario_now(now, at=at, engagement_time=left)
         if made is None:
-            return []
+            return None
         s, frame, _ = made
-        if manoeuvre and s.guidance.k is not None:
+        eng = self.engaged
+        if s.guidance.k is not None:
             # A fixed k fixed the instant at the start; after a manoeuvre the instant fixes k.
             s = replace(s, guidance=replace(s.guidance, k=None))
         plan = make_plan(s)
-        out: list[Output] = []
-        if abs(plan.y_final) <= s.guidance.position_tolerance:
-            # The new track line passes through the follower: the path is the X axis and only
-            # the speed profile acts, which sets its own time (guidance.md section 1). Fly it in
-            # the new frame toward the same instant; the next re-plan has a path again.
-            eng.plan, eng.frame, eng.path_start = plan, frame, now
-            eng.path = TrackPath(1e12, plan.y_final)
-            eng.replans += 1
-            return out
-        if not plan.feasible and manoeuvre and not _has_after(plan, left):
+        notes: list[Output] = []
+        flat = abs(plan.y_final) <= s.guidance.position_tolerance
+        if not flat and not plan.feasible and not _has_after(plan, left):
             # Mid-flight the speed bounds of the start ([35]-[38], v_max) can fail for every
             # k that is not early (on the inside of a turn the rotating slot drops back past
             # the follower, and [19] asks for less than stall speed). The law clamps its speed
@@ -691,12 +706,62 @@ class Engagement:
             relaxed = make_plan(loose)
             if relaxed.feasible or _has_after(relaxed, left):
                 s, plan = loose, relaxed
-                if not eng.limits_noted:
+                if eng is not None and not eng.limits_noted:
                     eng.limits_noted = True
-                    out.append(
+                    notes.append(
                         Notice(now, "warning", f"{why}: the follower's speed limits bind "
                                "for now; flying the limited law toward the same instant")
                     )
+        return ReplanCandidate(now, left, plan, frame, s, flat, tuple(notes))
+
+    def adopt_plan(self, candidate: ReplanCandidate, slip: float = 0.0) -> None:
+        """Fly `candidate` (its plan, frame and path) from its instant; `slip` s later than the
+        instant it was planned for (already in candidate.plan)."""
+        eng = self.engaged
+        plan = candidate.plan
+        eng.engagement_time += slip
+        eng.slip += slip
+        eng.plan, eng.frame, eng.path_start = plan, candidate.frame, candidate.time
+        k = 1e12 if candidate.flat or plan.k is None else plan.k
+        eng.path = TrackPath(k, plan.y_final)
+        eng.replans += 1
+
+    def _replan(
+        self, eng: _Engaged, now: float, why: str, manoeuvre: bool = True
+    ) -> list[Output]:
+        """Plan again for the time left to the same ABSOLUTE arrival instant t0 + t_f: a new
+        frame with its origin at the follower and X along the leader's current course (the
+        instantaneous track line of guidance.md section 12; the path is re-anchored where the
+        follower is, section 10), k by Algorithm 1 with every limit and obstacle re-checked.
+        If that instant is no longer achievable, fly the earliest achievable one after it and
+        say by how much the arrival slips (kept in the summary's arrival_slip_s). In a
+        formation the manoeuvre re-plan is the formation's (`replanner`, fleet.Fleet)."""
+        if manoeuvre and self.replanner is not None:
+            return self.replanner(self, now, why)
+        left = eng.t0 + eng.engagement_time - now
+        if manoeuvre:
+            cand = self.replan_candidate(now, left, why)
+            if cand is None:
+                return []
+            plan, s, out = cand.plan, cand.scenario, list(cand.notices)
+            if cand.flat:
+                # The new track line passes through the follower: the path is the X axis and
+                # only the speed profile acts, which sets its own time (guidance.md section 1).
+                # Fly it in the new frame toward the same instant; the next re-plan has a path.
+                self.adopt_plan(cand)
+                return out
+        else:
+            made = self._scenario_now(now, engagement_time=left)
+            if made is None:
+                return []
+            s, frame, _ = made
+            plan = make_plan(s)
+            out = []
+            cand = ReplanCandidate(now, left, plan, frame, s,
+                                   abs(plan.y_final) <= s.guidance.position_tolerance, ())
+            if cand.flat:
+                self.adopt_plan(cand)
+                return out
         if not plan.feasible and not manoeuvre:
             # After the turn-in: the start's plan (made from the predicted end of the turn and
             # checked against every limit and obstacle) is still the one to fly. The follower
@@ -707,33 +772,26 @@ class Engagement:
             out.append(Notice(now, "info", f"{why}: the same instant is not achievable from "
                               "exactly here; keeping the plan made at the start"))
             return out
+        slip = 0.0
         if not plan.feasible:
             fallback = earliest_after(plan.feasible_engagement_time, left)
             if fallback is None:
                 return out  # keep the plan there is
             if manoeuvre and fallback > left:
-                # The earliest achievable instant is a path at its limits (k at a bound), which
-                # an airframe with lag does not fly to the second: aim a little after it.
-                later = fallback + max(SLIP_MARGIN_S, SLIP_MARGIN * fallback)
-                if plan.feasible_engagement_time.contains(later):
-                    fallback = later
+                fallback = slip_target(plan.feasible_engagement_time, fallback)
             plan = make_plan(replace(s, engagement_time=fallback))
             if not plan.feasible:
                 return out
             slip = fallback - left
-            eng.engagement_time += slip
-            eng.slip += slip
             out.append(
                 Notice(
                     now,
                     "warning",
                     f"{why}, arrival moves {slip:+.2f} s (now due "
-                    f"{eng.engagement_time:.2f} s after the start)",
+                    f"{eng.engagement_time + slip:.2f} s after the start)",
                 )
             )
-        eng.plan, eng.frame, eng.path_start = plan, frame, now
-        eng.path = TrackPath(plan.k if plan.k is not None else 1e12, plan.y_final)
-        eng.replans += 1
+        self.adopt_plan(replace(cand, plan=plan), slip)
         return out
 
     def _refuse(self, now: float, plan: Plan) -> list[Output]:
