@@ -42,6 +42,7 @@ from enum import Enum
 
 from .engagement import (
     ACTIVE,
+    MIN_REPLAN_INTERVAL_S,
     Engagement,
     EngagementSettings,
     FollowerFix,
@@ -54,18 +55,23 @@ from .engagement import (
     Stop,
     Tick,
     Transition,
+    slip_target,
 )
 from .estimator import Fix
 from .guidance.formation import (
     LEADER,
     FollowerSpec,
     FormationPlan,
+    FormationReplan,
     FormationSettings,
+    StationTrack,
     plan_formation,
+    replan_formation,
 )
 from .guidance.frame import EngagementFrame
 from .guidance.scenario import FollowerLimits, Scenario
 from .guidance.separation import SeparationReport, separation_at
+from .guidance.timing import LeaderMotion
 
 # ArduPlane's WP_LOITER_RAD default (ArduPlane/Parameters.cpp); the stub's default too. The
 # service replaces it with each follower's own parameter when the vehicle answers.
@@ -143,7 +149,20 @@ class PlanRequest:
     frame: EngagementFrame
 
 
-FleetOutput = Output | Reposition | SeparationSample | Planned | PlanRequest
+@dataclass(frozen=True)
+class Replanned:
+    """The formation's re-plan at a leader manoeuvre (guidance.md sections 11-12): who was
+    re-planned, from which instant, and what the separation re-check decided."""
+
+    time: float
+    why: str
+    replan: FormationReplan
+    followers: tuple[int, ...]  # sysids re-planned
+    station: tuple[int, ...]  # sysids already in their slots (checked, not re-planned)
+    arrival_due: float | None  # the common absolute instant after this re-plan
+
+
+FleetOutput = Output | Reposition | SeparationSample | Planned | PlanRequest | Replanned
 Tagged = tuple[int | None, FleetOutput]  # (follower sysid, or None for the whole formation)
 
 
@@ -223,7 +242,11 @@ class Fleet:
                 lateral_clearance=m.lateral_clearance,
                 follower=m.limits,
             )
-            self.followers[m.sysid] = _Follower(m, Engagement(sc, core_settings))
+            core = Engagement(sc, core_settings)
+            # Every manoeuvre re-plan is the formation's: all followers together, separation
+            # re-checked before any new plan is flown (guidance.md sections 11-12).
+            core.replanner = self._formation_replan
+            self.followers[m.sysid] = _Follower(m, core)
         self.order = [m.sysid for m in self.members]
         self.master = self.order[0]
         self.state = FleetState.WAITING
@@ -247,6 +270,13 @@ class Fleet:
         self.watch_until: float | None = None
         self._reserved: dict[int, tuple[float, float]] = {}
         self._reserved_at = -math.inf
+        # Manoeuvre re-plans of the formation (guidance.md sections 11-12).
+        self.replans: list[Replanned] = []
+        self.arrival_slip = 0.0  # s the common arrival instant moved on re-plans
+        self.replan_refusal: str | None = None  # why a re-plan could not be flown, if ever
+        self._last_replan = -math.inf
+        self._pending: list[Tagged] = []  # formation outputs made inside a core's handle
+        self._pending_abort: tuple[float, str] | None = None
 
     # ----------------------------------------------------------------- entry points
 
@@ -468,8 +498,23 @@ class Fleet:
     def _run(self, f: _Follower, event) -> list[Tagged]:
         before = f.core.state
         outs = f.core.handle(event)
+        if self._pending or self._pending_abort:
+            return self._flush(self._tag(f, before, outs))
         if not outs:
             return []
+        return self._tag(f, before, outs)
+
+    def _flush(self, tagged: list[Tagged]) -> list[Tagged]:
+        """What a formation re-plan made while a core was handling its event: its records,
+        notices and, when no re-plan may be flown, the separated failsafe (after the core's
+        handle has returned: a core is never stopped from inside its own handle)."""
+        out, self._pending = tagged + self._pending, []
+        if self._pending_abort is not None:
+            (now, reason), self._pending_abort = self._pending_abort, None
+            out += self.abort(now, reason)
+        return out
+
+    def _tag(self, f: _Follower, before: State, outs) -> list[Tagged]:
         sysid = f.member.sysid
         tagged: list[Tagged] = []
         for o in outs:
@@ -559,6 +604,87 @@ class Fleet:
         if sysid in self.followers and math.isfinite(radius) and radius > 0.0:
             self.followers[sysid].loiter_radius = abs(radius)
 
+    # ------------------------------------------------- re-plan on a leader manoeuvre
+
+    def _formation_replan(self, trigger: Engagement, now: float, why: str) -> list[Output]:
+        """A core's manoeuvre re-plan (engagement.py `_replan`), made for the whole formation:
+        every follower still on its way is re-planned at this instant from its current state
+        (its fix carried to `now`) for the time left to the common absolute arrival instant;
+        the re-planned ideal trajectories are re-checked pairwise, against the leader and
+        against the followers already in their slots, by the start's S-set machinery
+        (guidance/formation.py `replan_formation`) BEFORE any new plan is flown:
+
+        * the instant keeps every pair d_min apart: every follower flies its new plan;
+        * else the earliest separation-feasible common instant after it is flown by all, and
+          the slip is the formation's (notice, `Replanned`, summary `arrival_slip_s`);
+        * else none exists: no re-planned path is flown, and every follower gets
+          failsafe_action, LOITER as the separated loiters (whose circles are d_min apart by
+          construction). Holding the previous plans is no answer: they were checked against a
+          leader on its old course, and every follower's target moves with the leader.
+        """
+        if self.state is not FleetState.FLYING or self.arrival_due is None:
+            return []
+        if now - self._last_replan < MIN_REPLAN_INTERVAL_S:
+            return []  # bounded cost: this instant's formation re-plan is made already
+        self._last_replan = now
+        left = self.arrival_due - now
+        members, station, skipped = [], [], []
+        for f in self._each():
+            core, eng = f.core, f.core.engaged
+            if f.out or not f.released or eng is None or core.state not in ACTIVE:
+                continue
+            sc = core.scenario
+            if eng.arrival is not None:
+                station.append((f, StationTrack(f.member.name, sc.forward_clearance,
+                                                sc.lateral_clearance)))
+                continue
+            if eng.turn is not None:
+                skipped.append(f)  # still turning onto its path: re-planned after the turn
+                continue
+            at = _at(f.fix, now) if f.fix is not None else None
+            cand = core.replan_candidate(now, left, why, at)
+            if cand is not None:
+                members.append((f, cand))
+        if not members:
+            return []
+        common = members[0][1].frame
+        specs = []
+        for f, cand in members:
+            x0, y0 = common.to_frame(cand.frame.origin_north, cand.frame.origin_east)
+            sc = f.core.scenario
+            specs.append(FollowerSpec(f.member.sysid, sc.forward_clearance,
+                                      sc.lateral_clearance, sc.follower, float(x0), float(y0)))
+        s0 = members[0][1].scenario
+        leader = LeaderMotion(s0.leader_x0, s0.leader_y0, s0.leader_speed, 0.0)
+        result = replan_formation(
+            [c.plan for _, c in members], specs, leader, left, self.formation,
+            [s for _, s in station], aim=slip_target,
+        )
+        notes: list[Output] = []
+        for f, cand in members:
+            self._pending += [(f.member.sysid, n) for n in cand.notices]
+        if result.verdict == "none":
+            self.replan_refusal = f"{why}: {result.reason}"
+            self._pending_abort = (now, f"re-plan refused: {result.reason}")
+        else:
+            slip = result.slip
+            for (f, cand), plan in zip(members, result.plans, strict=True):
+                f.core.adopt_plan(replace(cand, plan=plan, left=result.engagement_time), slip)
+            for f in skipped:  # keep one common instant for those not re-planned too
+                f.core.engaged.engagement_time += slip
+                f.core.engaged.slip += slip
+            if result.verdict == "slipped":
+                self.arrival_due += slip
+                self.arrival_slip += slip
+                self._pending.append((None, Notice(now, "warning", (
+                    f"formation re-plan ({why}): {result.reason}; arrival moves {slip:+.2f} s "
+                    f"(every follower now due at t = {self.arrival_due:.2f} s)"))))
+        rec = Replanned(now, why, result, tuple(f.member.sysid for f, _ in members),
+                        tuple(f.member.sysid for f, _ in station), self.arrival_due)
+        self.replans.append(rec)
+        self._pending.append((None, rec))
+        return notes
+
     # ------------------------------------------------------------- the monitor
 
     def positions_at(self, t: float) -> dict[str, tuple[float, float]]:
@@ -624,6 +750,21 @@ class Fleet:
                                           f"formation ended: {self.end_reason}"))]
         return []
 
+    def _replan_min(self) -> dict | None:
+        """The closest approach of the re-planned ideal trajectories that were flown."""
+        best = None
+        for r in self.replans:
+            rep = r.replan.separation
+            if r.replan.verdict == "none" or rep is None or rep.closest is None:
+                continue
+            if best is None or rep.distance < best[1].distance:
+                best = (r.time, rep.closest)
+        if best is None:
+            return None
+        t, c = best
+        return {"distance": c.distance, "pair": [c.a, c.b], "replan_time": t,
+                "time": t + c.time}
+
     def summary(self) -> dict:
         """The formation's keys of interfaces.md ("formation"); per follower: the core's."""
         arrivals = []
@@ -666,5 +807,11 @@ class Fleet:
             "binding": list(self.binding),
             "aborted": self.aborted,
             "end_reason": self.end_reason,
+            # manoeuvre re-plans, separation re-checked (guidance.md sections 11-12)
+            "replans": len(self.replans),
+            "replans_adjusted": sum(r.replan.verdict == "slipped" for r in self.replans),
+            "arrival_slip_s": self.arrival_slip,
+            "replan_refusal": self.replan_refusal,
+            "replan_min_separation": self._replan_min(),
         }
         return {"followers": per, "formation": form}

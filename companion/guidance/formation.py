@@ -633,3 +633,152 @@ def _merged_warnings(finals: Sequence[FollowerPlan]) -> tuple[str, ...]:
 
 def planner_slots(planner: _Planner) -> SeparationReport:
     return _slot_report(planner.followers, planner.settings.min_separation)
+
+
+# ------------------------------------------------------------ re-plan on a leader manoeuvre
+
+
+@dataclass(frozen=True)
+class StationTrack:
+    """A follower already in its slot at a re-plan: it keeps station on the rotating slot,
+    i.e. (with the leader straight on its new course, as the re-plan predicts it) at the fixed
+    offset (-f_c, -l_c) from the leader in the re-plan's frame."""
+
+    name: str
+    forward_clearance: float
+    lateral_clearance: float
+
+
+@dataclass(frozen=True)
+class FormationReplan:
+    """The formation's re-plan at a leader manoeuvre (guidance.md sections 11-12).
+
+    verdict: "kept" (the common absolute instant is achievable and separation-feasible: the
+    candidates are flown as they are), "slipped" (the earliest separation-feasible common
+    instant after it, `engagement_time` s to go, `slip` s later), "none" (no common instant in
+    the window keeps every pair d_min apart: nothing of this re-plan may be flown).
+    """
+
+    verdict: str
+    left: float  # s to go to the common instant asked for
+    engagement_time: float | None  # s to go to the instant chosen (None for "none")
+    plans: tuple[Plan, ...]  # per re-planned follower, for the instant chosen
+    separation: SeparationReport | None  # over the re-planned ideal trajectories
+    common_set: IntervalSet  # T from the current states
+    separation_feasible: IntervalSet  # S within the scanned window ("kept": not scanned)
+    reason: str
+
+    @property
+    def slip(self) -> float:
+        if self.engagement_time is None:
+            return 0.0
+        return self.engagement_time - self.left
+
+
+def _station_tracks(station, leader: LeaderMotion, t: np.ndarray) -> list[Track]:
+    return [
+        Track(s.name, leader.x(t) - s.forward_clearance,
+              np.full_like(t, leader.y0 - s.lateral_clearance))
+        for s in station
+    ]
+
+
+def replanned_separation(
+    plans: Sequence[Plan],
+    specs: Sequence[FollowerSpec],
+    leader: LeaderMotion,
+    t_f: float,
+    settings: FormationSettings,
+    station: Sequence[StationTrack] = (),
+) -> SeparationReport:
+    """planned_separation from the re-plan's instant (t = 0), with the followers already in
+    their slots as further vehicles (they are obstacles to the others as much as the leader)."""
+    t, tracks = _tracks_at(plans, specs, leader, t_f, settings.sample_dt, settings.hold)
+    return separation(t, tracks + _station_tracks(station, leader, t), settings.min_separation)
+
+
+def replan_formation(
+    plans: Sequence[Plan],
+    specs: Sequence[FollowerSpec],
+    leader: LeaderMotion,
+    left: float,
+    settings: FormationSettings,
+    station: Sequence[StationTrack] = (),
+    aim=None,
+) -> FormationReplan:
+    """Re-check a formation's manoeuvre re-plan before it is flown (guidance.md §11-12).
+
+    `plans` are the followers' re-plans made at one instant from their current states, each in
+    its own frame (origin at the follower, X along the leader's current course: all parallel),
+    for `left` s to the common absolute arrival instant; `specs` give each follower's origin in
+    one common frame of that instant, `leader` the leader there (straight on its current
+    course), `station` the followers already in their slots. The same S-set machinery as the
+    start plan (planned_separation, separation_feasible_set) decides:
+
+    * the common instant is in T (every plan feasible) and the re-planned ideal trajectories
+      keep every pair d_min apart: "kept";
+    * else the earliest t_f >= left in T intersect S, scanned over [left, max(2 left, left +
+      60)] with every boundary bisected, is flown by all ("slipped"); `aim(set, t)` may move
+      it later inside T intersect S (a path at its limits is not flown to the second);
+    * else "none": the caller must not fly these plans (fleet.Fleet keeps separation by the
+      separated failsafe).
+    """
+    st = settings
+    # A follower the new track line passes through has no path, only the speed profile
+    # (plan.degenerate; the single core flies it "toward the same instant" too): it does not
+    # bind T, and is flown as it is at any instant chosen; its trajectory is still checked.
+    live = [p for p in plans if not p.degenerate]
+    common = IntervalSet.from_(0.0)
+    for p in live:
+        common = common.intersect(p.feasible_engagement_time)
+    check = st.check_separation
+
+    def report(ps, t_f):
+        return replanned_separation(ps, specs, leader, t_f, st, station)
+
+    if all(p.feasible for p in live):
+        rep = report(plans, left)
+        if not check or rep.ok:
+            return FormationReplan("kept", left, left, tuple(plans), rep, common, IntervalSet(),
+                                   "the common instant keeps every pair apart")
+        why = f"at the common instant {_describe_pair(rep)}"
+    else:
+        bad = next(p for p in live if not p.feasible)
+        why = f"the common instant is not achievable ({bad.refusal})"
+    lo = max(left, 0.0)
+    window = IntervalSet.of([(lo, max(2.0 * lo, lo + 60.0))])
+    scan = common.intersect(window)
+
+    def margin(t_f: float) -> float:
+        return report(plans, t_f).distance - st.min_separation
+
+    sep = separation_feasible_set(margin, scan, st) if check else scan
+    achievable = scan.intersect(sep)
+    for t_f in _aims(achievable, aim):
+        finals = tuple(
+            p if p.degenerate else make_plan(replace(p.scenario, engagement_time=t_f))
+            for p in plans
+        )
+        if not all(p.feasible for p in finals if not p.degenerate):
+            continue
+        rep = report(finals, t_f)
+        if check and not rep.ok:
+            continue
+        return FormationReplan("slipped", left, t_f, finals, rep, common, sep,
+                               f"{why}; earliest separation-feasible common instant "
+                               f"{t_f:.2f} s from now")
+    return FormationReplan("none", left, None, tuple(plans), None, common, sep,
+                           f"{why}; no common instant in {scan.describe(' s')} keeps every "
+                           f"pair {st.min_separation:g} m apart")
+
+
+def _aims(achievable: IntervalSet, aim) -> list[float]:
+    """The instants to try, best first: aim's choice, then the earliest of each interval."""
+    if achievable.empty:
+        return []
+    first = achievable.lower
+    out = []
+    if aim is not None:
+        out.append(float(aim(achievable, first)))
+    out += [lo for lo, _ in achievable.intervals]
+    return list(dict.fromkeys(out))
