@@ -118,6 +118,9 @@ class FollowerTrack:
     slot_at_arrival: tuple[float, float]
     start: tuple[float, float]
     arrival: float | None
+    # The slot's own path when it rotates with a turning leader (x, y at every sample):
+    # drawn instead of the fixed track line.
+    slot_path: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass(frozen=True)
@@ -406,6 +409,12 @@ def simulate(args) -> int:
     if getattr(args, "compare_times", None):
         raise ConfigError("--compare-times", args.compare_times, "not with [[followers]]")
     cfg, fplan = formation_of(args)
+    turns = cfg.scenario.leader_turns
+    if turns and args.model != "kinematic":
+        raise ConfigError(
+            "leader.turns", [[t.time, t.course_change_deg] for t in turns],
+            "flown with --model kinematic only (the formation through the live coordinator)",
+        )
     if not fplan.feasible:
         print(f"companion simulate: {fplan.refusal}", file=sys.stderr)
         if args.json:
@@ -422,6 +431,8 @@ def simulate(args) -> int:
             )
         return EXIT_INFEASIBLE
     rate = args.rate if getattr(args, "rate", None) is not None else cfg.mavlink.rate_hz
+    if turns:
+        return _simulate_turning(args, cfg, fplan, rate)
     sim = simulate_formation(fplan, model=args.model, rate_hz=rate)
     out = simulate_output(fplan, sim)
     if getattr(args, "plot", None):
@@ -450,3 +461,112 @@ def simulate_output(fplan: FormationPlan, sim: FormationSimulation) -> dict[str,
     out["followers"] = followers
     out["formation"] = formation_json(fplan, sim)
     return out
+
+
+# ------------------------------------------------------------- a leader that turns
+
+
+def flight_tracks(flight) -> FormationTracks:
+    """FormationTracks of a formation flown through the Fleet (formation_flight.py): the
+    closing distance is to the rotating slot, and each slot's own path is drawn."""
+    rows = []
+    for f in flight.followers:
+        i_end = -1 if f.arrival is None else int(np.searchsorted(flight.t, f.arrival))
+        rows.append(FollowerTrack(
+            f.name, f.sysid, f.x, f.y, f.slot_error, float(f.slot_y[i_end]),
+            (float(f.slot_x[i_end]), float(f.slot_y[i_end])), (float(f.x[0]), float(f.y[0])),
+            f.arrival, (f.slot_x, f.slot_y),
+        ))
+    due = flight.arrival_due if flight.arrival_due is not None else math.nan
+    return FormationTracks("kinematic, leader turning (live coordinator)", flight.t,
+                           flight.leader_x, flight.leader_y, tuple(rows), flight.separation, due)
+
+
+def flight_output(fplan: FormationPlan, flight) -> dict[str, Any]:
+    """simulate's JSON for a formation flown through the Fleet: per follower the core's own
+    keys (as `run`), the formation's keys with the measured separation and the re-plans."""
+    from .cli import plan_json
+
+    errors = flight.slot_error_after_arrival()
+    followers = []
+    for fp, f in zip(fplan.followers, flight.followers, strict=True):
+        row = dict(f.summary, model="kinematic", **_follower_extra(fp))
+        row["arrival_time"] = f.arrival
+        rms_max = errors.get(f.sysid)
+        row["slot_error_after_arrival"] = (
+            None if rms_max is None else {"rms": rms_max[0], "max": rms_max[1]})
+        followers.append(row)
+    out = dict(followers[0])
+    out["model"] = "kinematic"
+    out["plan"] = plan_json(fplan.followers[0].plan)
+    out["followers"] = followers
+    form = formation_json(fplan)
+    measured = flight.separation.to_json()
+    form["min_separation"].update(
+        {k: measured[k] for k in ("distance", "pair", "time", "place")},
+        source="measured", measured=measured,
+    )
+    arrivals = [f.arrival for f in flight.followers]
+    form["arrival_spread_s"] = (
+        None if any(a is None for a in arrivals) else float(max(arrivals) - min(arrivals)))
+    fleet = flight.summary["formation"]
+    for key in ("replans", "replans_adjusted", "arrival_slip_s", "replan_refusal",
+                "replan_min_separation", "aborted", "release_time", "arrival_due"):
+        form[key] = fleet[key]
+    form["requested_arrival"] = flight.requested_arrival
+    form["leader_turns"] = [[t.time, t.course_change_deg]
+                            for t in fplan.followers[0].plan.scenario.leader_turns]
+    out["formation"] = form
+    return out
+
+
+def _flight_lines(fplan: FormationPlan, flight) -> list[str]:
+    from .cli import result_line
+
+    lines = [f"{f.name}: {result_line(dict(f.summary, model='kinematic'))}"
+             for f in flight.followers]
+    c = flight.separation.closest
+    errors = flight.slot_error_after_arrival()
+    arrivals = [f.arrival for f in flight.followers]
+    spread = None if any(a is None for a in arrivals) else max(arrivals) - min(arrivals)
+    fm = flight.summary["formation"]
+    worst = max(errors.values(), key=lambda e: e[1]) if errors else None
+    lines.append(
+        f"formation: due at {_fmt(flight.arrival_due, ' s', '.2f')} (asked "
+        f"{_fmt(flight.requested_arrival, ' s', '.2f')}, slip {fm['arrival_slip_s']:+.2f} s), "
+        f"arrival spread {_fmt(spread, ' s', '.4f')}; {fm['replans']} re-plans, "
+        f"{fm['replans_adjusted']} moved for separation or reach"
+        + (f", REFUSED: {fm['replan_refusal']}" if fm["replan_refusal"] else "")
+        + "; minimum separation "
+        + (f"{c.distance:.2f} m ({c.a} / {c.b} at t = {c.time:.2f} s)" if c else "-")
+        + f", limit {fplan.settings.min_separation:g} m"
+        + ("" if flight.separation.ok else " -- BELOW the limit")
+        + ("" if worst is None else
+           f"; rotating-slot error after arrival RMS <= {worst[0]:.2f} m, max {worst[1]:.2f} m")
+    )
+    return lines
+
+
+def _simulate_turning(args, cfg: Config, fplan: FormationPlan, rate: float) -> int:
+    """The formation through `[leader] turns`, flown by the live coordinator (fleet.Fleet):
+    the slots rotate with the leader, every manoeuvre re-plan re-checks separation."""
+    from .formation_flight import fly_formation
+
+    settings = fplan.settings
+    flight = fly_formation(cfg.scenario, [fp.spec for fp in fplan.followers],
+                           replace(settings, assign="fixed"), rate_hz=rate)
+    out = flight_output(fplan, flight)
+    if getattr(args, "plot", None):
+        from .formation_report import write_formation_figures, write_slot_figure
+
+        tracks = flight_tracks(flight)
+        files = write_formation_figures(Path(args.plot), fplan, tracks)
+        files.append(write_slot_figure(Path(args.plot), fplan, tracks, flight))
+        print(f"wrote {len(files)} figures to {args.plot}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print("\n".join(_flight_lines(fplan, flight)))
+        for w in fplan.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+    return EXIT_OK

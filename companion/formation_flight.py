@@ -100,13 +100,17 @@ class FormationFlight:
         return out
 
 
-def _orbit(state: FixedWingState, centre: tuple[float, float], radius: float) -> float:
-    """Course for a loiter round `centre` (clockwise, as ArduPlane's default): tangent plus
-    a correction on the distance to the circle."""
+def _orbit(state: FixedWingState, centre: tuple[float, float], radius: float,
+           heading_gain: float) -> float:
+    """Course for a loiter round `centre` (clockwise, as ArduPlane's default): the tangent,
+    led by what the first-order course hold lags on the circle (turn rate v / R times its
+    time constant 1 / b), plus a correction on the distance to the circle."""
     dn, de = state.north - centre[0], state.east - centre[1]
     d = math.hypot(dn, de)
     bearing_out = math.atan2(de, dn)
-    return bearing_out + math.pi / 2.0 + math.atan((d - radius) / max(radius, 1.0))
+    r = max(radius, 1.0)
+    lead = state.airspeed / r / heading_gain
+    return bearing_out + math.pi / 2.0 + lead + math.atan(2.0 * (d - radius) / r)
 
 
 def fly_formation(
@@ -210,7 +214,7 @@ def fly_formation(
             cmd = commands[sysid]
             if sysid in loiters:
                 n0, e0, r = loiters[sysid]
-                course = _orbit(states[sysid], (n0, e0), r)
+                course = _orbit(states[sysid], (n0, e0), r, g.heading_gain)
                 cmd = FixedWingCommand(course, states[sysid].airspeed, ALTITUDE,
                                        CourseReference.COURSE)
             for _ in range(steps):

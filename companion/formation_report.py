@@ -9,7 +9,9 @@ Agg canvas, imported lazily, nothing registered with pyplot.
 - formation_separation.png: the separation of every pair over time (follower pairs solid,
   follower-leader pairs dashed) with min_separation and separation_abort marked, and the
   closest approach annotated;
-- formation_closing.png: each follower's closing distance to its slot (log scale), t_f marked.
+- formation_closing.png: each follower's closing distance to its slot (log scale), t_f marked;
+- formation_slots.png (a leader that turns): each follower's error to its rotating slot with
+  the leader's course change beside it, and the instants of the formation's re-plans.
 """
 
 from __future__ import annotations
@@ -67,14 +69,20 @@ def _tracks_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks) -> 
         for i, f in enumerate(tracks.followers):
             c = _colour(i)
             a.plot(f.x[:upto], f.y[:upto], color=c, lw=1.3, label=f.name)
-            a.axhline(f.slot_y, color=c, ls="-.", lw=0.7, alpha=0.6)
+            if f.slot_path is not None:  # the slot rotates with a turning leader
+                a.plot(f.slot_path[0][:upto], f.slot_path[1][:upto], color=c, ls="-.", lw=0.7,
+                       alpha=0.6)
+            else:
+                a.axhline(f.slot_y, color=c, ls="-.", lw=0.7, alpha=0.6)
             a.plot(*f.start, marker="o", color=c, ms=5)
         _draw_obstacles(a, _obstacles(fplan), legend=a is ax)
         a.set_xlabel("X along the leader's course (m)")
         a.set_ylabel("Y to the leader's left (m)")
     for i, f in enumerate(tracks.followers):
         ax.plot(*f.slot_at_arrival, marker="s", mfc="none", color=_colour(i), ms=8)
-    ax.plot([], [], ls="-.", color="0.4", lw=0.7, label="track lines y = y_l0 - l_c")
+    rotating = any(f.slot_path is not None for f in tracks.followers)
+    ax.plot([], [], ls="-.", color="0.4", lw=0.7,
+            label="slots, rotating with the leader" if rotating else "track lines y = y_l0 - l_c")
     ax.plot([], [], ls="none", marker="s", mfc="none", color="0.3", label="slots at t_f")
     ax.plot([], [], ls="none", marker="o", color="0.3", label="starts")
     zoom.set_title("the join", fontsize=8.5)
@@ -172,3 +180,27 @@ def write_formation_figures(
         _separation_figure(out_dir, fplan, tracks),
         _closing_figure(out_dir, fplan, tracks),
     ]
+
+
+def write_slot_figure(out_dir: Path, fplan: FormationPlan, tracks: FormationTracks,
+                      flight) -> Path:
+    """formation_slots.png: the error to the rotating slot (log), the leader's course, and
+    each manoeuvre re-plan of the formation (kept: grey ticks; moved: orange; refused: red)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig, ax = _figure()
+    for i, f in enumerate(tracks.followers):
+        ax.semilogy(tracks.t, np.maximum(f.closing_distance, 1e-4), color=_colour(i), lw=1.1,
+                    label=f.name)
+    colour = {"kept": "0.6", "slipped": "tab:orange", "none": "tab:red"}
+    for r in flight.replans:
+        ax.axvline(r.time, color=colour[r.replan.verdict], lw=0.5, alpha=0.7)
+    ax.plot([], [], color="0.6", lw=0.5, label="re-plan (kept)")
+    ax.plot([], [], color="tab:orange", lw=0.5, label="re-plan moved for separation/reach")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("distance to the rotating slot (m)")
+    course = ax.twinx()
+    course.plot(tracks.t, flight.leader_course_deg, color=LEADER, lw=1.0, ls="--")
+    course.set_ylabel("leader's course change (deg)", color=LEADER)
+    ax.legend(fontsize=7, loc="upper right")
+    _title(ax, "Slots rotating with the leader", _context(fplan, tracks))
+    return _save(fig, out_dir / "formation_slots.png")

@@ -667,6 +667,9 @@ class FormationReplan:
     common_set: IntervalSet  # T from the current states
     separation_feasible: IntervalSet  # S within the scanned window ("kept": not scanned)
     reason: str
+    # replan_margin of the plans chosen (computed even with the check off): < 0 means they
+    # bring some pair within d_min (or closer than it already is)
+    margin: float = math.inf
 
     @property
     def slip(self) -> float:
@@ -695,6 +698,24 @@ def replanned_separation(
     their slots as further vehicles (they are obstacles to the others as much as the leader)."""
     t, tracks = _tracks_at(plans, specs, leader, t_f, settings.sample_dt, settings.hold)
     return separation(t, tracks + _station_tracks(station, leader, t), settings.min_separation)
+
+
+# A pair already closer than d_min when the re-plan is made (the flight is not the plan: the
+# in-flight monitor warns of it) cannot be given d_min by any plan; the re-plan may then not
+# bring it closer than it is, less this much (the sampled minimum is refined between samples).
+CLOSER_TOLERANCE = 0.05  # m
+
+
+def replan_margin(rep: SeparationReport, now: SeparationReport) -> float:
+    """min over pairs of d_ij - min(d_min, d_ij(now) - CLOSER_TOLERANCE): >= 0 when every pair
+    keeps d_min over the re-planned trajectories, or, for a pair inside d_min already, comes
+    no closer than it is (`now`: the same vehicles at the re-plan's instant)."""
+    d_min = rep.min_separation
+    at_now = {p.pair: p.distance for p in now.pairs}
+    return min(
+        (p.distance - min(d_min, at_now[p.pair] - CLOSER_TOLERANCE) for p in rep.pairs),
+        default=math.inf,
+    )
 
 
 def replan_formation(
@@ -736,11 +757,18 @@ def replan_formation(
     def report(ps, t_f):
         return replanned_separation(ps, specs, leader, t_f, st, station)
 
+    # Where every vehicle is now: the re-planned trajectories at t = 0 (they start there).
+    now = _now_report(plans, specs, leader, st, station)
+
+    def margin(t_f: float) -> float:
+        return replan_margin(report(plans, t_f), now)
+
     if all(p.feasible for p in live):
         rep = report(plans, left)
-        if not check or rep.ok:
+        m = replan_margin(rep, now)
+        if not check or m >= 0.0:
             return FormationReplan("kept", left, left, tuple(plans), rep, common, IntervalSet(),
-                                   "the common instant keeps every pair apart")
+                                   "the common instant keeps every pair apart", m)
         why = f"at the common instant {_describe_pair(rep)}"
     else:
         bad = next(p for p in live if not p.feasible)
@@ -748,9 +776,6 @@ def replan_formation(
     lo = max(left, 0.0)
     window = IntervalSet.of([(lo, max(2.0 * lo, lo + 60.0))])
     scan = common.intersect(window)
-
-    def margin(t_f: float) -> float:
-        return report(plans, t_f).distance - st.min_separation
 
     sep = separation_feasible_set(margin, scan, st) if check else scan
     achievable = scan.intersect(sep)
@@ -762,14 +787,26 @@ def replan_formation(
         if not all(p.feasible for p in finals if not p.degenerate):
             continue
         rep = report(finals, t_f)
-        if check and not rep.ok:
+        m = replan_margin(rep, now)
+        if check and m < 0.0:
             continue
         return FormationReplan("slipped", left, t_f, finals, rep, common, sep,
                                f"{why}; earliest separation-feasible common instant "
-                               f"{t_f:.2f} s from now")
+                               f"{t_f:.2f} s from now", m)
     return FormationReplan("none", left, None, tuple(plans), None, common, sep,
                            f"{why}; no common instant in {scan.describe(' s')} keeps every "
                            f"pair {st.min_separation:g} m apart")
+
+
+def _now_report(plans, specs, leader, settings, station) -> SeparationReport:
+    """Every pair at the re-plan's instant (the first sample of every re-planned trajectory)."""
+    t = np.zeros(1)
+    tracks = [Track(LEADER, leader.x(t), np.full_like(t, leader.y0))]
+    for plan, spec in zip(plans, specs, strict=True):
+        x, y = ideal_positions(plan, spec, plan.k if plan.k is not None else math.inf, t)
+        tracks.append(Track(spec.name, x, y))
+    tracks += _station_tracks(station, leader, t)
+    return separation(t, tracks, settings.min_separation, refine=False)
 
 
 def _aims(achievable: IntervalSet, aim) -> list[float]:
