@@ -134,3 +134,36 @@ def test_no_separation_feasible_common_instant_sends_every_follower_to_a_separat
     assert all(f.arrival is None for f in flight.followers)
     assert all(f.summary["end_reason"].startswith("formation abort: re-plan refused")
                for f in flight.followers)
+
+
+def test_simulate_flies_a_turning_formation_config_with_its_figures(tmp_path):
+    import json
+
+    from .conftest import companion
+
+    out = tmp_path / "fig"
+    r = companion("simulate", CONFIGS / "v4-turn.toml", "--model", "kinematic", "--json",
+                  "--plot", out)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    form = doc["formation"]
+    assert form["leader_turns"] == [[40.0, 45.0]]
+    assert form["replans"] >= 5 and form["arrival_slip_s"] == 0.0
+    assert form["min_separation"]["source"] == "measured"
+    assert form["min_separation"]["distance"] >= form["min_separation"]["limit"]
+    assert [f["sysid"] for f in doc["followers"]] == [2, 3, 4, 5]
+    for f in doc["followers"]:
+        assert f["reached"] and f["slot_error_after_arrival"]["max"] <= 5.0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["formation_closing.png", "formation_separation.png", "formation_slots.png",
+                     "formation_tracks.png"]
+    assert "wrote 4 figures" in r.stderr
+
+
+def test_a_turning_formation_is_flown_by_the_kinematic_model_only():
+    from .conftest import companion
+
+    r = companion("simulate", CONFIGS / "v4-turn.toml", "--model", "ideal")
+    assert r.returncode == 2
+    line = r.stderr.strip()
+    assert "\n" not in line and "leader.turns" in line and "kinematic" in line
