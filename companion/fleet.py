@@ -21,6 +21,13 @@ only the whole formation can decide:
   velocity (at most one telemetry period) and `separation_at` gives every pair. Below
   min_separation: a warning per pair (hysteresis 1 m); below separation_abort: every follower
   gets failsafe_action.
+* **A leader that turns.** Every slot rotates with the leader (slot_frame = "leader"), and
+  no core re-plans alone: a core's manoeuvre re-plan (Engagement.replanner) is made for the
+  whole formation at that instant from every follower's current state, for the time left to
+  the common instant, and its separation re-checked (pairwise, against the leader and the
+  followers already in their slots: guidance/formation.py `replan_formation`) before any new
+  plan is flown; if the instant fails, the earliest separation-feasible common instant after
+  it (the slip is the formation's), and if none exists, the separated failsafe below.
 * **Loss of one.** A follower lost or leaving GUIDED stops alone (its own core says so), or
   with on_follower_loss = "abort_all" every other follower gets failsafe_action.
 * **A separated failsafe.** ArduPlane's LOITER circles the current position at WP_LOITER_RAD

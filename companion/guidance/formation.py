@@ -22,6 +22,11 @@ extra requirement. This module is that method, pure (no I/O, no clock):
    linear_sum_assignment) on the planned path length, then separation-checked; a violation
    moves on to the next-best assignment (Murty's ranking), up to `max_assignments`.
 
+6. At a leader manoeuvre (guidance.md section 12) the formation re-plans all followers from
+   their current states for the time left to the common instant; `replan_formation` re-checks
+   the re-planned ideal trajectories with the same S machinery before they are flown, and
+   picks the earliest separation-feasible common instant after it when that instant fails.
+
 A refusal names the binding follower (for T) or pair (for S) with the time, place and distance
 of the closest approach. Separation is planar (altitude is outside the method, as in section 1).
 
