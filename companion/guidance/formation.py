@@ -768,13 +768,15 @@ def replan_formation(
     def margin(t_f: float) -> float:
         return replan_margin(report(plans, t_f), now)
 
-    if all(p.feasible for p in live):
+    if left > 0.0 and all(p.feasible for p in live):
         rep = report(plans, left)
         m = replan_margin(rep, now)
         if not check or m >= 0.0:
             return FormationReplan("kept", left, left, tuple(plans), rep, common, IntervalSet(),
                                    "the common instant keeps every pair apart", m)
         why = f"at the common instant {_describe_pair(rep)}"
+    elif left <= 0.0:
+        why = f"the common instant is past ({left:+.2f} s)"
     else:
         bad = next(p for p in live if not p.feasible)
         why = f"the common instant is not achievable ({bad.refusal})"

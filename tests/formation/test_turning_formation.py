@@ -8,11 +8,17 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from companion.config import load
+from companion.engagement import slip_target
 from companion.formation_cli import specs_of
 from companion.formation_flight import fly_formation
+from companion.guidance.formation import FollowerSpec, follower_scenario, replan_formation
 from companion.guidance.leader import LeaderTurn
+from companion.guidance.plan import make_plan
+from companion.guidance.timing import LeaderMotion
 
 from .conftest import CONFIGS
 
@@ -167,3 +173,34 @@ def test_a_turning_formation_is_flown_by_the_kinematic_model_only():
     assert r.returncode == 2
     line = r.stderr.strip()
     assert "\n" not in line and "leader.turns" in line and "kinematic" in line
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    y3=st.floats(-60.0, 260.0),
+    x3=st.floats(-80.0, 80.0),
+    lateral=st.sampled_from([-25.0, 50.0, -50.0]),  # follower 2's slot is (25, 25)
+    left=st.floats(-5.0, 90.0),
+)
+@example(y3=100.0, x3=0.0, lateral=-25.0, left=-5.0)  # past the instant: scan from now
+def test_the_re_check_never_flies_a_re_plan_that_breaks_separation(y3, x3, lateral, left):
+    """Whatever the states, replan_formation either keeps the instant, moves it later, or
+    refuses; what it returns to fly keeps the margin (every pair d_min apart, or no closer
+    than it already is), every follower able to make the instant chosen."""
+    cfg = load(CONFIGS / "v4.toml")
+    base = cfg.scenario
+    specs = [FollowerSpec(2, 25.0, 25.0, cfg.followers[0].limits, 0.0, 0.0),
+             FollowerSpec(3, abs(lateral), lateral,
+                          cfg.followers[1].limits, x3, y3)]
+    plans = [make_plan(follower_scenario(base, s, left)) for s in specs]
+    leader = LeaderMotion(base.leader_x0, base.leader_y0, base.leader_speed)
+    r = replan_formation(plans, specs, leader, left, cfg.formation, aim=slip_target)
+    assert r.verdict in ("kept", "slipped", "none")
+    if r.verdict == "none":
+        assert r.engagement_time is None and r.slip == 0.0
+        return
+    assert r.margin >= 0.0
+    assert r.engagement_time >= left and (r.verdict == "slipped") == (r.engagement_time > left)
+    assert all(p.feasible for p in r.plans if not p.degenerate)
+    assert all(p.engagement_time == pytest.approx(r.engagement_time)
+               for p in r.plans if not p.degenerate)
