@@ -497,7 +497,9 @@ def flight_output(fplan: FormationPlan, flight) -> dict[str, Any]:
             None if rms_max is None else {"rms": rms_max[0], "max": rms_max[1]})
         followers.append(row)
     out = dict(followers[0])
-    out["model"] = "kinematic"
+    # simulate's keys (interfaces.md): the track line has no single crossing time when it
+    # turns with the leader.
+    out.update(model="kinematic", guidance="track", track_line_time=None)
     out["plan"] = plan_json(fplan.followers[0].plan)
     out["followers"] = followers
     form = formation_json(fplan)

@@ -152,7 +152,12 @@ def test_simulate_flies_a_turning_formation_config_with_its_figures(tmp_path):
                   "--plot", out)
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
+    from .test_commands import FORMATION_KEYS, SIM_KEYS
+
+    assert SIM_KEYS <= doc.keys() and doc["model"] == "kinematic"
+    assert all(SIM_KEYS <= f.keys() for f in doc["followers"])
     form = doc["formation"]
+    assert FORMATION_KEYS <= form.keys()
     assert form["leader_turns"] == [[40.0, 45.0]]
     assert form["replans"] >= 5 and form["arrival_slip_s"] == 0.0
     assert form["min_separation"]["source"] == "measured"
