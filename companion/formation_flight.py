@@ -230,8 +230,8 @@ def fly_formation(
         if last_arrival is not None and t_end is None and t_next > last_arrival + \
                 HOLD_AFTER_ARRIVAL:
             break
-        if fleet.done and not loiters:
-            break
+        if fleet.done:
+            break  # ended, and any separated loiters watched for LOITER_WATCH_S
         if horizon is not None and t_next > horizon:
             break
         if horizon is None and t_next > 600.0:
