@@ -188,6 +188,9 @@ def test_a_turning_formation_is_flown_by_the_kinematic_model_only():
     left=st.floats(-5.0, 90.0),
 )
 @example(y3=100.0, x3=0.0, lateral=-25.0, left=-5.0)  # past the instant: scan from now
+@example(y3=200.0, x3=0.0, lateral=-25.0, left=100.0)  # kept
+@example(y3=-30.0, x3=-25.0, lateral=50.0, left=30.0)  # moved: the instant is out of reach
+@example(y3=-20.0, x3=0.0, lateral=-25.0, left=100.0)  # refused: the paths cross at any t_f
 def test_the_re_check_never_flies_a_re_plan_that_breaks_separation(y3, x3, lateral, left):
     """Whatever the states, replan_formation either keeps the instant, moves it later, or
     refuses; what it returns to fly keeps the margin (every pair d_min apart, or no closer
