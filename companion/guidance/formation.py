@@ -670,7 +670,8 @@ class FormationReplan:
     plans: tuple[Plan, ...]  # per re-planned follower, for the instant chosen
     separation: SeparationReport | None  # over the re-planned ideal trajectories
     common_set: IntervalSet  # T from the current states
-    separation_feasible: IntervalSet  # S within the scanned window ("kept": not scanned)
+    # the earliest point of S found after the instant asked for (empty: kept, or none found)
+    separation_feasible: IntervalSet
     reason: str
     # replan_margin of the plans chosen (computed even with the check off): < 0 means they
     # bring some pair within d_min (or closer than it already is)
@@ -743,9 +744,10 @@ def replan_formation(
 
     * the common instant is in T (every plan feasible) and the re-planned ideal trajectories
       keep every pair d_min apart: "kept";
-    * else the earliest t_f >= left in T intersect S, scanned over [left, max(2 left, left +
-      60)] with every boundary bisected, is flown by all ("slipped"); `aim(set, t)` may move
-      it later inside T intersect S (a path at its limits is not flown to the second);
+    * else the earliest t_f >= left in T intersect S (S on the start's grid over [left,
+      max(2 left, left + 60)] of T, walked from `left`, its first boundary bisected) is flown
+      by all ("slipped"); `aim(T, t)` may move it later when that keeps the margin too (a
+      path at its limits is not flown to the second);
     * else "none": the caller must not fly these plans (fleet.Fleet keeps separation by the
       separated failsafe).
     """
@@ -784,9 +786,21 @@ def replan_formation(
     window = IntervalSet.of([(lo, max(2.0 * lo, lo + 60.0))])
     scan = common.intersect(window)
 
-    sep = separation_feasible_set(margin, scan, st) if check else scan
-    achievable = scan.intersect(sep)
-    for t_f in _aims(achievable, aim):
+    # Only the earliest separation-feasible instant is wanted: walk the scan's grid from the
+    # instant asked for and bisect back from the first feasible point (what
+    # separation_feasible_set would find first, without scanning the rest of the window:
+    # the service makes this call inline).
+    first = _earliest_feasible(margin, scan, st) if check else (
+        None if scan.empty else scan.lower)
+    sep = IntervalSet() if first is None else IntervalSet.of([(first, first)])
+    tries = []
+    if first is not None:
+        if aim is not None:
+            later = float(aim(scan, first))
+            if later != first and (not check or margin(later) >= 0.0):
+                tries.append(later)
+        tries.append(first)
+    for t_f in tries:
         finals = tuple(
             p if p.degenerate else make_plan(replace(p.scenario, engagement_time=t_f))
             for p in plans
@@ -805,6 +819,28 @@ def replan_formation(
                            f"pair {st.min_separation:g} m apart")
 
 
+def _earliest_feasible(margin, window: IntervalSet, settings: FormationSettings):
+    """The earliest t_f of the window with margin(t_f) >= 0, to the bisection tolerance on
+    the grid of separation_feasible_set (the same points, the same bisection); None if no
+    grid point is feasible."""
+    for pts in _scan_points(window, settings.grid):
+        bad = None
+        for p in pts:
+            if margin(p) >= 0.0:
+                if bad is None:
+                    return p
+                good = p
+                while abs(good - bad) > settings.time_tolerance:
+                    mid = 0.5 * (good + bad)
+                    if margin(mid) >= 0.0:
+                        good = mid
+                    else:
+                        bad = mid
+                return good
+            bad = p
+    return None
+
+
 def _now_report(plans, specs, leader, settings, station) -> SeparationReport:
     """Every pair at the re-plan's instant (the first sample of every re-planned trajectory)."""
     t = np.zeros(1)
@@ -814,15 +850,3 @@ def _now_report(plans, specs, leader, settings, station) -> SeparationReport:
         tracks.append(Track(spec.name, x, y))
     tracks += _station_tracks(station, leader, t)
     return separation(t, tracks, settings.min_separation, refine=False)
-
-
-def _aims(achievable: IntervalSet, aim) -> list[float]:
-    """The instants to try, best first: aim's choice, then the earliest of each interval."""
-    if achievable.empty:
-        return []
-    first = achievable.lower
-    out = []
-    if aim is not None:
-        out.append(float(aim(achievable, first)))
-    out += [lo for lo, _ in achievable.intervals]
-    return list(dict.fromkeys(out))
