@@ -22,6 +22,11 @@ extra requirement. This module is that method, pure (no I/O, no clock):
    linear_sum_assignment) on the planned path length, then separation-checked; a violation
    moves on to the next-best assignment (Murty's ranking), up to `max_assignments`.
 
+6. At a leader manoeuvre (guidance.md section 12) the formation re-plans all followers from
+   their current states for the time left to the common instant; `replan_formation` re-checks
+   the re-planned ideal trajectories with the same S machinery before they are flown, and
+   picks the earliest separation-feasible common instant after it when that instant fails.
+
 A refusal names the binding follower (for T) or pair (for S) with the time, place and distance
 of the closest approach. Separation is planar (altitude is outside the method, as in section 1).
 
@@ -633,3 +638,215 @@ def _merged_warnings(finals: Sequence[FollowerPlan]) -> tuple[str, ...]:
 
 def planner_slots(planner: _Planner) -> SeparationReport:
     return _slot_report(planner.followers, planner.settings.min_separation)
+
+
+# ------------------------------------------------------------ re-plan on a leader manoeuvre
+
+
+@dataclass(frozen=True)
+class StationTrack:
+    """A follower already in its slot at a re-plan: it keeps station on the rotating slot,
+    i.e. (with the leader straight on its new course, as the re-plan predicts it) at the fixed
+    offset (-f_c, -l_c) from the leader in the re-plan's frame."""
+
+    name: str
+    forward_clearance: float
+    lateral_clearance: float
+
+
+@dataclass(frozen=True)
+class FormationReplan:
+    """The formation's re-plan at a leader manoeuvre (guidance.md sections 11-12).
+
+    verdict: "kept" (the common absolute instant is achievable and separation-feasible: the
+    candidates are flown as they are), "slipped" (the earliest separation-feasible common
+    instant after it, `engagement_time` s to go, `slip` s later), "none" (no common instant in
+    the window keeps every pair d_min apart: nothing of this re-plan may be flown).
+    """
+
+    verdict: str
+    left: float  # s to go to the common instant asked for
+    engagement_time: float | None  # s to go to the instant chosen (None for "none")
+    plans: tuple[Plan, ...]  # per re-planned follower, for the instant chosen
+    separation: SeparationReport | None  # over the re-planned ideal trajectories
+    common_set: IntervalSet  # T from the current states
+    # the earliest point of S found after the instant asked for (empty: kept, or none found)
+    separation_feasible: IntervalSet
+    reason: str
+    # replan_margin of the plans chosen (computed even with the check off): < 0 means they
+    # bring some pair within d_min (or closer than it already is)
+    margin: float = math.inf
+
+    @property
+    def slip(self) -> float:
+        if self.engagement_time is None:
+            return 0.0
+        return self.engagement_time - self.left
+
+
+def _station_tracks(station, leader: LeaderMotion, t: np.ndarray) -> list[Track]:
+    return [
+        Track(s.name, leader.x(t) - s.forward_clearance,
+              np.full_like(t, leader.y0 - s.lateral_clearance))
+        for s in station
+    ]
+
+
+def replanned_separation(
+    plans: Sequence[Plan],
+    specs: Sequence[FollowerSpec],
+    leader: LeaderMotion,
+    t_f: float,
+    settings: FormationSettings,
+    station: Sequence[StationTrack] = (),
+) -> SeparationReport:
+    """planned_separation from the re-plan's instant (t = 0), with the followers already in
+    their slots as further vehicles (they are obstacles to the others as much as the leader)."""
+    t, tracks = _tracks_at(plans, specs, leader, t_f, settings.sample_dt, settings.hold)
+    return separation(t, tracks + _station_tracks(station, leader, t), settings.min_separation)
+
+
+# A pair already closer than d_min when the re-plan is made (the flight is not the plan: the
+# in-flight monitor warns of it) cannot be given d_min by any plan; the re-plan may then not
+# bring it closer than it is, less this much (the sampled minimum is refined between samples).
+CLOSER_TOLERANCE = 0.05  # m
+
+
+def replan_margin(rep: SeparationReport, now: SeparationReport) -> float:
+    """min over pairs of d_ij - min(d_min, d_ij(now) - CLOSER_TOLERANCE): >= 0 when every pair
+    keeps d_min over the re-planned trajectories, or, for a pair inside d_min already, comes
+    no closer than it is (`now`: the same vehicles at the re-plan's instant)."""
+    d_min = rep.min_separation
+    at_now = {p.pair: p.distance for p in now.pairs}
+    return min(
+        (p.distance - min(d_min, at_now[p.pair] - CLOSER_TOLERANCE) for p in rep.pairs),
+        default=math.inf,
+    )
+
+
+def replan_formation(
+    plans: Sequence[Plan],
+    specs: Sequence[FollowerSpec],
+    leader: LeaderMotion,
+    left: float,
+    settings: FormationSettings,
+    station: Sequence[StationTrack] = (),
+    aim=None,
+) -> FormationReplan:
+    """Re-check a formation's manoeuvre re-plan before it is flown (guidance.md §11-12).
+
+    `plans` are the followers' re-plans made at one instant from their current states, each in
+    its own frame (origin at the follower, X along the leader's current course: all parallel),
+    for `left` s to the common absolute arrival instant; `specs` give each follower's origin in
+    one common frame of that instant, `leader` the leader there (straight on its current
+    course), `station` the followers already in their slots. The same S-set machinery as the
+    start plan (planned_separation, separation_feasible_set) decides:
+
+    * the common instant is in T (every plan feasible) and the re-planned ideal trajectories
+      keep every pair d_min apart: "kept";
+    * else the earliest t_f >= left in T intersect S (S on the start's grid over [left,
+      max(2 left, left + 60)] of T, walked from `left`, its first boundary bisected) is flown
+      by all ("slipped"); `aim(T, t)` may move it later when that keeps the margin too (a
+      path at its limits is not flown to the second);
+    * else "none": the caller must not fly these plans (fleet.Fleet keeps separation by the
+      separated failsafe).
+    """
+    st = settings
+    # A follower the new track line passes through has no path, only the speed profile
+    # (plan.degenerate; the single core flies it "toward the same instant" too): it does not
+    # bind T, and is flown as it is at any instant chosen; its trajectory is still checked.
+    live = [p for p in plans if not p.degenerate]
+    common = IntervalSet.from_(0.0)
+    for p in live:
+        common = common.intersect(p.feasible_engagement_time)
+    check = st.check_separation
+
+    def report(ps, t_f):
+        return replanned_separation(ps, specs, leader, t_f, st, station)
+
+    # Where every vehicle is now: the re-planned trajectories at t = 0 (they start there).
+    now = _now_report(plans, specs, leader, st, station)
+
+    def margin(t_f: float) -> float:
+        return replan_margin(report(plans, t_f), now)
+
+    if left > 0.0 and all(p.feasible for p in live):
+        rep = report(plans, left)
+        m = replan_margin(rep, now)
+        if not check or m >= 0.0:
+            return FormationReplan("kept", left, left, tuple(plans), rep, common, IntervalSet(),
+                                   "the common instant keeps every pair apart", m)
+        why = f"at the common instant {_describe_pair(rep)}"
+    elif left <= 0.0:
+        why = f"the common instant is past ({left:+.2f} s)"
+    else:
+        bad = next(p for p in live if not p.feasible)
+        why = f"the common instant is not achievable ({bad.refusal})"
+    lo = max(left, 0.0)
+    window = IntervalSet.of([(lo, max(2.0 * lo, lo + 60.0))])
+    scan = common.intersect(window)
+
+    # Only the earliest separation-feasible instant is wanted: walk the scan's grid from the
+    # instant asked for and bisect back from the first feasible point (what
+    # separation_feasible_set would find first, without scanning the rest of the window:
+    # the service makes this call inline).
+    first = _earliest_feasible(margin, scan, st) if check else (
+        None if scan.empty else scan.lower)
+    sep = IntervalSet() if first is None else IntervalSet.of([(first, first)])
+    tries = []
+    if first is not None:
+        if aim is not None:
+            later = float(aim(scan, first))
+            if later != first and (not check or margin(later) >= 0.0):
+                tries.append(later)
+        tries.append(first)
+    for t_f in tries:
+        finals = tuple(
+            p if p.degenerate else make_plan(replace(p.scenario, engagement_time=t_f))
+            for p in plans
+        )
+        if not all(p.feasible for p in finals if not p.degenerate):
+            continue
+        rep = report(finals, t_f)
+        m = replan_margin(rep, now)
+        if check and m < 0.0:
+            continue
+        return FormationReplan("slipped", left, t_f, finals, rep, common, sep,
+                               f"{why}; earliest separation-feasible common instant "
+                               f"{t_f:.2f} s from now", m)
+    return FormationReplan("none", left, None, tuple(plans), None, common, sep,
+                           f"{why}; no common instant in {scan.describe(' s')} keeps every "
+                           f"pair {st.min_separation:g} m apart")
+
+
+def _earliest_feasible(margin, window: IntervalSet, settings: FormationSettings):
+    """The earliest t_f of the window with margin(t_f) >= 0, to the bisection tolerance on
+    the grid of separation_feasible_set (the same points, the same bisection); None if no
+    grid point is feasible."""
+    for pts in _scan_points(window, settings.grid):
+        bad = None
+        for p in pts:
+            if margin(p) >= 0.0:
+                if bad is None:
+                    return p
+                good = p
+                while abs(good - bad) > settings.time_tolerance:
+                    mid = 0.5 * (good + bad)
+                    if margin(mid) >= 0.0:
+                        good = mid
+                    else:
+                        bad = mid
+                return good
+            bad = p
+    return None
+
+
+def _now_report(plans, specs, leader, settings, station) -> SeparationReport:
+    """Every pair at the re-plan's instant (the first sample of every re-planned trajectory)."""
+    t = np.zeros(1)
+    tracks = [Track(LEADER, leader.x(t), np.full_like(t, leader.y0))]
+    for plan, spec in zip(plans, specs, strict=True):
+        x, y = ideal_positions(plan, spec, plan.k if plan.k is not None else math.inf, t)
+        tracks.append(Track(spec.name, x, y))
+    tracks += _station_tracks(station, leader, t)
+    return separation(t, tracks, settings.min_separation, refine=False)
