@@ -896,12 +896,10 @@ def _run_replay(args) -> int:
             f"--start {args.start:g}: the re-run needs a configuration and the log records "
             "none; pass --config CONFIG",
         )
+    if cfg is not None and cfg.followers:
+        return _run_formation_replay(args, path, cfg, cfg_source, events_path, events)
     plan = _plan_scan(args, cfg, events)
-    progress = None
-    if not args.json and sys.stderr.isatty():
-        from tqdm import tqdm  # only for a terminal
-
-        progress = tqdm(desc="replay", unit=" msg", unit_scale=True, file=sys.stderr)
+    progress = _progress(args)
     try:
         sc = _scan(path, plan, progress)
     finally:
@@ -935,6 +933,44 @@ def _run_replay(args) -> int:
         print(json.dumps(_clean(result), allow_nan=False))
     else:
         print(_report_text(path, result))
+    return EXIT_OK
+
+
+def _progress(args) -> Any:
+    if args.json or not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm  # only for a terminal
+
+    return tqdm(desc="replay", unit=" msg", unit_scale=True, file=sys.stderr)
+
+
+def _run_formation_replay(args, path: Path, cfg: Config, cfg_source: str | None,
+                          events_path: Path, events: list[dict[str, Any]]) -> int:  # fmt: skip
+    """A formation's log ([[followers]] in the config): replay_formation.py."""
+    from . import replay_formation as rf
+
+    ignored = [("--leader-sysid", args.leader_sysid), ("--follower-sysid", args.follower_sysid),
+               ("--start", args.start)]  # fmt: skip
+    for option, value in ignored:
+        if value is not None:
+            raise ReplayError(
+                EXIT_USAGE,
+                f"{option} {value}: not used for a formation log (the config's [[followers]] "
+                "and mavlink.leader_sysid name every vehicle); allowed: --config, --json, --out",
+            )
+    progress = _progress(args)
+    try:
+        result, extra = rf.replay_formation(args, path, cfg, cfg_source, events_path, events,
+                                            progress)  # fmt: skip
+    finally:
+        if progress is not None:
+            progress.close()
+    if args.out:
+        result["files"] = [str(f) for f in rf.write_outputs(Path(args.out), result, extra)]
+    if args.json:
+        print(json.dumps(_clean(result), allow_nan=False))
+    else:
+        print(rf.report_text(path, result))
     return EXIT_OK
 
 

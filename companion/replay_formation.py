@@ -1,0 +1,842 @@
+"""`companion replay` of a formation tlog (guidance.md section 11; interfaces.md "Several
+followers"): the leader and every follower of one `companion run`/`demo` with `[[followers]]`.
+
+A formation log is recognised by its config (recorded in the events file, or `--config`):
+`[[followers]]` makes it one, exactly as it makes `companion run` start the FleetService. Its
+stages mirror the one-follower replay's (replay.py): one pass over the file that collects the
+tracks and the recorded setpoints and feeds the re-run -> every vehicle's track on one
+timeline -> per follower the engagement as the tracks show it and the setpoint comparison ->
+the formation's line -> the report.
+
+The re-run is the live service's receive path for a formation: ``TelemetryDecoder().decode``
+then ``FleetPipeline.feed`` -> ``fleet.Fleet`` (one engagement core per follower, one leader
+estimate, one start), fed every recorded input frame in file order from the first record, with
+the recorded receive times. Three inputs of the live run are not frames, and are taken from the
+events file at the record time they happened (events and tlog share the wall clock):
+
+* the formation's plan (``plan_formation``) is made off the service's event loop and applied
+  when it is done (``Fleet.planned``): the re-run plans synchronously when the fleet asks and
+  applies the plan at the ``formation_plan`` event;
+* the takeover's release waits for every follower's ACK of GUIDED (``Fleet.mode_accepted``):
+  re-fed at each ``mode_ack`` event, the release instant being the recorded one (the
+  ``formation released`` notice's telemetry ``time``: the service read it from the wall clock
+  when it processed the ACK, which no frame records);
+* a Stop (signal, duration) at its recorded transition, as in the one-follower replay.
+
+Without an events file the plan is applied when asked and the release is at the clock's
+estimate of the ACK, so the setpoints may differ from the live ones by that instant.
+
+The formation line is measured from the tlog, not from the re-run: every vehicle's fixes on the
+first follower's timeline (SYSTEM_TIME, else the least-delay receive offset), interpolated onto
+the first follower's fix times, every pair's distance, and the closest pair over the engagement
+(from the release to the end of the log).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from array import array
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import Config
+from .engagement import ACTIVE, Setpoint, State, Stop, Transition
+from .fleet import Fleet, Member, PlanRequest
+from .geo import LocalFrame
+from .guidance.formation import LEADER, plan_formation
+from .guidance.path import lateral
+from .link.telemetry import TelemetryDecoder
+from .outputs import PlaneCommands
+from .pipeline import FleetPipeline
+
+# The recorded ends a core or the fleet reaches by itself (not re-fed as a Stop).
+_OWN_ENDS = ("station kept", "follower left GUIDED", "refused", "in formation",
+             "formation abort", "formation ended")  # fmt: skip
+LEADER_FIT_S = 2.0  # the leader's line fit window (estimator.LineFit's default)
+FOLLOWER_FIT_S = 3.0  # the follower's near the slot (Engagement.follower_fit)
+
+
+# ------------------------------------------------------------------ the events file
+
+
+@dataclass(frozen=True)
+class FormationEvents:
+    """What the events file says of the live run's inputs that are not frames."""
+
+    plan_us: float | None  # the plan was applied at this record time (us)
+    acks: tuple[tuple[float, int, str], ...]  # (record us, follower, mode) ACCEPTED
+    release_time: float | None  # telemetry time of the release (the notice's)
+    stops: tuple[tuple[float, float, str], ...]  # (record us, core time, reason)
+    live: dict[str, Any] | None  # the end event's summary
+
+
+def formation_events(events: list[dict[str, Any]]) -> FormationEvents:
+    plan_us = release = live = None
+    acks, stops = [], []
+    for ev in events:
+        kind, t = ev.get("kind"), ev.get("t")
+        if not isinstance(t, int | float):
+            continue
+        if kind == "formation_plan" and plan_us is None:
+            plan_us = t * 1e6
+        elif (kind == "mode_ack" and ev.get("result") == "MAV_RESULT_ACCEPTED"
+              and isinstance(ev.get("follower"), int) and ev.get("mode") != "reposition"):
+            acks.append((t * 1e6, ev["follower"], str(ev.get("mode"))))
+        elif (kind == "notice" and release is None
+              and str(ev.get("text", "")).startswith("formation released")
+              and isinstance(ev.get("time"), int | float)):
+            release = float(ev["time"])
+        elif (kind == "transition" and ev.get("new") in ("ended", "failsafe")
+              and isinstance(ev.get("time"), int | float)
+              and not str(ev.get("reason") or "").startswith(_OWN_ENDS)):
+            stops.append((t * 1e6, float(ev["time"]), str(ev.get("reason") or "")))
+        elif kind == "end" and isinstance(ev.get("summary"), dict):
+            live = ev["summary"]
+    return FormationEvents(plan_us, tuple(acks), release, tuple(sorted(stops)[:1]), live)
+
+
+# ------------------------------------------------------------------------- re-run
+
+
+# per follower, what each re-run setpoint row holds (replay.SETPOINT_COLUMNS, then the
+# follower's own time_boot_ms the live service stamped the velocity setpoint with)
+FLEET_SETPOINT_COLUMNS = ("time", "v_north", "v_east", "v_down", "course_deg", "ground_speed",
+                          "airspeed", "altitude", "along_track_error", "cross_track_error",
+                          "closing_distance", "own_time")  # fmt: skip
+
+
+class FleetRerun:
+    """FleetService's receive path (decoder -> FleetPipeline -> Fleet -> output profiles)."""
+
+    def __init__(self, cfg: Config, settings: Any, ev: FormationEvents | None) -> None:
+        self.members = tuple(
+            Member(f.sysid, f.forward_clearance, f.lateral_clearance, f.limits, f.output)
+            for f in cfg.followers
+        )
+        self.fleet = Fleet(cfg.scenario, self.members, cfg.formation, settings,
+                           defer_planning=True)  # fmt: skip
+        self.sysids = tuple(f.sysid for f in cfg.followers)
+        self.leader = cfg.mavlink.leader_sysid
+        self.pipeline = FleetPipeline(self.fleet, self.leader, self.sysids)
+        self.decoder = TelemetryDecoder()
+        self.output = {f.sysid: f.output for f in cfg.followers}
+        self.planes = {s: PlaneCommands() for s in self.sysids}
+        self.setpoints = {s: array("d") for s in self.sysids}
+        self.plane_cmds: dict[int, list[tuple[str, float, float]]] = {s: [] for s in self.sysids}
+        self.transitions: dict[int | None, list[dict[str, Any]]] = {}
+        self.engage_ts: dict[int, int] = {}
+        self.events = ev
+        self.actions: list[tuple[float, str, Any]] = []
+        if ev is not None:
+            if ev.plan_us is not None:
+                self.actions.append((ev.plan_us, "plan", None))
+            self.actions += [(us, "ack", (s, m)) for us, s, m in ev.acks]
+            self.actions += [(us, "stop", (t, why)) for us, t, why in ev.stops]
+            self.actions.sort(key=lambda a: a[0])
+        self.request: PlanRequest | None = None
+        self.plan: Any = None
+        self.plan_due = ev is None or ev.plan_us is None  # apply the plan as soon as made
+        self.now_ts = 0
+        self.fed = 0
+        self.done = False
+
+    def feed(self, ts: int, msg: Any) -> None:
+        while self.actions and self.actions[0][0] < ts:
+            self._act(*self.actions.pop(0))
+        v = self.decoder.decode(msg, ts / 1e6)
+        if v is None:
+            return
+        self.fed += 1
+        self.now_ts = ts
+        self.handle(self.pipeline.feed(v))
+
+    def finish(self) -> None:
+        """The end of the log: actions recorded after the last frame still happen."""
+        while self.actions and not self.done:
+            self._act(*self.actions.pop(0))
+
+    def _act(self, us: float, what: str, arg: Any) -> None:
+        if what == "plan":
+            self.plan_due = True
+            self._apply_plan()
+        elif what == "ack":
+            sysid, mode = arg
+            clock = self.pipeline.clock
+            rel = self.events.release_time if self.events is not None else None
+            now = rel if rel is not None else (clock.now(us / 1e6) if clock.started else 0.0)
+            self.handle(self.fleet.mode_accepted(sysid, mode, now))
+        elif what == "stop":
+            t, why = arg
+            self.handle(self.fleet.handle(Stop(t, why)))
+
+    def _apply_plan(self) -> None:
+        if self.plan_due and self.request is not None and self.plan is not None:
+            req, plan = self.request, self.plan
+            self.request = None
+            self.handle(self.fleet.planned(req, plan))
+
+    def handle(self, outputs: list[Any]) -> None:
+        for sysid, out in outputs:
+            if isinstance(out, Setpoint):
+                self._sent(sysid, out)
+            elif isinstance(out, Transition):
+                self.transitions.setdefault(sysid, []).append(
+                    {"old": out.old.value, "new": out.new.value, "time": out.time,
+                     "reason": out.reason}  # fmt: skip
+                )
+                if sysid is not None and out.new is State.ENGAGING:
+                    self.engage_ts.setdefault(sysid, self.now_ts)
+            elif isinstance(out, PlanRequest):
+                # Live, this is planned in a worker thread and applied when done (the
+                # formation_plan event); the plan itself is a pure function of the request.
+                self.request = out
+                self.plan = plan_formation(out.base, out.specs, out.settings)
+                self._apply_plan()
+        if self.fleet.done:
+            self.done = True
+
+    def _sent(self, sysid: int, sp: Setpoint) -> None:
+        f = self.fleet.followers[sysid]
+        if f.core.state not in ACTIVE or f.loiter is not None:
+            return  # as FleetService._send_fleet_setpoint: nothing overrides a loiter
+        own_ms = int(round(self.pipeline.own_time(sysid, sp.time) * 1000.0))
+        self.setpoints[sysid].extend((
+            sp.time, sp.v_north, sp.v_east, sp.v_down, sp.course_deg, sp.ground_speed,
+            sp.airspeed, sp.altitude, sp.along_track_error, sp.cross_track_error,
+            sp.closing_distance, own_ms / 1000.0))  # fmt: skip
+        if self.output[sysid] != "velocity":
+            frame = self.pipeline.frame
+            for pc in self.planes[sysid].update(sp):
+                value = pc.value
+                if pc.kind == "altitude" and frame is not None:
+                    value = frame.alt0 + value
+                self.plane_cmds[sysid].append((pc.kind, value, pc.time))
+
+    def setpoint_array(self, sysid: int) -> np.ndarray:
+        return np.frombuffer(self.setpoints[sysid], dtype=np.float64).reshape(
+            -1, len(FLEET_SETPOINT_COLUMNS))
+
+
+# ---------------------------------------------------------------------------- scan
+
+
+@dataclass(frozen=True)
+class FleetScan:
+    """What the one pass over the file collected."""
+
+    tracks: dict[int, Any]  # sysid -> array('q') of replay.TRACK_FIELDS
+    first_fix: dict[int, Any]
+    unix_offset: dict[int, float]
+    rec_vel: dict[int, np.ndarray]  # target -> (n, 5): ts, time_boot_ms, vx, vy, vz
+    rec_plane: dict[int, tuple[tuple[str, float, int], ...]]  # target -> (kind, value, ts)
+    first_ts: int | None
+    last_ts: int | None
+    stats: Any
+    rerun: FleetRerun | None
+
+
+def scan(path: Path, rerun: FleetRerun | None, progress: Any) -> FleetScan:
+    """Stage 1: one pass: every vehicle's positions, the companion's own frames (the
+    recorded setpoints, never fed back: live it never read them), the re-run fed the rest."""
+    from . import replay as r
+
+    reader = r._open_reader(path, r.message_ids(r._DECODED), fast=True)
+    tracks: dict[int, Any] = {}
+    first_fix: dict[int, Any] = {}
+    unix: dict[int, float] = {}
+    rec_vel: dict[int, array] = {}
+    rec_plane: dict[int, list] = {}
+    first_ts = last_ts = None
+    own = r.COMPANION_COMPID
+    dec = TelemetryDecoder()
+    n = 0
+    try:
+        for ts, msg in reader:
+            n += 1
+            if progress is not None and not n & 0x7FFF:
+                progress.update(0x8000)
+            if first_ts is None:
+                first_ts = ts
+            last_ts = ts
+            if msg.__class__ is r._Gpi:
+                src, comp = msg._src, msg._comp
+                if comp != own:
+                    tr = tracks.get(src)
+                    if tr is None:
+                        tr = tracks[src] = array("q")
+                    tr.append(ts)
+                    tr.extend(msg._t)
+                    if src not in first_fix:
+                        v = dec.decode(msg, ts / 1e6)
+                        if v is not None:
+                            first_fix[src] = v
+            else:
+                typ, src, comp = msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent()
+                if comp == own:
+                    if typ == "SET_POSITION_TARGET_LOCAL_NED":
+                        rec_vel.setdefault(msg.target_system, array("d")).extend(
+                            (ts, msg.time_boot_ms, msg.vx, msg.vy, msg.vz))
+                    elif typ == "COMMAND_INT" and msg.command in r.PLANE_KIND:
+                        kind = r.PLANE_KIND[msg.command]
+                        rec_plane.setdefault(msg.target_system, []).append(
+                            (kind, msg.z if kind == "altitude" else msg.param2, ts))
+                    continue  # never fed: live the service never decoded its own frames
+                if (typ == "SYSTEM_TIME" and msg.time_unix_usec > 0 and src not in unix):
+                    unix[src] = msg.time_unix_usec / 1e6 - msg.time_boot_ms / 1000.0
+            if rerun is not None and not rerun.done:
+                rerun.feed(ts, msg)
+        if rerun is not None:
+            rerun.finish()
+    finally:
+        reader.close()
+        if progress is not None:
+            progress.update(n & 0x7FFF)
+    return FleetScan(
+        tracks=tracks, first_fix=first_fix, unix_offset=unix,
+        rec_vel={t: np.frombuffer(a, dtype=np.float64).reshape(-1, 5)
+                 for t, a in rec_vel.items()},
+        rec_plane={t: tuple(v) for t, v in rec_plane.items()},
+        first_ts=first_ts, last_ts=last_ts, stats=reader.stats, rerun=rerun,
+    )  # fmt: skip
+
+
+# ---------------------------------------------------------------------- tracks
+
+
+@dataclass(frozen=True)
+class VehicleTrack:
+    """One vehicle's fixes on the master timeline (the first follower's boot clock), local
+    NED of the formation's frame."""
+
+    t: np.ndarray
+    north: np.ndarray
+    east: np.ndarray
+    v_north: np.ndarray
+    v_east: np.ndarray
+    alignment: str  # "master", "SYSTEM_TIME" or "receive time"
+
+    def at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Interpolated at t (NaN outside the track)."""
+        inside = (t >= self.t[0]) & (t <= self.t[-1])
+        n = np.where(inside, np.interp(t, self.t, self.north), np.nan)
+        e = np.where(inside, np.interp(t, self.t, self.east), np.nan)
+        return n, e
+
+
+def vehicle_tracks(sc: FleetScan, sysids: list[int], master: int,
+                   frame: LocalFrame) -> dict[int, VehicleTrack]:  # fmt: skip
+    """Stage 2: every vehicle's track on the master's timeline: SYSTEM_TIME of both (as the
+    service's clock maps them), else the least-delay offset between receive and boot time."""
+    from .replay import _track
+
+    out: dict[int, VehicleTrack] = {}
+    uo = sc.unix_offset
+    raw = {s: _track(sc, s) for s in sysids if s in sc.tracks}
+    raw = {s: a for s, a in raw.items() if len(a)}
+    if master not in raw:
+        return out
+
+    def latency_offset(a: np.ndarray) -> float:
+        return float(np.min(a[:, 0] / 1e6 - a[:, 1] / 1000.0))
+
+    m_lat = latency_offset(raw[master])
+    for s, a in raw.items():
+        if s == master:
+            offset, how = 0.0, "master"
+        elif s in uo and master in uo:
+            offset, how = uo[s] - uo[master], "SYSTEM_TIME"
+        else:
+            offset, how = latency_offset(a) - m_lat, "receive time"
+        t = a[:, 1] / 1000.0 + offset
+        order = np.argsort(t, kind="stable")
+        a, t = a[order], t[order]
+        n, e, _ = frame.to_ned(a[:, 2] * 1e-7, a[:, 3] * 1e-7, a[:, 4] * 1e-3)
+        out[s] = VehicleTrack(t, np.asarray(n, dtype=float), np.asarray(e, dtype=float),
+                              a[:, 6] * 0.01, a[:, 7] * 0.01, how)  # fmt: skip
+    return out
+
+
+def _line_velocity(t: np.ndarray, n: np.ndarray, e: np.ndarray) -> tuple[float, float] | None:
+    """Least-squares ground velocity through the fixes (engagement._held_velocity's line)."""
+    if len(t) < 3 or np.ptp(t) <= 1e-9:
+        return None
+    a = np.vstack([t - t[0], np.ones(len(t))]).T
+    (vn, _), (ve, _) = (np.linalg.lstsq(a, y, rcond=None)[0] for y in (n, e))
+    return float(vn), float(ve)
+
+
+def held_arrival(t: np.ndarray, distance: np.ndarray, north: np.ndarray, east: np.ndarray,
+                 leader: VehicleTrack, t0: float, guidance: Any) -> float | None:  # fmt: skip
+    """The arrival instant by the engagement core's definition (Engagement._arrival_test),
+    on the recorded tracks: the first crossing of eps_p (interpolated between fixes) after
+    which the distance stays <= 2 eps_p, and course and ground speed (a line through the
+    follower's fixes over the hold) are within tolerance of the leader's (a line through its
+    fixes over the LEADER_FIT_S before), for arrival_hold. A pass is no arrival."""
+    eps, hold = guidance.position_tolerance, guidance.arrival_hold
+    cand: float | None = None
+    win: list[int] = []
+    last: int | None = None
+    for k in np.nonzero(t >= t0)[0]:
+        d = distance[k]
+        if not math.isfinite(d):
+            continue
+        prev, last = last, int(k)
+        if cand is None:
+            if d >= eps:
+                continue
+            cand = float(t[k])
+            if prev is not None and distance[prev] > d:
+                frac = (distance[prev] - eps) / (distance[prev] - d)
+                cand = float(t[prev] + min(max(frac, 0.0), 1.0) * (t[k] - t[prev]))
+            win = [int(k)]
+            if hold > 0.0:
+                continue
+        else:
+            win.append(int(k))
+        if d > 2.0 * eps:
+            cand, win = None, []
+            continue
+        if t[k] - cand < hold:
+            continue
+        w = np.array(win)
+        v = _line_velocity(t[w], north[w], east[w])
+        if v is not None:
+            sel = (leader.t > t[k] - LEADER_FIT_S) & (leader.t <= t[k])
+            lv = _line_velocity(leader.t[sel], leader.north[sel], leader.east[sel])
+            if lv is not None:
+                d_course = abs(math.degrees(
+                    (math.atan2(v[1], v[0]) - math.atan2(lv[1], lv[0]) + math.pi)
+                    % (2 * math.pi) - math.pi))
+                d_speed = abs(math.hypot(*v) - math.hypot(*lv))
+                if d_course > guidance.heading_tolerance_deg or d_speed > guidance.speed_tolerance:
+                    win = win[1:]
+                    while win and distance[win[0]] >= eps:
+                        win.pop(0)
+                    cand = float(t[win[0]]) if win else None
+                    continue
+        return cand
+    return None
+
+
+# ------------------------------------------------------------------ per follower
+
+
+def _fit_at(tr: VehicleTrack, t: float, window: float) -> tuple[float, float] | None:
+    """Position at t from a line through the fixes of the `window` seconds up to t (the
+    core's LineFit): what it measures the distance with near the slot."""
+    lo, hi = np.searchsorted(tr.t, [t - window, t], side="right")
+    if hi - lo < 3 or tr.t[hi - 1] - tr.t[lo] < 0.2:
+        return None
+    tt = tr.t[lo:hi] - t
+    a = np.vstack([tt, np.ones(len(tt))]).T
+    (_, n0), (_, e0) = (np.linalg.lstsq(a, y, rcond=None)[0] for y in (tr.north[lo:hi],
+                                                                       tr.east[lo:hi]))
+    return float(n0), float(e0)
+
+
+def slot_distance(tr: VehicleTrack, lt: VehicleTrack, eng: Any,
+                  eps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """The follower's distance to its slot at each of its fixes, and its (x, y) in the
+    engagement frame: the leader interpolated at the fix; near the slot (within 10 eps_p +
+    1 m, as the core) both from line fits over their last 3 s / LEADER_FIT_S, as the
+    engagement core measures it (Engagement: follower_fit, the leader's LineFit)."""
+    ln, le = lt.at(tr.t)
+    x, y = eng.frame.to_frame(tr.north, tr.east)
+    lx, _ = eng.frame.to_frame(ln, le)
+    f_c, y_f = eng.plan.scenario.forward_clearance, eng.plan.y_final
+    closing = np.hypot(lx - f_c - x, y_f - y)
+    for k in np.nonzero(np.isfinite(closing) & (closing < 10.0 * eps + 1.0))[0]:
+        fp, lp = _fit_at(tr, tr.t[k], FOLLOWER_FIT_S), _fit_at(lt, tr.t[k], LEADER_FIT_S)
+        if fp is None or lp is None:
+            continue
+        xs, ys = eng.frame.to_frame(*fp)
+        lxs, _ = eng.frame.to_frame(*lp)
+        closing[k] = math.hypot(lxs - f_c - xs, y_f - ys)
+    return closing, np.asarray(x), np.asarray(y)
+
+
+@dataclass(frozen=True)
+class FollowerReplay:
+    """One follower: its track against the re-run's plan, and its setpoints."""
+
+    sysid: int
+    fields: dict[str, Any]  # the JSON object's keys for this follower
+    rows: dict[str, np.ndarray]  # figure series on its fix times
+
+
+def _follower_analysis(sysid: int, rerun: FleetRerun | None, tracks: dict[int, VehicleTrack],
+                       leader: int, sc: FleetScan, live: dict[int, dict]) -> FollowerReplay:
+    from .replay import _compare_plane, _compare_velocity
+
+    tr = tracks.get(sysid)
+    output = rerun.output[sysid] if rerun is not None else None
+    fields: dict[str, Any] = {"sysid": sysid, "output": output,
+                              "samples": 0 if tr is None else len(tr.t)}  # fmt: skip
+    rows: dict[str, np.ndarray] = {}
+    rec_v = sc.rec_vel.get(sysid, np.zeros((0, 5)))
+    rec_p = sc.rec_plane.get(sysid, ())
+    fields["setpoints_recorded"] = len(rec_p) if output == "arduplane" else len(rec_v)
+    fields["setpoints_computed"] = 0
+    if rerun is None:
+        return FollowerReplay(sysid, fields, rows)
+    core = rerun.fleet.followers[sysid].core
+    s = core.summary()
+    for k in ("state", "k", "engagement_time", "engagement_time_actual",
+              "engagement_time_error_s", "engagement_time_error_pct", "terminal_distance",
+              "end_reason", "refusal"):  # fmt: skip
+        fields[k] = s.get(k)
+    fields["reached"] = bool(s["reached"])
+    fields["transitions"] = rerun.transitions.get(sysid, [])
+    eng = core.engaged
+    fields["engagement_start_time"] = eng.t0 if eng is not None else None
+    fields["arrival_time"] = eng.arrival if eng is not None else None
+    comp = rerun.setpoint_array(sysid)
+    if output == "arduplane":
+        cmp = _compare_plane(rec_p, rerun.plane_cmds[sysid])
+        fields["setpoints_computed"] = len(rerun.plane_cmds[sysid])
+    else:
+        # _compare_velocity matches on time_boot_ms: column 0 is then the follower's own time
+        cmp = _compare_velocity(rec_v, comp[:, [11, 1, 2, 3]]) if len(rec_v) else {}
+        fields["setpoints_computed"] = len(comp)
+    fields["ticks_computed"] = len(comp)
+    fields.update(cmp)
+    lv = live.get(sysid)
+    if lv is not None:
+        fields["live_engagement_time_actual"] = lv.get("engagement_time_actual")
+        a, b = fields["engagement_time_actual"], lv.get("engagement_time_actual")
+        fields["arrival_difference_s"] = (a - b) if a is not None and b is not None else None
+    lt = tracks.get(leader)
+    if eng is None or tr is None or lt is None:
+        fields["engagement_time_actual_tracks"] = None
+        return FollowerReplay(sysid, fields, rows)
+    sc_ = eng.plan.scenario
+    closing, x, y = slot_distance(tr, lt, eng, sc_.guidance.position_tolerance)
+    p = eng.path
+    path_y = lateral(x, p.k, p.y_final, p.x0, p.y0)
+    arrival = held_arrival(tr.t, closing, tr.north, tr.east, lt, eng.t0, sc_.guidance)
+    fields["arrival_time_tracks"] = arrival
+    fields["engagement_time_actual_tracks"] = arrival - eng.t0 if arrival is not None else None
+    during = (tr.t >= eng.t0) & (tr.t <= (eng.arrival if eng.arrival is not None else tr.t[-1]))
+    dev = np.abs(y - path_y)[during]
+    dev = dev[np.isfinite(dev)]
+    fields["max_path_deviation"] = float(dev.max()) if len(dev) else None
+    rows = {"t": tr.t - eng.t0, "closing_distance": closing, "x": x, "y": y}
+    return FollowerReplay(sysid, fields, rows)
+
+
+# ---------------------------------------------------------------- the formation
+
+
+def separations(tracks: dict[int, VehicleTrack], leader: int, master: int,
+                t_from: float) -> tuple[np.ndarray, dict[tuple[str, str], np.ndarray]]:  # fmt: skip
+    """Every pair's distance at the master's fixes from t_from on (NaN where a vehicle's
+    track does not cover the instant), named as the live monitor names them."""
+    t = tracks[master].t
+    t = t[t >= t_from]
+    names = {s: (LEADER if s == leader else f"follower {s}") for s in tracks}
+    order = [leader] + sorted(s for s in tracks if s != leader) if leader in tracks else sorted(
+        tracks)
+    pos = {s: tracks[s].at(t) for s in order}
+    pairs: dict[tuple[str, str], np.ndarray] = {}
+    for i, a in enumerate(order):
+        for b in order[i + 1:]:
+            pairs[(names[a], names[b])] = np.hypot(pos[a][0] - pos[b][0], pos[a][1] - pos[b][1])
+    return t, pairs
+
+
+def _formation_fields(cfg: Config, rerun: FleetRerun | None, per: list[FollowerReplay],
+                      tracks: dict[int, VehicleTrack], leader: int, master: int,
+                      ev: FormationEvents | None) -> tuple[dict[str, Any], Any]:  # fmt: skip
+    fleet = rerun.fleet if rerun is not None else None
+    release = fleet.release_time if fleet is not None else None
+    form: dict[str, Any] = {
+        "followers": len(cfg.followers),
+        "leader_sysid": leader,
+        "follower_sysids": [f.sysid for f in cfg.followers],
+        "state": fleet.state.value if fleet is not None else None,
+        "engagement_time": fleet.engagement_time if fleet is not None else None,
+        "release_time": release,
+        "release_time_recorded": ev.release_time if ev is not None else None,
+        "arrival_due": fleet.arrival_due if fleet is not None else None,
+        "refusal": fleet.refusal if fleet is not None else None,
+        "aborted": fleet.aborted if fleet is not None else None,
+        "end_reason": fleet.end_reason if fleet is not None else None,
+    }
+    for key, src in (("", "arrival_time"), ("_tracks", "arrival_time_tracks")):
+        arr = [f.fields.get(src) for f in per if f.fields.get(src) is not None]
+        form["reached" + key] = len(arr)
+        form["arrival_spread_s" + key] = (max(arr) - min(arr)) if arr else None
+    plan = fleet.plan if fleet is not None else None
+    planned = plan.planned_separation if plan is not None else None
+    measured = None
+    sep = None
+    if master in tracks and len(tracks) >= 2:
+        t_from = release if release is not None else -math.inf
+        t, pairs = separations(tracks, leader, master, t_from)
+        sep = (t, pairs)
+        best = (math.inf, None, None)
+        for pair, d in pairs.items():
+            if np.isfinite(d).any():
+                k = int(np.nanargmin(d))
+                if d[k] < best[0]:
+                    best = (float(d[k]), list(pair), float(t[k]))
+        if best[1] is not None:
+            measured = {"distance": best[0], "pair": best[1], "time": best[2],
+                        "from": float(t[0]) if len(t) else None,
+                        "to": float(t[-1]) if len(t) else None}  # fmt: skip
+    limit = cfg.formation.min_separation
+    form["min_separation"] = {
+        "limit": limit,
+        "abort": cfg.formation.abort_distance,
+        "planned": ({"distance": planned.closest.distance,
+                     "pair": [planned.closest.a, planned.closest.b],
+                     "time": planned.closest.time}
+                    if planned is not None and planned.closest is not None else None),
+        "measured": measured,
+        "measured_below_limit": (measured["distance"] < limit) if measured else None,
+    }  # fmt: skip
+    live = (ev.live or {}).get("formation") if ev is not None else None
+    if isinstance(live, dict):
+        form["live_arrival_spread_s"] = live.get("arrival_spread_s")
+        lm = (live.get("min_separation") or {}).get("measured")
+        form["live_min_separation"] = lm
+    within = [f.fields.get("setpoints_within_float32") for f in per]
+    form["setpoints_within_float32"] = bool(within) and all(w is True for w in within)
+    return form, sep
+
+
+# ---------------------------------------------------------------------- the driver
+
+
+def replay_formation(args: Any, path: Path, cfg: Config, cfg_source: str | None,
+                     events_path: Path, events: list[dict[str, Any]],
+                     progress: Any) -> tuple[dict[str, Any], Any]:  # fmt: skip
+    """Stages 1-5 for a formation: the JSON object and what the figures need."""
+    from .replay import EXIT_UNMET, NF, ReplayError, _absent, settings_for
+
+    ev = formation_events(events) if events else None
+    rerun = FleetRerun(cfg, settings_for(cfg), ev)
+    sc = scan(path, rerun, progress)
+    if sc.first_ts is None:
+        from .replay import EXIT_USAGE
+
+        raise ReplayError(EXIT_USAGE, f"TLOG {path}: no MAVLink record in the file")
+    leader = cfg.mavlink.leader_sysid
+    sysids = [f.sysid for f in cfg.followers]
+    for s, what in [(leader, "leader")] + [(s, f"follower {s}") for s in sysids]:
+        if s not in sc.tracks:
+            raise ReplayError(EXIT_UNMET, _absent(s, what, sc))
+    master = sysids[0]
+    frame = rerun.pipeline.frame
+    if frame is None:
+        first = sc.first_fix[master]
+        frame = LocalFrame(first.lat, first.lon, first.alt_msl)
+    tracks = vehicle_tracks(sc, [leader] + sysids, master, frame)
+    live = {}
+    if ev is not None and ev.live:
+        live = {f.get("sysid"): f for f in ev.live.get("followers", []) if isinstance(f, dict)}
+    per = [_follower_analysis(s, rerun, tracks, leader, sc, live) for s in sysids]
+    form, sep = _formation_fields(cfg, rerun, per, tracks, leader, master, ev)
+    st = sc.stats
+    kinds = {k: int(v) for k, v in st.counters.items() if v}
+    first = per[0].fields
+    starts = [rerun.engage_ts[s] for s in sysids if s in rerun.engage_ts]
+    res: dict[str, Any] = {
+        "messages": int(st.records),
+        "leader_samples": len(sc.tracks[leader]) // NF,
+        "follower_samples": len(sc.tracks[master]) // NF,
+        "setpoints_recorded": sum(f.fields["setpoints_recorded"] for f in per),
+        "setpoints_computed": sum(f.fields["setpoints_computed"] for f in per),
+        "engagement_start_s": (min(starts) - sc.first_ts) / 1e6 if starts else None,
+        "engagement_time_actual": first.get("engagement_time_actual"),
+        "reached": all(f.fields.get("reached") for f in per),
+        "bad_frames": int(st.bad_frames),
+        "bad_frame_kinds": {k: kinds[k] for k in ("crc_mismatch", "garbage", "truncated")
+                            if k in kinds},  # fmt: skip
+        "counters": kinds,
+        "duration_s": (sc.last_ts - sc.first_ts) / 1e6,
+        "systems": sorted(sc.tracks),
+        "output": cfg.mavlink.output,
+        "time_alignment": {str(s): t.alignment for s, t in tracks.items()},
+        "state": form["state"],
+        "engagement_time": form["engagement_time"],
+        "setpoints_within_float32": form["setpoints_within_float32"],
+        "leader_sysid": leader,
+        "follower_sysid": master,
+        "sysid_source": "config",
+        "config_source": cfg_source,
+        "events_file": str(events_path) if events else None,
+        "engagement_source": "events" if ev is not None else "re-run",
+        "followers": [f.fields for f in per],
+        "formation": form,
+    }
+    warnings: list[str] = []
+    if ev is None:
+        warnings.append("no events file: the plan is applied when made and the release at the "
+                        "clock's estimate, so setpoints may differ from the live ones")
+    elif ev.release_time is not None and form["release_time"] is not None and (
+            form["release_time"] != ev.release_time):
+        warnings.append(f"re-run released at t = {form['release_time']:.6f} s, the live run at "
+                        f"{ev.release_time:.6f} s")
+    for f in per:
+        if f.fields.get("setpoints_within_float32") is False:
+            warnings.append(f"follower {f.sysid}: re-run setpoints differ from the recorded "
+                            f"ones by up to {f.fields.get('max_setpoint_difference')}")
+    res["warnings"] = warnings
+    return res, (tracks, per, sep, leader)
+
+
+# ------------------------------------------------------------------------- outputs
+
+
+def report_text(path: Path, r: dict[str, Any]) -> str:
+    def f(v, fmt=".3f", unit=""):
+        return "-" if v is None else f"{v:{fmt}}{unit}"
+
+    form = r["formation"]
+    kinds = ", ".join(f"{k} {v}" for k, v in r["bad_frame_kinds"].items()) or "none"
+    lines = [
+        f"{path}: {r['messages']:,} messages over {r['duration_s']:.1f} s; bad frames "
+        f"{r['bad_frames']} ({kinds})",
+        f"formation: leader sysid {r['leader_sysid']} ({r['leader_samples']} positions), "
+        f"followers {', '.join(map(str, form['follower_sysids']))}; config: "
+        f"{r['config_source'] or 'none'}; release at t = {f(form['release_time'])} s "
+        f"(recorded {f(form['release_time_recorded'])} s), t_f {f(form['engagement_time'])} s",
+    ]
+    for fo in r["followers"]:
+        match = ""
+        if "setpoints_matched" in fo:
+            match = (f", matched {fo['setpoints_matched']}, largest difference "
+                     f"{f(fo.get('max_setpoint_difference'), '.3g')} ("
+                     f"{'within' if fo.get('setpoints_within_float32') else 'NOT within'} "
+                     "float32 rounding)")  # fmt: skip
+        lines.append(
+            f"follower {fo['sysid']} [{fo['output']}]: {fo.get('state') or '-'}; planned "
+            f"{f(fo.get('engagement_time'))} s, k {f(fo.get('k'))} m; re-run arrival "
+            f"{f(fo.get('engagement_time_actual'))} s"
+            + (f" (live {f(fo['live_engagement_time_actual'])} s)"
+               if "live_engagement_time_actual" in fo else "")  # fmt: skip
+            + f"; from the tracks {f(fo.get('engagement_time_actual_tracks'))} s; setpoints "
+            f"recorded {fo['setpoints_recorded']}, computed {fo['setpoints_computed']}{match}"
+        )
+    ms = form["min_separation"]
+    m = ms["measured"]
+    sep = "-" if m is None else (f"{m['distance']:.2f} m ({m['pair'][0]}, {m['pair'][1]}) at "
+                                 f"t = {m['time']:.2f} s")  # fmt: skip
+    lines.append(
+        f"formation: {form['reached']} of {form['followers']} in their slots, arrival spread "
+        f"{f(form['arrival_spread_s'])} s (tracks {f(form['arrival_spread_s_tracks'])} s); "
+        f"minimum separation measured {sep}, limit {ms['limit']:g} m"
+    )
+    for w in r["warnings"]:
+        lines.append(f"warning: {w}")
+    for p in r.get("files", []):
+        lines.append(f"wrote {p}")
+    return "\n".join(lines)
+
+
+def write_outputs(out: Path, r: dict[str, Any], extra: Any) -> list[Path]:
+    """replay_formation.csv (every vehicle and pair on the master's fix times) and figures:
+    every track, every pair's separation with min_separation, each follower's closing
+    distance."""
+    tracks, per, sep, leader = extra
+    out.mkdir(parents=True, exist_ok=True)
+    files: list[Path] = []
+    master = r["follower_sysid"]
+    if master not in tracks:
+        return files
+    t = tracks[master].t
+    cols: dict[str, np.ndarray] = {"t_s": t}
+    for s, tr in tracks.items():
+        name = "leader" if s == leader else f"f{s}"
+        n, e = tr.at(t)
+        cols[f"{name}_north"], cols[f"{name}_east"] = n, e
+    if sep is not None:
+        st, pairs = sep
+        for (a, b), d in pairs.items():
+            col = np.full(len(t), np.nan)
+            col[len(t) - len(st):] = d
+            cols[f"sep_{a.replace('follower ', 'f')}_{b.replace('follower ', 'f')}"] = col
+    csv_path = out / "replay_formation.csv"
+    with open(csv_path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(list(cols))
+        arr = [np.asarray(c, dtype=np.float64) for c in cols.values()]
+        for i in range(len(t)):
+            w.writerow(["" if not math.isfinite(c[i]) else f"{c[i]:.9g}" for c in arr])
+    files.append(csv_path)
+    files += _figures(out, r, tracks, per, sep, leader)
+    return files
+
+
+def _figures(out: Path, r: dict[str, Any], tracks: dict[int, VehicleTrack],
+             per: list[FollowerReplay], sep: Any, leader: int) -> list[Path]:  # fmt: skip
+    from .formation_report import COLOURS, PAIR_COLOURS
+    from .report import figure, finish, save
+
+    files: list[Path] = []
+    form = r["formation"]
+    release = form.get("release_time") or 0.0
+    fig, ax = figure()
+    if leader in tracks:
+        lt = tracks[leader]
+        ax.plot(lt.east, lt.north, color="tab:blue", label="leader")
+    for i, fo in enumerate(per):
+        tr = tracks.get(fo.sysid)
+        if tr is None:
+            continue
+        ax.plot(tr.east, tr.north, color=COLOURS[i % len(COLOURS)], label=f"follower {fo.sysid}")
+        arr = fo.fields.get("arrival_time")
+        if arr is not None:
+            n, e = tr.at(np.array([arr]))
+            ax.plot(e, n, "o", color=COLOURS[i % len(COLOURS)], ms=5)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title("replay: every track (local NED; dots: re-run arrival)")
+    ax.legend(fontsize=8)
+    files.append(save(fig, out / "replay_formation_tracks.png"))
+    if sep is not None:
+        t, pairs = sep
+        fig, ax = figure()
+        for i, ((a, b), d) in enumerate(pairs.items()):
+            ls = "--" if LEADER in (a, b) else "-"
+            ax.plot(t - release, d, ls=ls, lw=1, color=PAIR_COLOURS[i % len(PAIR_COLOURS)],
+                    label=f"{a} / {b}")  # fmt: skip
+        ms = form["min_separation"]
+        ax.axhline(ms["limit"], color="k", ls="--", lw=1, label="min_separation")
+        ax.axhline(ms["abort"], color="k", ls=":", lw=1, label="separation_abort")
+        m = ms["measured"]
+        if m is not None:
+            ax.plot([m["time"] - release], [m["distance"]], "kx")
+        ax.set_yscale("log")
+        files.append(finish(fig, ax, out / "replay_formation_separation.png",
+                            xlabel="time since the release (s)", ylabel="distance (m)",
+                            title="replay: separation of every pair (from the tlog)"))
+    if any(fo.rows for fo in per):
+        fig, ax = figure()
+        for i, fo in enumerate(per):
+            if not fo.rows:
+                continue
+            sel = fo.rows["t"] >= 0
+            ax.semilogy(fo.rows["t"][sel], np.maximum(fo.rows["closing_distance"][sel], 1e-4),
+                        color=COLOURS[i % len(COLOURS)], label=f"follower {fo.sysid}")
+        if form.get("engagement_time"):
+            ax.axvline(form["engagement_time"], color="k", ls=":", lw=1, label="planned t_f")
+        files.append(finish(fig, ax, out / "replay_formation_closing.png",
+                            xlabel="time since the follower's engagement (s)",
+                            ylabel="closing distance (m)",
+                            title="replay: each follower's distance to its slot"))
+    return files
+
+
+def is_formation(cfg: Config | None) -> bool:
+    return cfg is not None and bool(cfg.followers)
+
+
+__all__ = ["FleetRerun", "FormationEvents", "held_arrival", "is_formation", "replay_formation",
+           "report_text", "write_outputs"]
