@@ -604,7 +604,9 @@ def _formation_fields(cfg: Config, rerun: FleetRerun | None, per: list[FollowerR
         form["live_arrival_spread_s"] = live.get("arrival_spread_s")
         lm = (live.get("min_separation") or {}).get("measured")
         form["live_min_separation"] = lm
-    within = [f.fields.get("setpoints_within_float32") for f in per]
+    # over the followers the live run sent setpoints to (one refused at its hand-over has none)
+    within = [f.fields["setpoints_within_float32"] for f in per
+              if "setpoints_within_float32" in f.fields]  # fmt: skip
     form["setpoints_within_float32"] = bool(within) and all(w is True for w in within)
     return form, sep
 
