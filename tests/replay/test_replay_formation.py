@@ -249,30 +249,52 @@ def test_replay_arrivals_and_spread_match_the_tlog(flight, recorded):
         t, d = _slot_distance(recorded, eng, sysid)
         eps = eng["position_tolerance"]
         # the held arrival: the first crossing of eps_p after which d stays <= 2 eps_p for
-        # arrival_hold (course and speed hold here: the followers fly straight by then)
-        cand = None
+        # arrival_hold, with course and speed (lines through the fixes of the hold, and the
+        # leader's last 2 s) within tolerance; else the window slides on
+        f_tr, l_tr = recorded.tracks[sysid], recorded.tracks[LEADER]
+        cand, win = None, []
         for k in np.nonzero(t >= eng["t0"])[0]:
             if cand is None:
                 if d[k] < eps:
                     frac = (d[k - 1] - eps) / (d[k - 1] - d[k]) if d[k - 1] > d[k] else 1.0
-                    cand, start = t[k - 1] + min(max(frac, 0.0), 1.0) * (t[k] - t[k - 1]), k
-            elif d[k] > 2 * eps:
-                cand = None
+                    cand, win = t[k - 1] + min(max(frac, 0.0), 1.0) * (t[k] - t[k - 1]), [k]
+                continue
+            win.append(k)
+            if d[k] > 2 * eps:
+                cand, win = None, []
             elif t[k] - cand >= hold:
-                break
+                vf = [np.polyfit(t[win], y[win], 1)[0] for y in (f_tr.north, f_tr.east)]
+                sel = (l_tr.t > t[k] - 2.0) & (l_tr.t <= t[k])
+                vl = [np.polyfit(l_tr.t[sel], y[sel], 1)[0] for y in (l_tr.north, l_tr.east)]
+                turn = math.degrees(math.atan2(vf[1], vf[0]) - math.atan2(vl[1], vl[0]))
+                if (abs((turn + 180.0) % 360.0 - 180.0) <= 0.25
+                        and abs(math.hypot(*vf) - math.hypot(*vl)) <= 0.25):
+                    break
+                win = win[1:]
+                while win and d[win[0]] >= eps:
+                    win.pop(0)
+                cand = t[win[0]] if win else None
+        else:
+            cand = None
         assert cand is not None, sysid
         arrivals[sysid] = cand
-        assert d[start] < eps
         f = per[sysid]
-        # from the tracks: one telemetry period at 20 Hz is 0.05 s
-        assert f["arrival_time_tracks"] == pytest.approx(cand, abs=0.05), sysid
-        assert f["engagement_time_actual_tracks"] == pytest.approx(cand - eng["t0"], abs=0.05)
+        got = f["arrival_time_tracks"]
+        assert f["engagement_time_actual_tracks"] == pytest.approx(got - eng["t0"], abs=1e-9)
+        # Near the slot the approach is exponential, slow: a millimetre of difference in the
+        # slot's line (the event records the plan at the start, the replay uses the one
+        # flown after the turn-in) moves the crossing by tens of ms. So the replay's instant
+        # is checked on the distance computed here: within eps_p there (to 1 cm,
+        # GLOBAL_POSITION_INT's resolution), held within 2 eps_p for the hold.
+        assert np.interp(got, t, d) <= eps + 0.01, sysid
+        assert d[(t > got) & (t <= got + hold)].max() <= 2 * eps, sysid
+        assert got == pytest.approx(cand, abs=0.25), sysid
         # the core's arrival (its leader estimate, not the raw fixes) is near the tlog's
         assert f["arrival_time"] == pytest.approx(cand, abs=0.5), sysid
     spread = max(arrivals.values()) - min(arrivals.values())
     form = res["formation"]
     assert form["reached"] == form["reached_tracks"] == len(FOLLOWERS)
-    assert form["arrival_spread_s_tracks"] == pytest.approx(spread, abs=0.1)
+    assert form["arrival_spread_s_tracks"] == pytest.approx(spread, abs=0.5)
     assert form["arrival_spread_s"] == pytest.approx(
         flight["live"]["formation"]["arrival_spread_s"], abs=1e-9)
 
