@@ -907,6 +907,13 @@ def _run_replay(args) -> int:
             progress.close()
     if sc.first_ts is None:
         raise ReplayError(EXIT_USAGE, f"TLOG {path}: no MAVLink record in the file")
+    if cfg is None and args.leader_sysid is None and args.follower_sysid is None:
+        from .replay_formation import detect_layout
+
+        targets = set(sc.sp_targets) | set(sc.other_sp_targets)
+        layout = detect_layout(targets, sorted(s for s in sc.tracks if s != GCS_SYSID))
+        if layout is not None:  # several followers commanded: a formation's log
+            return _run_formation_replay(args, path, None, None, events_path, events, layout)
     leader, follower, how, warnings = _sysids(sc, args, plan)
     tracks = _tracks(sc, leader, follower)
     rerun = sc.rerun
@@ -944,9 +951,11 @@ def _progress(args) -> Any:
     return tqdm(desc="replay", unit=" msg", unit_scale=True, file=sys.stderr)
 
 
-def _run_formation_replay(args, path: Path, cfg: Config, cfg_source: str | None,
-                          events_path: Path, events: list[dict[str, Any]]) -> int:  # fmt: skip
-    """A formation's log ([[followers]] in the config): replay_formation.py."""
+def _run_formation_replay(args, path: Path, cfg: Config | None, cfg_source: str | None,
+                          events_path: Path, events: list[dict[str, Any]],
+                          layout: Any = None) -> int:  # fmt: skip
+    """A formation's log ([[followers]] in the config, or without a config several followers
+    commanded): replay_formation.py."""
     from . import replay_formation as rf
 
     ignored = [("--leader-sysid", args.leader_sysid), ("--follower-sysid", args.follower_sysid),
@@ -961,7 +970,7 @@ def _run_formation_replay(args, path: Path, cfg: Config, cfg_source: str | None,
     progress = _progress(args)
     try:
         result, extra = rf.replay_formation(args, path, cfg, cfg_source, events_path, events,
-                                            progress)  # fmt: skip
+                                            progress, layout)  # fmt: skip
     finally:
         if progress is not None:
             progress.close()

@@ -55,9 +55,45 @@ from .pipeline import FleetPipeline
 
 # The recorded ends a core or the fleet reaches by itself (not re-fed as a Stop).
 _OWN_ENDS = ("station kept", "follower left GUIDED", "refused", "in formation",
-             "formation abort", "formation ended")  # fmt: skip
+             "formation abort", "formation ended", "failsafe:",
+             "follower telemetry lost")  # fmt: skip
+# What a core's watchdog says (Engagement._watchdog): live, on a follower fix or on the
+# service's watchdog Tick, which no frame records; re-fed as a Tick to that follower's core at
+# the recorded time (after a fix that already did it, a Tick changes nothing).
+_WATCHDOG = ("leader telemetry", "follower telemetry lost", "failsafe: leader telemetry lost")
 LEADER_FIT_S = 2.0  # the leader's line fit window (estimator.LineFit's default)
 FOLLOWER_FIT_S = 3.0  # the follower's near the slot (Engagement.follower_fit)
+
+
+# ---------------------------------------------------------------------- who is who
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The formation's vehicles, from the config or, without one, from the log."""
+
+    leader: int
+    followers: tuple[int, ...]
+    min_separation: float | None
+    abort: float | None
+    output: str | None
+    source: str  # "config" or "detected"
+
+
+def layout_of(cfg: Config) -> Layout:
+    return Layout(cfg.mavlink.leader_sysid, tuple(f.sysid for f in cfg.followers),
+                  cfg.formation.min_separation, cfg.formation.abort_distance,
+                  cfg.mavlink.output, "config")  # fmt: skip
+
+
+def detect_layout(setpoint_targets: Any, vehicles: Any) -> Layout | None:
+    """A log without a config: a formation when the companion sent setpoints to two or more
+    of the vehicles and exactly one other sends positions (the leader)."""
+    targets = sorted(t for t in setpoint_targets if t in vehicles)
+    others = [v for v in vehicles if v not in targets]
+    if len(targets) >= 2 and len(others) == 1:
+        return Layout(others[0], tuple(targets), None, None, None, "detected")
+    return None
 
 
 # ------------------------------------------------------------------ the events file
@@ -71,16 +107,21 @@ class FormationEvents:
     acks: tuple[tuple[float, int, str], ...]  # (record us, follower, mode) ACCEPTED
     release_time: float | None  # telemetry time of the release (the notice's)
     stops: tuple[tuple[float, float, str], ...]  # (record us, core time, reason)
+    ticks: tuple[tuple[float, int, float], ...]  # (record us, follower, core time)
     live: dict[str, Any] | None  # the end event's summary
 
 
 def formation_events(events: list[dict[str, Any]]) -> FormationEvents:
     plan_us = release = live = None
-    acks, stops = [], []
+    acks, stops, ticks = [], [], []
     for ev in events:
         kind, t = ev.get("kind"), ev.get("t")
         if not isinstance(t, int | float):
             continue
+        text = str(ev.get("text") or ev.get("reason") or "")
+        if (kind in ("notice", "transition") and isinstance(ev.get("follower"), int)
+                and isinstance(ev.get("time"), int | float) and text.startswith(_WATCHDOG)):
+            ticks.append((t * 1e6, ev["follower"], float(ev["time"])))
         if kind == "formation_plan" and plan_us is None:
             plan_us = t * 1e6
         elif (kind == "mode_ack" and ev.get("result") == "MAV_RESULT_ACCEPTED"
@@ -96,7 +137,8 @@ def formation_events(events: list[dict[str, Any]]) -> FormationEvents:
             stops.append((t * 1e6, float(ev["time"]), str(ev.get("reason") or "")))
         elif kind == "end" and isinstance(ev.get("summary"), dict):
             live = ev["summary"]
-    return FormationEvents(plan_us, tuple(acks), release, tuple(sorted(stops)[:1]), live)
+    return FormationEvents(plan_us, tuple(acks), release, tuple(sorted(stops)[:1]),
+                           tuple(ticks), live)
 
 
 # ------------------------------------------------------------------------- re-run
@@ -136,6 +178,7 @@ class FleetRerun:
                 self.actions.append((ev.plan_us, "plan", None))
             self.actions += [(us, "ack", (s, m)) for us, s, m in ev.acks]
             self.actions += [(us, "stop", (t, why)) for us, t, why in ev.stops]
+            self.actions += [(us, "tick", (s, t)) for us, s, t in ev.ticks]
             self.actions.sort(key=lambda a: a[0])
         self.request: PlanRequest | None = None
         self.plan: Any = None
@@ -172,6 +215,9 @@ class FleetRerun:
         elif what == "stop":
             t, why = arg
             self.handle(self.fleet.handle(Stop(t, why)))
+        elif what == "tick":
+            sysid, t = arg
+            self.handle(self.fleet.tick([sysid], t))
 
     def _apply_plan(self) -> None:
         if self.plan_due and self.request is not None and self.plan is not None:
@@ -473,12 +519,16 @@ def _follower_analysis(sysid: int, rerun: FleetRerun | None, tracks: dict[int, V
     from .replay import _compare_plane, _compare_velocity
 
     tr = tracks.get(sysid)
-    output = rerun.output[sysid] if rerun is not None else None
+    rec_v = sc.rec_vel.get(sysid, np.zeros((0, 5)))
+    rec_p = sc.rec_plane.get(sysid, ())
+    if rerun is not None:
+        output = rerun.output[sysid]
+    else:  # what the log shows was sent
+        output = "arduplane" if len(rec_p) and not len(rec_v) else (
+            "velocity" if len(rec_v) else None)
     fields: dict[str, Any] = {"sysid": sysid, "output": output,
                               "samples": 0 if tr is None else len(tr.t)}  # fmt: skip
     rows: dict[str, np.ndarray] = {}
-    rec_v = sc.rec_vel.get(sysid, np.zeros((0, 5)))
-    rec_p = sc.rec_plane.get(sysid, ())
     fields["setpoints_recorded"] = len(rec_p) if output == "arduplane" else len(rec_v)
     fields["setpoints_computed"] = 0
     if rerun is None:
@@ -548,15 +598,15 @@ def separations(tracks: dict[int, VehicleTrack], leader: int, master: int,
     return t, pairs
 
 
-def _formation_fields(cfg: Config, rerun: FleetRerun | None, per: list[FollowerReplay],
+def _formation_fields(lay: Layout, rerun: FleetRerun | None, per: list[FollowerReplay],
                       tracks: dict[int, VehicleTrack], leader: int, master: int,
                       ev: FormationEvents | None) -> tuple[dict[str, Any], Any]:  # fmt: skip
     fleet = rerun.fleet if rerun is not None else None
     release = fleet.release_time if fleet is not None else None
     form: dict[str, Any] = {
-        "followers": len(cfg.followers),
+        "followers": len(lay.followers),
         "leader_sysid": leader,
-        "follower_sysids": [f.sysid for f in cfg.followers],
+        "follower_sysids": list(lay.followers),
         "state": fleet.state.value if fleet is not None else None,
         "engagement_time": fleet.engagement_time if fleet is not None else None,
         "release_time": release,
@@ -588,16 +638,17 @@ def _formation_fields(cfg: Config, rerun: FleetRerun | None, per: list[FollowerR
             measured = {"distance": best[0], "pair": best[1], "time": best[2],
                         "from": float(t[0]) if len(t) else None,
                         "to": float(t[-1]) if len(t) else None}  # fmt: skip
-    limit = cfg.formation.min_separation
+    limit = lay.min_separation
     form["min_separation"] = {
         "limit": limit,
-        "abort": cfg.formation.abort_distance,
+        "abort": lay.abort,
         "planned": ({"distance": planned.closest.distance,
                      "pair": [planned.closest.a, planned.closest.b],
                      "time": planned.closest.time}
                     if planned is not None and planned.closest is not None else None),
         "measured": measured,
-        "measured_below_limit": (measured["distance"] < limit) if measured else None,
+        "measured_below_limit": (measured["distance"] < limit)
+        if measured and limit is not None else None,
     }  # fmt: skip
     live = (ev.live or {}).get("formation") if ev is not None else None
     if isinstance(live, dict):
@@ -614,26 +665,28 @@ def _formation_fields(cfg: Config, rerun: FleetRerun | None, per: list[FollowerR
 # ---------------------------------------------------------------------- the driver
 
 
-def replay_formation(args: Any, path: Path, cfg: Config, cfg_source: str | None,
-                     events_path: Path, events: list[dict[str, Any]],
-                     progress: Any) -> tuple[dict[str, Any], Any]:  # fmt: skip
-    """Stages 1-5 for a formation: the JSON object and what the figures need."""
+def replay_formation(args: Any, path: Path, cfg: Config | None, cfg_source: str | None,
+                     events_path: Path, events: list[dict[str, Any]], progress: Any,
+                     layout: Layout | None = None) -> tuple[dict[str, Any], Any]:  # fmt: skip
+    """Stages 1-5 for a formation: the JSON object and what the figures need. Without a
+    config (`layout` detected from the log) only the tracks: no re-run, no arrivals."""
     from .replay import EXIT_UNMET, NF, ReplayError, _absent, settings_for
 
-    ev = formation_events(events) if events else None
-    rerun = FleetRerun(cfg, settings_for(cfg), ev)
+    lay = layout_of(cfg) if cfg is not None else layout
+    ev = formation_events(events) if events and cfg is not None else None
+    rerun = FleetRerun(cfg, settings_for(cfg), ev) if cfg is not None else None
     sc = scan(path, rerun, progress)
     if sc.first_ts is None:
         from .replay import EXIT_USAGE
 
         raise ReplayError(EXIT_USAGE, f"TLOG {path}: no MAVLink record in the file")
-    leader = cfg.mavlink.leader_sysid
-    sysids = [f.sysid for f in cfg.followers]
+    leader = lay.leader
+    sysids = list(lay.followers)
     for s, what in [(leader, "leader")] + [(s, f"follower {s}") for s in sysids]:
         if s not in sc.tracks:
             raise ReplayError(EXIT_UNMET, _absent(s, what, sc))
     master = sysids[0]
-    frame = rerun.pipeline.frame
+    frame = rerun.pipeline.frame if rerun is not None else None
     if frame is None:
         first = sc.first_fix[master]
         frame = LocalFrame(first.lat, first.lon, first.alt_msl)
@@ -642,11 +695,11 @@ def replay_formation(args: Any, path: Path, cfg: Config, cfg_source: str | None,
     if ev is not None and ev.live:
         live = {f.get("sysid"): f for f in ev.live.get("followers", []) if isinstance(f, dict)}
     per = [_follower_analysis(s, rerun, tracks, leader, sc, live) for s in sysids]
-    form, sep = _formation_fields(cfg, rerun, per, tracks, leader, master, ev)
+    form, sep = _formation_fields(lay, rerun, per, tracks, leader, master, ev)
     st = sc.stats
     kinds = {k: int(v) for k, v in st.counters.items() if v}
     first = per[0].fields
-    starts = [rerun.engage_ts[s] for s in sysids if s in rerun.engage_ts]
+    starts = [rerun.engage_ts[s] for s in sysids if s in rerun.engage_ts] if rerun else []
     res: dict[str, Any] = {
         "messages": int(st.records),
         "leader_samples": len(sc.tracks[leader]) // NF,
@@ -662,22 +715,25 @@ def replay_formation(args: Any, path: Path, cfg: Config, cfg_source: str | None,
         "counters": kinds,
         "duration_s": (sc.last_ts - sc.first_ts) / 1e6,
         "systems": sorted(sc.tracks),
-        "output": cfg.mavlink.output,
+        "output": lay.output,
         "time_alignment": {str(s): t.alignment for s, t in tracks.items()},
         "state": form["state"],
         "engagement_time": form["engagement_time"],
         "setpoints_within_float32": form["setpoints_within_float32"],
         "leader_sysid": leader,
         "follower_sysid": master,
-        "sysid_source": "config",
+        "sysid_source": lay.source,
         "config_source": cfg_source,
         "events_file": str(events_path) if events else None,
-        "engagement_source": "events" if ev is not None else "re-run",
+        "engagement_source": "events" if ev is not None else ("re-run" if rerun else None),
         "followers": [f.fields for f in per],
         "formation": form,
     }
     warnings: list[str] = []
-    if ev is None:
+    if rerun is None:
+        warnings.append("no config recorded or given: the formation's tracks only, no re-run "
+                        "(pass --config)")
+    elif ev is None:
         warnings.append("no events file: the plan is applied when made and the release at the "
                         "clock's estimate, so setpoints may differ from the live ones")
     elif ev.release_time is not None and form["release_time"] is not None and (
@@ -836,9 +892,5 @@ def _figures(out: Path, r: dict[str, Any], tracks: dict[int, VehicleTrack],
     return files
 
 
-def is_formation(cfg: Config | None) -> bool:
-    return cfg is not None and bool(cfg.followers)
-
-
-__all__ = ["FleetRerun", "FormationEvents", "held_arrival", "is_formation", "replay_formation",
-           "report_text", "write_outputs"]
+__all__ = ["FleetRerun", "FormationEvents", "Layout", "detect_layout", "held_arrival",
+           "replay_formation", "report_text", "write_outputs"]
