@@ -788,7 +788,8 @@ def report_text(path: Path, r: dict[str, Any]) -> str:
     lines.append(
         f"formation: {form['reached']} of {form['followers']} in their slots, arrival spread "
         f"{f(form['arrival_spread_s'])} s (tracks {f(form['arrival_spread_s_tracks'])} s); "
-        f"minimum separation measured {sep}, limit {ms['limit']:g} m"
+        f"minimum separation measured {sep}"
+        + (f", limit {ms['limit']:g} m" if ms["limit"] is not None else "")
     )
     for w in r["warnings"]:
         lines.append(f"warning: {w}")
@@ -866,8 +867,9 @@ def _figures(out: Path, r: dict[str, Any], tracks: dict[int, VehicleTrack],
             ax.plot(t - release, d, ls=ls, lw=1, color=PAIR_COLOURS[i % len(PAIR_COLOURS)],
                     label=f"{a} / {b}")  # fmt: skip
         ms = form["min_separation"]
-        ax.axhline(ms["limit"], color="k", ls="--", lw=1, label="min_separation")
-        ax.axhline(ms["abort"], color="k", ls=":", lw=1, label="separation_abort")
+        if ms["limit"] is not None:  # known from the config only
+            ax.axhline(ms["limit"], color="k", ls="--", lw=1, label="min_separation")
+            ax.axhline(ms["abort"], color="k", ls=":", lw=1, label="separation_abort")
         m = ms["measured"]
         if m is not None:
             ax.plot([m["time"] - release], [m["distance"]], "kx")

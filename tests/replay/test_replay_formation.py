@@ -299,12 +299,11 @@ def test_replay_arrivals_and_spread_match_the_tlog(flight, recorded):
         flight["live"]["formation"]["arrival_spread_s"], abs=1e-9)
 
 
-def test_replay_min_separation_is_the_tlogs(flight, recorded):
-    res = flight["replay"]
-    release = next(e["time"] for e in flight["events"] if e["kind"] == "notice"
-                   and e["text"].startswith("formation released"))
+def _closest(recorded: Recorded, t_from: float) -> tuple[float, list[str]]:
+    """The closest pair at the first follower's fixes from t_from on, every vehicle
+    interpolated there (within its own track)."""
     master = recorded.tracks[FOLLOWERS[0]]
-    t = master.t[master.t >= release]
+    t = master.t[master.t >= t_from]
     names = {LEADER: "leader", **{s: f"follower {s}" for s in FOLLOWERS}}
     best = (math.inf, None)
     ids = sorted(recorded.tracks)
@@ -316,6 +315,14 @@ def test_replay_min_separation_is_the_tlogs(flight, recorded):
                          np.interp(t[ok], ta.t, ta.east) - np.interp(t[ok], tb.t, tb.east))
             if d.min() < best[0]:
                 best = (float(d.min()), [names[a], names[b]])
+    return best
+
+
+def test_replay_min_separation_is_the_tlogs(flight, recorded):
+    res = flight["replay"]
+    release = next(e["time"] for e in flight["events"] if e["kind"] == "notice"
+                   and e["text"].startswith("formation released"))
+    best = _closest(recorded, release)
     m = res["formation"]["min_separation"]
     assert m["measured"]["distance"] == pytest.approx(best[0], abs=1e-3)
     assert m["measured"]["pair"] == best[1]
@@ -323,6 +330,26 @@ def test_replay_min_separation_is_the_tlogs(flight, recorded):
     # the live monitor (extrapolated fixes at each master fix) agrees to within a metre
     live = flight["live"]["formation"]["min_separation"]["measured"]
     assert m["measured"]["distance"] == pytest.approx(live["distance"], abs=1.0)
+
+
+def test_a_formation_log_without_config_is_detected_from_its_setpoints(flight, recorded,
+                                                                       tmp_path, capsys):
+    bare = tmp_path / "bare.tlog"  # no events file beside it: no config, no engagement
+    bare.write_bytes(flight["tlog"].read_bytes())
+    rc, res, err = run_replay(capsys, str(bare))
+    assert rc == 0, err
+    assert res["sysid_source"] == "detected" and res["config_source"] is None
+    form = res["formation"]
+    assert (form["leader_sysid"], form["follower_sysids"]) == (LEADER, list(FOLLOWERS))
+    per = {f["sysid"]: f for f in res["followers"]}
+    assert per[2]["output"] == "velocity" and per[4]["output"] == "arduplane"
+    for sysid in FOLLOWERS:
+        n_rec = len(recorded.velocity.get(sysid, ())) + len(recorded.plane.get(sysid, ()))
+        assert per[sysid]["setpoints_recorded"] == n_rec
+    best = _closest(recorded, -math.inf)  # no release known: the whole log
+    assert form["min_separation"]["measured"]["distance"] == pytest.approx(best[0], abs=1e-3)
+    assert form["min_separation"]["measured"]["pair"] == best[1]
+    assert any("no config" in w for w in res["warnings"])
 
 
 def test_replay_writes_every_track_and_pair(flight):
