@@ -103,7 +103,7 @@ def detect_layout(setpoint_targets: Any, vehicles: Any) -> Layout | None:
 class FormationEvents:
     """What the events file says of the live run's inputs that are not frames."""
 
-    plan_us: float | None  # the plan was applied at this record time (us)
+    plans_us: tuple[float, ...]  # a plan was applied at each of these record times (us)
     acks: tuple[tuple[float, int, str], ...]  # (record us, follower, mode) ACCEPTED
     release_time: float | None  # telemetry time of the release (the notice's)
     stops: tuple[tuple[float, float, str], ...]  # (record us, core time, reason)
@@ -112,7 +112,8 @@ class FormationEvents:
 
 
 def formation_events(events: list[dict[str, Any]]) -> FormationEvents:
-    plan_us = release = live = None
+    release = live = None
+    plans_us = []
     acks, stops, ticks = [], [], []
     for ev in events:
         kind, t = ev.get("kind"), ev.get("t")
@@ -122,8 +123,8 @@ def formation_events(events: list[dict[str, Any]]) -> FormationEvents:
         if (kind in ("notice", "transition") and isinstance(ev.get("follower"), int)
                 and isinstance(ev.get("time"), int | float) and text.startswith(_WATCHDOG)):
             ticks.append((t * 1e6, ev["follower"], float(ev["time"])))
-        if kind == "formation_plan" and plan_us is None:
-            plan_us = t * 1e6
+        if kind == "formation_plan":  # one per start decision (a start over plans again)
+            plans_us.append(t * 1e6)
         elif (kind == "mode_ack" and ev.get("result") == "MAV_RESULT_ACCEPTED"
               and isinstance(ev.get("follower"), int) and ev.get("mode") != "reposition"):
             acks.append((t * 1e6, ev["follower"], str(ev.get("mode"))))
@@ -137,7 +138,7 @@ def formation_events(events: list[dict[str, Any]]) -> FormationEvents:
             stops.append((t * 1e6, float(ev["time"]), str(ev.get("reason") or "")))
         elif kind == "end" and isinstance(ev.get("summary"), dict):
             live = ev["summary"]
-    return FormationEvents(plan_us, tuple(acks), release, tuple(sorted(stops)[:1]),
+    return FormationEvents(tuple(plans_us), tuple(acks), release, tuple(sorted(stops)[:1]),
                            tuple(ticks), live)
 
 
@@ -174,15 +175,16 @@ class FleetRerun:
         self.events = ev
         self.actions: list[tuple[float, str, Any]] = []
         if ev is not None:
-            if ev.plan_us is not None:
-                self.actions.append((ev.plan_us, "plan", None))
+            self.actions += [(us, "plan", None) for us in ev.plans_us]
             self.actions += [(us, "ack", (s, m)) for us, s, m in ev.acks]
             self.actions += [(us, "stop", (t, why)) for us, t, why in ev.stops]
             self.actions += [(us, "tick", (s, t)) for us, s, t in ev.ticks]
             self.actions.sort(key=lambda a: a[0])
         self.request: PlanRequest | None = None
         self.plan: Any = None
-        self.plan_due = ev is None or ev.plan_us is None  # apply the plan as soon as made
+        # plans to apply as soon as they are made: as many as the events say were applied
+        # by now; without a record of them, every one
+        self.plans_due = math.inf if ev is None or not ev.plans_us else 0
         self.now_ts = 0
         self.fed = 0
         self.done = False
@@ -204,7 +206,7 @@ class FleetRerun:
 
     def _act(self, us: float, what: str, arg: Any) -> None:
         if what == "plan":
-            self.plan_due = True
+            self.plans_due += 1
             self._apply_plan()
         elif what == "ack":
             sysid, mode = arg
@@ -220,9 +222,10 @@ class FleetRerun:
             self.handle(self.fleet.tick([sysid], t))
 
     def _apply_plan(self) -> None:
-        if self.plan_due and self.request is not None and self.plan is not None:
+        if self.plans_due > 0 and self.request is not None and self.plan is not None:
             req, plan = self.request, self.plan
             self.request = None
+            self.plans_due -= 1
             self.handle(self.fleet.planned(req, plan))
 
     def handle(self, outputs: list[Any]) -> None:
@@ -655,9 +658,9 @@ def _formation_fields(lay: Layout, rerun: FleetRerun | None, per: list[FollowerR
         form["live_arrival_spread_s"] = live.get("arrival_spread_s")
         lm = (live.get("min_separation") or {}).get("measured")
         form["live_min_separation"] = lm
-    # over the followers the live run sent setpoints to (one refused at its hand-over has none)
-    within = [f.fields["setpoints_within_float32"] for f in per
-              if "setpoints_within_float32" in f.fields]  # fmt: skip
+    # over the followers sent or computed any (one refused at its hand-over has none)
+    within = [f.fields.get("setpoints_within_float32", False) for f in per
+              if f.fields.get("setpoints_recorded") or f.fields.get("setpoints_computed")]
     form["setpoints_within_float32"] = bool(within) and all(w is True for w in within)
     return form, sep
 
