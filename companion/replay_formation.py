@@ -474,17 +474,42 @@ def held_arrival(t: np.ndarray, distance: np.ndarray, north: np.ndarray, east: n
 # ------------------------------------------------------------------ per follower
 
 
-def _fit_at(tr: VehicleTrack, t: float, window: float) -> tuple[float, float] | None:
-    """Position at t from a line through the fixes of the `window` seconds up to t (the
-    core's LineFit): what it measures the distance with near the slot."""
-    lo, hi = np.searchsorted(tr.t, [t - window, t], side="right")
-    if hi - lo < 3 or tr.t[hi - 1] - tr.t[lo] < 0.2:
-        return None
-    tt = tr.t[lo:hi] - t
-    a = np.vstack([tt, np.ones(len(tt))]).T
-    (_, n0), (_, e0) = (np.linalg.lstsq(a, y, rcond=None)[0] for y in (tr.north[lo:hi],
-                                                                       tr.east[lo:hi]))
-    return float(n0), float(e0)
+def _fits_at(tr: VehicleTrack, times: np.ndarray,
+             window: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Positions at `times` from lines through the fixes of the `window` seconds up to each
+    (the core's LineFit, evaluated at the instant): (north, east, ok). Vectorised over the
+    instants in blocks, each window centred on its instant (no precision lost on long logs)."""
+    lo = np.searchsorted(tr.t, times - window, side="right")
+    hi = np.searchsorted(tr.t, times, side="right")
+    north = np.full(len(times), np.nan)
+    east = np.full(len(times), np.nan)
+    ok = np.zeros(len(times), dtype=bool)
+    if not len(times):
+        return north, east, ok
+    width = int((hi - lo).max())
+    step = max(1, (1 << 18) // max(width, 1))  # about 2 MB a block and array
+    for b in range(0, len(times), step):
+        sl = slice(b, b + step)
+        l_, h_ = lo[sl], hi[sl]
+        idx = l_[:, None] + np.arange(width)[None, :]
+        inside = idx < h_[:, None]
+        idx = np.minimum(idx, len(tr.t) - 1)
+        w = inside.astype(float)
+        dt = np.where(inside, tr.t[idx] - times[sl, None], 0.0)
+        n = w.sum(axis=1)
+        st, stt = (w * dt).sum(axis=1), (w * dt * dt).sum(axis=1)
+        det = n * stt - st * st
+        span = np.where(h_ > l_, tr.t[np.maximum(h_ - 1, 0)] - tr.t[np.minimum(l_, len(tr.t) - 1)],
+                        0.0)  # fmt: skip
+        good = (n >= 3) & (span >= 0.2) & (det > 1e-12)
+        safe = np.where(good, det, 1.0)
+        for y, out in ((tr.north, north), (tr.east, east)):
+            yy = np.where(inside, y[idx], 0.0)
+            sy, sty = yy.sum(axis=1), (dt * yy).sum(axis=1)
+            slope = (n * sty - st * sy) / safe
+            out[sl] = np.where(good, (sy - slope * st) / np.where(n > 0, n, 1.0), np.nan)
+        ok[sl] = good
+    return north, east, ok
 
 
 def slot_distance(tr: VehicleTrack, lt: VehicleTrack, eng: Any,
@@ -498,13 +523,13 @@ def slot_distance(tr: VehicleTrack, lt: VehicleTrack, eng: Any,
     lx, _ = eng.frame.to_frame(ln, le)
     f_c, y_f = eng.plan.scenario.forward_clearance, eng.plan.y_final
     closing = np.hypot(lx - f_c - x, y_f - y)
-    for k in np.nonzero(np.isfinite(closing) & (closing < 10.0 * eps + 1.0))[0]:
-        fp, lp = _fit_at(tr, tr.t[k], FOLLOWER_FIT_S), _fit_at(lt, tr.t[k], LEADER_FIT_S)
-        if fp is None or lp is None:
-            continue
-        xs, ys = eng.frame.to_frame(*fp)
-        lxs, _ = eng.frame.to_frame(*lp)
-        closing[k] = math.hypot(lxs - f_c - xs, y_f - ys)
+    near = np.nonzero(np.isfinite(closing) & (closing < 10.0 * eps + 1.0))[0]
+    fn, fe, f_ok = _fits_at(tr, tr.t[near], FOLLOWER_FIT_S)
+    ln_, le_, l_ok = _fits_at(lt, tr.t[near], LEADER_FIT_S)
+    good = f_ok & l_ok
+    xs, ys = eng.frame.to_frame(fn[good], fe[good])
+    lxs, _ = eng.frame.to_frame(ln_[good], le_[good])
+    closing[near[good]] = np.hypot(lxs - f_c - xs, y_f - ys)
     return closing, np.asarray(x), np.asarray(y)
 
 
