@@ -585,6 +585,8 @@ def _follower_analysis(sysid: int, rerun: FleetRerun | None, tracks: dict[int, V
     lv = live.get(sysid)
     if lv is not None:
         fields["live_engagement_time_actual"] = lv.get("engagement_time_actual")
+        fields["live_reached"] = lv.get("reached")
+        fields["live_setpoints_sent"] = lv.get("setpoints_sent")
         a, b = fields["engagement_time_actual"], lv.get("engagement_time_actual")
         fields["arrival_difference_s"] = (a - b) if a is not None and b is not None else None
     lt = tracks.get(leader)
@@ -602,6 +604,7 @@ def _follower_analysis(sysid: int, rerun: FleetRerun | None, tracks: dict[int, V
     dev = np.abs(y - path_y)[during]
     dev = dev[np.isfinite(dev)]
     fields["max_path_deviation"] = float(dev.max()) if len(dev) else None
+    fields["position_tolerance"] = sc_.guidance.position_tolerance
     rows = {"t": tr.t - eng.t0, "closing_distance": closing, "x": x, "y": y}
     return FollowerReplay(sysid, fields, rows)
 
@@ -915,6 +918,10 @@ def _figures(out: Path, r: dict[str, Any], tracks: dict[int, VehicleTrack],
                         color=COLOURS[i % len(COLOURS)], label=f"follower {fo.sysid}")
         if form.get("engagement_time"):
             ax.axvline(form["engagement_time"], color="k", ls=":", lw=1, label="planned t_f")
+        eps = next((fo.fields["position_tolerance"] for fo in per
+                    if fo.fields.get("position_tolerance")), None)  # fmt: skip
+        if eps:
+            ax.axhline(eps, color="0.4", ls="--", lw=1, label="eps_p")
         files.append(finish(fig, ax, out / "replay_formation_closing.png",
                             xlabel="time since the follower's engagement (s)",
                             ylabel="closing distance (m)",

@@ -100,7 +100,9 @@ def flight(tmp_path_factory) -> dict:
          "--out", str(d)],
         capture_output=True, text=True, timeout=180,
     )
-    assert p.returncode == 0, p.stderr[-3000:]
+    # the flight's own result line (stdout) says why when it fails (a loaded machine can
+    # make a formation lose its leader's telemetry: re-run alone before concluding)
+    assert p.returncode == 0, (p.stdout[-2000:], p.stderr[-2000:])
     r = subprocess.run(
         [sys.executable, "-m", "companion", "replay", str(d / "demo.tlog"), "--json", "--out",
          str(d / "replay")],
