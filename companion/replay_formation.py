@@ -21,10 +21,22 @@ events file at the record time they happened (events and tlog share the wall clo
   re-fed at each ``mode_ack`` event, the release instant being the recorded one (the
   ``formation released`` notice's telemetry ``time``: the service read it from the wall clock
   when it processed the ACK, which no frame records);
-* a Stop (signal, duration) at its recorded transition, as in the one-follower replay.
+* a Stop (signal, duration) at its recorded transition, as in the one-follower replay;
+* the service's watchdog Ticks: where a core's watchdog spoke (leader telemetry stale or
+  lost, follower telemetry lost: its notices and transitions name the follower and carry the
+  telemetry time), that follower's core is ticked at that time (fleet.Fleet.tick). A flight
+  that a loaded machine sent into failsafe so re-runs too, setpoint for setpoint.
 
 Without an events file the plan is applied when asked and the release is at the clock's
-estimate of the ACK, so the setpoints may differ from the live ones by that instant.
+estimate of the ACK, so the setpoints may differ from the live ones by that instant. Without a
+config (none recorded, none given) a log whose companion sent setpoints to two or more vehicles
+while exactly one other sends positions is a formation's (that one the leader): its tracks and
+separations are reported, with no re-run.
+
+Not re-run: a LinkLag (TIMESYNC round trips are timed on the service's monotonic clock); a
+frame a link dropped for its sysid is recorded and fed (the tlog does not say which link it
+came in on): with links that each carry only their own vehicles, as `companion demo` and the
+deployments of the README have them, there is none.
 
 The formation line is measured from the tlog, not from the re-run: every vehicle's fixes on the
 first follower's timeline (SYSTEM_TIME, else the least-delay receive offset), interpolated onto
