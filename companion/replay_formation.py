@@ -783,6 +783,13 @@ def replay_formation(args: Any, path: Path, cfg: Config | None, cfg_source: str 
             form["release_time"] != ev.release_time):
         warnings.append(f"re-run released at t = {form['release_time']:.6f} s, the live run at "
                         f"{ev.release_time:.6f} s")
+    ms = form["min_separation"]
+    if ms["measured_below_limit"]:
+        m = ms["measured"]
+        below, limit = (("separation_abort", ms["abort"]) if m["distance"] < ms["abort"]
+                        else ("min_separation", ms["limit"]))  # fmt: skip
+        warnings.append(f"{m['pair'][0]} and {m['pair'][1]} came within {m['distance']:.2f} m "
+                        f"at t = {m['time']:.2f} s, below {below} {limit:g} m")
     for f in per:
         if f.fields.get("setpoints_within_float32") is False:
             warnings.append(f"follower {f.sysid}: re-run setpoints differ from the recorded "
