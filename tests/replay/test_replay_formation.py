@@ -10,6 +10,8 @@ reader (not companion's TlogReader nor the replay's tracks).
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import subprocess
@@ -103,13 +105,13 @@ def flight(tmp_path_factory) -> dict:
     # the flight's own result line (stdout) says why when it fails (a loaded machine can
     # make a formation lose its leader's telemetry: re-run alone before concluding)
     assert p.returncode == 0, (p.stdout[-2000:], p.stderr[-2000:])
-    r = subprocess.run(
-        [sys.executable, "-m", "companion", "replay", str(d / "demo.tlog"), "--json", "--out",
-         str(d / "replay")],
-        capture_output=True, text=True, timeout=120,
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
-    lines = r.stdout.strip().splitlines()
+    from companion.cli import main  # the replay in this process: no second start-up
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc = main(["replay", str(d / "demo.tlog"), "--json", "--out", str(d / "replay")])
+    assert rc == 0, out.getvalue()[-2000:]
+    lines = out.getvalue().strip().splitlines()
     assert len(lines) == 1  # exactly one JSON object
     events = [json.loads(x) for x in (d / "demo.events.jsonl").read_text().splitlines()]
     return {"dir": d, "tlog": d / "demo.tlog", "live": json.loads(p.stdout),
