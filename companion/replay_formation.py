@@ -49,7 +49,7 @@ from __future__ import annotations
 import csv
 import math
 from array import array
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -120,12 +120,17 @@ class FormationEvents:
     release_time: float | None  # telemetry time of the release (the notice's)
     stops: tuple[tuple[float, float, str], ...]  # (record us, core time, reason)
     ticks: tuple[tuple[float, int, float], ...]  # (record us, follower, core time)
+    end_us: float | None  # the formation ended here (live, nothing was fed after it)
+    takeover: bool  # the live run took the followers over (mode commands "takeover = true")
+    held_until: dict[int, float]  # follower -> telemetry time it ended "station kept for ..."
     live: dict[str, Any] | None  # the end event's summary
 
 
 def formation_events(events: list[dict[str, Any]]) -> FormationEvents:
-    release = live = None
+    release = live = end_us = None
     plans_us = []
+    takeover = False
+    held: dict[int, float] = {}
     acks, stops, ticks = [], [], []
     for ev in events:
         kind, t = ev.get("kind"), ev.get("t")
@@ -135,6 +140,15 @@ def formation_events(events: list[dict[str, Any]]) -> FormationEvents:
         if (kind in ("notice", "transition") and isinstance(ev.get("follower"), int)
                 and isinstance(ev.get("time"), int | float) and text.startswith(_WATCHDOG)):
             ticks.append((t * 1e6, ev["follower"], float(ev["time"])))
+        if (kind == "transition" and isinstance(ev.get("follower"), int)
+                and text.startswith("station kept for hold_after_arrival")
+                and isinstance(ev.get("time"), int | float)):
+            held.setdefault(ev["follower"], float(ev["time"]))
+        if kind == "mode_command" and ev.get("reason") == "takeover = true":
+            takeover = True
+        if (kind == "transition" and "follower" not in ev and end_us is None
+                and text.startswith("formation ended")):
+            end_us = t * 1e6
         if kind == "formation_plan":  # one per start decision (a start over plans again)
             plans_us.append(t * 1e6)
         elif (kind == "mode_ack" and ev.get("result") == "MAV_RESULT_ACCEPTED"
@@ -151,7 +165,7 @@ def formation_events(events: list[dict[str, Any]]) -> FormationEvents:
         elif kind == "end" and isinstance(ev.get("summary"), dict):
             live = ev["summary"]
     return FormationEvents(tuple(plans_us), tuple(acks), release, tuple(sorted(stops)[:1]),
-                           tuple(ticks), live)
+                           tuple(ticks), end_us, takeover, held, live)
 
 
 # ------------------------------------------------------------------------- re-run
@@ -164,10 +178,29 @@ FLEET_SETPOINT_COLUMNS = ("time", "v_north", "v_east", "v_down", "course_deg", "
                           "closing_distance", "own_time")  # fmt: skip
 
 
+def _as_flown(settings: Any, ev: FormationEvents) -> Any:
+    """The settings the live run had where the events show the recorded config's text was
+    overridden (`companion demo` takes over and sets hold_after_arrival whatever the file
+    says). The hold: a core ends at the first fix with now - arrival >= hold, so the least
+    (end - arrival) over the followers is a hold that ends each at its recorded fix."""
+    if ev.takeover and not settings.takeover:
+        settings = replace(settings, takeover=True)
+    if settings.hold_after_arrival is None and ev.held_until and ev.live:
+        arrival = {f.get("sysid"): f.get("arrival_time") for f in ev.live.get("followers", [])
+                   if isinstance(f, dict)}  # fmt: skip
+        spans = [t - arrival[s] for s, t in ev.held_until.items()
+                 if isinstance(arrival.get(s), int | float)]
+        if spans:
+            settings = replace(settings, hold_after_arrival=min(spans))
+    return settings
+
+
 class FleetRerun:
     """FleetService's receive path (decoder -> FleetPipeline -> Fleet -> output profiles)."""
 
     def __init__(self, cfg: Config, settings: Any, ev: FormationEvents | None) -> None:
+        if ev is not None:
+            settings = _as_flown(settings, ev)
         self.members = tuple(
             Member(f.sysid, f.forward_clearance, f.lateral_clearance, f.limits, f.output)
             for f in cfg.followers
@@ -202,6 +235,13 @@ class FleetRerun:
         self.done = False
 
     def feed(self, ts: int, msg: Any) -> None:
+        if self.events is not None and self.events.end_us is not None and (
+                ts > self.events.end_us):
+            # Live the service stopped here. The recorded config is the file's text, and a
+            # caller may have overridden its end (`companion demo` sets hold_after_arrival
+            # and duration): the recorded end is what was flown.
+            self.done = True
+            return
         while self.actions and self.actions[0][0] < ts:
             self._act(*self.actions.pop(0))
         v = self.decoder.decode(msg, ts / 1e6)

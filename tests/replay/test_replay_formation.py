@@ -242,6 +242,25 @@ def test_replay_reports_every_follower_and_reproduces_its_setpoints(flight, reco
     assert res["warnings"] == []
 
 
+def test_the_recorded_run_not_the_files_defaults_is_re_run(flight, recorded, tmp_path,
+                                                           capsys):
+    """`companion demo` takes the followers over and ends the flight after hold_after_arrival
+    whatever the file says; the recorded config is the file's text. Given a file without
+    either, the re-run still flies what was flown (the events show the takeover and the end)."""
+    cfg = tmp_path / "plain.toml"
+    text = CONFIG.replace("takeover = true", "takeover = false")
+    cfg.write_text(text.replace("hold_after_arrival = 2.0\n", ""))
+    rc, res, err = run_replay(capsys, str(flight["tlog"]), "--config", str(cfg))
+    assert rc == 0, err
+    assert res["config_source"] == "argument"
+    for f in res["followers"]:
+        n_rec = len(recorded.velocity.get(f["sysid"], ())) + len(
+            recorded.plane.get(f["sysid"], ()))
+        assert f["setpoints_computed"] == n_rec == f["setpoints_matched"], f
+        assert f["setpoints_within_float32"] is True, f
+    assert res["formation"]["release_time"] == flight["live"]["formation"]["release_time"]
+
+
 def test_replay_arrivals_and_spread_match_the_tlog(flight, recorded):
     res = flight["replay"]
     per = {f["sysid"]: f for f in res["followers"]}
