@@ -24,13 +24,13 @@ if os.environ.get("CI"):
 FLIGHT_MODULES = frozenset({
     "faults/test_faultproxy_stub.py",
     "fleet/test_formation_flight.py",
+    "fleet/test_turning_formation_flight.py",
     "manoeuvre/test_mission_leader.py",
     "manoeuvre/test_replay_manoeuvre.py",
     "manoeuvre/test_stub_manoeuvre.py",
     "reliability/test_faults.py",
     "reliability/test_processes.py",
     "reliability/test_signing.py",
-    "replay/test_replay_acceptance.py",
     "service/test_failures.py",
     "service/test_follower_state.py",
     "service/test_mavproxy_router.py",
@@ -42,17 +42,28 @@ FLIGHT_MODULES = frozenset({
     "stub/test_mavsdk_mission.py",
     "test_demo_geometry.py",
 })
+# Flights whose tests share one module-scoped flight: kept together on one worker (else each
+# worker that gets one of them flies it again). The session-scoped `demo_flight` of
+# tests/replay serves CPU-bound modules too, so its users stay in the CPU group.
+SHARED_FLIGHT_MODULES = frozenset({
+    "replay/test_replay_formation.py",
+})
 _TESTS = os.path.dirname(os.path.abspath(__file__))
 
 
+def _module(item) -> str:
+    return os.path.relpath(str(item.path), _TESTS).replace(os.sep, "/")
+
+
 def _is_flight(item) -> bool:
-    rel = os.path.relpath(str(item.path), _TESTS).replace(os.sep, "/")
-    return rel in FLIGHT_MODULES or item.get_closest_marker("flight") is not None
+    return _module(item) in FLIGHT_MODULES or item.get_closest_marker("flight") is not None
 
 
 def pytest_collection_modifyitems(config, items):
     # xdist schedules its largest unit first (loadscope reorder), so the CPU group starts at
     # once on one worker and the flights, one unit each, share the others.
     for item in items:
-        if not _is_flight(item):
+        if _module(item) in SHARED_FLIGHT_MODULES:
+            item.add_marker(pytest.mark.xdist_group(_module(item)))
+        elif not _is_flight(item):
             item.add_marker(pytest.mark.xdist_group("cpu"))
