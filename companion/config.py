@@ -18,6 +18,7 @@ from .guidance.formation import FollowerSpec, FormationSettings
 from .guidance.leader import LeaderTurn
 from .guidance.obstacles import Obstacle
 from .guidance.scenario import FollowerLimits, GuidanceParams, Scenario
+from .montecarlo.keys import reference_markdown as montecarlo_reference
 
 
 class ConfigError(ValueError):
@@ -492,9 +493,7 @@ def reference_markdown() -> str:
                 default = str(k.default).lower()
             lines.append(f"| `{k.name}` | {default} | {k.unit} | {k.allowed} | {k.meaning} |")
         lines.append("")
-    # [montecarlo] has range keys of its own; its table lives with its validator.
-    from .montecarlo.settings import reference_markdown as montecarlo_reference
-
+    # [montecarlo] has range keys of its own; its table lives beside its validator.
     return "\n".join(lines) + "\n" + montecarlo_reference()
 
 

@@ -2,13 +2,16 @@
 
 `make_plan` is a pure function of a Scenario. It never raises for an infeasible request: the
 Plan says `feasible = False` and why, with the achievable set, so that the CLI (exit 3), the
-service (refuse, STATUSTEXT) and tests all read the same value.
+service (refuse, STATUSTEXT) and tests all read the same value: `refusal` is the sentence for a
+person, `refusal_code` (a RefusalCode) the constraint that refused it, for programs (the Monte
+Carlo campaigns count their refusals by it).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from enum import StrEnum
 
 from . import feasibility as feas
 from .intervals import IntervalSet
@@ -20,6 +23,23 @@ from .speed import error_after, kv_min
 from .timing import LeaderMotion, engagement_time, k_for_engagement_time
 
 K_SEARCH_MAX = 1e6  # m; no useful path has a larger guidance constant
+
+
+class RefusalCode(StrEnum):
+    """The constraint that refuses a plan. The k bounds carry their KBound.name; the value is
+    the bound that the requested k (guidance.k, or the k of the requested t_f) violates first
+    in make_plan's order, or for "min" the bound that empties the feasible set."""
+
+    ENGAGEMENT_TIME = "engagement_time"  # on the track line: t_f is set by [19] alone
+    K_MIN = "k_min"  # heading [7] and curvature [18]
+    CATCH_UP = "catch_up"  # Algorithm 2, [31], [34]
+    STALL = "stall"  # [37]
+    MAX_SPEED = "max_speed"  # the follower's top speed over the run
+    OBSTACLES = "obstacles"  # [52]-[54]: every bound holds, an obstacle's gap does not
+
+
+# make_plan's order of the k bounds, which decides the code when several are violated.
+BOUND_ORDER = (RefusalCode.K_MIN, RefusalCode.CATCH_UP, RefusalCode.STALL, RefusalCode.MAX_SPEED)
 
 
 @dataclass(frozen=True)
@@ -63,6 +83,7 @@ class Plan:
     feasible: bool
     refusal: str | None
     warnings: tuple[str, ...] = field(default=())
+    refusal_code: RefusalCode | None = None  # None when feasible
 
     @property
     def leader(self) -> LeaderMotion:
@@ -238,6 +259,7 @@ def _degenerate_plan(s: Scenario, y_final: float, sign: float, base: dict) -> Pl
         feasible=feasible,
         refusal=refusal,
         warnings=warnings,
+        refusal_code=None if feasible else RefusalCode.ENGAGEMENT_TIME,
     )
 
 
@@ -302,6 +324,12 @@ def make_plan(s: Scenario) -> Plan:
     limits = lim_exact if exact else lim_square
 
     feasible, refusal, k, t_f = True, None, None, None
+    # The k that is tested against the bounds: guidance.k, or the k of the requested t_f.
+    k_asked = g.k
+    if k_asked is None and s.engagement_time != "min":
+        k_asked = k_for_engagement_time(
+            float(s.engagement_time), big_y, s.forward_clearance, leader, eps
+        )
     if feasible_k.empty:
         feasible = False
         reasons = "; ".join(f"{b.name}: {b.why}" for b in bounds if b.lo >= b.hi)
@@ -388,7 +416,28 @@ def make_plan(s: Scenario) -> Plan:
         feasible=feasible,
         refusal=refusal,
         warnings=tuple(warnings),
+        refusal_code=None if feasible else _refusal_code(bounds, k_asked),
     )
+
+
+def _refusal_code(bounds: list[KBound], k_asked: float | None) -> RefusalCode:
+    """Which constraint refuses a plan whose k (or feasible set, for "min") fails."""
+    by_name = {b.name: b for b in bounds}
+    order = [by_name[c.value] for c in BOUND_ORDER]
+    if k_asked is not None:
+        for b in order:
+            if not (b.lo <= k_asked <= b.hi):
+                return RefusalCode(b.name)
+        return RefusalCode.OBSTACLES
+    # "min" with an empty set: a bound that no k meets, then the stall ceiling below the floor
+    # of the others, else the obstacles closed the remaining gap.
+    for b in order:
+        if math.isinf(b.lo):
+            return RefusalCode(b.name)
+    floor = max(by_name[n].lo for n in ("k_min", "catch_up", "max_speed"))
+    if by_name["stall"].hi < floor:
+        return RefusalCode.STALL
+    return RefusalCode.OBSTACLES
 
 
 def with_engagement_time(s: Scenario, t_f: float | str | None) -> Scenario:

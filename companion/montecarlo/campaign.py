@@ -25,7 +25,8 @@ import numpy as np
 
 from ..config import Config
 from . import ideal
-from .scalar import FIELDS, run_one
+from .fields import FAILURES, FIELDS, IDEAL_FLOWN, OUTPUTS, STAT_FIELDS
+from .scalar import run_one
 from .settings import RANGE_KEYS, Campaign, draw_chunks
 
 CHUNK = 2500  # vectorised samples per task (memory, and a progress bar that moves)
@@ -33,43 +34,10 @@ KINEMATIC_CHUNK = 5000  # vectorised kinematic samples per task (~2 KB of state 
 MIN_PER_PROCESS = 1500  # vectorised samples worth a process of their own (workers = 0)
 SCALAR_CHUNK = 16  # scalar samples per task: keeps the cores busy to the end
 SCHEDULER_TIMEOUT = 10  # s to reach a dask scheduler before giving up
-FAILURES = ("infeasible", "not_reached", "stall", "turn_rate")
-STAT_FIELDS = (
-    ("engagement_time_error_pct", "%"),
-    ("engagement_time_error_s", "s"),
-    ("terminal_error", "m"),
-    ("terminal_distance", "m"),
-    ("max_turn_rate_deg_s", "deg/s"),
-    ("stall_margin", "m/s"),
-    ("min_speed", "m/s"),
-    ("max_speed", "m/s"),
-    ("k", "m"),
-    ("engagement_time", "s"),
-)
 INPUTS = [k.name for k in RANGE_KEYS] + ["wind_north", "wind_east"]
 # The per-sample table's input columns: the drawn engagement_time is the *requested* t_f
 # (nan: "min"); the outcome column engagement_time is the plan's t_f.
 INPUT_COLUMNS = [("engagement_time_requested" if c == "engagement_time" else c) for c in INPUTS]
-OUTPUTS = [
-    "feasible",
-    "reason",
-    "k",
-    "engagement_time",
-    "reached",
-    "engagement_time_actual",
-    "engagement_time_error_s",
-    "engagement_time_error_pct",
-    "terminal_error",
-    "terminal_distance",
-    "max_turn_rate_deg_s",
-    "min_speed",
-    "max_speed",
-    "min_airspeed",
-    "stall_margin",
-    "max_curvature",
-] + [f"fail_{f}" for f in FAILURES]
-
-
 @dataclass
 class Result:
     model: str
@@ -171,16 +139,7 @@ def run_chunk(
             scalar = p["scalar"] | fl["scalar"]  # and what fly() leaves to the scalar path
         for name in ("engagement_time", "feasible", "reason"):
             arrays[name] = p[name].copy() if name != "reason" else p[name].astype(object)
-        for name in (
-            "engagement_time_actual",
-            "terminal_error",
-            "terminal_distance",
-            "max_turn_rate_deg_s",
-            "min_speed",
-            "max_speed",
-            "max_curvature",
-            "reached",
-        ):
+        for name in IDEAL_FLOWN + ("reached",):
             arrays[name] = fl[name].copy()
         arrays["k"] = np.where(p["feasible"], p["k"], np.nan)
         arrays["feasible"] = arrays["feasible"].astype(bool)

@@ -32,14 +32,28 @@ import math
 import numpy as np
 
 from ..guidance.path import CURV_CONST, SQRT2, k_min_heading
+from ..guidance.plan import RefusalCode
 from ..guidance.scenario import Scenario
+from .fields import IDEAL_FLOWN
 
 TAU = 1e-4  # s, Algorithm 2's tolerance (plan._catch_up_bound)
 HOLD = 10.0  # s simulated after t_f (simulate.HOLD_AFTER_ARRIVAL)
 K_SEARCH_MAX = 1e6
 GRID = 256
 GOLDEN = 0.5 * (math.sqrt(5.0) - 1.0)
-REASONS = ("k_min", "catch_up", "stall", "max_speed", "obstacles")
+# make_plan's refusal codes (plan.RefusalCode) as the strings the per-sample arrays hold; the
+# degenerate one (engagement_time) never occurs here: those samples go to the scalar path.
+K_MIN, CATCH_UP, STALL, MAX_SPEED, OBSTACLES = (
+    c.value
+    for c in (
+        RefusalCode.K_MIN,
+        RefusalCode.CATCH_UP,
+        RefusalCode.STALL,
+        RefusalCode.MAX_SPEED,
+        RefusalCode.OBSTACLES,
+    )
+)
+REASONS = (K_MIN, CATCH_UP, STALL, MAX_SPEED, OBSTACLES)
 
 
 # ---------------------------------------------------------------------------- pieces
@@ -244,30 +258,30 @@ def plan(s: Scenario, x_l0, y_l0, v, f_c, l_c, t_req) -> dict[str, np.ndarray]:
     kk = np.where(np.isfinite(k), k, np.nan)
     with np.errstate(invalid="ignore"):
         checks = [
-            ("k_min", ~(kk >= k_min)),
-            ("catch_up", ~(kk >= catch_lo)),
-            ("stall", ~((kk >= stall_lo) & (kk <= stall_hi))),
+            (K_MIN, ~(kk >= k_min)),
+            (CATCH_UP, ~(kk >= catch_lo)),
+            (STALL, ~((kk >= stall_lo) & (kk <= stall_hi))),
         ]
     for name, bad in checks:
         reason = np.where((reason == "") & bad, name, reason)
     pending = np.nonzero((reason == "") & ~scalar)[0]
     if pending.size:
         ok = speed_ok(np.where(np.isfinite(kk), kk, 1.0), pending)
-        reason[pending[~ok]] = "max_speed"
-    reason = np.where((reason == "") & ~obstacles_ok(kk), "obstacles", reason)
+        reason[pending[~ok]] = MAX_SPEED
+    reason = np.where((reason == "") & ~obstacles_ok(kk), OBSTACLES, reason)
     if np.any(want_min):
-        # An empty feasible set: name the bound that empties it (as _infeasible_reason does).
+        # An empty feasible set: name the bound that empties it (as plan._refusal_code does).
         empty = want_min & ~np.isfinite(k)
         named = np.where(
             ~np.isfinite(k_min),
-            "k_min",
+            K_MIN,
             np.where(
                 ~np.isfinite(catch_lo),
-                "catch_up",
+                CATCH_UP,
                 np.where(
                     ~np.isfinite(stall_lo) | (stall_hi < np.maximum(k_lo, ms_lo)),
-                    "stall",
-                    np.where(~np.isfinite(ms_lo), "max_speed", "obstacles"),
+                    STALL,
+                    np.where(~np.isfinite(ms_lo), MAX_SPEED, OBSTACLES),
                 ),
             ),
         )
@@ -302,18 +316,7 @@ def fly(s: Scenario, p: dict[str, np.ndarray], v, f_c) -> dict[str, np.ndarray]:
     a = float(s.leader_accel)
     r, kv, eps = g.speed_advantage, g.kv, g.position_tolerance
     n = p["k"].size
-    out = {
-        name: np.full(n, np.nan)
-        for name in (
-            "engagement_time_actual",
-            "terminal_error",
-            "terminal_distance",
-            "max_turn_rate_deg_s",
-            "min_speed",
-            "max_speed",
-            "max_curvature",
-        )
-    }
+    out = {name: np.full(n, np.nan) for name in IDEAL_FLOWN}
     out["reached"] = np.zeros(n, dtype=bool)
     out["scalar"] = p["scalar"].copy()
     idx = np.nonzero(p["feasible"])[0]

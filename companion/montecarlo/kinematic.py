@@ -67,6 +67,7 @@ import math
 import numpy as np
 
 from ..guidance.scenario import Scenario
+from .fields import KINEMATIC_FLOWN
 
 PHYSICS_DT = 0.01  # s, simulate.PHYSICS_DT
 HOLD_AFTER_ARRIVAL = 10.0  # s, simulate.HOLD_AFTER_ARRIVAL
@@ -720,16 +721,7 @@ def arrival_test(st, w, d, t, i_tick, g, chi, times, ring):
 # ---------------------------------------------------------------------------- flight
 
 
-OUT_FIELDS = (
-    "engagement_time_actual",
-    "terminal_error",
-    "terminal_distance",
-    "max_turn_rate_deg_s",
-    "min_speed",
-    "max_speed",
-    "min_airspeed",
-    "max_curvature",
-)
+OUT_FIELDS = KINEMATIC_FLOWN
 
 
 def fly(

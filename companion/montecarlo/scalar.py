@@ -13,54 +13,8 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from ..config import Config
+from .fields import FIELDS
 from .settings import sample_scenario
-
-FIELDS = (
-    "k",
-    "engagement_time",
-    "engagement_time_actual",
-    "terminal_error",
-    "terminal_distance",
-    "max_turn_rate_deg_s",
-    "min_speed",
-    "max_speed",
-    "min_airspeed",
-    "max_curvature",
-)
-
-
-def infeasible_reason(plan) -> str:
-    """Which bound refuses the plan (names as ideal.REASONS), in make_plan's order."""
-    s, g = plan.scenario, plan.scenario.guidance
-    bounds = {b.name: b for b in plan.k_bounds}
-    if plan.degenerate:
-        return "engagement_time"
-    from ..guidance.timing import k_for_engagement_time
-
-    if g.k is not None:
-        k = g.k
-    elif s.engagement_time != "min":
-        k = k_for_engagement_time(
-            float(s.engagement_time),
-            plan.big_y,
-            s.forward_clearance,
-            plan.leader,
-            g.position_tolerance,
-        )
-    else:
-        for name in ("k_min", "catch_up", "stall", "max_speed"):
-            b = bounds.get(name)
-            if b is not None and math.isinf(b.lo):
-                return name
-        lower = max(bounds[n].lo for n in ("k_min", "catch_up", "max_speed") if n in bounds)
-        if "stall" in bounds and bounds["stall"].hi < lower:
-            return "stall"
-        return "obstacles"
-    for name in ("k_min", "catch_up", "stall", "max_speed"):
-        b = bounds.get(name)
-        if b is not None and not (b.lo <= k <= b.hi):
-            return name
-    return "obstacles"
 
 
 def run_one(cfg: Config, samples: dict[str, Any], i: int, model: str, rate_hz: float) -> dict:
@@ -74,7 +28,7 @@ def run_one(cfg: Config, samples: dict[str, Any], i: int, model: str, rate_hz: f
     row: dict[str, Any] = {name: math.nan for name in FIELDS}
     row.update(feasible=plan.feasible, reason="", reached=False)
     if not plan.feasible:
-        row["reason"] = infeasible_reason(plan)
+        row["reason"] = plan.refusal_code.value
         return row
     res = simulate_ideal(plan) if model == "ideal" else simulate_kinematic(plan, rate_hz=rate_hz)
     tr = res.trace

@@ -6,7 +6,6 @@ import pytest
 from companion.config import from_dict
 from companion.guidance.plan import make_plan
 from companion.montecarlo import ideal
-from companion.montecarlo.scalar import infeasible_reason
 from companion.montecarlo.settings import draw, parse_section, sample_scenario
 from companion.simulate import simulate_ideal
 
@@ -117,7 +116,7 @@ def test_vectorised_matches_scalar(case2_raw, name):
         plan = make_plan(sample_scenario(cfg, s, i))
         assert plan.feasible == p["feasible"][i], (i, plan.refusal, p["reason"][i])
         if not plan.feasible:
-            assert infeasible_reason(plan) == p["reason"][i], (i, plan.refusal)
+            assert plan.refusal_code == p["reason"][i], (i, plan.refusal)
             continue
         res = simulate_ideal(plan)
         assert res.reached == fl["reached"][i]
