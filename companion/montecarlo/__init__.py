@@ -116,6 +116,15 @@ def _text(stats: dict) -> str:
                 "decelerating leader or exact obstacle test)"
             )
         )
+    turn = stats.get("leader_turn")
+    if turn is not None:
+        frac = "-" if turn["slip_fraction"] is None else f"{100.0 * turn['slip_fraction']:.1f} %"
+        rep = turn["arrival_error_reported_pct"]
+        lines.append(
+            f"leader turns: {turn['slipped']} arrivals slipped ({frac} of the feasible plans, "
+            f"by up to {f(turn['arrival_slip_s']['max'])} s); e_t against the reported instant: "
+            f"mean {f(rep['mean'])} %, max|.| {f(rep['max_abs'])} %"
+        )
     lines.append(f"wall {stats['timing']['total_s']:.3f} s ({_ran_on(stats)})")
     return "\n".join(lines)
 
@@ -123,7 +132,8 @@ def _text(stats: dict) -> str:
 def _ran_on(stats: dict) -> str:
     """Where the samples were flown, for the text summary."""
     t = stats["timing"]
-    how = "vectorised" if stats.get("vectorised", True) else "scalar path"
+    scalar_all = stats.get("scalar_samples", 0) == stats["n"]
+    how = "vectorised" if stats.get("vectorised", True) and not scalar_all else "scalar path"
     if t.get("executor") == "dask":
         return f"{how}, dask scheduler {t['scheduler']}, {t['workers']} workers"
     if t.get("executor") == "processes":
@@ -199,6 +209,13 @@ def run(args) -> int:
         print(
             f"companion montecarlo: {result.note} is not vectorised: "
             "every sample flown by the scalar path",
+            file=sys.stderr,
+        )
+    elif result.sample_note and result.scalar_samples:
+        print(
+            f"companion montecarlo: {result.sample_note} is not vectorised: "
+            f"{result.scalar_samples} of {result.n} samples flown by the scalar path "
+            "(the engagement core, with its manoeuvre re-plan)",
             file=sys.stderr,
         )
     stats = statistics(result, config_path=str(args.config))

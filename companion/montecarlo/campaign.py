@@ -27,17 +27,19 @@ from ..config import Config
 from . import ideal
 from .fields import FAILURES, FIELDS, IDEAL_FLOWN, OUTPUTS, STAT_FIELDS
 from .scalar import run_one
-from .settings import RANGE_KEYS, Campaign, draw_chunks
+from .settings import ALL_RANGE_KEYS, Campaign, draw_chunks, turns_drawn
 
 CHUNK = 2500  # vectorised samples per task (memory, and a progress bar that moves)
 KINEMATIC_CHUNK = 5000  # vectorised kinematic samples per task (~2 KB of state each)
 MIN_PER_PROCESS = 1500  # vectorised samples worth a process of their own (workers = 0)
 SCALAR_CHUNK = 16  # scalar samples per task: keeps the cores busy to the end
 SCHEDULER_TIMEOUT = 10  # s to reach a dask scheduler before giving up
-INPUTS = [k.name for k in RANGE_KEYS] + ["wind_north", "wind_east"]
+INPUTS = [k.name for k in ALL_RANGE_KEYS] + ["wind_north", "wind_east"]
 # The per-sample table's input columns: the drawn engagement_time is the *requested* t_f
 # (nan: "min"); the outcome column engagement_time is the plan's t_f.
 INPUT_COLUMNS = [("engagement_time_requested" if c == "engagement_time" else c) for c in INPUTS]
+
+
 @dataclass
 class Result:
     model: str
@@ -53,6 +55,8 @@ class Result:
     scheduler: str | None = None
     vectorised: bool = True  # False: the model ran through the scalar path throughout
     note: str | None = None  # why the scalar path, when it was
+    sample_note: str | None = None  # why some samples took the scalar path (e.g. a leader turn)
+    turns: bool = False  # the leader turns (drawn or [leader] turns): slip statistics
     sink: Any = None  # where the per-sample table went (column(name) reads one back)
 
     def column(self, name: str) -> np.ndarray:
@@ -134,6 +138,9 @@ def run_chunk(
         else:
             from . import kinematic
 
+            # A drawn leader turn is not covered by the vectorised loop: those samples are
+            # left out of it and flown one by one by the scalar path (the core's re-plan).
+            p["scalar"] = p["scalar"] | kinematic.turning(part)
             fl = kinematic.fly(s, p, part, rate_hz)
             arrays["min_airspeed"] = fl["min_airspeed"]
             scalar = p["scalar"] | fl["scalar"]  # and what fly() leaves to the scalar path
@@ -142,6 +149,8 @@ def run_chunk(
         for name in IDEAL_FLOWN + ("reached",):
             arrays[name] = fl[name].copy()
         arrays["k"] = np.where(p["feasible"], p["k"], np.nan)
+        # A straight leader never moves the instant (the vectorised loops keep it).
+        arrays["arrival_slip_s"] = np.where(p["feasible"], 0.0, np.nan)
         arrays["feasible"] = arrays["feasible"].astype(bool)
         arrays["reached"] = arrays["reached"].astype(bool)
     rows = {int(j): run_one(cfg, part, int(j), model, rate_hz) for j in np.nonzero(scalar)[0]}
@@ -168,6 +177,9 @@ def _derive(arrays: dict, cfg: Config, campaign: Campaign) -> None:
         arrays["fail_not_reached"] = feasible & ~arrays["reached"].astype(bool)
         arrays["fail_stall"] = feasible & (arrays["stall_margin"] < campaign.min_stall_margin)
         arrays["fail_turn_rate"] = feasible & (arrays["max_turn_rate_deg_s"] > turn_limit)
+        arrays["arrival_error_reported_s"] = (
+            arrays["engagement_time_error_s"] - arrays["arrival_slip_s"]
+        )
     arrays["reason"] = np.array([str(r) for r in arrays["reason"]], dtype=object)
 
 
@@ -293,15 +305,34 @@ def run_campaign(
     auto = not workers
     workers = workers or os.cpu_count() or 1
     rate = campaign.rate_hz if campaign.rate_hz is not None else cfg.mavlink.rate_hz
+    turns = bool(cfg.scenario.leader_turns) or turns_drawn(campaign)
+    if turns and model == "ideal":
+        # The ideal follower flies a fixed line (simulate refuses it too): only the engagement
+        # core follows a turning leader.
+        from ..config import ConfigError
+
+        if turns_drawn(campaign):
+            key, value = "montecarlo.leader_turn_deg", list(campaign.ranges["leader_turn_deg"])
+        else:
+            key = "leader.turns"
+            value = [[tr.time, tr.course_change_deg] for tr in cfg.scenario.leader_turns]
+        raise ConfigError(key, value, "flown with --model kinematic only")
     note = vectorised_cover(cfg, model)
     vectorised = note is None
-    if auto and vectorised:
+    sample_note = None
+    if vectorised and model == "kinematic" and turns_drawn(campaign):
+        from .kinematic import TURNING
+
+        sample_note = TURNING
+    # A campaign of drawn leader turns is flown sample by sample: size it as a scalar one.
+    batch = vectorised and sample_note is None
+    if auto and batch:
         # Below ~MIN_PER_PROCESS samples a vectorised step costs numpy's per-operation
         # overhead, the same for 50 samples as for 1000: another process only adds its start.
         workers = max(1, min(workers, math.ceil(n / MIN_PER_PROCESS)))
     if model == "ideal" and not scheduler:
         workers = 1  # vectorised in this process: a pool would only add start-up time
-    size = chunk_size or default_chunk_size(n, model, workers, vectorised)
+    size = chunk_size or default_chunk_size(n, model, workers, batch)
     make_submit, wait_any, close, used, label = _executor(workers, scheduler)
     fn = _Task(cfg, campaign, model, rate)
     submit = make_submit(fn) if make_submit else None
@@ -341,6 +372,8 @@ def run_campaign(
         scheduler=scheduler,
         vectorised=vectorised,
         note=note,
+        sample_note=sample_note,
+        turns=turns,
         sink=sink,
     )
 
@@ -407,10 +440,11 @@ def statistics(result: Result, config_path: str | None = None) -> dict[str, Any]
         mask = reached if name.startswith("engagement_time_error") else feasible
         stats[name] = dict(describe(col(name)[mask]), unit=unit)
     ranges = {}
-    for key in RANGE_KEYS:
+    for key in ALL_RANGE_KEYS:
         v = result.drawn(key.name)
         finite = v[np.isfinite(v)]
         ranges[key.name] = [float(finite.min()), float(finite.max())] if finite.size else None
+    turn = _turn_statistics(result, feasible, reached) if result.turns else None
     timing = {"workers": result.workers, "executor": result.executor}
     if result.scheduler:
         timing["scheduler"] = result.scheduler
@@ -431,11 +465,33 @@ def statistics(result: Result, config_path: str | None = None) -> dict[str, Any]
         "stall_margin": stats["stall_margin"],
         "statistics": stats,
         "sampled_ranges": ranges,
+        **({"leader_turn": turn} if turn is not None else {}),
         "scalar_samples": result.scalar_samples,
         "vectorised": result.vectorised,
-        "scalar_reason": result.note,
+        "scalar_reason": result.note or (result.sample_note if result.scalar_samples else None),
         # How the run went, not what it found: differs between runs and executors.
         "timing": {**timing, **{k: round(v, 6) for k, v in result.timing.items()}},
+    }
+
+
+def _turn_statistics(result: Result, feasible: np.ndarray, reached: np.ndarray) -> dict:
+    """A manoeuvring leader's campaign: how often the core had to move the arrival instant
+    (slip fraction among the feasible plans), by how much, and how well the follower met the
+    instant it reported (e_t against t_f + slip, over the runs that arrived)."""
+    slip = result.column("arrival_slip_s")
+    slipped = feasible & (slip > 0.0)
+    n_feasible = int(feasible.sum())
+    t_f = result.column("engagement_time")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        reported_pct = 100.0 * result.column("arrival_error_reported_s") / (t_f + slip)
+    return {
+        "slipped": int(slipped.sum()),
+        "slip_fraction": (float(slipped.sum()) / n_feasible) if n_feasible else None,
+        "arrival_slip_s": dict(describe(slip[slipped]), unit="s"),
+        "arrival_error_reported_pct": dict(describe(reported_pct[reached]), unit="%"),
+        "arrival_error_reported_pct_slipped": dict(
+            describe(reported_pct[reached & slipped]), unit="%"
+        ),
     }
 
 

@@ -22,7 +22,9 @@ IDEAL_FLOWN = FLOWN
 KINEMATIC_FLOWN = FLOWN + ("min_airspeed",)
 
 # A scalar row's numbers (scalar.run_one; feasible / reason / reached beside them).
-FIELDS = ("k", "engagement_time") + KINEMATIC_FLOWN
+# arrival_slip_s: how far the engagement core moved the arrival instant past t_f (a turning
+# leader made it unachievable; 0 when it held).
+FIELDS = ("k", "engagement_time") + KINEMATIC_FLOWN + ("arrival_slip_s",)
 
 # Failure flags, each a fail_<name> column.
 FAILURES = ("infeasible", "not_reached", "stall", "turn_rate")
@@ -46,6 +48,9 @@ OUTPUTS = [
     "stall_margin",
     "max_curvature",
 ] + [f"fail_{f}" for f in FAILURES]
+# Appended (earlier columns keep their places): the slip, and the arrival error against the
+# instant the core reported after it (t_f + slip), for manoeuvring-leader campaigns.
+OUTPUTS += ["arrival_slip_s", "arrival_error_reported_s"]
 
 # The statistics of the summary (name, unit): arrival errors over the runs that arrived, the
 # rest over the feasible runs.

@@ -59,7 +59,32 @@ RANGE_KEYS: tuple[RangeKey, ...] = (
         "initial_speed", "m/s", 0.0, 300.0, True, "follower's initial airspeed (kinematic model)"
     ),
 )
-_RANGE = {k.name: k for k in RANGE_KEYS}
+# A random leader turn ([leader] turns, sitl_stub's key and meaning: at `time` the course
+# changes by the angle, ramped at the rate), drawn from a second stream of its own (settings.py)
+# so that the draws of RANGE_KEYS stay what they were for every seed. Flown by the scalar
+# path (the engagement core's manoeuvre re-plan); the kinematic model only.
+TURN_KEYS: tuple[RangeKey, ...] = (
+    RangeKey("leader_turn_time", "s", 0.0, 1e7, False, "when the leader's drawn turn starts"),
+    RangeKey(
+        "leader_turn_deg",
+        "deg",
+        -3600.0,
+        3600.0,
+        False,
+        "the drawn turn's course change (positive: right), added to [leader] turns; "
+        "needs leader_turn_time",
+    ),
+    RangeKey(
+        "leader_turn_rate_deg_s",
+        "deg/s",
+        0.0,
+        360.0,
+        True,
+        "the leader's turn rate (as [leader] turn_rate_deg_s; default the stub's 0.8 V / 25 m)",
+    ),
+)
+ALL_RANGE_KEYS = RANGE_KEYS + TURN_KEYS
+_RANGE = {k.name: k for k in ALL_RANGE_KEYS}
 
 MODELS = ("ideal", "kinematic")
 
@@ -186,7 +211,7 @@ def reference_markdown() -> str:
         "| key | default | unit | allowed | meaning |",
         "|---|---|---|---|---|",
     ]
-    for k in RANGE_KEYS:
+    for k in ALL_RANGE_KEYS:
         lines.append(f"| `{k.name}` | the config's | {k.unit} | {k.allowed} | {k.meaning} |")
     for k in OTHER_KEYS:
         default = "unset" if k.default is None else repr(k.default).replace("'", '"')

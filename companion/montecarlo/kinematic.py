@@ -87,6 +87,11 @@ def unsupported(s: Scenario) -> str | None:
         return "an accelerating leader (scenario.leader_accel != 0)"
     if s.guidance.k is not None:
         return "a fixed k (guidance.k)"
+    if s.leader_turns:
+        # The leader's course changes: the core's manoeuvre re-plan (Engagement._manoeuvre /
+        # _replan, a new frame along the leader's course, the instant kept or slipped) and the
+        # rotating slot fire, and this loop replicates neither.
+        return "a turning leader ([leader] turns)"
     g = s.guidance
     if g.slot_frame == "leader" and min(g.manoeuvre_course_deg, g.manoeuvre_speed) < 1e-6:
         # A straight leader's fitted course and speed change between ticks by rounding only
@@ -95,6 +100,18 @@ def unsupported(s: Scenario) -> str | None:
         # about that small; this loop does not replicate either.
         return "manoeuvre thresholds below 1e-6 (guidance.manoeuvre_course_deg / _speed)"
     return None
+
+
+TURNING = "a turning leader (montecarlo.leader_turn_deg)"
+
+
+def turning(part: dict[str, np.ndarray]) -> np.ndarray:
+    """The samples of a chunk whose leader turns (a drawn turn with a non-zero angle): not
+    covered here (see `unsupported`), each flown by the scalar path; the reason is TURNING."""
+    when = part.get("leader_turn_time")
+    if when is None:
+        return np.zeros(part["leader_x0"].size, dtype=bool)
+    return np.isfinite(when) & (part["leader_turn_deg"] != 0.0)
 
 
 # ---------------------------------------------------------------------------- pieces
@@ -361,8 +378,18 @@ def initial_heading_deg(k, y_final, leader_course_deg: float):
     return np.remainder(psi0 + leader_course_deg - 90.0, 360.0)
 
 
-PLAN_KEYS = ("k", "y_final", "engagement_time", "feasible", "degenerate", "heading_deg",
-             "origin_n", "origin_e", "leader_x0", "leader_y0")
+PLAN_KEYS = (
+    "k",
+    "y_final",
+    "engagement_time",
+    "feasible",
+    "degenerate",
+    "heading_deg",
+    "origin_n",
+    "origin_e",
+    "leader_x0",
+    "leader_y0",
+)
 
 
 def plan_from(s: Scenario, at_n, at_e, t, x_l0, y_l0, v_l, fc, lc, t_req):
@@ -479,9 +506,7 @@ def plan_with_turn(
         if sel.size == 0:
             break
         after_turn[sel] = True
-        q = plan_from(
-            s, d_north[sel], d_east[sel], duration[sel], *(a[sel] for a in leader), left
-        )
+        q = plan_from(s, d_north[sel], d_east[sel], duration[sel], *(a[sel] for a in leader), left)
         for j in np.nonzero(q["degenerate"])[0]:
             i = sel[j]
             pl = plan_one(
@@ -534,8 +559,19 @@ def start_state(s: Scenario, p: dict, part: dict, idx):
     spd = part["initial_speed"][idx]
     if np.isnan(spd).any():
         course0, vg0 = track_command(
-            y_f, zeros, k, zeros, zeros, zeros, x_l0 - fc, v_l, g.speed_advantage, g.kv,
-            g.lead_distance, 0.0, math.inf,
+            y_f,
+            zeros,
+            k,
+            zeros,
+            zeros,
+            zeros,
+            x_l0 - fc,
+            v_l,
+            g.speed_advantage,
+            g.kv,
+            g.lead_distance,
+            0.0,
+            math.inf,
         )
         va0 = airspeed_for_ground_velocity(vg0, (course0 + chi) - math.pi / 2.0, wn, we)
         spd = np.where(np.isnan(spd), va0, spd)
@@ -548,7 +584,10 @@ def engagement_start(s: Scenario, p: dict, part: dict, idx, heading, airspeed):
     which the turn-in is planned (plan_with_turn). Returns (plan, turn, t_plan, path_start)."""
     x_l0, y_l0 = part["leader_x0"][idx], part["leader_y0"][idx]
     leader = (
-        x_l0, y_l0, part["leader_speed"][idx], part["forward_clearance"][idx],
+        x_l0,
+        y_l0,
+        part["leader_speed"][idx],
+        part["forward_clearance"][idx],
         part["lateral_clearance"][idx],
     )
     t_req = part["engagement_time"][idx]
@@ -798,30 +837,62 @@ def fly(
     obstacles = [(o.x, o.y, o.radius) for o in s.obstacles]
 
     state = {
-        "x_l0": x_l0, "y_l0": y_l0, "v_l": v_l, "fc": fc, "lc": lc, "y_f": y_f, "t_f": t_f,
-        "wn": wn, "we": we, "heading": heading, "airspeed": airspeed,
-        "north": np.zeros(m), "east": np.zeros(m), "n_ticks": n_ticks,
-        "course_prev": np.arctan2(vx, vy), "vg_prev": vg_prev,
-        "d_prev": np.hypot(x_l0 - fc, y_f), "max_turn": np.zeros(m), "min_vg": vg_prev.copy(),
-        "max_vg": vg_prev.copy(), "min_va": airspeed.copy(), "max_kappa": np.full(m, -np.inf),
-        "dcourse_prev": np.zeros(m), "term": np.full(m, np.nan),
-        "arrival": np.full(m, np.nan), "live": np.ones(m, dtype=bool), "idx": idx,
+        "x_l0": x_l0,
+        "y_l0": y_l0,
+        "v_l": v_l,
+        "fc": fc,
+        "lc": lc,
+        "y_f": y_f,
+        "t_f": t_f,
+        "wn": wn,
+        "we": we,
+        "heading": heading,
+        "airspeed": airspeed,
+        "north": np.zeros(m),
+        "east": np.zeros(m),
+        "n_ticks": n_ticks,
+        "course_prev": np.arctan2(vx, vy),
+        "vg_prev": vg_prev,
+        "d_prev": np.hypot(x_l0 - fc, y_f),
+        "max_turn": np.zeros(m),
+        "min_vg": vg_prev.copy(),
+        "max_vg": vg_prev.copy(),
+        "min_va": airspeed.copy(),
+        "max_kappa": np.full(m, -np.inf),
+        "dcourse_prev": np.zeros(m),
+        "term": np.full(m, np.nan),
+        "arrival": np.full(m, np.nan),
+        "live": np.ones(m, dtype=bool),
+        "idx": idx,
         # The core's engagement (_Engaged): its plan's path in its frame (a frame is its
         # origin: o_n, o_e; o_x its X coordinate), the turn, the arrival instant it keeps.
-        "path_k": np.array(plan0["k"]), "path_yf": np.array(plan0["y_final"]),
-        "o_n": np.zeros(m), "o_e": np.zeros(m), "o_x": np.zeros(m),
-        "turning": has_turn.copy(), "course1": course1, "path_start": path_start,
+        "path_k": np.array(plan0["k"]),
+        "path_yf": np.array(plan0["y_final"]),
+        "o_n": np.zeros(m),
+        "o_e": np.zeros(m),
+        "o_x": np.zeros(m),
+        "turning": has_turn.copy(),
+        "course1": course1,
+        "path_start": path_start,
         "t_plan": t_plan,
         # The core's arrival test (replan only: it ends the re-anchoring).
-        "core_done": np.zeros(m, dtype=bool), "cand": np.full(m, np.nan),
-        "hold_start": np.full(m, -1, dtype=np.int64), "last_d": np.full(m, np.nan),
+        "core_done": np.zeros(m, dtype=bool),
+        "cand": np.full(m, np.nan),
+        "hold_start": np.full(m, -1, dtype=np.int64),
+        "last_d": np.full(m, np.nan),
         # eng.k_ratio: last re-anchoring's pursuit-corrected k' / k' (nan: None), a warm start.
         "k_ratio": np.full(m, np.nan),
     }
     cs = (c, sn)
     _use_plan(
-        state, slice(None), plan0["k"], plan0["y_final"], plan0["origin_n"], plan0["origin_e"],
-        path_start, cs,
+        state,
+        slice(None),
+        plan0["k"],
+        plan0["y_final"],
+        plan0["origin_n"],
+        plan0["origin_e"],
+        path_start,
+        cs,
     )
 
     # The follower's fixes for its line fit and the hold window (replan only): a ring of the
@@ -893,14 +964,13 @@ def fly(
                 x_slot_tf = x_d + v_l * (t_plan - t)
                 k_needed = reanchored_k(x_slot_tf, x, y, path_yf, eps)
                 # The fix's ground velocity (FixedWingState.ground_velocity): v tau of lag.
-                lag = np.hypot(
-                    airspeed * np.cos(heading) + wn, airspeed * np.sin(heading) + we
-                ) / b_psi
+                lag = (
+                    np.hypot(airspeed * np.cos(heading) + wn, airspeed * np.sin(heading) + we)
+                    / b_psi
+                )
                 k_re = pursuit_corrected_k(k_needed, lead, lag, k_needed * st["k_ratio"])
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    ratio = np.where(
-                        np.isfinite(k_re) & (k_needed > 0.0), k_re / k_needed, np.nan
-                    )
+                    ratio = np.where(np.isfinite(k_re) & (k_needed > 0.0), k_re / k_needed, np.nan)
                 st["k_ratio"] = np.where(redo, ratio, st["k_ratio"])
                 if obstacles:
                     # In the core's frame: the start's obstacles moved to its origin.
@@ -916,8 +986,19 @@ def fly(
         if path_x0 is None:
             path_x0 = path_y0 = np.zeros(x.shape)
         psi, vg_cmd = track_command(
-            path_yf, path_y0, path_k, path_x0, x, y, x_d, np.maximum(v_l, 0.1), r, kv, lead,
-            stall, vmax,
+            path_yf,
+            path_y0,
+            path_k,
+            path_x0,
+            x,
+            y,
+            x_d,
+            np.maximum(v_l, 0.1),
+            r,
+            kv,
+            lead,
+            stall,
+            vmax,
         )
         course = (psi + chi) - math.pi / 2.0
         if any_turning:
@@ -976,9 +1057,7 @@ def fly(
             h1, h2 = t_before - t_rows[-2], t_row - t_before
             a_ = -h2 / (h1 * (h1 + h2))
             c_ = h1 / (h2 * (h1 + h2))
-            kap = np.abs(-a_ * st["dcourse_prev"] + c_ * dcourse) / np.maximum(
-                st["vg_prev"], 1e-6
-            )
+            kap = np.abs(-a_ * st["dcourse_prev"] + c_ * dcourse) / np.maximum(st["vg_prev"], 1e-6)
             st["max_kappa"] = np.maximum(st["max_kappa"], kap)
         tf_in = np.isnan(st["term"]) & (t_before <= t_f) & (t_f < t_row)
         if tf_in.any():
@@ -989,8 +1068,15 @@ def fly(
         st["max_vg"] = np.maximum(st["max_vg"], vg)
         st["min_va"] = np.minimum(st["min_va"], airspeed)
         st.update(
-            heading=heading, airspeed=airspeed, north=north, east=east, arrival=arrival,
-            course_prev=course_row, vg_prev=vg, d_prev=d, dcourse_prev=dcourse,
+            heading=heading,
+            airspeed=airspeed,
+            north=north,
+            east=east,
+            arrival=arrival,
+            course_prev=course_row,
+            vg_prev=vg,
+            d_prev=d,
+            dcourse_prev=dcourse,
         )
         t_rows.append(t_row)
 

@@ -65,6 +65,8 @@ def run_one(cfg: Config, samples: dict[str, Any], i: int, model: str, rate_hz: f
         max_speed=res.max_speed,
         min_airspeed=float(np.min(airspeed)) if airspeed is not None else res.min_speed,
         max_curvature=res.max_curvature,
+        # The core's own report of a moved instant (a turning leader); the ideal model keeps it.
+        arrival_slip_s=float(res.core.get("arrival_slip_s", 0.0)) if res.core else 0.0,
     )
     return row
 

@@ -10,7 +10,8 @@ and hands everything else to `config.from_dict`, which validates it as for any o
 Determinism: one `numpy.random.default_rng(seed)` draws a (N x len(RANGE_KEYS)) block of
 uniforms in C order, one row per engagement, always for every range key (fixed ones too). Row i
 is therefore the same whatever N, the model or the number of workers, and workers receive the
-drawn values, never a generator.
+drawn values, never a generator. The leader-turn keys (TURN_KEYS) are drawn likewise from a
+second stream, `default_rng([seed, TURN_STREAM])`, so that adding them changed no earlier draw.
 """
 
 from __future__ import annotations
@@ -21,12 +22,15 @@ from pathlib import Path
 from typing import Any
 
 from ..config import Config, ConfigError, from_dict, read_toml
+from ..guidance.leader import LeaderTurn
 from .keys import (  # noqa: F401  (MODELS, OTHER_KEYS, scheduler_address: for callers)
     _OTHER,
     _RANGE,
+    ALL_RANGE_KEYS,
     MODELS,
     OTHER_KEYS,
     RANGE_KEYS,
+    TURN_KEYS,
     OtherKey,
     RangeKey,
     scheduler_address,
@@ -90,7 +94,7 @@ def parse_section(table: Any) -> Campaign:
     """Validate the `[montecarlo]` table (ConfigError on the first bad key)."""
     if not isinstance(table, dict):
         raise ConfigError("montecarlo", table, "a table")
-    ranges: dict[str, tuple[float, float] | None] = {k.name: None for k in RANGE_KEYS}
+    ranges: dict[str, tuple[float, float] | None] = {k.name: None for k in ALL_RANGE_KEYS}
     other: dict[str, Any] = {}
     et_min = False
     for key, value in table.items():
@@ -102,8 +106,17 @@ def parse_section(table: Any) -> Campaign:
         elif key in _OTHER:
             other[key] = _check_other(_OTHER[key], value)
         else:
-            known = ", ".join([k.name for k in RANGE_KEYS] + [k.name for k in OTHER_KEYS])
+            known = ", ".join([k.name for k in ALL_RANGE_KEYS] + [k.name for k in OTHER_KEYS])
             raise ConfigError(f"montecarlo.{key}", value, f"unknown key; montecarlo takes: {known}")
+    # A drawn turn is a time and an angle: one without the other is a mistake, not a default.
+    for have, need in (
+        ("leader_turn_deg", "leader_turn_time"),
+        ("leader_turn_time", "leader_turn_deg"),
+    ):
+        if ranges[have] is not None and ranges[need] is None:
+            raise ConfigError(
+                f"montecarlo.{need}", None, f"a number or [lo, hi] whenever {have} is given"
+            )
     return Campaign(ranges=ranges, engagement_time_min=et_min, **other)
 
 
@@ -120,6 +133,14 @@ def load_campaign(path: str | Path) -> tuple[Config, Campaign]:
             "montecarlo.initial_speed", list(speeds), f"<= follower.max_speed = {f.max_speed:g}"
         )
     return cfg, campaign
+
+
+TURN_STREAM = 1  # the leader-turn keys' stream: default_rng([seed, TURN_STREAM])
+
+
+def turns_drawn(campaign: Campaign) -> bool:
+    """Whether the campaign draws a leader turn (montecarlo.leader_turn_*)."""
+    return campaign.ranges.get("leader_turn_deg") is not None
 
 
 def base_values(cfg: Config) -> dict[str, float]:
@@ -139,6 +160,12 @@ def base_values(cfg: Config) -> dict[str, float]:
             math.nan if f.initial_heading_deg is None else float(f.initial_heading_deg)
         ),
         "initial_speed": math.nan if f.initial_speed is None else float(f.initial_speed),
+        # No drawn turn (the config's own [leader] turns are flown as they are).
+        "leader_turn_time": math.nan,
+        "leader_turn_deg": 0.0,
+        "leader_turn_rate_deg_s": (
+            math.nan if s.leader_turn_rate_deg_s is None else float(s.leader_turn_rate_deg_s)
+        ),
     }
 
 
@@ -151,7 +178,8 @@ def draw(cfg: Config, campaign: Campaign, n: int, seed: int) -> dict[str, Any]:
     import numpy as np
 
     u = np.random.default_rng(seed).random((n, len(RANGE_KEYS)))
-    return values_from_uniforms(cfg, campaign, u)
+    u_turn = np.random.default_rng([seed, TURN_STREAM]).random((n, len(TURN_KEYS)))
+    return values_from_uniforms(cfg, campaign, u, u_turn)
 
 
 def draw_chunks(cfg: Config, campaign: Campaign, n: int, seed: int, size: int):
@@ -161,19 +189,27 @@ def draw_chunks(cfg: Config, campaign: Campaign, n: int, seed: int, size: int):
     import numpy as np
 
     rng = np.random.default_rng(seed)
+    rng_turn = np.random.default_rng([seed, TURN_STREAM])
     for lo in range(0, n, size):
-        u = rng.random((min(size, n - lo), len(RANGE_KEYS)))
-        yield lo, values_from_uniforms(cfg, campaign, u)
+        m = min(size, n - lo)
+        u = rng.random((m, len(RANGE_KEYS)))
+        u_turn = rng_turn.random((m, len(TURN_KEYS)))
+        yield lo, values_from_uniforms(cfg, campaign, u, u_turn)
 
 
-def values_from_uniforms(cfg: Config, campaign: Campaign, u) -> dict[str, Any]:
-    """The drawn values of the engagements whose uniforms are the rows of u."""
+def values_from_uniforms(cfg: Config, campaign: Campaign, u, u_turn=None) -> dict[str, Any]:
+    """The drawn values of the engagements whose uniforms are the rows of u (RANGE_KEYS) and
+    of u_turn (TURN_KEYS; None: the turn keys' ranges are unused, their config values kept)."""
     import numpy as np
 
     n = u.shape[0]
     base = base_values(cfg)
     out: dict[str, Any] = {}
-    for j, key in enumerate(RANGE_KEYS):
+    if u_turn is None:
+        u_turn = np.full((n, len(TURN_KEYS)), np.nan)
+    uniforms = [(key, u[:, j]) for j, key in enumerate(RANGE_KEYS)]
+    uniforms += [(key, u_turn[:, j]) for j, key in enumerate(TURN_KEYS)]
+    for key, col in uniforms:
         span = campaign.ranges.get(key.name)
         if key.name == "engagement_time" and campaign.engagement_time_min:
             out[key.name] = np.full(n, np.nan)
@@ -181,7 +217,7 @@ def values_from_uniforms(cfg: Config, campaign: Campaign, u) -> dict[str, Any]:
             out[key.name] = np.full(n, base[key.name])
         else:
             lo, hi = span
-            out[key.name] = lo + (hi - lo) * u[:, j]
+            out[key.name] = lo + (hi - lo) * col
     s = cfg.scenario
     if campaign.ranges.get("wind_speed") is None and campaign.ranges.get("wind_toward_deg") is None:
         out["wind_north"] = np.full(n, s.wind_north)
@@ -205,6 +241,14 @@ def scenario_of(s, samples: dict[str, Any], i: int):
     def v(key: str) -> float:
         return float(samples[key][i])
 
+    turns, rate = s.leader_turns, s.leader_turn_rate_deg_s
+    if "leader_turn_time" in samples:
+        when, angle, r = v("leader_turn_time"), v("leader_turn_deg"), v("leader_turn_rate_deg_s")
+        if math.isfinite(when) and angle != 0.0:
+            turns = tuple(sorted(turns + (LeaderTurn(when, angle),), key=lambda tr: tr.time))
+        if math.isfinite(r):
+            rate = r
+
     t_f = v("engagement_time")
     heading, speed = v("initial_heading_deg"), v("initial_speed")
     follower = replace(
@@ -223,4 +267,6 @@ def scenario_of(s, samples: dict[str, Any], i: int):
         follower=follower,
         wind_north=v("wind_north"),
         wind_east=v("wind_east"),
+        leader_turns=turns,
+        leader_turn_rate_deg_s=rate,
     )
