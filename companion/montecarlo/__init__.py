@@ -155,6 +155,48 @@ def _write_out(out_dir: str, result, stats: dict, sink) -> list[str]:
     return files
 
 
+def _run_formation(args, cfg, campaign, n, seed, model, workers, scheduler) -> int:
+    """A config with [[followers]]: a formation campaign (formation.py)."""
+    import json
+
+    from tqdm import tqdm
+
+    from .formation import run_formation_campaign, statistics, text, write_out
+
+    quiet = args.json or not sys.stderr.isatty()
+    with tqdm(total=n, desc=f"montecarlo formation {model}", unit="run", file=sys.stderr,
+              disable=quiet) as bar:  # fmt: skip
+        try:
+            result = run_formation_campaign(
+                cfg, campaign, n, seed, model, workers, progress=bar.update, scheduler=scheduler
+            )
+        except OSError as exc:
+            if not scheduler:
+                raise
+            why = f"{type(exc).__name__}: {exc}".splitlines()[0]
+            print(f"companion montecarlo: dask scheduler {scheduler} unreachable: {why}",
+                  file=sys.stderr)  # fmt: skip
+            return EXIT_ERROR
+    stats = statistics(result, config_path=str(args.config))
+    if args.out:
+        stats["files"] = write_out(args.out, result, stats, cfg)
+    if args.json:
+        print(json.dumps(stats))
+    else:
+        print(text(stats))
+        if args.out:
+            print(f"wrote {len(stats['files'])} files to {args.out}", file=sys.stderr)
+    if stats["feasible"] == 0:
+        print(
+            "companion montecarlo: no drawn formation has a feasible plan "
+            f"({stats['refused_separation']} refused for separation, "
+            f"{stats['refused_follower']} by a follower's own limits)",
+            file=sys.stderr,
+        )
+        return EXIT_INFEASIBLE
+    return EXIT_OK
+
+
 def run(args) -> int:
     import json
 
@@ -167,6 +209,8 @@ def run(args) -> int:
     model = args.model or campaign.model
     workers = args.workers if args.workers is not None else campaign.workers
     scheduler = args.scheduler or campaign.scheduler
+    if cfg.followers:
+        return _run_formation(args, cfg, campaign, n, seed, model, workers, scheduler)
     sink = None
     if args.out:
         from .store import TableSink

@@ -185,6 +185,19 @@ OTHER_KEYS: tuple[OtherKey, ...] = (
         lo_open=True,
     ),
 )
+OTHER_KEYS += (
+    OtherKey(
+        "start_jitter",
+        "float",
+        0.0,
+        "m",
+        ">= 0 and <= 1000",
+        "formation campaigns ([[followers]]): each follower's start moved by a uniform offset "
+        "in [-j, j] m along X and along Y, drawn from a stream of its own",
+        0.0,
+        1000.0,
+    ),
+)
 _OTHER = {k.name: k for k in OTHER_KEYS}
 
 

@@ -51,6 +51,7 @@ class Campaign:
     scheduler: str | None = None
     min_stall_margin: float = 0.5
     max_turn_rate_deg_s: float | None = None
+    start_jitter: float = 0.0  # m, formation campaigns only
 
 
 def _number(v: Any) -> bool:
