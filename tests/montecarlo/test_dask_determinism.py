@@ -104,6 +104,42 @@ def test_ideal_identical_on_a_local_cluster_for_any_chunk_size(cluster):
     _same(here.arrays, odd.arrays)
 
 
+def test_leader_turn_and_formation_draws_identical_on_a_local_cluster(cluster, case2_raw):
+    # The new draws (a leader turn from its own stream; a formation's start offsets from
+    # theirs) give the same per-sample results on the cluster as in this process.
+    from companion.config import from_dict
+    from companion.montecarlo.formation import run_formation_campaign
+    from companion.montecarlo.settings import parse_section
+
+    from .conftest import ROOT
+
+    raw = {k: dict(v) for k, v in case2_raw.items() if k != "montecarlo"}
+    turn = parse_section(
+        dict(
+            case2_raw["montecarlo"],
+            engagement_time=[45.0, 55.0],
+            leader_x0=[25.0, 40.0],
+            leader_turn_time=[8.0, 25.0],
+            leader_turn_deg=[-90.0, 90.0],
+        )
+    )
+    cfg = from_dict(raw)
+    here = run_campaign(cfg, turn, 2, 4, "kinematic", workers=1)
+    there = run_campaign(
+        cfg, turn, 2, 4, "kinematic", scheduler=cluster.scheduler_address, chunk_size=1
+    )
+    assert here.scalar_samples == there.scalar_samples == 2
+    _same(here.arrays, there.arrays)
+    fcfg, fcampaign = load_campaign(ROOT / "configs" / "montecarlo" / "formation-v4.toml")
+    a = run_formation_campaign(fcfg, fcampaign, 4, 1, "ideal", workers=1)
+    b = run_formation_campaign(
+        fcfg, fcampaign, 4, 1, "ideal", scheduler=cluster.scheduler_address, chunk_size=1
+    )
+    assert b.executor == "dask"
+    _same(a.samples, b.samples)
+    _same(a.arrays, b.arrays)
+
+
 def test_cli_scheduler_option_and_config_key(cluster, short_kinematic, tmp_path):
     args = ("montecarlo", short_kinematic, "--n", "6", "--seed", "3", "--model", "kinematic")
     local = companion(*args, "--json")
