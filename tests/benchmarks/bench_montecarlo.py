@@ -9,7 +9,11 @@
   Target <= 3 s;
 - kinematic: N runs on 1 worker and on every core (runs/s, speed-up), and that the two give
   identical per-sample arrays (the vectorised loop since issue 14: at these tiny N it measures
-  numpy's per-operation overhead; bench_montecarlo_scale.py measures it at scale).
+  numpy's per-operation overhead; bench_montecarlo_scale.py measures it at scale);
+- manoeuvring leader (configs/montecarlo/leader-turn.toml): runs/s of the scalar path through
+  the engagement core (every sample turns), 1 worker;
+- formation (configs/montecarlo/formation-v4.toml, four followers): runs/s with the ideal
+  model and with the kinematic one (a formation plan and four flights per run), 1 worker.
 Prints a table (name, figure, target, PASS/FAIL) and the machine. --quick: tiny sizes (CI).
 """
 
@@ -32,6 +36,8 @@ from companion.montecarlo.campaign import run_campaign  # noqa: E402
 from companion.montecarlo.settings import load_campaign  # noqa: E402
 
 CONFIG = ROOT / "configs/montecarlo/case2.toml"
+TURN_CONFIG = ROOT / "configs/montecarlo/leader-turn.toml"
+FORMATION_CONFIG = ROOT / "configs/montecarlo/formation-v4.toml"
 
 
 def machine() -> str:
@@ -97,12 +103,33 @@ def kinematic(n: int, workers: int) -> tuple[float, dict]:
     return time.perf_counter() - t0, res.arrays
 
 
+def leader_turn(n: int) -> tuple[float, int, int]:
+    cfg, campaign = load_campaign(TURN_CONFIG)
+    t0 = time.perf_counter()
+    res = run_campaign(cfg, campaign, n, 0, "kinematic", workers=1)
+    slipped = int(np.count_nonzero(res.arrays["feasible"] & (res.arrays["arrival_slip_s"] > 0)))
+    return time.perf_counter() - t0, res.scalar_samples, slipped
+
+
+def formation(n: int, model: str) -> tuple[float, int]:
+    from companion.montecarlo.formation import SEPARATION, run_formation_campaign
+
+    cfg, campaign = load_campaign(FORMATION_CONFIG)
+    t0 = time.perf_counter()
+    res = run_formation_campaign(cfg, campaign, n, 0, model, workers=1)
+    return time.perf_counter() - t0, int(np.count_nonzero(res.arrays["refused"] == SEPARATION))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=10_000)
     p.add_argument("--kinematic-n", type=int, default=8)
+    p.add_argument("--turn-n", type=int, default=8, help="leader-turn campaign size")
+    p.add_argument("--formation-n", type=int, default=20, help="formation campaign (ideal)")
+    p.add_argument("--formation-kinematic-n", type=int, default=2)
     p.add_argument("--quick", action="store_true", help="tiny sizes (CI smoke run)")
     a = p.parse_args(argv)
+    tn, fn, fkn = (1, 2, 0) if a.quick else (a.turn_n, a.formation_n, a.formation_kinematic_n)
     n, kn, rk = (300, 2, (1000, 100)) if a.quick else (a.n, a.kinematic_n, (10_000, 1_000))
     cores = os.cpu_count() or 1
     t_rk4 = rk4_reference(*rk)
@@ -116,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
         else list(arr1[key]) == list(arrc[key])
         for key in arr1
     )
+    t_turn, turn_scalar, turn_slipped = leader_turn(tn)
+    t_form, form_sep = formation(fn, "ideal")
+    t_formk = formation(fkn, "kinematic")[0] if fkn else None
     rows = [
         (
             f"numpy RK4 reference, {rk[0]} x {rk[1]} steps, 3 states",
@@ -141,7 +171,25 @@ def main(argv: list[str] | None = None) -> int:
         (f"montecarlo kinematic N={kn}, {cores} workers", f"{t_kc:.2f} s", "", None),
         ("  speed-up", f"{t_k1 / t_kc:.2f}x", f"<= {cores}x", None),
         ("  identical per-sample arrays, 1 vs all workers", str(same), "True", same),
+        (
+            f"leader-turn campaign N={tn}, scalar path, 1 worker",
+            f"{tn / t_turn:.2f} runs/s",
+            "",
+            None,
+        ),
+        ("  samples on the scalar path / slipped", f"{turn_scalar} / {turn_slipped}", "", None),
+        (f"formation v4 campaign N={fn}, ideal, 1 worker", f"{fn / t_form:.2f} runs/s", "", None),
+        ("  refused for separation", f"{form_sep}", "", None),
     ]
+    if t_formk is not None:
+        rows.append(
+            (
+                f"formation v4 campaign N={fkn}, kinematic, 1 worker",
+                f"{t_formk / fkn:.2f} s/run",
+                "",
+                None,
+            )
+        )
     print(f"# bench_montecarlo on {machine()}")
     if a.quick:
         print("# --quick: tiny sizes, figures not meaningful")
