@@ -371,6 +371,7 @@ def write_out(out_dir: str, result: FormationResult, stats: dict, cfg: Config) -
             "Formation: closest approach per run",
             "mc_formation_min_separation",
             ctx,
+            limit=(result.min_separation, f"min_separation {result.min_separation:g} m"),
         ),
         _hist(
             out,

@@ -22,10 +22,19 @@ def _context(result: Result) -> str:
 
 
 def _hist(
-    out: Path, values: np.ndarray, label: str, what: str, name: str, ctx: str, log: bool = False
+    out: Path,
+    values: np.ndarray,
+    label: str,
+    what: str,
+    name: str,
+    ctx: str,
+    log: bool = False,
+    limit: tuple[float, str] | None = None,
 ) -> Path:
     fig, ax = figure()
     v = values[np.isfinite(values)]
+    if limit is not None:  # (value, label): a limit the runs are judged against
+        ax.axvline(limit[0], color=LIMIT, lw=1.2, label=limit[1])
     if v.size:
         if log:
             v = v[v > 0]
