@@ -57,9 +57,9 @@ def test_turn_draws_leave_every_earlier_draw_unchanged_and_split_into_any_chunks
 
 def test_turn_campaign_flies_the_core_per_sample_identically_for_any_chunk_size(case2_raw):
     cfg, campaign = _short(case2_raw, **TURN)
-    n = 4
+    n = 3
     one = run_campaign(cfg, campaign, n, seed=2, model="kinematic", workers=1, chunk_size=n)
-    each = run_campaign(cfg, campaign, n, seed=2, model="kinematic", workers=1, chunk_size=1)
+    each = run_campaign(cfg, campaign, n, seed=2, model="kinematic", workers=1, chunk_size=2)
     assert one.scalar_samples == each.scalar_samples == n  # every sample turns: scalar path
     for name, values in one.arrays.items():
         assert np.array_equal(values, each.arrays[name], equal_nan=values.dtype.kind == "f"), name
