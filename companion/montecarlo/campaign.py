@@ -8,7 +8,7 @@ random generator): the vectorised ideal model (ideal.py) or the vectorised kinem
 (scalar.py) inside the same task. The tasks run in this process, on a pool of local processes
 (`workers`), or on a dask.distributed cluster (`scheduler`); their results are put back in
 index order, so the per-sample results are bit for bit the same whatever runs them and
-whatever the chunk size. A `sink` (outputs.ParquetSink) receives each chunk in index order as
+whatever the chunk size. A `sink` (store.TableSink) receives each chunk in index order as
 it completes: a campaign of any size then holds only a few chunks in memory, and the
 statistics are computed afterwards from the stored columns, one at a time.
 """

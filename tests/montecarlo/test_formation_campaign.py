@@ -111,3 +111,15 @@ def test_ready_config_through_the_cli(tmp_path):
     assert table.num_rows == 6 and "sep_follower2_follower3" in table.column_names
     for name in ("mc_formation_min_separation.png", "summary.json", "samples.csv"):
         assert (out / name).stat().st_size > 0
+
+
+def test_kinematic_formation_sample_is_flown_through_the_core(v4):
+    cfg, campaign = v4
+    res = run_formation_campaign(cfg, campaign, 1, seed=1, model="kinematic")
+    a = res.arrays
+    assert a["feasible"][0] and a["reached"][0]  # seed 1's first draw is a feasible formation
+    pair_min = min(a[pair_column(p, q)][0] for p, q in res.pairs)
+    assert a["min_separation"][0] == pair_min
+    # The kinematic airframe does not fly the planned ideal trajectories exactly.
+    assert a["min_separation"][0] != a["planned_min_separation"][0]
+    assert 0.0 <= a["arrival_spread_s"][0] < 1.0
