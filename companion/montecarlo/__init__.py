@@ -116,6 +116,15 @@ def _text(stats: dict) -> str:
                 "decelerating leader or exact obstacle test)"
             )
         )
+    turn = stats.get("leader_turn")
+    if turn is not None:
+        frac = "-" if turn["slip_fraction"] is None else f"{100.0 * turn['slip_fraction']:.1f} %"
+        rep = turn["arrival_error_reported_pct"]
+        lines.append(
+            f"leader turns: {turn['slipped']} arrivals slipped ({frac} of the feasible plans, "
+            f"by up to {f(turn['arrival_slip_s']['max'])} s); e_t against the reported instant: "
+            f"mean {f(rep['mean'])} %, max|.| {f(rep['max_abs'])} %"
+        )
     lines.append(f"wall {stats['timing']['total_s']:.3f} s ({_ran_on(stats)})")
     return "\n".join(lines)
 
@@ -123,7 +132,8 @@ def _text(stats: dict) -> str:
 def _ran_on(stats: dict) -> str:
     """Where the samples were flown, for the text summary."""
     t = stats["timing"]
-    how = "vectorised" if stats.get("vectorised", True) else "scalar path"
+    scalar_all = stats.get("scalar_samples", 0) == stats["n"]
+    how = "vectorised" if stats.get("vectorised", True) and not scalar_all else "scalar path"
     if t.get("executor") == "dask":
         return f"{how}, dask scheduler {t['scheduler']}, {t['workers']} workers"
     if t.get("executor") == "processes":
@@ -145,6 +155,48 @@ def _write_out(out_dir: str, result, stats: dict, sink) -> list[str]:
     return files
 
 
+def _run_formation(args, cfg, campaign, n, seed, model, workers, scheduler) -> int:
+    """A config with [[followers]]: a formation campaign (formation.py)."""
+    import json
+
+    from tqdm import tqdm
+
+    from .formation import run_formation_campaign, statistics, text, write_out
+
+    quiet = args.json or not sys.stderr.isatty()
+    with tqdm(total=n, desc=f"montecarlo formation {model}", unit="run", file=sys.stderr,
+              disable=quiet) as bar:  # fmt: skip
+        try:
+            result = run_formation_campaign(
+                cfg, campaign, n, seed, model, workers, progress=bar.update, scheduler=scheduler
+            )
+        except OSError as exc:
+            if not scheduler:
+                raise
+            why = f"{type(exc).__name__}: {exc}".splitlines()[0]
+            print(f"companion montecarlo: dask scheduler {scheduler} unreachable: {why}",
+                  file=sys.stderr)  # fmt: skip
+            return EXIT_ERROR
+    stats = statistics(result, config_path=str(args.config))
+    if args.out:
+        stats["files"] = write_out(args.out, result, stats, cfg)
+    if args.json:
+        print(json.dumps(stats))
+    else:
+        print(text(stats))
+        if args.out:
+            print(f"wrote {len(stats['files'])} files to {args.out}", file=sys.stderr)
+    if stats["feasible"] == 0:
+        print(
+            "companion montecarlo: no drawn formation has a feasible plan "
+            f"({stats['refused_separation']} refused for separation, "
+            f"{stats['refused_follower']} by a follower's own limits)",
+            file=sys.stderr,
+        )
+        return EXIT_INFEASIBLE
+    return EXIT_OK
+
+
 def run(args) -> int:
     import json
 
@@ -157,6 +209,8 @@ def run(args) -> int:
     model = args.model or campaign.model
     workers = args.workers if args.workers is not None else campaign.workers
     scheduler = args.scheduler or campaign.scheduler
+    if cfg.followers:
+        return _run_formation(args, cfg, campaign, n, seed, model, workers, scheduler)
     sink = None
     if args.out:
         from .store import TableSink
@@ -199,6 +253,13 @@ def run(args) -> int:
         print(
             f"companion montecarlo: {result.note} is not vectorised: "
             "every sample flown by the scalar path",
+            file=sys.stderr,
+        )
+    elif result.sample_note and result.scalar_samples:
+        print(
+            f"companion montecarlo: {result.sample_note} is not vectorised: "
+            f"{result.scalar_samples} of {result.n} samples flown by the scalar path "
+            "(the engagement core, with its manoeuvre re-plan)",
             file=sys.stderr,
         )
     stats = statistics(result, config_path=str(args.config))

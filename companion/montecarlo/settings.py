@@ -10,7 +10,8 @@ and hands everything else to `config.from_dict`, which validates it as for any o
 Determinism: one `numpy.random.default_rng(seed)` draws a (N x len(RANGE_KEYS)) block of
 uniforms in C order, one row per engagement, always for every range key (fixed ones too). Row i
 is therefore the same whatever N, the model or the number of workers, and workers receive the
-drawn values, never a generator.
+drawn values, never a generator. The leader-turn keys (TURN_KEYS) are drawn likewise from a
+second stream, `default_rng([seed, TURN_STREAM])`, so that adding them changed no earlier draw.
 """
 
 from __future__ import annotations
@@ -21,157 +22,19 @@ from pathlib import Path
 from typing import Any
 
 from ..config import Config, ConfigError, from_dict, read_toml
-
-
-@dataclass(frozen=True)
-class RangeKey:
-    name: str
-    unit: str
-    lo: float
-    hi: float
-    lo_open: bool
-    meaning: str
-
-    @property
-    def allowed(self) -> str:
-        lo = f"> {self.lo:g}" if self.lo_open else f">= {self.lo:g}"
-        return f"a number or a pair [lo, hi] with lo <= hi, each {lo} and <= {self.hi:g}"
-
-    def ok(self, v: float) -> bool:
-        return (v > self.lo if self.lo_open else v >= self.lo) and v <= self.hi
-
-
-# The order is part of the seed's meaning: append new keys at the end.
-RANGE_KEYS: tuple[RangeKey, ...] = (
-    RangeKey("leader_x0", "m", -1e6, 1e6, False, "leader's initial along-track position x_l0"),
-    RangeKey("leader_y0", "m", -1e6, 1e6, False, "leader's lateral position y_l0"),
-    RangeKey("leader_speed", "m/s", 0.0, 200.0, True, "leader ground speed v_l"),
-    RangeKey("forward_clearance", "m", -1e4, 1e4, False, "f_c of the slot"),
-    RangeKey("lateral_clearance", "m", -1e4, 1e4, False, "l_c of the slot"),
-    RangeKey("engagement_time", "s", 0.0, 1e6, True, 'desired t_f (a fixed value may be "min")'),
-    RangeKey("wind_speed", "m/s", 0.0, 100.0, False, "wind speed (air-mass velocity magnitude)"),
-    RangeKey(
-        "wind_toward_deg",
-        "deg",
-        -360.0,
-        360.0,
-        False,
-        "direction the air mass moves toward, clockwise from North (as [wind] north/east)",
-    ),
-    RangeKey(
-        "initial_heading_deg",
-        "deg",
-        -360.0,
-        360.0,
-        False,
-        "follower's initial heading, clockwise from North (kinematic model)",
-    ),
-    RangeKey(
-        "initial_speed", "m/s", 0.0, 300.0, True, "follower's initial airspeed (kinematic model)"
-    ),
+from ..guidance.leader import LeaderTurn
+from .keys import (  # noqa: F401  (MODELS, OTHER_KEYS, scheduler_address: for callers)
+    _OTHER,
+    _RANGE,
+    ALL_RANGE_KEYS,
+    MODELS,
+    OTHER_KEYS,
+    RANGE_KEYS,
+    TURN_KEYS,
+    OtherKey,
+    RangeKey,
+    scheduler_address,
 )
-_RANGE = {k.name: k for k in RANGE_KEYS}
-
-MODELS = ("ideal", "kinematic")
-
-
-@dataclass(frozen=True)
-class OtherKey:
-    name: str
-    kind: str  # "int", "float", "float?", "str"
-    default: Any
-    unit: str
-    allowed: str
-    meaning: str
-    lo: float | None = None
-    hi: float | None = None
-    lo_open: bool = False
-    choices: tuple[str, ...] | None = None
-
-
-OTHER_KEYS: tuple[OtherKey, ...] = (
-    OtherKey(
-        "samples",
-        "int",
-        1000,
-        "-",
-        "an integer >= 1",
-        "engagements when --n is not given",
-        1,
-        10**8,
-    ),
-    OtherKey(
-        "seed",
-        "int",
-        0,
-        "-",
-        "an integer >= 0",
-        "random seed when --seed is not given",
-        0,
-        2**63 - 1,
-    ),
-    OtherKey(
-        "model",
-        "str",
-        "ideal",
-        "-",
-        'one of "ideal", "kinematic"',
-        "follower model when --model is not given",
-        choices=MODELS,
-    ),
-    OtherKey(
-        "workers",
-        "int",
-        0,
-        "-",
-        "an integer >= 0",
-        "local processes that fly the chunks (kinematic model, no scheduler); 0: one per core "
-        "(os.cpu_count()), and no more than have 1500 samples each when vectorised",
-        0,
-        1024,
-    ),
-    OtherKey(
-        "scheduler",
-        "address",
-        None,
-        "-",
-        '"tcp://HOST:PORT" or "tls://HOST:PORT" (port 1..65535)',
-        "dask.distributed scheduler the chunks are sent to when --scheduler is not given; "
-        "unset: in this machine's processes (workers)",
-    ),
-    OtherKey(
-        "rate_hz",
-        "float?",
-        None,
-        "Hz",
-        ">= 1 and <= 100",
-        "guidance rate of the kinematic model; default: mavlink.rate_hz",
-        1.0,
-        100.0,
-    ),
-    OtherKey(
-        "min_stall_margin",
-        "float",
-        0.5,
-        "m/s",
-        ">= 0 and <= 100",
-        "a run 'stalls' when min airspeed - stall_speed falls below this",
-        0.0,
-        100.0,
-    ),
-    OtherKey(
-        "max_turn_rate_deg_s",
-        "float?",
-        None,
-        "deg/s",
-        "> 0 and <= 3600",
-        "a run fails 'turn_rate' above this; default: max_speed / min_turn_radius",
-        0.0,
-        3600.0,
-        lo_open=True,
-    ),
-)
-_OTHER = {k.name: k for k in OTHER_KEYS}
 
 
 @dataclass(frozen=True)
@@ -188,22 +51,11 @@ class Campaign:
     scheduler: str | None = None
     min_stall_margin: float = 0.5
     max_turn_rate_deg_s: float | None = None
+    start_jitter: float = 0.0  # m, formation campaigns only
 
 
 def _number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(float(v))
-
-
-def scheduler_address(value: Any) -> str | None:
-    """The address if `value` is a dask scheduler address this command accepts, else None."""
-    import re
-
-    if not isinstance(value, str):
-        return None
-    m = re.fullmatch(r"(tcp|tls)://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):([0-9]{1,5})", value)
-    if m is None or not 1 <= int(m.group(3)) <= 65535:
-        return None
-    return value
 
 
 def _check_other(spec: OtherKey, value: Any) -> Any:
@@ -243,7 +95,7 @@ def parse_section(table: Any) -> Campaign:
     """Validate the `[montecarlo]` table (ConfigError on the first bad key)."""
     if not isinstance(table, dict):
         raise ConfigError("montecarlo", table, "a table")
-    ranges: dict[str, tuple[float, float] | None] = {k.name: None for k in RANGE_KEYS}
+    ranges: dict[str, tuple[float, float] | None] = {k.name: None for k in ALL_RANGE_KEYS}
     other: dict[str, Any] = {}
     et_min = False
     for key, value in table.items():
@@ -255,8 +107,17 @@ def parse_section(table: Any) -> Campaign:
         elif key in _OTHER:
             other[key] = _check_other(_OTHER[key], value)
         else:
-            known = ", ".join([k.name for k in RANGE_KEYS] + [k.name for k in OTHER_KEYS])
+            known = ", ".join([k.name for k in ALL_RANGE_KEYS] + [k.name for k in OTHER_KEYS])
             raise ConfigError(f"montecarlo.{key}", value, f"unknown key; montecarlo takes: {known}")
+    # A drawn turn is a time and an angle: one without the other is a mistake, not a default.
+    for have, need in (
+        ("leader_turn_deg", "leader_turn_time"),
+        ("leader_turn_time", "leader_turn_deg"),
+    ):
+        if ranges[have] is not None and ranges[need] is None:
+            raise ConfigError(
+                f"montecarlo.{need}", None, f"a number or [lo, hi] whenever {have} is given"
+            )
     return Campaign(ranges=ranges, engagement_time_min=et_min, **other)
 
 
@@ -273,6 +134,14 @@ def load_campaign(path: str | Path) -> tuple[Config, Campaign]:
             "montecarlo.initial_speed", list(speeds), f"<= follower.max_speed = {f.max_speed:g}"
         )
     return cfg, campaign
+
+
+TURN_STREAM = 1  # the leader-turn keys' stream: default_rng([seed, TURN_STREAM])
+
+
+def turns_drawn(campaign: Campaign) -> bool:
+    """Whether the campaign draws a leader turn (montecarlo.leader_turn_*)."""
+    return campaign.ranges.get("leader_turn_deg") is not None
 
 
 def base_values(cfg: Config) -> dict[str, float]:
@@ -292,6 +161,12 @@ def base_values(cfg: Config) -> dict[str, float]:
             math.nan if f.initial_heading_deg is None else float(f.initial_heading_deg)
         ),
         "initial_speed": math.nan if f.initial_speed is None else float(f.initial_speed),
+        # No drawn turn (the config's own [leader] turns are flown as they are).
+        "leader_turn_time": math.nan,
+        "leader_turn_deg": 0.0,
+        "leader_turn_rate_deg_s": (
+            math.nan if s.leader_turn_rate_deg_s is None else float(s.leader_turn_rate_deg_s)
+        ),
     }
 
 
@@ -304,7 +179,8 @@ def draw(cfg: Config, campaign: Campaign, n: int, seed: int) -> dict[str, Any]:
     import numpy as np
 
     u = np.random.default_rng(seed).random((n, len(RANGE_KEYS)))
-    return values_from_uniforms(cfg, campaign, u)
+    u_turn = np.random.default_rng([seed, TURN_STREAM]).random((n, len(TURN_KEYS)))
+    return values_from_uniforms(cfg, campaign, u, u_turn)
 
 
 def draw_chunks(cfg: Config, campaign: Campaign, n: int, seed: int, size: int):
@@ -314,19 +190,27 @@ def draw_chunks(cfg: Config, campaign: Campaign, n: int, seed: int, size: int):
     import numpy as np
 
     rng = np.random.default_rng(seed)
+    rng_turn = np.random.default_rng([seed, TURN_STREAM])
     for lo in range(0, n, size):
-        u = rng.random((min(size, n - lo), len(RANGE_KEYS)))
-        yield lo, values_from_uniforms(cfg, campaign, u)
+        m = min(size, n - lo)
+        u = rng.random((m, len(RANGE_KEYS)))
+        u_turn = rng_turn.random((m, len(TURN_KEYS)))
+        yield lo, values_from_uniforms(cfg, campaign, u, u_turn)
 
 
-def values_from_uniforms(cfg: Config, campaign: Campaign, u) -> dict[str, Any]:
-    """The drawn values of the engagements whose uniforms are the rows of u."""
+def values_from_uniforms(cfg: Config, campaign: Campaign, u, u_turn=None) -> dict[str, Any]:
+    """The drawn values of the engagements whose uniforms are the rows of u (RANGE_KEYS) and
+    of u_turn (TURN_KEYS; None: the turn keys' ranges are unused, their config values kept)."""
     import numpy as np
 
     n = u.shape[0]
     base = base_values(cfg)
     out: dict[str, Any] = {}
-    for j, key in enumerate(RANGE_KEYS):
+    if u_turn is None:
+        u_turn = np.full((n, len(TURN_KEYS)), np.nan)
+    uniforms = [(key, u[:, j]) for j, key in enumerate(RANGE_KEYS)]
+    uniforms += [(key, u_turn[:, j]) for j, key in enumerate(TURN_KEYS)]
+    for key, col in uniforms:
         span = campaign.ranges.get(key.name)
         if key.name == "engagement_time" and campaign.engagement_time_min:
             out[key.name] = np.full(n, np.nan)
@@ -334,7 +218,7 @@ def values_from_uniforms(cfg: Config, campaign: Campaign, u) -> dict[str, Any]:
             out[key.name] = np.full(n, base[key.name])
         else:
             lo, hi = span
-            out[key.name] = lo + (hi - lo) * u[:, j]
+            out[key.name] = lo + (hi - lo) * col
     s = cfg.scenario
     if campaign.ranges.get("wind_speed") is None and campaign.ranges.get("wind_toward_deg") is None:
         out["wind_north"] = np.full(n, s.wind_north)
@@ -358,6 +242,14 @@ def scenario_of(s, samples: dict[str, Any], i: int):
     def v(key: str) -> float:
         return float(samples[key][i])
 
+    turns, rate = s.leader_turns, s.leader_turn_rate_deg_s
+    if "leader_turn_time" in samples:
+        when, angle, r = v("leader_turn_time"), v("leader_turn_deg"), v("leader_turn_rate_deg_s")
+        if math.isfinite(when) and angle != 0.0:
+            turns = tuple(sorted(turns + (LeaderTurn(when, angle),), key=lambda tr: tr.time))
+        if math.isfinite(r):
+            rate = r
+
     t_f = v("engagement_time")
     heading, speed = v("initial_heading_deg"), v("initial_speed")
     follower = replace(
@@ -376,24 +268,6 @@ def scenario_of(s, samples: dict[str, Any], i: int):
         follower=follower,
         wind_north=v("wind_north"),
         wind_east=v("wind_east"),
+        leader_turns=turns,
+        leader_turn_rate_deg_s=rate,
     )
-
-
-def reference_markdown() -> str:
-    """README's `[montecarlo]` reference, from the same tables the validator reads."""
-    lines = [
-        "#### `[montecarlo]` (`companion montecarlo` only)",
-        "",
-        "Range keys take one number (held fixed) or `[lo, hi]` (uniform); left out, the value "
-        "of the rest of the config is used.",
-        "",
-        "| key | default | unit | allowed | meaning |",
-        "|---|---|---|---|---|",
-    ]
-    for k in RANGE_KEYS:
-        lines.append(f"| `{k.name}` | the config's | {k.unit} | {k.allowed} | {k.meaning} |")
-    for k in OTHER_KEYS:
-        default = "unset" if k.default is None else repr(k.default).replace("'", '"')
-        lines.append(f"| `{k.name}` | {default} | {k.unit} | {k.allowed} | {k.meaning} |")
-    lines.append("")
-    return "\n".join(lines)
