@@ -129,6 +129,7 @@ def plan_json(plan) -> dict[str, Any]:
         "warnings": list(plan.warnings),
         "feasible": plan.feasible,
         "refusal": plan.refusal,
+        "refusal_code": plan.refusal_code.value if plan.refusal_code is not None else None,
         "initial_heading_frame_deg": _num(plan.initial_heading_frame_deg),
         "x_star": _num(plan.x_star),
         "max_curvature_limit": 1.0 / plan.scenario.follower.min_turn_radius,

@@ -43,6 +43,16 @@ def test_plan_infeasible_time_exits_3_and_lists_the_set():
     assert "[42.186 s, 69.699 s] U [169.995 s, inf)" in p.stderr
 
 
+def test_plan_json_names_the_refusing_constraint_for_programs():
+    ok = json.loads(companion("plan", ROOT / "configs/paper/case1-60.toml", "--json").stdout)
+    assert ok["feasible"] and ok["refusal_code"] is None
+    p = companion("plan", ROOT / "configs/paper/case3-one-obstacle.toml", "--engagement-time", "100",
+                  "--json")
+    assert p.returncode == 3
+    out = json.loads(p.stdout)
+    assert not out["feasible"] and out["refusal_code"] == "obstacles", out["refusal"]
+
+
 def test_plan_bad_engagement_time_argument_exits_2():
     p = companion("plan", ROOT / "configs/paper/case1-60.toml", "--engagement-time", "soon")
     assert p.returncode == 2
