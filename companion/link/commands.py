@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import copy
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -188,7 +189,9 @@ def guided_change_heading(
     if not math.isfinite(max_lateral_accel_mps2) or max_lateral_accel_mps2 < 0.0:
         raise ValueError(f"max_lateral_accel_mps2 must be >= 0, got {max_lateral_accel_mps2}")
     hdg = float(heading_deg) % 360.0
-    if hdg >= 360.0:  # -1e-17 % 360 == 360.0 in floating point
+    # -1e-17 % 360 == 360.0 in floating point, and 360 - 1e-6 is 360.0 once param2 is packed
+    # as a float32: ArduPlane would deny either (param2 >= 360)
+    if struct.unpack("<f", struct.pack("<f", hdg))[0] >= 360.0:
         hdg = 0.0
     return _command_int(
         target_system, target_component, _M.MAV_CMD_GUIDED_CHANGE_HEADING,

@@ -1,0 +1,69 @@
+"""The arduplane output profile (companion/outputs.py PlaneCommands): heading and speed follow
+the law at every tick, as the velocity profile's stream does (issue 11: a held command put the
+ArduPlane faces of the formation demo millimetres off their path, +0.1 to +0.27 % late)."""
+
+import math
+
+from companion.engagement import Setpoint
+from companion.outputs import REFRESH_S, PlaneCommands, as_float32
+
+DT = 0.05  # s: 20 Hz
+
+
+def _sp(t: float, course: float, airspeed: float, altitude: float = 100.0) -> Setpoint:
+    return Setpoint(t, 0.0, 0.0, 0.0, course, airspeed, airspeed, altitude, 0.0, 0.0, 1.0)
+
+
+def _kinds(cmds):
+    return [c.kind for c in cmds]
+
+
+def test_small_corrections_are_sent_at_every_tick():
+    """The tail of the exponential: the course turns by a thousandth of a degree a tick and the
+    airspeed by a fraction of a mm/s. Each tick's command carries the tick's own value."""
+    pc = PlaneCommands()
+    pc.update(_sp(0.0, 95.0, 10.0))
+    for i in range(1, 15):  # within one refresh period
+        t = i * DT
+        course, airspeed = 95.0 - 0.001 * i, 10.0 + 0.0004 * i
+        cmds = pc.update(_sp(t, course, airspeed))
+        assert _kinds(cmds) == ["heading", "speed"], (i, cmds)
+        assert as_float32(cmds[0].value) == as_float32(course)
+        assert as_float32(cmds[1].value) == as_float32(airspeed)
+
+
+def test_an_unchanged_value_waits_for_the_refresh():
+    """ArduPlane drops a repeat of the value it flies (is_equal in
+    handle_command_int_guided_slew_commands): nothing is re-sent until the refresh."""
+    pc = PlaneCommands()
+    assert _kinds(pc.update(_sp(0.0, 90.0, 10.0))) == ["heading", "speed", "altitude"]
+    n = int(round(REFRESH_S / DT))
+    for i in range(1, n):
+        assert pc.update(_sp(i * DT, 90.0, 10.0)) == [], i
+    assert _kinds(pc.update(_sp(n * DT, 90.0, 10.0))) == ["heading", "speed", "altitude"]
+
+
+def test_a_difference_below_float32_is_not_a_command():
+    """What the vehicle cannot tell from the last value (same float32) is not sent again."""
+    pc = PlaneCommands()
+    pc.update(_sp(0.0, 90.0, 10.0))
+    tiny = math.ulp(90.0) * 4  # far below float32's resolution at 90 (7.6e-6 deg)
+    assert pc.update(_sp(DT, 90.0 + tiny, 10.0 + math.ulp(10.0) * 4)) == []
+    # A heading of 360 - tiny is 0 as sent: the same course as 0.
+    pc = PlaneCommands()
+    pc.update(_sp(0.0, 0.0, 10.0))
+    assert pc.update(_sp(DT, -1e-12, 10.0)) == []
+
+
+def test_a_course_just_below_north_is_sent_as_0_not_360():
+    """359.9999999 deg packs to 360.0 as a float32, which ArduPlane denies (param2 >= 360,
+    handle_command_int_guided_slew_commands): the command says 0."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from companion.link import commands as C
+
+    mav = mavlink.MAVLink(None, 1, 191)
+    for course in (360.0 - 1e-6, -1e-9, 360.0):
+        raw = C.guided_change_heading(2, 1, course).pack(mav)
+        m = mav.decode(bytearray(raw))
+        assert 0.0 <= m.param2 < 360.0, (course, m.param2)
