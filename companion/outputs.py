@@ -8,33 +8,31 @@ offboard after COM_OF_LOSS_T = 1 s, so it is streamed at rate_hz.
 `arduplane`: ArduPlane ignores velocity in SET_POSITION_TARGET_* in GUIDED; it takes
 COMMAND_INT MAV_CMD_GUIDED_CHANGE_HEADING / _SPEED / _ALTITUDE (GCS_MAVLink_Plane.cpp,
 handle_command_int_guided_slew_commands). Heading and speed are sent at every tick whose value
-differs from the last one sent as the float32 the field carries: like the velocity profile's
-stream, at the guidance rate. A deadband here is a held command: the re-anchored law's
-corrections on the exponential's tail are a few thousandths of a degree and mm/s per tick,
-and holding them back until they add up to a step (formerly 0.01 deg and 5 mm/s) left the
-ArduPlane faces of the formation demo millimetres off their path, which on that tail is
-+0.1 to +0.27 % of arrival time (issue 11). ArduPlane itself drops a repeat of the value it is
-already flying (`is_equal` against guided_state.target_heading / target_airspeed_cm), so an
-unchanged value is not re-sent, except by the refresh every second that repairs a lost
-datagram. The altitude keeps a 0.5 m step (it does not enter the arrival test).
+moved by COURSE_STEP_DEG / SPEED_STEP since the last one sent, steps far below what the law's
+corrections on the exponential's tail are. A coarser step is a held command: with 0.01 deg and
+5 mm/s (the former steps) the ArduPlane faces of the formation demo flew millimetres off
+their path, and on that tail a millimetre is a tenth of a second (+0.1 to +0.27 % late over
+MAVLink, issue 11; -0.07 % in the offline kinematic loop). Measured offline
+(`simulate --model kinematic` with this filter on configs/formation/v4.toml): 0.01 deg / 5 mm/s
+-0.066 %, 0.52 commands per tick; these steps -0.007 %, 1.30; every float32 change +0.0003 %,
+2.00. ArduPlane drops a repeat of the value it is already flying (`is_equal` against
+guided_state.target_heading / target_airspeed_cm), so the refresh every REFRESH_S, which
+repairs a lost datagram, costs it nothing. The altitude keeps a 0.5 m step (it is not part of
+the arrival test).
 """
 
 from __future__ import annotations
 
 import math
-import struct
 from dataclasses import dataclass
 from typing import Any
 
 from .engagement import Setpoint
 
 REFRESH_S = 1.0  # telemetry seconds
+COURSE_STEP_DEG = 1e-4  # 1e-4 deg at 12 m/s is 0.02 mm/s of cross-track drift
+SPEED_STEP = 5e-5  # m/s; [19] turns it into a few hundredths of a mm along the track
 ALTITUDE_STEP = 0.5  # m
-
-
-def as_float32(value: float) -> float:
-    """The value as a MAVLink float field carries it (COMMAND_INT param2 is a float32)."""
-    return struct.unpack("<f", struct.pack("<f", value))[0]
 
 
 @dataclass(frozen=True)
@@ -56,18 +54,13 @@ class PlaneCommands:
     def update(self, sp: Setpoint) -> list[PlaneCommand]:
         out: list[PlaneCommand] = []
         refresh = sp.time - self.sent_at >= REFRESH_S
-        # Compared as sent (float32, the heading in [0, 360) as commands.py wraps it): a value
-        # the vehicle could not tell from the last one is not a new command.
-        course = as_float32(sp.course_deg % 360.0)
-        if course >= 360.0:  # 360 - 1e-12 is 360.0 as a float32: north, sent as 0
-            course = 0.0
-        if refresh or course != self.course:
+        turn = abs((sp.course_deg - self.course + 180.0) % 360.0 - 180.0)
+        if refresh or not turn < COURSE_STEP_DEG:  # (NaN at first: sent)
             out.append(PlaneCommand("heading", sp.course_deg, sp.time))
-            self.course = course
-        airspeed = as_float32(sp.airspeed)
-        if refresh or airspeed != self.airspeed:
+            self.course = sp.course_deg
+        if refresh or not abs(sp.airspeed - self.airspeed) < SPEED_STEP:
             out.append(PlaneCommand("speed", sp.airspeed, sp.time))
-            self.airspeed = airspeed
+            self.airspeed = sp.airspeed
         if (
             refresh
             or math.isnan(self.altitude)

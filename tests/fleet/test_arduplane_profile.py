@@ -2,10 +2,9 @@
 the law at every tick, as the velocity profile's stream does (issue 11: a held command put the
 ArduPlane faces of the formation demo millimetres off their path, +0.1 to +0.27 % late)."""
 
-import math
 
 from companion.engagement import Setpoint
-from companion.outputs import REFRESH_S, PlaneCommands, as_float32
+from companion.outputs import COURSE_STEP_DEG, REFRESH_S, SPEED_STEP, PlaneCommands
 
 DT = 0.05  # s: 20 Hz
 
@@ -28,8 +27,7 @@ def test_small_corrections_are_sent_at_every_tick():
         course, airspeed = 95.0 - 0.001 * i, 10.0 + 0.0004 * i
         cmds = pc.update(_sp(t, course, airspeed))
         assert _kinds(cmds) == ["heading", "speed"], (i, cmds)
-        assert as_float32(cmds[0].value) == as_float32(course)
-        assert as_float32(cmds[1].value) == as_float32(airspeed)
+        assert cmds[0].value == course and cmds[1].value == airspeed
 
 
 def test_an_unchanged_value_waits_for_the_refresh():
@@ -43,16 +41,16 @@ def test_an_unchanged_value_waits_for_the_refresh():
     assert _kinds(pc.update(_sp(n * DT, 90.0, 10.0))) == ["heading", "speed", "altitude"]
 
 
-def test_a_difference_below_float32_is_not_a_command():
-    """What the vehicle cannot tell from the last value (same float32) is not sent again."""
+def test_a_change_below_the_step_is_not_a_command():
+    """Steps far below the tail's corrections (1e-4 deg, 5e-5 m/s): a smaller change is not
+    sent; crossing north counts the short way round."""
     pc = PlaneCommands()
     pc.update(_sp(0.0, 90.0, 10.0))
-    tiny = math.ulp(90.0) * 4  # far below float32's resolution at 90 (7.6e-6 deg)
-    assert pc.update(_sp(DT, 90.0 + tiny, 10.0 + math.ulp(10.0) * 4)) == []
-    # A heading of 360 - tiny is 0 as sent: the same course as 0.
+    assert pc.update(_sp(DT, 90.0 + 0.4 * COURSE_STEP_DEG, 10.0 + 0.4 * SPEED_STEP)) == []
+    assert _kinds(pc.update(_sp(2 * DT, 90.0 + 1.2 * COURSE_STEP_DEG, 10.0))) == ["heading"]
     pc = PlaneCommands()
     pc.update(_sp(0.0, 0.0, 10.0))
-    assert pc.update(_sp(DT, -1e-12, 10.0)) == []
+    assert pc.update(_sp(DT, 360.0 - 0.4 * COURSE_STEP_DEG, 10.0)) == []
 
 
 def test_a_course_just_below_north_is_sent_as_0_not_360():
