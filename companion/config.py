@@ -89,6 +89,7 @@ KEYS: tuple[Key, ...] = (
     _k("formation", "separation_abort", "float?", None, "m", "with [[followers]]: below this every follower gets failsafe_action; default: min_separation / 2", 0.0, 1e4, lo_open=True, allowed="a number > 0 and <= min_separation"),
     _k("formation", "assign", "str", "fixed", "-", "with [[followers]]: fixed: each follower takes its own slot; auto: followers matched to slots by linear assignment, then separation-checked", choices=("fixed", "auto")),
     _k("formation", "on_follower_loss", "str", "continue", "-", "with [[followers]]: a follower lost or leaving GUIDED stops alone (continue) or every follower gets failsafe_action (abort_all)", choices=("continue", "abort_all")),
+    _k("formation", "loiter_radius", "float", 60.0, "m", "with [[followers]]: the separated failsafe's loiter radius for a follower that does not report WP_LOITER_RAD when asked (PARAM_REQUEST_READ); ArduPlane's default", 0.0, 1e4, lo_open=True),
     # [follower]
     _k("follower", "min_turn_radius", "float", 25.0, "m", "R_min: C_UAV = 1/R_min bounds k [18]", 0.0, 1e5, lo_open=True),
     _k("follower", "stall_speed", "float", 8.0, "m/s", "v_stall: lower speed bound [35]-[38]", 0.0, 200.0),
@@ -167,7 +168,8 @@ SECTIONS = (
 )
 _BY_PATH = {k.path: k for k in KEYS}
 # Keys of the tables a formation adds; the [formation] table's own slot keys stay the Scenario's.
-_FORMATION_KEYS = ("min_separation", "separation_abort", "assign", "on_follower_loss")
+_FORMATION_KEYS = ("min_separation", "separation_abort", "assign", "on_follower_loss",
+                   "loiter_radius")
 _REQUIRED = {"obstacles.x", "obstacles.y", "obstacles.radius", "followers.sysid",
              "followers.forward_clearance", "followers.lateral_clearance"}
 _LIMIT_KEYS = ("min_turn_radius", "stall_speed", "max_speed", "initial_heading_deg", "initial_speed")
@@ -388,6 +390,7 @@ def _formation(
         separation_abort=abort,
         assign=fm_multi.get("assign", "fixed"),
         on_follower_loss=fm_multi.get("on_follower_loss", "continue"),
+        loiter_radius=fm_multi.get("loiter_radius", 60.0),
     )
     if "followers" not in raw:
         return (), settings

@@ -555,8 +555,10 @@ class Fleet:
         return Reposition(mc.time, f.loiter[0], f.loiter[1], f.loiter_radius, mc.reason)
 
     def set_loiter_radius(self, sysid: int, radius: float) -> None:
-        """WP_LOITER_RAD as the vehicle reports it (PARAM_VALUE)."""
-        if sysid in self.followers and math.isfinite(radius) and radius > 0.0:
+        """WP_LOITER_RAD as the vehicle reports it (PARAM_VALUE), or the configured fallback.
+        ArduPlane reads a negative WP_LOITER_RAD as counter-clockwise, of radius |value|
+        (ArduPlane/Parameters.cpp); 0 is no radius."""
+        if sysid in self.followers and math.isfinite(radius) and radius != 0.0:
             self.followers[sysid].loiter_radius = abs(radius)
 
     # ------------------------------------------------------------- the monitor
@@ -668,3 +670,69 @@ class Fleet:
             "end_reason": self.end_reason,
         }
         return {"followers": per, "formation": form}
+
+
+# ------------------------------------------------------------ WP_LOITER_RAD from the vehicles
+
+LOITER_RADIUS_PARAM = "WP_LOITER_RAD"
+PARAM_RETRY_S = 1.0  # telemetry seconds between two PARAM_REQUEST_READs of one follower
+PARAM_ATTEMPTS = 5  # requests before the configured radius is used (with a warning)
+
+
+@dataclass(frozen=True)
+class ParamRead:
+    """Ask follower `sysid` for WP_LOITER_RAD (PARAM_REQUEST_READ by name, index -1)."""
+
+    time: float
+    sysid: int
+    attempt: int
+
+
+@dataclass(frozen=True)
+class ParamFallback:
+    """No answer after PARAM_ATTEMPTS requests: the configured radius stands."""
+
+    time: float
+    sysid: int
+    radius: float
+
+
+class LoiterRadiusReads:
+    """Each follower's WP_LOITER_RAD, read as MAVProxy reads one parameter (`param fetch
+    NAME`: mavutil `param_fetch_one`, a PARAM_REQUEST_READ by name with param_index -1, the
+    vehicle answering with PARAM_VALUE; GCS_Param.cpp `handle_param_request_read`). A lost
+    request or answer is repaired by asking again every PARAM_RETRY_S; after PARAM_ATTEMPTS
+    unanswered requests the configured radius is used, and a late answer still replaces it.
+    Pure: telemetry time and the set of followers heard in, requests out."""
+
+    def __init__(self, sysids: Sequence[int], fallback: float) -> None:
+        self.fallback = fallback
+        self.radius: dict[int, float] = {}  # as reported (|WP_LOITER_RAD|)
+        self._asked: dict[int, tuple[int, float]] = {}  # attempts made, time of the last
+        self._pending = set(sysids)
+        self.fell_back: set[int] = set()
+
+    def due(self, now: float, heard: set[int] | frozenset[int]) -> list[ParamRead | ParamFallback]:
+        out: list[ParamRead | ParamFallback] = []
+        for sysid in sorted(self._pending & set(heard)):
+            attempts, last = self._asked.get(sysid, (0, -math.inf))
+            if now - last < PARAM_RETRY_S:
+                continue
+            if attempts >= PARAM_ATTEMPTS:
+                self._pending.discard(sysid)
+                self.fell_back.add(sysid)
+                out.append(ParamFallback(now, sysid, self.fallback))
+                continue
+            self._asked[sysid] = (attempts + 1, now)
+            out.append(ParamRead(now, sysid, attempts + 1))
+        return out
+
+    def answered(self, sysid: int, name: str, value: float) -> float | None:
+        """The radius from a PARAM_VALUE of `sysid`, or None if it is not WP_LOITER_RAD (or not
+        a usable radius: 0 or not finite)."""
+        if name != LOITER_RADIUS_PARAM or not math.isfinite(value) or value == 0.0:
+            return None
+        self._pending.discard(sysid)
+        self.fell_back.discard(sysid)
+        self.radius[sysid] = abs(value)
+        return abs(value)

@@ -821,6 +821,13 @@ class FleetService(Service):
         self._link_of: dict[int, _FleetLink] = {}
         self._planning = False
         self._last_fix_local: dict[int, float] = {}
+        # WP_LOITER_RAD, asked of every follower once it is heard (fleet.LoiterRadiusReads);
+        # until it answers, the separated loiter assumes formation.loiter_radius.
+        from .fleet import LoiterRadiusReads
+
+        self.loiter_reads = LoiterRadiusReads(sysids, cfg.formation.loiter_radius)
+        for s in sysids:
+            self.fleet.set_loiter_radius(s, cfg.formation.loiter_radius)
 
     # ---------------------------------------------------------------- links
 
@@ -894,6 +901,7 @@ class FleetService(Service):
             self._spawn(self._watchdog(), "watchdog")
             self._spawn(self._keep_streams(), "streams")
             self._spawn(self._measure_lag(), "timesync")
+            self._spawn(self._read_loiter_radii(), "WP_LOITER_RAD")
             if self.recorder is not None:
                 self._spawn(self.recorder.run_periodic_flush(), "tlog flush")
             if self.events is not None:
@@ -929,6 +937,50 @@ class FleetService(Service):
         return ServiceReport(code, summary, self.event_list)
 
     # ------------------------------------------------------------- receive
+
+    def _on_received(self, rx) -> None:
+        msg = rx.msg
+        if msg.get_type() == "PARAM_VALUE" and msg.get_srcSystem() in self.follower_cfg:
+            try:
+                self._on_param_value(msg)
+            except Exception as exc:  # a bug: stop loudly, as Service._on_received does
+                self._fail("receive", f"{type(exc).__name__}: {exc}")
+                return
+        super()._on_received(rx)
+
+    def _on_param_value(self, msg) -> None:
+        sysid = msg.get_srcSystem()
+        name = msg.param_id.decode() if isinstance(msg.param_id, bytes) else str(msg.param_id)
+        name = name.rstrip("\x00")
+        radius = self.loiter_reads.answered(sysid, name, float(msg.param_value))
+        if radius is not None:
+            self.fleet.set_loiter_radius(sysid, radius)
+            self._log("param", follower=sysid, name=name, value=float(msg.param_value),
+                      loiter_radius=radius)
+
+    async def _read_loiter_radii(self) -> None:
+        """Ask every follower for WP_LOITER_RAD once its link is up (PARAM_REQUEST_READ, as
+        MAVProxy's `param fetch` does); after fleet.PARAM_ATTEMPTS unanswered requests the
+        configured formation.loiter_radius stays, with a warning."""
+        from .fleet import LOITER_RADIUS_PARAM, ParamRead
+
+        while True:
+            await asyncio.sleep(0.05)
+            if not self.clock.started:
+                continue
+            now = self.clock.now(self._receive_clock())
+            for action in self.loiter_reads.due(now, frozenset(self._heard)):
+                if isinstance(action, ParamRead):
+                    self._log("param_request", follower=action.sysid, name=LOITER_RADIUS_PARAM,
+                              attempt=action.attempt, time=now)
+                    msg = mavlink2.MAVLink_param_request_read_message(
+                        action.sysid, 1, LOITER_RADIUS_PARAM.encode(), -1)
+                    with contextlib.suppress(LinkClosed):
+                        self._link_for(action.sysid).link.send(msg)
+                else:
+                    text = (f"{LOITER_RADIUS_PARAM} not reported: the separated loiter assumes "
+                            f"loiter_radius {action.radius:g} m (config)")
+                    self._dispatch([(action.sysid, Notice(now, "warning", text))])
 
     async def _watchdog(self) -> None:
         """As with one follower (Service._watchdog) for the master timeline; and a follower

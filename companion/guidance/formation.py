@@ -89,6 +89,9 @@ class FormationSettings:
     separation_abort: float | None = None  # m; None: min_separation / 2
     assign: str = "fixed"  # "fixed" or "auto"
     on_follower_loss: str = "continue"  # or "abort_all" (the service's business)
+    # m: the separated failsafe's loiter radius for a follower that does not report its
+    # WP_LOITER_RAD (the service asks each one); ArduPlane's default (ArduPlane/Parameters.cpp)
+    loiter_radius: float = 60.0
     hold: float = 10.0  # s after t_f over which separation is checked (station keeping)
     sample_dt: float = 0.05  # s between trajectory samples; minima refined in-step
     grid: int = 96  # candidate t_f per scan of S
