@@ -7,6 +7,8 @@ import sys
 
 import pytest
 
+from companion.config import load
+
 from .harness import (
     CROSSING,
     FORMATION,
@@ -37,13 +39,15 @@ def _arrivals(summary):
 
 def test_demo_formation_at_20x(tmp_path):
     """companion demo configs/demo/formation.toml: four followers (two ArduCopter faces, two
-    ArduPlane faces) each |e_t| <= 0.5 %, arrival spread <= 0.5 s, and the minimum separation
-    measured from the tlog (every pair and the leader, the whole recording) >= min_separation.
+    ArduPlane faces) each |e_t| <= 0.2 %, arrival spread <= 0.2 s (issue 11's targets), and
+    from the tlog: every follower within 2 eps_p of its slot at the common planned instant,
+    and the minimum separation (every pair and the leader, the whole recording) >=
+    min_separation.
 
-    Issue 11's target is 0.2 % and 0.2 s. It is not met reliably: the ArduPlane faces run
-    +0.15 to +0.27 % late (as the one-follower ArduPlane demo does, +0.1 to +0.17 %), which
-    alone uses the spread budget. Asserting 0.2 here would make CI fail at random; the
-    measured figures are in the README and the issue stays open until the bias is removed."""
+    The ArduPlane faces used to arrive +0.15 to +0.27 % late: the arduplane profile held its
+    heading and speed commands until they moved by 0.01 deg / 5 mm/s, and on the exponential's
+    tail a held command is millimetres off the path, a tenth of a second each
+    (companion/outputs.py; tests/fleet/test_arduplane_profile.py)."""
     p = subprocess.run(
         [sys.executable, "-m", "companion", "demo", str(FORMATION), "--json", "--out",
          str(tmp_path)],
@@ -54,8 +58,8 @@ def test_demo_formation_at_20x(tmp_path):
     form = out["formation"]
     assert form["reached"] == 4
     for f in out["followers"]:
-        assert abs(f["engagement_time_error_pct"]) <= 0.5, f
-    assert form["arrival_spread_s"] <= 0.5
+        assert abs(f["engagement_time_error_pct"]) <= 0.2, f
+    assert form["arrival_spread_s"] <= 0.2
     evs = events(tmp_path / "demo.events.jsonl")
     # One tlog for the whole formation; the events name the follower they concern.
     tracks = tracks_from(tmp_path / "demo.tlog", evs, master=2)
@@ -65,9 +69,11 @@ def test_demo_formation_at_20x(tmp_path):
     due = {e["arrival_due"] for e in engs.values()}
     assert max(due) - min(due) < 1e-6  # one arrival instant for all
     t_due = due.pop()
+    eps = load(FORMATION).guidance.position_tolerance
     for sysid, eng in engs.items():
-        # At the common planned arrival instant each follower is in its slot (from the tlog).
-        assert slot_distance(tracks, eng, sysid, LEADER, t_due) <= 1.0, sysid
+        # At the common planned arrival instant each follower is in its slot (from the tlog):
+        # within the arrival test's own hold bound, 2 eps_p (telemetry resolves about 1 cm).
+        assert slot_distance(tracks, eng, sysid, LEADER, t_due) <= 2.0 * eps, sysid
     t_start = min(e["t0"] for e in engs.values())
     d, pair, _ = tracks.closest_approach(t_start, float("inf"))
     assert d >= 15.0, (d, pair)
