@@ -19,6 +19,13 @@ MAVLink, issue 11; -0.07 % in the offline kinematic loop). Measured offline
 guided_state.target_heading / target_airspeed_cm), so the refresh every REFRESH_S, which
 repairs a lost datagram, costs it nothing. The altitude keeps a 0.5 m step (it is not part of
 the arrival test).
+
+A heading command carries its lateral acceleration limit (param3): ArduPlane banks at most
+atan(param3 / g) to reach it (ArduPlane/mode_guided.cpp ModeGuided::update: bank_limit from
+guided_state.target_heading_accel_limit, itself MAX(param3, 0.05) in GCS_MAVLink_Plane.cpp).
+A 0 there is not "no limit": it is 0.05 m/s^2, a bank of 0.3 deg, and the aircraft hardly
+turns. The limit sent is V_a^2 / R_min, the acceleration of a turn of the follower's own
+minimum radius at the commanded airspeed (the radius the plan respects, [18]).
 """
 
 from __future__ import annotations
@@ -40,12 +47,15 @@ class PlaneCommand:
     kind: str  # "heading" (course over ground, deg), "speed" (airspeed, m/s), "altitude" (m)
     value: float
     time: float
+    lateral_accel: float = 0.0  # heading only: param3, m/s^2 (0: ArduPlane's 0.05 floor)
 
 
 class PlaneCommands:
-    """Turns the per-tick Setpoints into ArduPlane GUIDED commands, on change and refreshed."""
+    """Turns the per-tick Setpoints into ArduPlane GUIDED commands, on change and refreshed.
+    `min_turn_radius` (m) sets the heading commands' lateral acceleration limit."""
 
-    def __init__(self) -> None:
+    def __init__(self, min_turn_radius: float | None = None) -> None:
+        self.min_turn_radius = min_turn_radius
         self.course = math.nan
         self.airspeed = math.nan
         self.altitude = math.nan
@@ -56,7 +66,8 @@ class PlaneCommands:
         refresh = sp.time - self.sent_at >= REFRESH_S
         turn = abs((sp.course_deg - self.course + 180.0) % 360.0 - 180.0)
         if refresh or not turn < COURSE_STEP_DEG:  # (NaN at first: sent)
-            out.append(PlaneCommand("heading", sp.course_deg, sp.time))
+            accel = (sp.airspeed**2 / self.min_turn_radius if self.min_turn_radius else 0.0)
+            out.append(PlaneCommand("heading", sp.course_deg, sp.time, accel))
             self.course = sp.course_deg
         if refresh or not abs(sp.airspeed - self.airspeed) < SPEED_STEP:
             out.append(PlaneCommand("speed", sp.airspeed, sp.time))

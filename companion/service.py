@@ -146,7 +146,7 @@ class Service:
         # hours and must not grow in memory.
         self.trace: list[TraceRow] = []
         self._tracing = trace
-        self._plane = PlaneCommands()
+        self._plane = PlaneCommands(cfg.scenario.follower.min_turn_radius)
         self._done = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
         self._stop_reason: str | None = None
@@ -614,7 +614,8 @@ class Service:
         for pc in self._plane.update(sp):
             self.counts["commands"] += 1
             if pc.kind == "heading":
-                self._send_follower(cmd.guided_change_heading(m.follower_sysid, 1, pc.value))
+                self._send_follower(cmd.guided_change_heading(
+                    m.follower_sysid, 1, pc.value, max_lateral_accel_mps2=pc.lateral_accel))
             elif pc.kind == "speed":
                 self._send_follower(cmd.guided_change_speed(m.follower_sysid, 1, pc.value))
             else:
@@ -796,7 +797,7 @@ class FleetService(Service):
         sysids = tuple(f.sysid for f in cfg.followers)
         self.pipeline = FleetPipeline(self.fleet, cfg.mavlink.leader_sysid, sysids)
         self.follower_cfg = {f.sysid: f for f in cfg.followers}
-        self._planes = {s: PlaneCommands() for s in sysids}
+        self._planes = {f.sysid: PlaneCommands(f.limits.min_turn_radius) for f in cfg.followers}
         self.traces: dict[int, list[TraceRow]] = {s: [] for s in sysids}
         self.counts_by: dict[int, dict[str, int]] = {s: {"setpoints": 0, "commands": 0}
                                                     for s in sysids}
@@ -1242,7 +1243,8 @@ class FleetService(Service):
             counts["commands"] += 1
             self.counts["commands"] += 1
             if pc.kind == "heading":
-                msg = cmd.guided_change_heading(sysid, 1, pc.value)
+                msg = cmd.guided_change_heading(sysid, 1, pc.value,
+                                                max_lateral_accel_mps2=pc.lateral_accel)
             elif pc.kind == "speed":
                 msg = cmd.guided_change_speed(sysid, 1, pc.value)
             else:

@@ -2,6 +2,7 @@
 the law at every tick, as the velocity profile's stream does (issue 11: a held command put the
 ArduPlane faces of the formation demo millimetres off their path, +0.1 to +0.27 % late)."""
 
+import math
 
 from companion.engagement import Setpoint
 from companion.outputs import COURSE_STEP_DEG, REFRESH_S, SPEED_STEP, PlaneCommands
@@ -65,3 +66,21 @@ def test_a_course_just_below_north_is_sent_as_0_not_360():
         raw = C.guided_change_heading(2, 1, course).pack(mav)
         m = mav.decode(bytearray(raw))
         assert 0.0 <= m.param2 < 360.0, (course, m.param2)
+
+
+def test_a_heading_command_allows_the_followers_own_turn():
+    """param3 is the lateral acceleration limit: ArduPlane banks at most atan(param3 / g)
+    (mode_guided.cpp), and 0 means its floor of 0.05 m/s^2, 0.3 deg of bank. The limit is
+    V_a^2 / R_min: a turn of the follower's minimum radius at the commanded airspeed."""
+    pc = PlaneCommands(min_turn_radius=25.0)
+    heading = next(c for c in pc.update(_sp(0.0, 90.0, 10.0)) if c.kind == "heading")
+    assert heading.lateral_accel == 10.0**2 / 25.0
+    bank = math.degrees(math.atan(heading.lateral_accel / 9.80665))
+    assert 20.0 < bank < 25.0  # a real turn, not ArduPlane's 0.3 deg floor
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from companion.link import commands as C
+
+    mav = mavlink.MAVLink(None, 1, 191)
+    msg = C.guided_change_heading(2, 1, heading.value, max_lateral_accel_mps2=heading.lateral_accel)
+    assert mav.decode(bytearray(msg.pack(mav))).param3 == 4.0
