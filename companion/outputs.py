@@ -7,18 +7,20 @@ offboard after COM_OF_LOSS_T = 1 s, so it is streamed at rate_hz.
 
 `arduplane`: ArduPlane ignores velocity in SET_POSITION_TARGET_* in GUIDED; it takes
 COMMAND_INT MAV_CMD_GUIDED_CHANGE_HEADING / _SPEED / _ALTITUDE (GCS_MAVLink_Plane.cpp,
-handle_command_int_guided_slew_commands). Heading and speed are sent at every tick whose value
-moved by COURSE_STEP_DEG / SPEED_STEP since the last one sent, steps far below what the law's
-corrections on the exponential's tail are. A coarser step is a held command: with 0.01 deg and
-5 mm/s (the former steps) the ArduPlane faces of the formation demo flew millimetres off
-their path, and on that tail a millimetre is a tenth of a second (+0.1 to +0.27 % late over
-MAVLink, issue 11; -0.07 % in the offline kinematic loop). Measured offline
-(`simulate --model kinematic` with this filter on configs/formation/v4.toml): 0.01 deg / 5 mm/s
--0.066 %, 0.52 commands per tick; these steps -0.007 %, 1.30; every float32 change +0.0003 %,
-2.00. ArduPlane drops a repeat of the value it is already flying (`is_equal` against
-guided_state.target_heading / target_airspeed_cm), so the refresh every REFRESH_S, which
-repairs a lost datagram, costs it nothing. The altitude keeps a 0.5 m step (it is not part of
-the arrival test).
+handle_command_int_guided_slew_commands). Heading and speed are sent when they move by a step
+(COURSE_STEP_DEG, SPEED_STEP), and a smaller change is held at most MAX_HOLD_S. Without that
+bound a change below the step was held until the 1 s refresh: on the exponential's tail the
+law's corrections are thousandths of a degree and mm/s a tick, so the aircraft flew a command
+that was always a little behind, millimetres off its path, and there a millimetre is a tenth
+of a second of arrival (the ArduPlane faces of the formation demo arrived +0.1 to +0.27 % late
+over MAVLink, issue 11). Measured offline (`simulate --model kinematic` on
+configs/formation/v4.toml with this filter between the core and the airframe): held until the
+refresh -0.066 % at 0.52 commands a tick; held at most 0.25 s -0.008 % at 0.71; sent at every
+float32 change +0.0003 % at 2.00 (as many messages again in ACKs, which on a loaded host made
+the 20x flights lose the leader's telemetry). ArduPlane drops a repeat of the value it is
+already flying (`is_equal` against guided_state.target_heading / target_airspeed_cm), so the
+refresh every REFRESH_S, which repairs a lost datagram, costs it nothing. The altitude keeps
+its 0.5 m step (it is not part of the arrival test).
 
 A heading command carries its lateral acceleration limit (param3): ArduPlane banks at most
 atan(param3 / g) to reach it (ArduPlane/mode_guided.cpp ModeGuided::update: bank_limit from
@@ -37,8 +39,9 @@ from typing import Any
 from .engagement import Setpoint
 
 REFRESH_S = 1.0  # telemetry seconds
-COURSE_STEP_DEG = 1e-4  # 1e-4 deg at 12 m/s is 0.02 mm/s of cross-track drift
-SPEED_STEP = 5e-5  # m/s; [19] turns it into a few hundredths of a mm along the track
+COURSE_STEP_DEG = 0.01  # 0.01 deg at 12 m/s is 2 mm/s of cross-track drift
+SPEED_STEP = 0.005  # m/s: [19] turns 0.01 m/s into ~1 cm of along-track error
+MAX_HOLD_S = 0.25  # telemetry seconds a change smaller than the step may wait
 ALTITUDE_STEP = 0.5  # m
 
 
@@ -60,18 +63,23 @@ class PlaneCommands:
         self.airspeed = math.nan
         self.altitude = math.nan
         self.sent_at = -math.inf
+        self.course_at = -math.inf  # when each was last sent
+        self.airspeed_at = -math.inf
 
     def update(self, sp: Setpoint) -> list[PlaneCommand]:
         out: list[PlaneCommand] = []
         refresh = sp.time - self.sent_at >= REFRESH_S
-        turn = abs((sp.course_deg - self.course + 180.0) % 360.0 - 180.0)
-        if refresh or not turn < COURSE_STEP_DEG:  # (NaN at first: sent)
+        turn = abs((sp.course_deg - self.course + 180.0) % 360.0 - 180.0)  # NaN at first
+        overdue = sp.time - self.course_at >= MAX_HOLD_S - 1e-6  # (ticks are floats)
+        if refresh or not turn < COURSE_STEP_DEG or (overdue and turn > 0.0):
             accel = (sp.airspeed**2 / self.min_turn_radius if self.min_turn_radius else 0.0)
             out.append(PlaneCommand("heading", sp.course_deg, sp.time, accel))
-            self.course = sp.course_deg
-        if refresh or not abs(sp.airspeed - self.airspeed) < SPEED_STEP:
+            self.course, self.course_at = sp.course_deg, sp.time
+        change = abs(sp.airspeed - self.airspeed)
+        overdue = sp.time - self.airspeed_at >= MAX_HOLD_S - 1e-6
+        if refresh or not change < SPEED_STEP or (overdue and change > 0.0):
             out.append(PlaneCommand("speed", sp.airspeed, sp.time))
-            self.airspeed = sp.airspeed
+            self.airspeed, self.airspeed_at = sp.airspeed, sp.time
         if (
             refresh
             or math.isnan(self.altitude)

@@ -1,11 +1,20 @@
-"""The arduplane output profile (companion/outputs.py PlaneCommands): heading and speed follow
-the law at every tick, as the velocity profile's stream does (issue 11: a held command put the
-ArduPlane faces of the formation demo millimetres off their path, +0.1 to +0.27 % late)."""
+"""The arduplane output profile (companion/outputs.py PlaneCommands): a change of heading or
+speed smaller than the step is held at most MAX_HOLD_S (issue 11: held until the 1 s refresh,
+it put the ArduPlane faces of the formation demo millimetres off their path, +0.1 to +0.27 %
+late), and a heading command allows the follower's own turn."""
 
 import math
 
+import pytest
+
 from companion.engagement import Setpoint
-from companion.outputs import COURSE_STEP_DEG, REFRESH_S, SPEED_STEP, PlaneCommands
+from companion.outputs import (
+    COURSE_STEP_DEG,
+    MAX_HOLD_S,
+    REFRESH_S,
+    SPEED_STEP,
+    PlaneCommands,
+)
 
 DT = 0.05  # s: 20 Hz
 
@@ -18,17 +27,24 @@ def _kinds(cmds):
     return [c.kind for c in cmds]
 
 
-def test_small_corrections_are_sent_at_every_tick():
+def test_small_corrections_wait_at_most_the_hold():
     """The tail of the exponential: the course turns by a thousandth of a degree a tick and the
-    airspeed by a fraction of a mm/s. Each tick's command carries the tick's own value."""
+    airspeed by a fraction of a mm/s, both far below the step. They are sent every MAX_HOLD_S
+    (not at the 1 s refresh), each with that tick's own value."""
     pc = PlaneCommands()
     pc.update(_sp(0.0, 95.0, 10.0))
+    sent = []
     for i in range(1, 15):  # within one refresh period
         t = i * DT
         course, airspeed = 95.0 - 0.001 * i, 10.0 + 0.0004 * i
         cmds = pc.update(_sp(t, course, airspeed))
-        assert _kinds(cmds) == ["heading", "speed"], (i, cmds)
-        assert cmds[0].value == course and cmds[1].value == airspeed
+        if cmds:
+            assert _kinds(cmds) == ["heading", "speed"], (i, cmds)
+            assert cmds[0].value == course and cmds[1].value == airspeed
+            sent.append(t)
+    hold = round(MAX_HOLD_S / DT)
+    assert sent == [pytest.approx(k * hold * DT) for k in range(1, len(sent) + 1)]
+    assert len(sent) == 14 // hold
 
 
 def test_an_unchanged_value_waits_for_the_refresh():
@@ -42,9 +58,8 @@ def test_an_unchanged_value_waits_for_the_refresh():
     assert _kinds(pc.update(_sp(n * DT, 90.0, 10.0))) == ["heading", "speed", "altitude"]
 
 
-def test_a_change_below_the_step_is_not_a_command():
-    """Steps far below the tail's corrections (1e-4 deg, 5e-5 m/s): a smaller change is not
-    sent; crossing north counts the short way round."""
+def test_a_change_below_the_step_waits_a_change_above_does_not():
+    """Crossing north counts the short way round."""
     pc = PlaneCommands()
     pc.update(_sp(0.0, 90.0, 10.0))
     assert pc.update(_sp(DT, 90.0 + 0.4 * COURSE_STEP_DEG, 10.0 + 0.4 * SPEED_STEP)) == []
@@ -52,6 +67,8 @@ def test_a_change_below_the_step_is_not_a_command():
     pc = PlaneCommands()
     pc.update(_sp(0.0, 0.0, 10.0))
     assert pc.update(_sp(DT, 360.0 - 0.4 * COURSE_STEP_DEG, 10.0)) == []
+    assert _kinds(pc.update(_sp(DT + MAX_HOLD_S, 360.0 - 0.4 * COURSE_STEP_DEG, 10.0))) == [
+        "heading"]
 
 
 def test_a_course_just_below_north_is_sent_as_0_not_360():
