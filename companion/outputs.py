@@ -14,10 +14,11 @@ law's corrections are thousandths of a degree and mm/s a tick, so the aircraft f
 that was always a little behind, millimetres off its path, and there a millimetre is a tenth
 of a second of arrival (the ArduPlane faces of the formation demo arrived +0.1 to +0.27 % late
 over MAVLink, issue 11). Measured offline (`simulate --model kinematic` on
-configs/formation/v4.toml with this filter between the core and the airframe): held until the
-refresh -0.066 % at 0.52 commands a tick; held at most 0.25 s -0.008 % at 0.71; sent at every
-float32 change +0.0003 % at 2.00 (as many messages again in ACKs, which on a loaded host made
-the 20x flights lose the leader's telemetry). ArduPlane drops a repeat of the value it is
+configs/formation/v4.toml with this filter between the core and the airframe): 0.01 deg /
+5 mm/s held until the refresh (the former profile) -0.066 % at 0.52 commands a tick; these
+steps, held at most 0.25 s, -0.008 % at 0.55 (0.01 deg / 5 mm/s held 0.25 s: -0.008 % at
+0.71; every float32 change: +0.0003 % at 2.00, and as many ACKs come back, which on a loaded
+host made the 20x flights lose the leader's telemetry). ArduPlane drops a repeat of the value it is
 already flying (`is_equal` against guided_state.target_heading / target_airspeed_cm), so the
 refresh every REFRESH_S, which repairs a lost datagram, costs it nothing. The altitude keeps
 its 0.5 m step (it is not part of the arrival test).
@@ -39,8 +40,8 @@ from typing import Any
 from .engagement import Setpoint
 
 REFRESH_S = 1.0  # telemetry seconds
-COURSE_STEP_DEG = 0.01  # 0.01 deg at 12 m/s is 2 mm/s of cross-track drift
-SPEED_STEP = 0.005  # m/s: [19] turns 0.01 m/s into ~1 cm of along-track error
+COURSE_STEP_DEG = 0.05  # sent at once: a turn's every tick
+SPEED_STEP = 0.02  # m/s, sent at once
 MAX_HOLD_S = 0.25  # telemetry seconds a change smaller than the step may wait
 ALTITUDE_STEP = 0.5  # m
 
