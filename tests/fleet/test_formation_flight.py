@@ -69,7 +69,7 @@ def test_demo_formation_at_20x(tmp_path):
     due = {e["arrival_due"] for e in engs.values()}
     assert max(due) - min(due) < 1e-6  # one arrival instant for all
     t_due = due.pop()
-    eps = load(FORMATION).guidance.position_tolerance
+    eps = load(FORMATION).scenario.guidance.position_tolerance
     for sysid, eng in engs.items():
         # At the common planned arrival instant each follower is in its slot (from the tlog):
         # within the arrival test's own hold bound, 2 eps_p (telemetry resolves about 1 cm).
