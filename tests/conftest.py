@@ -24,6 +24,8 @@ if os.environ.get("CI"):
 FLIGHT_MODULES = frozenset({
     "faults/test_faultproxy_stub.py",
     "fleet/test_formation_flight.py",
+    "fleet/test_loiter_radius.py",
+    "fleet/test_shared_link.py",
     "fleet/test_turning_formation_flight.py",
     "manoeuvre/test_mission_leader.py",
     "manoeuvre/test_replay_manoeuvre.py",
