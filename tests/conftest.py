@@ -61,10 +61,18 @@ def _is_flight(item) -> bool:
     return _module(item) in FLIGHT_MODULES or item.get_closest_marker("flight") is not None
 
 
+# CPU-bound tests that use both cores on their own (process pools, a dask LocalCluster, the
+# benchmarks' smoke runs): `.ci/run` runs them in a second, serial pass, with nothing beside
+# them, so that no flight ever shares the machine with one.
+EXCLUSIVE_DIRS = ("montecarlo/", "benchmarks/")
+
+
 def pytest_collection_modifyitems(config, items):
     # xdist schedules its largest unit first (loadscope reorder), so the CPU group starts at
     # once on one worker and the flights, one unit each, share the others.
     for item in items:
+        if _module(item).startswith(EXCLUSIVE_DIRS):
+            item.add_marker(pytest.mark.exclusive)
         if _module(item) in SHARED_FLIGHT_MODULES:
             item.add_marker(pytest.mark.xdist_group(_module(item)))
         elif not _is_flight(item):
