@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from itertools import repeat
 from typing import NamedTuple
 
 
@@ -57,19 +58,14 @@ class LineEstimate(NamedTuple):
         return math.atan2(self.v_east, self.v_north)
 
 
-def _from_fix(last: Fix, at: float) -> LineEstimate:
-    """Too few fixes for a line: extrapolate the newest with its own velocity."""
-    dt = at - last.time
-    return LineEstimate(at, last.north + last.v_north * dt, last.east + last.v_east * dt,
-                        last.down, last.v_north, last.v_east, last.time)
-
-
 class LineFit:
     """Fixes within `window` seconds of the newest; a line fitted on demand.
 
     The least-squares sums are kept running (about a reference time, rebuilt exactly every
     REBASE changes so rounding cannot accumulate), so adding an in-order fix and estimating
-    are O(1): this runs on every telemetry sample of the guidance tick.
+    are O(1): this runs on every telemetry sample of the guidance tick. The fitted line's
+    coefficients are kept until the next change (`_version`): an estimate asked for twice
+    between two fixes (the status line, a re-plan) is only the extrapolation.
     """
 
     REBASE = 256
@@ -79,26 +75,36 @@ class LineFit:
         self._fixes: deque[Fix] = deque(maxlen=max_fixes)
         self._ref = 0.0
         self._changes = 0
+        self._version = 0  # bumped by every change of the fixes
+        self._line: tuple[int, tuple | None] = (-1, None)  # (version, line coefficients)
         self._zero()
 
     def _zero(self) -> None:
         self._st = self._stt = self._sn = self._se = self._sd = self._stn = self._ste = 0.0
 
-    def _acc(self, f: Fix, sign: float) -> None:
-        t = f.time - self._ref
-        self._st += sign * t
-        self._stt += sign * t * t
-        self._sn += sign * f.north
-        self._se += sign * f.east
-        self._sd += sign * f.down
-        self._stn += sign * t * f.north
-        self._ste += sign * t * f.east
+    def _accumulate(self, changes) -> None:
+        """Add sign * (each sum's term) for every (fix, sign) in order. The sums live in
+        locals for the loop (attribute stores cost more than the arithmetic); each sum sees
+        its terms in the same order, so the result is the same to the bit."""
+        ref = self._ref
+        st, stt, sn, se = self._st, self._stt, self._sn, self._se
+        sd, stn, ste = self._sd, self._stn, self._ste
+        for f, sign in changes:
+            t = f.time - ref
+            st += sign * t
+            stt += sign * t * t
+            sn += sign * f.north
+            se += sign * f.east
+            sd += sign * f.down
+            stn += sign * t * f.north
+            ste += sign * t * f.east
+        self._st, self._stt, self._sn, self._se = st, stt, sn, se
+        self._sd, self._stn, self._ste = sd, stn, ste
 
     def _rebuild(self) -> None:
         self._ref = self._fixes[-1].time if self._fixes else 0.0
         self._zero()
-        for f in self._fixes:
-            self._acc(f, 1.0)
+        self._accumulate(zip(self._fixes, repeat(1.0)))
         self._changes = 0
 
     def __len__(self) -> int:
@@ -111,47 +117,64 @@ class LineFit:
     def add(self, fix: Fix) -> bool:
         """Insert in time order; a duplicate or a fix older than the window is dropped."""
         fixes = self._fixes
+        changes: list[tuple[Fix, float]] | None = None  # None: the sums are rebuilt
+        counted = 0  # changes towards REBASE (a fix pushed out by maxlen is not counted)
         if fixes:
             newest = fixes[-1].time
             if fix.time < newest - self.window:
                 return False
             if fix.time > newest + 1e-9:  # the usual case: in order
-                if len(fixes) == fixes.maxlen:
-                    self._acc(fixes[0], -1.0)
+                changes = [(fixes[0], -1.0)] if len(fixes) == fixes.maxlen else []
                 fixes.append(fix)
-                self._acc(fix, 1.0)
-                self._changes += 1
+                changes.append((fix, 1.0))
+                counted = 1
             else:  # late, reordered or duplicated: rare, so the slow path is fine
                 if any(abs(f.time - fix.time) < 1e-9 for f in fixes):
                     return False
                 items = sorted([*fixes, fix], key=lambda f: f.time)
                 fixes.clear()
                 fixes.extend(items)
-                self._changes = self.REBASE
         else:
             fixes.append(fix)
-            self._rebuild()
         cut = fixes[-1].time - self.window
         while fixes and fixes[0].time < cut:
-            self._acc(fixes.popleft(), -1.0)
-            self._changes += 1
-        if self._changes >= self.REBASE:
+            old = fixes.popleft()
+            if changes is not None:
+                changes.append((old, -1.0))
+                counted += 1
+        # A rebuild starts the sums from zero: the running updates it would discard are skipped.
+        if changes is None or self._changes + counted >= self.REBASE:
             self._rebuild()
+        else:
+            self._accumulate(changes)
+            self._changes += counted
+        self._version += 1
         return True
 
     def clear(self) -> None:
         self._fixes.clear()
         self._rebuild()
+        self._version += 1
 
-    def estimate(self, at: float) -> LineEstimate | None:
-        """Position and velocity at `at` from the fitted line (extrapolated past the newest fix:
-        dead reckoning at the last course and speed)."""
+    def _coefficients(self) -> tuple | None:
+        """(t_newest, north, east, down, v_north, v_east) of the line at the newest fix (the
+        newest fix itself with too few fixes for a line), None without fixes; per version."""
+        version, line = self._line
+        if version == self._version:
+            return line
+        line = self._fit_line()
+        self._line = (self._version, line)
+        return line
+
+    def _fit_line(self) -> tuple | None:
         n = len(self._fixes)
         if n == 0:
             return None
         last = self._fixes[-1]
+        # Too few fixes for a line: extrapolate the newest with its own velocity.
+        newest = (last.time, last.north, last.east, last.down, last.v_north, last.v_east)
         if n < 3 or last.time - self._fixes[0].time < 0.2:
-            return _from_fix(last, at)
+            return newest
         # The sums are about self._ref; shift them to t0 = newest fix: t' = t - d.
         d = last.time - self._ref
         st = self._st - n * d
@@ -161,13 +184,22 @@ class LineFit:
         sn, se = self._sn, self._se
         det = n * stt - st * st
         if det <= 0.0:
-            return _from_fix(last, at)
+            return newest
         vn = (n * stn - st * sn) / det
         ve = (n * ste - st * se) / det
         n0 = (sn - vn * st) / n
         e0 = (se - ve * st) / n
-        dt = at - last.time
-        return LineEstimate(at, n0 + vn * dt, e0 + ve * dt, self._sd / n, vn, ve, last.time)
+        return last.time, n0, e0, self._sd / n, vn, ve
+
+    def estimate(self, at: float) -> LineEstimate | None:
+        """Position and velocity at `at` from the fitted line (extrapolated past the newest fix:
+        dead reckoning at the last course and speed)."""
+        line = self._coefficients()
+        if line is None:
+            return None
+        t_last, n0, e0, down, vn, ve = line
+        dt = at - t_last
+        return LineEstimate(at, n0 + vn * dt, e0 + ve * dt, down, vn, ve, t_last)
 
 
 # The least rate called a turn: 0.1 deg/s is 0.2 deg over the 2 s window, a tenth of the
@@ -200,6 +232,8 @@ class TurnFit(LineFit):
     running sums.
     """
 
+    _turn: tuple[int, tuple | None] = (-1, None)  # (version, turn(full=False))
+
     def _zero(self) -> None:
         super()._zero()
         self._sttt = self._stttt = self._sttn = self._stte = 0.0
@@ -210,31 +244,43 @@ class TurnFit(LineFit):
         self._pref = (last.north, last.east) if last is not None else (0.0, 0.0)
         super()._rebuild()
 
-    def _acc(self, f: Fix, sign: float) -> None:
-        # The line's sums and the quadratic's in one pass (this runs on every leader fix).
-        t = f.time - self._ref
-        fn, fe = f.north, f.east
-        st, t2 = sign * t, t * t
-        st2 = sign * t2
-        self._st += st
-        self._stt += st2
-        self._sn += sign * fn
-        self._se += sign * fe
-        self._sd += sign * f.down
-        self._stn += st * fn
-        self._ste += st * fe
-        n = fn - self._pref[0]
-        e = fe - self._pref[1]
-        self._sttt += st2 * t
-        self._stttt += st2 * t2
-        self._qn += sign * n
-        self._qe += sign * e
-        self._qtn += st * n
-        self._qte += st * e
-        self._sttn += st2 * n
-        self._stte += st2 * e
-        self._qnn += sign * n * n
-        self._qee += sign * e * e
+    def _accumulate(self, changes) -> None:
+        # The line's sums and the quadratic's in one pass (this runs on every leader fix), in
+        # locals as LineFit's, each sum's terms in the same order.
+        ref = self._ref
+        pn, pe = self._pref
+        st_, stt, sn, se = self._st, self._stt, self._sn, self._se
+        sd, stn, ste = self._sd, self._stn, self._ste
+        sttt, stttt, sttn, stte = self._sttt, self._stttt, self._sttn, self._stte
+        qn, qe, qtn, qte, qnn, qee = self._qn, self._qe, self._qtn, self._qte, self._qnn, self._qee
+        for f, sign in changes:
+            t = f.time - ref
+            fn, fe = f.north, f.east
+            st, t2 = sign * t, t * t
+            st2 = sign * t2
+            st_ += st
+            stt += st2
+            sn += sign * fn
+            se += sign * fe
+            sd += sign * f.down
+            stn += st * fn
+            ste += st * fe
+            n = fn - pn
+            e = fe - pe
+            sttt += st2 * t
+            stttt += st2 * t2
+            qn += sign * n
+            qe += sign * e
+            qtn += st * n
+            qte += st * e
+            sttn += st2 * n
+            stte += st2 * e
+            qnn += sign * n * n
+            qee += sign * e * e
+        self._st, self._stt, self._sn, self._se = st_, stt, sn, se
+        self._sd, self._stn, self._ste = sd, stn, ste
+        self._sttt, self._stttt, self._sttn, self._stte = sttt, stttt, sttn, stte
+        self._qn, self._qe, self._qtn, self._qte, self._qnn, self._qee = qn, qe, qtn, qte, qnn, qee
 
     def turn(self, full: bool = True):
         """(t_c, north, east, v_north, v_east, omega, sigma_omega) of the quadratic fit at the
@@ -292,7 +338,10 @@ class TurnFit(LineFit):
     def estimate(self, at: float) -> LineEstimate | None:
         """The line's estimate while straight; on a turn, the arc through the quadratic fit's
         state at the window's centre, flown on to `at` at constant speed and course rate."""
-        fit = self.turn(full=False)
+        version, fit = self._turn
+        if version != self._version:
+            fit = self.turn(full=False)
+            self._turn = (self._version, fit)  # until the next fix changes the window
         if fit is None or abs(fit[5]) < max(MIN_TURN_RATE, TURN_SIGMAS * fit[6]):
             return super().estimate(at)
         line = super().estimate(at)
