@@ -18,7 +18,6 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from itertools import repeat
 from typing import NamedTuple
 
 
@@ -58,14 +57,20 @@ class LineEstimate(NamedTuple):
         return math.atan2(self.v_east, self.v_north)
 
 
+def _from_fix(last: Fix, at: float) -> LineEstimate:
+    """Too few fixes for a line: extrapolate the newest with its own velocity."""
+    dt = at - last.time
+    return LineEstimate(at, last.north + last.v_north * dt, last.east + last.v_east * dt,
+                        last.down, last.v_north, last.v_east, last.time)
+
+
 class LineFit:
     """Fixes within `window` seconds of the newest; a line fitted on demand.
 
     The least-squares sums are kept running (about a reference time, rebuilt exactly every
     REBASE changes so rounding cannot accumulate), so adding an in-order fix and estimating
-    are O(1): this runs on every telemetry sample of the guidance tick. The fitted line's
-    coefficients are kept until the next change (`_version`): an estimate asked for twice
-    between two fixes (the status line, a re-plan) is only the extrapolation.
+    are O(1): this runs on every telemetry sample of the guidance tick. `_version` counts the
+    changes, so what is derived from the sums can be kept until the next one.
     """
 
     REBASE = 256
@@ -75,36 +80,57 @@ class LineFit:
         self._fixes: deque[Fix] = deque(maxlen=max_fixes)
         self._ref = 0.0
         self._changes = 0
-        self._version = 0  # bumped by every change of the fixes
-        self._line: tuple[int, tuple | None] = (-1, None)  # (version, line coefficients)
+        self._version = 0
         self._zero()
 
     def _zero(self) -> None:
         self._st = self._stt = self._sn = self._se = self._sd = self._stn = self._ste = 0.0
 
-    def _accumulate(self, changes) -> None:
-        """Add sign * (each sum's term) for every (fix, sign) in order. The sums live in
-        locals for the loop (attribute stores cost more than the arithmetic); each sum sees
-        its terms in the same order, so the result is the same to the bit."""
+    def _acc(self, f: Fix, sign: float) -> None:
+        t = f.time - self._ref
+        self._st += sign * t
+        self._stt += sign * t * t
+        self._sn += sign * f.north
+        self._se += sign * f.east
+        self._sd += sign * f.down
+        self._stn += sign * t * f.north
+        self._ste += sign * t * f.east
+
+    def _acc_swap(self, new: Fix, old: Fix) -> None:
+        """_acc(new, +1) then _acc(old, -1) in one pass, the steady state of a stream (one fix
+        in, one out of the window): each sum becomes (sum + new term) - old term, the same two
+        roundings in the same order (sign * x is exact for sign = +-1), with one attribute
+        load and store per sum instead of two."""
         ref = self._ref
-        st, stt, sn, se = self._st, self._stt, self._sn, self._se
-        sd, stn, ste = self._sd, self._stn, self._ste
-        for f, sign in changes:
+        t, u = new.time - ref, old.time - ref
+        self._st = self._st + t - u
+        self._stt = self._stt + t * t - u * u
+        self._sn = self._sn + new.north - old.north
+        self._se = self._se + new.east - old.east
+        self._sd = self._sd + new.down - old.down
+        self._stn = self._stn + t * new.north - u * old.north
+        self._ste = self._ste + t * new.east - u * old.east
+
+    def _acc_all(self) -> None:
+        """_acc(f, +1) for every fix, in order, the sums kept in locals (a rebuild)."""
+        ref = self._ref
+        st = stt = sn = se = sd = stn = ste = 0.0
+        for f in self._fixes:
             t = f.time - ref
-            st += sign * t
-            stt += sign * t * t
-            sn += sign * f.north
-            se += sign * f.east
-            sd += sign * f.down
-            stn += sign * t * f.north
-            ste += sign * t * f.east
+            st += t
+            stt += t * t
+            sn += f.north
+            se += f.east
+            sd += f.down
+            stn += t * f.north
+            ste += t * f.east
         self._st, self._stt, self._sn, self._se = st, stt, sn, se
         self._sd, self._stn, self._ste = sd, stn, ste
 
     def _rebuild(self) -> None:
         self._ref = self._fixes[-1].time if self._fixes else 0.0
         self._zero()
-        self._accumulate(zip(self._fixes, repeat(1.0)))
+        self._acc_all()
         self._changes = 0
 
     def __len__(self) -> int:
@@ -117,37 +143,38 @@ class LineFit:
     def add(self, fix: Fix) -> bool:
         """Insert in time order; a duplicate or a fix older than the window is dropped."""
         fixes = self._fixes
-        changes: list[tuple[Fix, float]] | None = None  # None: the sums are rebuilt
-        counted = 0  # changes towards REBASE (a fix pushed out by maxlen is not counted)
         if fixes:
             newest = fixes[-1].time
             if fix.time < newest - self.window:
                 return False
             if fix.time > newest + 1e-9:  # the usual case: in order
-                changes = [(fixes[0], -1.0)] if len(fixes) == fixes.maxlen else []
+                if len(fixes) == fixes.maxlen:
+                    self._acc(fixes[0], -1.0)
                 fixes.append(fix)
-                changes.append((fix, 1.0))
-                counted = 1
+                cut = fix.time - self.window
+                if len(fixes) > 1 and fixes[0].time < cut <= fixes[1].time:
+                    # exactly one fix leaves the window: both updates in one pass
+                    self._acc_swap(fix, fixes.popleft())
+                    self._changes += 2
+                else:
+                    self._acc(fix, 1.0)
+                    self._changes += 1
             else:  # late, reordered or duplicated: rare, so the slow path is fine
                 if any(abs(f.time - fix.time) < 1e-9 for f in fixes):
                     return False
                 items = sorted([*fixes, fix], key=lambda f: f.time)
                 fixes.clear()
                 fixes.extend(items)
+                self._changes = self.REBASE
         else:
             fixes.append(fix)
+            self._rebuild()
         cut = fixes[-1].time - self.window
         while fixes and fixes[0].time < cut:
-            old = fixes.popleft()
-            if changes is not None:
-                changes.append((old, -1.0))
-                counted += 1
-        # A rebuild starts the sums from zero: the running updates it would discard are skipped.
-        if changes is None or self._changes + counted >= self.REBASE:
+            self._acc(fixes.popleft(), -1.0)
+            self._changes += 1
+        if self._changes >= self.REBASE:
             self._rebuild()
-        else:
-            self._accumulate(changes)
-            self._changes += counted
         self._version += 1
         return True
 
@@ -156,25 +183,15 @@ class LineFit:
         self._rebuild()
         self._version += 1
 
-    def _coefficients(self) -> tuple | None:
-        """(t_newest, north, east, down, v_north, v_east) of the line at the newest fix (the
-        newest fix itself with too few fixes for a line), None without fixes; per version."""
-        version, line = self._line
-        if version == self._version:
-            return line
-        line = self._fit_line()
-        self._line = (self._version, line)
-        return line
-
-    def _fit_line(self) -> tuple | None:
+    def estimate(self, at: float) -> LineEstimate | None:
+        """Position and velocity at `at` from the fitted line (extrapolated past the newest fix:
+        dead reckoning at the last course and speed)."""
         n = len(self._fixes)
         if n == 0:
             return None
         last = self._fixes[-1]
-        # Too few fixes for a line: extrapolate the newest with its own velocity.
-        newest = (last.time, last.north, last.east, last.down, last.v_north, last.v_east)
         if n < 3 or last.time - self._fixes[0].time < 0.2:
-            return newest
+            return _from_fix(last, at)
         # The sums are about self._ref; shift them to t0 = newest fix: t' = t - d.
         d = last.time - self._ref
         st = self._st - n * d
@@ -184,22 +201,13 @@ class LineFit:
         sn, se = self._sn, self._se
         det = n * stt - st * st
         if det <= 0.0:
-            return newest
+            return _from_fix(last, at)
         vn = (n * stn - st * sn) / det
         ve = (n * ste - st * se) / det
         n0 = (sn - vn * st) / n
         e0 = (se - ve * st) / n
-        return last.time, n0, e0, self._sd / n, vn, ve
-
-    def estimate(self, at: float) -> LineEstimate | None:
-        """Position and velocity at `at` from the fitted line (extrapolated past the newest fix:
-        dead reckoning at the last course and speed)."""
-        line = self._coefficients()
-        if line is None:
-            return None
-        t_last, n0, e0, down, vn, ve = line
-        dt = at - t_last
-        return LineEstimate(at, n0 + vn * dt, e0 + ve * dt, down, vn, ve, t_last)
+        dt = at - last.time
+        return LineEstimate(at, n0 + vn * dt, e0 + ve * dt, self._sd / n, vn, ve, last.time)
 
 
 # The least rate called a turn: 0.1 deg/s is 0.2 deg over the 2 s window, a tenth of the
@@ -232,7 +240,7 @@ class TurnFit(LineFit):
     running sums.
     """
 
-    _turn: tuple[int, tuple | None] = (-1, None)  # (version, turn(full=False))
+    _turn: tuple[int, tuple | None] = (-1, None)  # (_version, turn(full=False)) last computed
 
     def _zero(self) -> None:
         super()._zero()
@@ -244,40 +252,89 @@ class TurnFit(LineFit):
         self._pref = (last.north, last.east) if last is not None else (0.0, 0.0)
         super()._rebuild()
 
-    def _accumulate(self, changes) -> None:
-        # The line's sums and the quadratic's in one pass (this runs on every leader fix), in
-        # locals as LineFit's, each sum's terms in the same order.
+    def _acc(self, f: Fix, sign: float) -> None:
+        # The line's sums and the quadratic's in one pass (this runs on every leader fix).
+        t = f.time - self._ref
+        fn, fe = f.north, f.east
+        st, t2 = sign * t, t * t
+        st2 = sign * t2
+        self._st += st
+        self._stt += st2
+        self._sn += sign * fn
+        self._se += sign * fe
+        self._sd += sign * f.down
+        self._stn += st * fn
+        self._ste += st * fe
+        n = fn - self._pref[0]
+        e = fe - self._pref[1]
+        self._sttt += st2 * t
+        self._stttt += st2 * t2
+        self._qn += sign * n
+        self._qe += sign * e
+        self._qtn += st * n
+        self._qte += st * e
+        self._sttn += st2 * n
+        self._stte += st2 * e
+        self._qnn += sign * n * n
+        self._qee += sign * e * e
+
+    def _acc_swap(self, new: Fix, old: Fix) -> None:
+        # LineFit._acc_swap for all of _acc's sums: (sum + new term) - old term, as _acc(new, +1)
+        # then _acc(old, -1) round them.
         ref = self._ref
         pn, pe = self._pref
-        st_, stt, sn, se = self._st, self._stt, self._sn, self._se
-        sd, stn, ste = self._sd, self._stn, self._ste
-        sttt, stttt, sttn, stte = self._sttt, self._stttt, self._sttn, self._stte
-        qn, qe, qtn, qte, qnn, qee = self._qn, self._qe, self._qtn, self._qte, self._qnn, self._qee
-        for f, sign in changes:
+        t, u = new.time - ref, old.time - ref
+        t2, u2 = t * t, u * u
+        fn, fe, gn, ge = new.north, new.east, old.north, old.east
+        n, e, m, w = fn - pn, fe - pe, gn - pn, ge - pe
+        self._st = self._st + t - u
+        self._stt = self._stt + t2 - u2
+        self._sn = self._sn + fn - gn
+        self._se = self._se + fe - ge
+        self._sd = self._sd + new.down - old.down
+        self._stn = self._stn + t * fn - u * gn
+        self._ste = self._ste + t * fe - u * ge
+        self._sttt = self._sttt + t2 * t - u2 * u
+        self._stttt = self._stttt + t2 * t2 - u2 * u2
+        self._qn = self._qn + n - m
+        self._qe = self._qe + e - w
+        self._qtn = self._qtn + t * n - u * m
+        self._qte = self._qte + t * e - u * w
+        self._sttn = self._sttn + t2 * n - u2 * m
+        self._stte = self._stte + t2 * e - u2 * w
+        self._qnn = self._qnn + n * n - m * m
+        self._qee = self._qee + e * e - w * w
+
+    def _acc_all(self) -> None:
+        # _acc(f, +1) for every fix in order (sign * x is x), the sums in locals.
+        ref = self._ref
+        pn, pe = self._pref
+        st = stt = sn = se = sd = stn = ste = 0.0
+        sttt = stttt = sttn = stte = qn = qe = qtn = qte = qnn = qee = 0.0
+        for f in self._fixes:
             t = f.time - ref
             fn, fe = f.north, f.east
-            st, t2 = sign * t, t * t
-            st2 = sign * t2
-            st_ += st
-            stt += st2
-            sn += sign * fn
-            se += sign * fe
-            sd += sign * f.down
-            stn += st * fn
-            ste += st * fe
+            t2 = t * t
+            st += t
+            stt += t2
+            sn += fn
+            se += fe
+            sd += f.down
+            stn += t * fn
+            ste += t * fe
             n = fn - pn
             e = fe - pe
-            sttt += st2 * t
-            stttt += st2 * t2
-            qn += sign * n
-            qe += sign * e
-            qtn += st * n
-            qte += st * e
-            sttn += st2 * n
-            stte += st2 * e
-            qnn += sign * n * n
-            qee += sign * e * e
-        self._st, self._stt, self._sn, self._se = st_, stt, sn, se
+            sttt += t2 * t
+            stttt += t2 * t2
+            qn += n
+            qe += e
+            qtn += t * n
+            qte += t * e
+            sttn += t2 * n
+            stte += t2 * e
+            qnn += n * n
+            qee += e * e
+        self._st, self._stt, self._sn, self._se = st, stt, sn, se
         self._sd, self._stn, self._ste = sd, stn, ste
         self._sttt, self._stttt, self._sttn, self._stte = sttt, stttt, sttn, stte
         self._qn, self._qe, self._qtn, self._qte, self._qnn, self._qee = qn, qe, qtn, qte, qnn, qee
@@ -339,9 +396,9 @@ class TurnFit(LineFit):
         """The line's estimate while straight; on a turn, the arc through the quadratic fit's
         state at the window's centre, flown on to `at` at constant speed and course rate."""
         version, fit = self._turn
-        if version != self._version:
+        if version != self._version:  # else no fix came since: the same fit
             fit = self.turn(full=False)
-            self._turn = (self._version, fit)  # until the next fix changes the window
+            self._turn = (self._version, fit)
         if fit is None or abs(fit[5]) < max(MIN_TURN_RATE, TURN_SIGMAS * fit[6]):
             return super().estimate(at)
         line = super().estimate(at)
