@@ -36,8 +36,7 @@ from .guidance.law import (
     TrackPath,
     airspeed_for_ground_velocity,
     pursuit_corrected_k,
-    reanchored_k,
-    track_command,
+    track_command_on,
 )
 from .guidance.obstacles import Obstacle, reanchored_allowed
 from .guidance.plan import Plan, make_plan
@@ -116,6 +115,8 @@ SLIP_MARGIN = 0.01  # of the time left
 # every 0.67 s, and a noisy or hostile leader stream must not make every tick a re-plan.
 MIN_REPLAN_INTERVAL_S = 0.5
 SETTLING_REPLANS = 3  # re-plans, one fit window apart, once a leader manoeuvre has ended
+HALF_PI = math.pi / 2.0
+TWO_PI = 2.0 * math.pi
 
 
 @dataclass(frozen=True)
@@ -248,6 +249,9 @@ class Transition:
 
 Output = Setpoint | ModeCommand | Notice | Transition
 
+# Setpoint(*fields) without the generated __new__'s Python frame (one per tick)
+_new_setpoint = tuple.__new__
+
 
 @dataclass(frozen=True)
 class Status:
@@ -261,6 +265,23 @@ class Status:
     follower_speed: float | None
     leader_speed: float | None
     leader_dead_reckoning: bool
+
+
+class _TickConstants(NamedTuple):
+    """What the guidance tick needs of one plan and its frame, computed once per re-plan."""
+
+    plan: Plan
+    frame: EngagementFrame
+    origin_north: float
+    origin_east: float
+    cos: float  # of the frame's leader course (frame.to_frame's rotation)
+    sin: float
+    leader_course: float  # rad, the frame's
+    plan_course: float  # rad, the plan's leader course (the manoeuvre test's reference)
+    forward_clearance: float
+    reanchor: bool  # guidance.replan with k not fixed by the operator
+    obstacles: tuple[Obstacle, ...]
+    exact: bool  # obstacle_test == "exact"
 
 
 @dataclass
@@ -302,6 +323,7 @@ class _Engaged:
     slot_limit: str | None = None  # the first limit the slot's own motion broke
     slot_limited_max: float = 0.0  # the largest slot error while a limit was broken
     notices: list = field(default_factory=list)  # to emit with the next setpoint
+    constants: _TickConstants | None = None  # the tick's per-plan numbers (Engagement._constants)
 
 
 @dataclass
@@ -358,7 +380,8 @@ class Engagement:
                 return out
             self.follower = event.fix
             self.follower_fit.add(event.fix)
-            self._now = max(self._now, event.fix.time)
+            if event.fix.time > self._now:  # max(self._now, time)
+                self._now = event.fix.time
             out += self._step(event.fix.time)
         elif isinstance(event, FollowerMode):
             out += self._on_mode(event)
@@ -388,7 +411,10 @@ class Engagement:
         whichever way the time difference points: a late, duplicated or back-dated datagram is
         checked like any other, so no arbitrary position reaches the leader's line fit."""
         isfinite = math.isfinite
-        if not (
+        t, north, east, down = fix.time, fix.north, fix.east, fix.down
+        # One test for the usual case: a sum of finite numbers that is finite. A NaN or inf
+        # makes the sum non-finite; so can an overflow, so then each field is tested.
+        if not isfinite(t + north + east + down + fix.v_north + fix.v_east + fix.v_down) and not (
             isfinite(fix.time)
             and isfinite(fix.north)
             and isfinite(fix.east)
@@ -399,9 +425,11 @@ class Engagement:
         ):
             self._reject(f"{who}_not_finite")
             return False
-        if (
-            abs(fix.time) > MAX_TELEMETRY_TIME
-            or max(abs(fix.north), abs(fix.east), abs(fix.down)) > MAX_RANGE
+        if not (  # |t| <= MAX_TELEMETRY_TIME and max(|n|, |e|, |d|) <= MAX_RANGE, all finite
+            -MAX_TELEMETRY_TIME <= t <= MAX_TELEMETRY_TIME
+            and -MAX_RANGE <= north <= MAX_RANGE
+            and -MAX_RANGE <= east <= MAX_RANGE
+            and -MAX_RANGE <= down <= MAX_RANGE
         ):
             self._reject(f"{who}_out_of_range")
             return False
@@ -409,8 +437,8 @@ class Engagement:
             self._reject(f"{who}_speed")
             return False
         if previous is not None:
-            dt = abs(fix.time - previous.time)
-            jump = math.hypot(fix.north - previous.north, fix.east - previous.east)
+            dt = abs(t - previous.time)
+            jump = math.hypot(north - previous.north, east - previous.east)
             if jump > MAX_SPEED * dt + JUMP_SLACK:
                 self._reject(f"{who}_jump")
                 return False
@@ -648,8 +676,12 @@ class Engagement:
         by more than manoeuvre_course_deg / manoeuvre_speed since the last plan."""
         g = self.scenario.guidance
         s = eng.plan.scenario
-        d_course = math.degrees(wrap(est.course - math.radians(s.leader_course_deg)))
-        d_speed = est.speed - s.leader_speed
+        # Every tick before the arrival: est.course, est.speed and turn_in.wrap inlined, the
+        # plan's course in radians kept with the plan (_constants).
+        d = math.atan2(est.v_east, est.v_north) - self._constants(eng).plan_course
+        d = (d + math.pi) % TWO_PI - math.pi
+        d_course = math.degrees(math.pi if d == -math.pi else d)
+        d_speed = math.hypot(est.v_north, est.v_east) - s.leader_speed
         if abs(d_course) > g.manoeuvre_course_deg or abs(d_speed) > g.manoeuvre_speed:
             return f"leader manoeuvre (course {d_course:+.1f} deg, speed {d_speed:+.2f} m/s)"
         return None
@@ -817,7 +849,38 @@ class Engagement:
                     out += self._go(State.ENDED, now, self.end_reason)
         return out
 
+    def _constants(self, eng: _Engaged) -> _TickConstants:
+        """The tick's per-plan numbers, made again only when a re-plan changes the plan or
+        the frame (the cached value is keyed on both)."""
+        c = eng.constants
+        if c is not None and c.plan is eng.plan and c.frame is eng.frame:
+            return c
+        s, frame = eng.plan.scenario, eng.frame
+        g = s.guidance
+        c = _TickConstants(
+            eng.plan,
+            frame,
+            frame.origin_north,
+            frame.origin_east,
+            math.cos(frame.leader_course),
+            math.sin(frame.leader_course),
+            frame.leader_course,
+            math.radians(s.leader_course_deg),
+            s.forward_clearance,
+            g.replan and g.k is None,  # a k given by the operator is flown as given (sweeps)
+            s.obstacles,
+            g.obstacle_test == "exact",
+        )
+        eng.constants = c
+        return c
+
     def _setpoint(self, now: float) -> list[Output]:
+        # The guidance tick: it runs on every follower fix, so it is written for its cost
+        # (tests/benchmarks/bench_guidance.py): the frame's rotation and the plan's numbers come
+        # from _constants, the law takes the path as numbers (no TrackPath built per tick), and
+        # min/max and small helpers are inlined with the same expressions in the same order as
+        # the functions they stand for (frame.py, law.py): the setpoints are the same to the bit
+        # (tests/benchmarks/setpoint_digest.py).
         eng, f = self.engaged, self.follower
         if eng is None or f is None or now - self._last_setpoint < 0.999 / self.settings.rate_hz:
             return []
@@ -855,27 +918,32 @@ class Engagement:
                 if eng.settling >= SETTLING_REPLANS:
                     eng.manoeuvring, eng.settling = False, 0
                 out += self._replan(eng, now, "after the leader's manoeuvre")
-        s = eng.plan.scenario
-        g = s.guidance
+        c = self._constants(eng)
+        g = c.plan.scenario.guidance
         fl = self.scenario.follower  # the true limits (a re-plan may have relaxed its own)
-        frame = eng.frame
-        x, y = frame.to_frame(f.north, f.east)
-        x_l, _ = frame.to_frame(est.north, est.east)
-        v_l, _ = frame.vector_to_frame(est.v_north, est.v_east)
-        x_d = x_l - s.forward_clearance
-        y_f = eng.plan.y_final
+        cos_l, sin_l = c.cos, c.sin
+        # frame.to_frame / vector_to_frame with the rotation computed once per frame
+        dn, de = f.north - c.origin_north, f.east - c.origin_east
+        x, y = dn * cos_l + de * sin_l, dn * sin_l - de * cos_l
+        x_l = (est.north - c.origin_north) * cos_l + (est.east - c.origin_east) * sin_l
+        v_l = est.v_north * cos_l + est.v_east * sin_l
+        x_d = x_l - c.forward_clearance
+        y_f = c.plan.y_final
         t_plan = eng.t0 + eng.engagement_time
+        eps = g.position_tolerance
         path = eng.path
+        k, y_path, x0, y0 = path.k, path.y_final, path.x0, path.y0
         if (
-            g.replan
-            and g.k is None  # a k given by the operator is flown as given (sweeps of k)
+            c.reanchor
             and eng.turn is None
             and eng.arrival is None
             and now < t_plan
-            and abs(y_f - y) > g.position_tolerance
+            and abs(y_f - y) > eps
         ):
             x_slot_tf = x_d + v_l * (t_plan - now)
-            k = reanchored_k(x_slot_tf, x, y, y_f, g.position_tolerance)
+            # law.reanchored_k (its gap <= eps_p case is excluded above)
+            run = x_slot_tf - x
+            k = (1e-6 if 1e-6 > run else run) / math.log(abs(y_f - y) / eps)
             # The course hold lags its command by 1 / b_psi (heading_gain, the autopilot's
             # bandwidth as the kinematic model has it): v tau of chord lag.
             lag = math.hypot(f.v_north, f.v_east) / g.heading_gain
@@ -885,18 +953,22 @@ class Engagement:
             eng.k_ratio = k / k_needed if math.isfinite(k) and k_needed > 0.0 else None
             # The re-anchored path is a new path: checked against every obstacle before it is
             # flown ([52] on the shifted exponential), else the nearest k that is clear, else
-            # the planned path (checked when it was planned).
-            k = reanchored_allowed(
-                k, s.obstacles, x, y, y_f, exact=g.obstacle_test == "exact"
-            )
+            # the planned path (checked when it was planned). No obstacles: nothing to check.
+            if c.obstacles:
+                k = reanchored_allowed(k, c.obstacles, x, y, y_f, exact=c.exact)
             if k is not None:
-                path = TrackPath(k, y_f, x, y)
-        cmd = track_command(
-            path,
+                y_path, x0, y0 = y_f, x, y  # TrackPath(k, y_f, x, y)
+            else:
+                k = path.k
+        cmd = track_command_on(
+            k,
+            y_path,
+            x0,
+            y0,
             x,
             y,
             x_d,
-            max(v_l, 0.1),
+            0.1 if 0.1 > v_l else v_l,  # max(v_l, 0.1)
             g.speed_advantage,
             g.kv,
             g.lead_distance,
@@ -905,23 +977,29 @@ class Engagement:
         )
         # Turning onto the path's initial heading first (turn_in.py): hold that course, at
         # the speed the law asks for, so the speed is continuous when the path takes over.
-        course = eng.turn.course1 if eng.turn is not None else frame.psi_to_geographic(cmd.course)
-        ground_speed = cmd.ground_speed
-        along, cross = cmd.along_track_error, cmd.cross_track_error
+        # (frame.psi_to_geographic: psi + chi_L - pi/2)
+        course = eng.turn.course1 if eng.turn is not None else cmd[0] + c.leader_course - HALF_PI
+        ground_speed = cmd[1]
+        along, cross = cmd[3], cmd[4]
         vn = ground_speed * math.cos(course)
         ve = ground_speed * math.sin(course)
-        airspeed = airspeed_for_ground_velocity(ground_speed, course, *self.wind)
-        airspeed = min(max(airspeed, fl.stall_speed), fl.max_speed)
-        climb = self.settings.altitude_gain * (eng.altitude + f.down)
-        climb = max(-self.settings.max_climb, min(self.settings.max_climb, climb))
+        # law.airspeed_for_ground_velocity: |v_g - w|, v_g's components being vn, ve
+        wind_n, wind_e = self.wind
+        airspeed = math.hypot(vn - wind_n, ve - wind_e)
+        lo, hi = fl.stall_speed, fl.max_speed
+        airspeed = lo if lo > airspeed else airspeed  # min(max(airspeed, lo), hi)
+        airspeed = hi if hi < airspeed else airspeed
+        st = self.settings
+        climb = st.altitude_gain * (eng.altitude + f.down)
+        climb = climb if climb < st.max_climb else st.max_climb  # max(-m, min(m, climb))
+        climb = climb if climb > -st.max_climb else -st.max_climb
         distance = math.hypot(x_d - x, y_f - y)
         # The fitted track matters only near the arrival test: skip the fit elsewhere.
-        smooth = None
-        if distance < 10.0 * g.position_tolerance + 1.0 and len(self.follower_fit) >= 5:
+        if distance < 10.0 * eps + 1.0 and len(self.follower_fit) >= 5:
             smooth = self.follower_fit.estimate(now)
-        if smooth is not None:
-            xs, ys = frame.to_frame(smooth.north, smooth.east)
-            distance = math.hypot(x_d - xs, y_f - ys)
+            if smooth is not None:
+                xs, ys = eng.frame.to_frame(smooth.north, smooth.east)
+                distance = math.hypot(x_d - xs, y_f - ys)
         if self.state is State.IN_FORMATION and self._slot_rotates and not eng.on_slot:
             # A straight leader: the track line of the last plan is the slot's line, and the
             # same law keeps station as before. Once the leader manoeuvres, that line is stale.
@@ -934,16 +1012,21 @@ class Engagement:
             )
             course = math.atan2(ve, vn)
         self._track_flight(eng, f, x, y)
-        eng.min_distance = min(eng.min_distance, distance)
+        if distance < eng.min_distance:  # min(min_distance, distance)
+            eng.min_distance = distance
         if eng.distance_at_tf is None and now >= t_plan:
             eng.distance_at_tf = distance
-        if eng.arrival is None and eng.turn is None:
+        if (
+            eng.arrival is None
+            and eng.turn is None
+            and (eng.candidate is not None or distance < eps)  # else the test returns []
+        ):
             out += self._arrival_test(eng, now, f, est, distance)
         eng.last_distance = (now, distance)
         if (
             self.state is State.IN_FORMATION
-            and self.settings.hold_after_arrival is not None
-            and now - eng.arrival >= self.settings.hold_after_arrival
+            and st.hold_after_arrival is not None
+            and now - eng.arrival >= st.hold_after_arrival
         ):
             self.end_reason = "station kept for hold_after_arrival"
             return out + self._go(State.ENDED, now, self.end_reason)
@@ -953,18 +1036,21 @@ class Engagement:
         self._last_setpoint = now
         self.setpoints_sent += 1
         out.append(
-            Setpoint(
-                now,
-                vn,
-                ve,
-                -climb,
-                math.degrees(course) % 360.0,
-                ground_speed,
-                airspeed,
-                eng.altitude,
-                along,
-                cross,
-                distance,
+            _new_setpoint(
+                Setpoint,
+                (
+                    now,
+                    vn,
+                    ve,
+                    -climb,
+                    math.degrees(course) % 360.0,
+                    ground_speed,
+                    airspeed,
+                    eng.altitude,
+                    along,
+                    cross,
+                    distance,
+                ),
             )
         )
         return out
@@ -1071,18 +1157,25 @@ class Engagement:
 
     def _track_flight(self, eng: _Engaged, f: Fix, x: float, y: float) -> None:
         """Speeds, course rate and obstacle clearance actually flown (for the summary)."""
+        # (every tick: min(a, b) and max(a, b) written as the comparisons they make)
         speed = math.hypot(f.v_north, f.v_east)
-        eng.min_speed = min(eng.min_speed, speed)
-        eng.max_speed = max(eng.max_speed, speed)
+        if speed < eng.min_speed:
+            eng.min_speed = speed
+        if speed > eng.max_speed:
+            eng.max_speed = speed
         if speed > 1.0:
             course = math.atan2(f.v_east, f.v_north)
-            if eng.last_course is not None and f.time > eng.last_course[0]:
-                d = (course - eng.last_course[1] + math.pi) % (2 * math.pi) - math.pi
-                rate = abs(math.degrees(d)) / (f.time - eng.last_course[0])
-                eng.max_turn_rate = max(eng.max_turn_rate, rate)
+            last = eng.last_course
+            if last is not None and f.time > last[0]:
+                d = (course - last[1] + math.pi) % TWO_PI - math.pi
+                rate = abs(math.degrees(d)) / (f.time - last[0])
+                if rate > eng.max_turn_rate:
+                    eng.max_turn_rate = rate
             eng.last_course = (f.time, course)
         for o in eng.plan.scenario.obstacles:
-            eng.min_clearance = min(eng.min_clearance, math.hypot(x - o.x, y - o.y) - o.radius)
+            clearance = math.hypot(x - o.x, y - o.y) - o.radius
+            if clearance < eng.min_clearance:
+                eng.min_clearance = clearance
 
     def _stop(self, now: float, reason: str) -> list[Output]:
         out: list[Output] = []

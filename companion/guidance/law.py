@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from math import atan2, copysign, exp, expm1, hypot, sin, sqrt
 from typing import NamedTuple
 
 
@@ -59,14 +60,23 @@ class GuidanceCommand(NamedTuple):
 
 
 def project(path: TrackPath, x: float, y: float) -> float:
-    """x of the path point nearest (x, y): Newton on d/dx_p [(x_p - x)^2 + (y(x_p) - y)^2].
+    """x of the path point nearest (x, y): Newton on d/dx_p [(x_p - x)^2 + (y(x_p) - y)^2]."""
+    return _project(path.y_final, path.y_final - path.y0, path.k, path.x0, x, y)
 
-    One exp per step: y, y' and y'' of the exponential share it.
-    """
-    yf, a, k, x0 = path.y_final, path.y_final - path.y0, path.k, path.x0
+
+# The per-tick functions below take the path as its numbers (y_f, a = y_f - y0, k, x0) and
+# inline TrackPath.y / .dy and _exp, with the same expressions in the same order (so the same
+# bits): this runs every tick, up to 14 evaluations of the path, and a method call costs more
+# than its arithmetic. `EXP_MAX if z > EXP_MAX else z` is min(z, EXP_MAX), NaN included.
+EXP_MAX = 700.0
+
+
+def _project(yf: float, a: float, k: float, x0: float, x: float, y: float) -> float:
+    # One exp per step: y, y' and y'' of the exponential share it.
     xp = x
     for _ in range(6):
-        ex = a * _exp(-(xp - x0) / k)
+        z = -(xp - x0) / k
+        ex = a * exp(EXP_MAX if z > EXP_MAX else z)
         yp, d1 = yf - ex, ex / k
         d2 = -d1 / k
         g = (xp - x) + (yp - y) * d1
@@ -86,27 +96,40 @@ def virtual_target(
     """(x_vt, y_vt, cross-track, x_p, y'(x_p)): the path point ahead of the projection x_p at
     distance `lead` from the follower (the projection itself when the follower is further than
     `lead` away), with the projection and the path's slope there."""
-    xp = project(path, x, y)
-    yp = path.y(xp)
-    d1 = path.dy(xp)
-    cross = math.hypot(xp - x, yp - y)
+    return _virtual_target(path.y_final, path.y_final - path.y0, path.k, path.x0, x, y, lead)
+
+
+def _virtual_target(
+    yf: float, a: float, k: float, x0: float, x: float, y: float, lead: float
+) -> tuple[float, float, float, float, float]:
+    xp = _project(yf, a, k, x0, x, y)
+    ak = a / k  # TrackPath.dy = (a / k) * e
+    z = -(xp - x0) / k
+    e = exp(EXP_MAX if z > EXP_MAX else z)  # y and y' at x_p share one exp
+    yp = yf - a * e
+    d1 = ak * e
+    cross = hypot(xp - x, yp - y)
     side = (y - yp) - d1 * (x - xp)  # > 0: left of the path
-    cross = math.copysign(cross, side)
+    cross = copysign(cross, side)
     if abs(cross) >= lead:
         return xp, yp, cross, xp, d1
     # Along the tangent first, then Newton on |target - follower| = lead along the curve.
-    xt = xp + math.sqrt(lead * lead - cross * cross) / math.sqrt(1.0 + d1 * d1)
+    lead2 = lead * lead
+    xt = xp + sqrt(lead2 - cross * cross) / sqrt(1.0 + d1 * d1)
     for _ in range(6):
-        yt = path.y(xt)
-        f = (xt - x) ** 2 + (yt - y) ** 2 - lead * lead
-        df = 2.0 * (xt - x) + 2.0 * (yt - y) * path.dy(xt)
+        z = -(xt - x0) / k
+        e = exp(EXP_MAX if z > EXP_MAX else z)
+        yt = yf - a * e
+        f = (xt - x) ** 2 + (yt - y) ** 2 - lead2
+        df = 2.0 * (xt - x) + 2.0 * (yt - y) * (ak * e)
         if df <= 1e-9:
             break
         step = f / df
         xt -= step
         if abs(step) < 1e-9:
             break
-    return xt, path.y(xt), cross, xp, d1
+    z = -(xt - x0) / k
+    return xt, yf - a * exp(EXP_MAX if z > EXP_MAX else z), cross, xp, d1
 
 
 def track_command(
@@ -126,15 +149,47 @@ def track_command(
     v_g,d = v_fx,d / sin(chi_d) [46] uses the path's own course at the projection (always
     between psi_0 and the leader's course, so sin > 0), not the momentary pursuit direction.
     """
-    xt, yt, cross, _, slope_p = virtual_target(path, x, y, lead_distance)
-    course = math.atan2(xt - x, yt - y)  # psi: clockwise from +Y
+    return track_command_on(
+        path.k, path.y_final, path.x0, path.y0, x, y, x_desired, leader_speed, r, kv,
+        lead_distance, min_ground_speed, max_ground_speed,
+    )
+
+
+def track_command_on(
+    k: float,
+    y_final: float,
+    x0: float,
+    y0: float,
+    x: float,
+    y: float,
+    x_desired: float,
+    leader_speed: float,
+    r: float,
+    kv: float,
+    lead_distance: float,
+    min_ground_speed: float = 0.0,
+    max_ground_speed: float = math.inf,
+) -> GuidanceCommand:
+    """track_command on TrackPath(k, y_final, x0, y0), the path given by its numbers: the
+    re-anchored path is a new one every tick, and building the frozen value costs more than
+    this function's arithmetic."""
+    xt, yt, cross, _, slope_p = _virtual_target(
+        y_final, y_final - y0, k, x0, x, y, lead_distance
+    )
+    course = atan2(xt - x, yt - y)  # psi: clockwise from +Y
     error = x_desired - x
-    z = max(-50.0, min(50.0, -error / kv))
-    v_fx = leader_speed + (leader_speed / r) * (1.0 - math.exp(z))
-    path_course = math.atan2(1.0, slope_p)
-    v_g = v_fx / math.sin(path_course)
-    v_g = min(max(v_g, min_ground_speed), max_ground_speed)
-    return GuidanceCommand(course, v_g, v_fx, error, cross, xt, yt, path_course)
+    z = -error / kv
+    z = z if z < 50.0 else 50.0  # max(-50, min(50, z)), NaN as they treat it
+    z = z if z > -50.0 else -50.0
+    v_fx = leader_speed + (leader_speed / r) * (1.0 - exp(z))
+    path_course = atan2(1.0, slope_p)
+    v_g = v_fx / sin(path_course)
+    v_g = min_ground_speed if min_ground_speed > v_g else v_g  # min(max(v_g, lo), hi)
+    v_g = max_ground_speed if max_ground_speed < v_g else v_g
+    return _new_command(GuidanceCommand, (course, v_g, v_fx, error, cross, xt, yt, path_course))
+
+
+_new_command = tuple.__new__  # GuidanceCommand(*fields) without the generated __new__'s frame
 
 
 def airspeed_for_ground_velocity(
@@ -183,10 +238,14 @@ def pursuit_corrected_k(
         return k_needed
     # k_eff is about k + L/2 - v tau; `guess` (last tick's answer, scaled) starts closer.
     k = guess if guess is not None else k_needed - 0.5 * lead + lag_distance
-    k = max(k, 0.5 * k_needed)
+    floor = 0.5 * k_needed
+    k = floor if floor > k else k  # max(k, floor), NaN as max treats it
+    tol = 1e-10 * k_needed
     for _ in range(12):
-        step = k_needed - pursuit_decay_length(k, lead, lag_distance)
-        k = max(k + step, 0.5 * k_needed)
-        if abs(step) < 1e-10 * k_needed:
+        # pursuit_decay_length(k, lead, lag_distance), inlined (the same expression)
+        step = k_needed - lead * exp(-lag_distance / k) / -expm1(-lead / k)
+        k += step
+        k = floor if floor > k else k
+        if abs(step) < tol:
             break
     return k
