@@ -367,22 +367,24 @@ class Engagement:
     def handle(self, event) -> list[Output]:
         out: list[Output] = []
         if isinstance(event, LeaderFix):
-            if self._plausible("leader", event.fix, self.leader.latest):
-                self.leader.add(event.fix)
+            fix, leader = event.fix, self.leader
+            if self._plausible("leader", fix, leader.latest):
+                leader.add(fix)
                 if self._dead_reckoning and self.state in ACTIVE:
                     self._dead_reckoning = False
-                    out.append(Notice(event.fix.time, "info", "leader telemetry regained"))
+                    out.append(Notice(fix.time, "info", "leader telemetry regained"))
         elif isinstance(event, FollowerFix):
-            if not self._plausible("follower", event.fix, self.follower):
+            fix, previous = event.fix, self.follower
+            if not self._plausible("follower", fix, previous):
                 return out
-            if self.follower is not None and event.fix.time <= self.follower.time:
+            if previous is not None and fix.time <= previous.time:
                 self._reject("follower_old")
                 return out
-            self.follower = event.fix
-            self.follower_fit.add(event.fix)
-            if event.fix.time > self._now:  # max(self._now, time)
-                self._now = event.fix.time
-            out += self._step(event.fix.time)
+            self.follower = fix
+            self.follower_fit.add(fix)
+            if fix.time > self._now:  # max(self._now, time)
+                self._now = fix.time
+            return self._step(fix.time)  # a new list: the tick's outputs
         elif isinstance(event, FollowerMode):
             out += self._on_mode(event)
         elif isinstance(event, FollowerWind):
@@ -410,11 +412,30 @@ class Engagement:
         and jumps faster than an aircraft flies. The jump test runs against the newest fix
         whichever way the time difference points: a late, duplicated or back-dated datagram is
         checked like any other, so no arbitrary position reaches the leader's line fit."""
+        t, north, east = fix.time, fix.north, fix.east
+        # The usual case in one expression: every number in range, so finite (NaN fails every
+        # comparison, and no speed with an inf or NaN component is <= MAX_SPEED). Else the
+        # tests one by one, which name the reason.
+        if not (
+            -MAX_TELEMETRY_TIME <= t <= MAX_TELEMETRY_TIME
+            and -MAX_RANGE <= north <= MAX_RANGE
+            and -MAX_RANGE <= east <= MAX_RANGE
+            and -MAX_RANGE <= fix.down <= MAX_RANGE
+            and math.hypot(fix.v_north, fix.v_east, fix.v_down) <= MAX_SPEED
+        ) and not self._plausible_values(who, fix):
+            return False
+        if previous is not None:
+            dt = abs(t - previous.time)
+            jump = math.hypot(north - previous.north, east - previous.east)
+            if jump > MAX_SPEED * dt + JUMP_SLACK:
+                self._reject(f"{who}_jump")
+                return False
+        return True
+
+    def _plausible_values(self, who: str, fix: Fix) -> bool:
+        """_plausible's value tests one by one: finite, in range, no faster than MAX_SPEED."""
         isfinite = math.isfinite
-        t, north, east, down = fix.time, fix.north, fix.east, fix.down
-        # One test for the usual case: a sum of finite numbers that is finite. A NaN or inf
-        # makes the sum non-finite; so can an overflow, so then each field is tested.
-        if not isfinite(t + north + east + down + fix.v_north + fix.v_east + fix.v_down) and not (
+        if not (
             isfinite(fix.time)
             and isfinite(fix.north)
             and isfinite(fix.east)
@@ -425,23 +446,15 @@ class Engagement:
         ):
             self._reject(f"{who}_not_finite")
             return False
-        if not (  # |t| <= MAX_TELEMETRY_TIME and max(|n|, |e|, |d|) <= MAX_RANGE, all finite
-            -MAX_TELEMETRY_TIME <= t <= MAX_TELEMETRY_TIME
-            and -MAX_RANGE <= north <= MAX_RANGE
-            and -MAX_RANGE <= east <= MAX_RANGE
-            and -MAX_RANGE <= down <= MAX_RANGE
+        if (
+            abs(fix.time) > MAX_TELEMETRY_TIME
+            or max(abs(fix.north), abs(fix.east), abs(fix.down)) > MAX_RANGE
         ):
             self._reject(f"{who}_out_of_range")
             return False
         if math.hypot(fix.v_north, fix.v_east, fix.v_down) > MAX_SPEED:
             self._reject(f"{who}_speed")
             return False
-        if previous is not None:
-            dt = abs(t - previous.time)
-            jump = math.hypot(north - previous.north, east - previous.east)
-            if jump > MAX_SPEED * dt + JUMP_SLACK:
-                self._reject(f"{who}_jump")
-                return False
         return True
 
     def _plausible_wind(self, ev: FollowerWind) -> bool:
@@ -814,13 +827,17 @@ class Engagement:
             # The start was held (telemetry lag, no leader estimate): try again.
             return self._engage(now)
         if st in ACTIVE:
-            return self._watchdog(now) + (self._setpoint(now) if self.state in ACTIVE else [])
+            out = self._watchdog(now)
+            if self.state in ACTIVE:
+                out += self._setpoint(now)
+            return out
         return []
 
     def _watchdog(self, now: float) -> list[Output]:
         out: list[Output] = []
         if self.state in ACTIVE:
-            age = self._leader_age(now)
+            latest = self.leader.latest  # (_leader_age, inlined: this runs every tick)
+            age = math.inf if latest is None else now - latest.time
             s = self.settings
             if age > s.leader_timeout + s.failsafe_hold:
                 action = s.failsafe_action

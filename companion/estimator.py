@@ -57,6 +57,9 @@ class LineEstimate(NamedTuple):
         return math.atan2(self.v_east, self.v_north)
 
 
+_new = tuple.__new__
+
+
 def _from_fix(last: Fix, at: float) -> LineEstimate:
     """Too few fixes for a line: extrapolate the newest with its own velocity."""
     dt = at - last.time
@@ -207,7 +210,9 @@ class LineFit:
         n0 = (sn - vn * st) / n
         e0 = (se - ve * st) / n
         dt = at - last.time
-        return LineEstimate(at, n0 + vn * dt, e0 + ve * dt, self._sd / n, vn, ve, last.time)
+        # (LineEstimate(...) without the generated __new__'s frame: every tick builds one)
+        return _new(LineEstimate, (at, n0 + vn * dt, e0 + ve * dt, self._sd / n, vn, ve,
+                                   last.time, 0.0))
 
 
 # The least rate called a turn: 0.1 deg/s is 0.2 deg over the 2 s window, a tenth of the
@@ -400,8 +405,8 @@ class TurnFit(LineFit):
             fit = self.turn(full=False)
             self._turn = (self._version, fit)
         if fit is None or abs(fit[5]) < max(MIN_TURN_RATE, TURN_SIGMAS * fit[6]):
-            return super().estimate(at)
-        line = super().estimate(at)
+            return LineFit.estimate(self, at)
+        line = LineFit.estimate(self, at)
         tc, n0, e0, vn, ve, omega, _ = fit
         speed = math.hypot(vn, ve)
         course = math.atan2(ve, vn)

@@ -79,8 +79,9 @@ def _project(yf: float, a: float, k: float, x0: float, x: float, y: float) -> fl
         ex = a * exp(EXP_MAX if z > EXP_MAX else z)
         yp, d1 = yf - ex, ex / k
         d2 = -d1 / k
-        g = (xp - x) + (yp - y) * d1
-        h = 1.0 + d1 * d1 + (yp - y) * d2
+        dy = yp - y
+        g = (xp - x) + dy * d1
+        h = 1.0 + d1 * d1 + dy * d2
         if h <= 1e-9:
             break
         step = g / h
@@ -119,9 +120,9 @@ def _virtual_target(
     for _ in range(6):
         z = -(xt - x0) / k
         e = exp(EXP_MAX if z > EXP_MAX else z)
-        yt = yf - a * e
-        f = (xt - x) ** 2 + (yt - y) ** 2 - lead2
-        df = 2.0 * (xt - x) + 2.0 * (yt - y) * (ak * e)
+        dx, dy = xt - x, yf - a * e - y  # yt - y
+        f = dx**2 + dy**2 - lead2
+        df = 2.0 * dx + 2.0 * dy * (ak * e)
         if df <= 1e-9:
             break
         step = f / df
