@@ -338,7 +338,8 @@ class Engagement:
         self.leader = TurnFit(window=2.0)  # a line while straight, an arc on a turn (section 12)
         # Arrival is judged on the follower's fitted track: GLOBAL_POSITION_INT is quantised to
         # 1e-7 deg (~1 cm), and the first dip of a noisy distance under eps_p comes early.
-        self.follower_fit = LineFit(window=3.0)
+        # Deferred: its sums are brought up to date only when the fit is used (near the slot).
+        self.follower_fit = LineFit(window=3.0, deferred=True)
         self.follower: Fix | None = None
         self.mode: str | None = None
         self.armed = False

@@ -74,16 +74,23 @@ class LineFit:
     REBASE changes so rounding cannot accumulate), so adding an in-order fix and estimating
     are O(1): this runs on every telemetry sample of the guidance tick. `_version` counts the
     changes, so what is derived from the sums can be kept until the next one.
+
+    `deferred=True` keeps the updates of the sums in a list, in order, and applies them when an
+    estimate is asked for; a rebuild drops those it would overwrite. The result is the same to
+    the bit, and a fit that is asked for rarely (the follower's: only near the slot) costs
+    next to nothing meanwhile.
     """
 
     REBASE = 256
 
-    def __init__(self, window: float = 2.0, max_fixes: int = 400) -> None:
+    def __init__(self, window: float = 2.0, max_fixes: int = 400, deferred: bool = False) -> None:
         self.window = window
         self._fixes: deque[Fix] = deque(maxlen=max_fixes)
         self._ref = 0.0
         self._changes = 0
         self._version = 0
+        # deferred: (fix, sign) for _acc, (new, old) for _acc_swap, since the last rebuild
+        self._pending: list[tuple[Fix, float | Fix]] | None = [] if deferred else None
         self._zero()
 
     def _zero(self) -> None:
@@ -130,11 +137,27 @@ class LineFit:
         self._st, self._stt, self._sn, self._se = st, stt, sn, se
         self._sd, self._stn, self._ste = sd, stn, ste
 
+    def _change(self, f: Fix, sign: float) -> None:
+        if self._pending is None:
+            self._acc(f, sign)
+        else:
+            self._pending.append((f, sign))
+
+    def _apply_pending(self) -> None:
+        for a, b in self._pending:
+            if b.__class__ is float:
+                self._acc(a, b)
+            else:
+                self._acc_swap(a, b)
+        self._pending.clear()
+
     def _rebuild(self) -> None:
         self._ref = self._fixes[-1].time if self._fixes else 0.0
         self._zero()
         self._acc_all()
         self._changes = 0
+        if self._pending:
+            self._pending.clear()  # updates of the sums just rebuilt
 
     def __len__(self) -> int:
         return len(self._fixes)
@@ -152,15 +175,22 @@ class LineFit:
                 return False
             if fix.time > newest + 1e-9:  # the usual case: in order
                 if len(fixes) == fixes.maxlen:
-                    self._acc(fixes[0], -1.0)
+                    self._change(fixes[0], -1.0)
                 fixes.append(fix)
                 cut = fix.time - self.window
                 if len(fixes) > 1 and fixes[0].time < cut <= fixes[1].time:
                     # exactly one fix leaves the window: both updates in one pass
-                    self._acc_swap(fix, fixes.popleft())
+                    if self._pending is None:
+                        self._acc_swap(fix, fixes.popleft())
+                    else:
+                        self._pending.append((fix, fixes.popleft()))
                     self._changes += 2
+                    if self._changes >= self.REBASE:
+                        self._rebuild()
+                    self._version += 1
+                    return True  # (fixes[0] is in the window: nothing more leaves it)
                 else:
-                    self._acc(fix, 1.0)
+                    self._change(fix, 1.0)
                     self._changes += 1
             else:  # late, reordered or duplicated: rare, so the slow path is fine
                 if any(abs(f.time - fix.time) < 1e-9 for f in fixes):
@@ -174,7 +204,7 @@ class LineFit:
             self._rebuild()
         cut = fixes[-1].time - self.window
         while fixes and fixes[0].time < cut:
-            self._acc(fixes.popleft(), -1.0)
+            self._change(fixes.popleft(), -1.0)
             self._changes += 1
         if self._changes >= self.REBASE:
             self._rebuild()
@@ -189,6 +219,8 @@ class LineFit:
     def estimate(self, at: float) -> LineEstimate | None:
         """Position and velocity at `at` from the fitted line (extrapolated past the newest fix:
         dead reckoning at the last course and speed)."""
+        if self._pending:
+            self._apply_pending()
         n = len(self._fixes)
         if n == 0:
             return None
@@ -349,6 +381,8 @@ class TurnFit(LineFit):
         window's mean time t_c, or None with too few fixes for a turn to show. With
         full=False and |omega| below MIN_TURN_RATE: (t_c, nan, nan, v_north, v_east, omega,
         inf), without the position and the residuals (a straight leader's cheap answer)."""
+        if self._pending:
+            self._apply_pending()
         fixes = self._fixes
         n = len(fixes)
         if n < 6 or fixes[-1].time - fixes[0].time < 0.5:
