@@ -792,6 +792,11 @@ class Engagement:
 
     def _step(self, now: float) -> list[Output]:
         st = self.state
+        if st in ACTIVE:  # the guidance tick, first: it is what runs on nearly every fix
+            out = self._watchdog(now)
+            if self.state in ACTIVE:
+                out += self._setpoint(now)
+            return out
         if st is State.WAITING:
             # Fresh telemetry means the follower's HEARTBEAT too: its mode decides what starts
             # the engagement, and its type which mode numbers to send.
@@ -827,11 +832,6 @@ class Engagement:
         if st is State.READY and self.mode == "GUIDED":
             # The start was held (telemetry lag, no leader estimate): try again.
             return self._engage(now)
-        if st in ACTIVE:
-            out = self._watchdog(now)
-            if self.state in ACTIVE:
-                out += self._setpoint(now)
-            return out
         return []
 
     def _watchdog(self, now: float) -> list[Output]:
@@ -908,7 +908,11 @@ class Engagement:
         out: list[Output] = []
         if eng.turn is not None and now >= eng.path_start:
             out += self._end_turn(eng, now)
-        elif eng.turn is None and eng.arrival is None and self._slot_rotates:
+        elif (
+            eng.turn is None
+            and eng.arrival is None
+            and self.scenario.guidance.slot_frame == "leader"  # (_slot_rotates)
+        ):
             why = self._manoeuvre(eng, est)
             if why is not None and now - eng.last_manoeuvre < MIN_REPLAN_INTERVAL_S:
                 why = None  # bounded cost: a re-plan is milliseconds (more among obstacles)

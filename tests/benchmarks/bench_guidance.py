@@ -4,7 +4,10 @@
 
 - tick: `Engagement.handle(LeaderFix)` + `Engagement.handle(FollowerFix)` in the ENGAGING state
   returning a Setpoint (states in, setpoint out), 50 Hz telemetry, Case 2; median of
-  time.perf_counter_ns over every tick. Target <= 15 us.
+  time.perf_counter_ns over every tick. Target <= 15 us. Also the median of the ticks before the
+  planned arrival t_f alone, which re-anchor the path every tick (guidance.md section 10);
+  after t_f (most of the run) the planned path is flown. tests/benchmarks/setpoint_digest.py
+  checks that a speed-up changes no setpoint.
 - floors: `guidance.law.track_command` alone (projection + virtual target Newton loops), and
   the arithmetic alone (the speed profile [19], the path [1] and its slope at one x, the course
   to a target and [46]: what a tick must compute at the least), by timeit.
@@ -80,6 +83,7 @@ def bench_tick(n: int) -> dict[str, float]:
     # The follower flies a plausible straight line (the core rejects jumps > 300 m/s).
     vn, ve = 6.0, 8.0
     setpoints = 0
+    t_plan = core.engaged.t0 + core.engaged.engagement_time
     for i in range(1, n + 1):
         t = i * dt
         lf = LeaderFix(leader(t))
@@ -96,8 +100,10 @@ def bench_tick(n: int) -> dict[str, float]:
     assert setpoints == n, f"only {setpoints} of {n} ticks produced a setpoint"
     med = statistics.median
     q = statistics.quantiles(tick_t, n=100)
+    reanchoring = tick_t[: max(1, min(n, int(t_plan / dt)))]
     return {
         "tick_us": med(tick_t) / 1e3,
+        "reanchoring_us": med(reanchoring) / 1e3,
         "leader_us": med(lead_t) / 1e3,
         "follower_us": med(fol_t) / 1e3,
         "tick_p99_us": q[98] / 1e3,
@@ -186,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         ),
         ("  of which handle(LeaderFix)", f"{tick['leader_us']:.1f} us", "", None),
         ("  of which handle(FollowerFix) -> Setpoint", f"{tick['follower_us']:.1f} us", "", None),
+        ("  ticks before t_f alone (re-anchoring)", f"{tick['reanchoring_us']:.1f} us", "", None),
         ("guidance tick, p99", f"{tick['tick_p99_us']:.1f} us", "", None),
         ("track_command alone (law.py)", f"{floors['track_command_us']:.2f} us", "", None),
         (
