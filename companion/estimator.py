@@ -168,22 +168,23 @@ class LineFit:
 
     def add(self, fix: Fix) -> bool:
         """Insert in time order; a duplicate or a fix older than the window is dropped."""
-        fixes = self._fixes
+        fixes, t = self._fixes, fix.time
         if fixes:
-            newest = fixes[-1].time
-            if fix.time < newest - self.window:
+            newest, window = fixes[-1].time, self.window
+            if t < newest - window:
                 return False
-            if fix.time > newest + 1e-9:  # the usual case: in order
+            if t > newest + 1e-9:  # the usual case: in order
                 if len(fixes) == fixes.maxlen:
                     self._change(fixes[0], -1.0)
                 fixes.append(fix)
-                cut = fix.time - self.window
+                cut = t - window
                 if len(fixes) > 1 and fixes[0].time < cut <= fixes[1].time:
                     # exactly one fix leaves the window: both updates in one pass
-                    if self._pending is None:
+                    pending = self._pending
+                    if pending is None:
                         self._acc_swap(fix, fixes.popleft())
                     else:
-                        self._pending.append((fix, fixes.popleft()))
+                        pending.append((fix, fixes.popleft()))
                     self._changes += 2
                     if self._changes >= self.REBASE:
                         self._rebuild()
@@ -193,7 +194,7 @@ class LineFit:
                     self._change(fix, 1.0)
                     self._changes += 1
             else:  # late, reordered or duplicated: rare, so the slow path is fine
-                if any(abs(f.time - fix.time) < 1e-9 for f in fixes):
+                if any(abs(f.time - t) < 1e-9 for f in fixes):
                     return False
                 items = sorted([*fixes, fix], key=lambda f: f.time)
                 fixes.clear()
