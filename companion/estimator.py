@@ -76,9 +76,9 @@ class LineFit:
     changes, so what is derived from the sums can be kept until the next one.
 
     `deferred=True` keeps the updates of the sums in a list, in order, and applies them when an
-    estimate is asked for; a rebuild drops those it would overwrite. The result is the same to
-    the bit, and a fit that is asked for rarely (the follower's: only near the slot) costs
-    next to nothing meanwhile.
+    estimate is asked for; a rebuild drops those it would overwrite and is itself deferred, on a
+    copy of the window as it was. The result is the same to the bit, and a fit that is asked
+    for rarely (the follower's: only near the slot) costs next to nothing meanwhile.
     """
 
     REBASE = 256
@@ -89,8 +89,9 @@ class LineFit:
         self._ref = 0.0
         self._changes = 0
         self._version = 0
-        # deferred: (fix, sign) for _acc, (new, old) for _acc_swap, since the last rebuild
-        self._pending: list[tuple[Fix, float | Fix]] | None = [] if deferred else None
+        # deferred, since the last rebuild: (fix, sign) for _acc, (new, old) for _acc_swap, and
+        # first (the window's fixes, None) when that rebuild is still to be done
+        self._pending: list[tuple] | None = [] if deferred else None
         self._zero()
 
     def _zero(self) -> None:
@@ -121,11 +122,11 @@ class LineFit:
         self._stn = self._stn + t * new.north - u * old.north
         self._ste = self._ste + t * new.east - u * old.east
 
-    def _acc_all(self) -> None:
+    def _acc_all(self, fixes) -> None:
         """_acc(f, +1) for every fix, in order, the sums kept in locals (a rebuild)."""
         ref = self._ref
         st = stt = sn = se = sd = stn = ste = 0.0
-        for f in self._fixes:
+        for f in fixes:
             t = f.time - ref
             st += t
             stt += t * t
@@ -145,7 +146,10 @@ class LineFit:
 
     def _apply_pending(self) -> None:
         for a, b in self._pending:
-            if b.__class__ is float:
+            if b is None:  # the rebuild, on the window as it was then
+                self._zero()
+                self._acc_all(a)
+            elif b.__class__ is float:
                 self._acc(a, b)
             else:
                 self._acc_swap(a, b)
@@ -153,11 +157,14 @@ class LineFit:
 
     def _rebuild(self) -> None:
         self._ref = self._fixes[-1].time if self._fixes else 0.0
-        self._zero()
-        self._acc_all()
         self._changes = 0
-        if self._pending:
-            self._pending.clear()  # updates of the sums just rebuilt
+        if self._pending is not None:
+            # Deferred: what came before is overwritten by the rebuild, which waits too.
+            self._pending.clear()
+            self._pending.append((tuple(self._fixes), None))
+            return
+        self._zero()
+        self._acc_all(self._fixes)
 
     def __len__(self) -> int:
         return len(self._fixes)
@@ -343,13 +350,13 @@ class TurnFit(LineFit):
         self._qnn = self._qnn + n * n - m * m
         self._qee = self._qee + e * e - w * w
 
-    def _acc_all(self) -> None:
+    def _acc_all(self, fixes) -> None:
         # _acc(f, +1) for every fix in order (sign * x is x), the sums in locals.
         ref = self._ref
         pn, pe = self._pref
         st = stt = sn = se = sd = stn = ste = 0.0
         sttt = stttt = sttn = stte = qn = qe = qtn = qte = qnn = qee = 0.0
-        for f in self._fixes:
+        for f in fixes:
             t = f.time - ref
             fn, fe = f.north, f.east
             t2 = t * t
