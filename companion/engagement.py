@@ -685,14 +685,18 @@ class Engagement:
         eng.turn = None
         return self._replan(eng, now, "after the turn-in", manoeuvre=False)
 
-    def _manoeuvre(self, eng: _Engaged, est: LineEstimate) -> str | None:
+    def _manoeuvre(
+        self, eng: _Engaged, est: LineEstimate, c: _TickConstants | None = None
+    ) -> str | None:
         """The manoeuvre test of guidance.md section 12: the leader's course or speed changed
         by more than manoeuvre_course_deg / manoeuvre_speed since the last plan."""
         g = self.scenario.guidance
         s = eng.plan.scenario
         # Every tick before the arrival: est.course, est.speed and turn_in.wrap inlined, the
         # plan's course in radians kept with the plan (_constants).
-        d = math.atan2(est.v_east, est.v_north) - self._constants(eng).plan_course
+        if c is None:
+            c = self._constants(eng)
+        d = math.atan2(est.v_east, est.v_north) - c.plan_course
         d = (d + math.pi) % TWO_PI - math.pi
         d_course = math.degrees(math.pi if d == -math.pi else d)
         d_speed = math.hypot(est.v_north, est.v_east) - s.leader_speed
@@ -906,14 +910,16 @@ class Engagement:
         if est is None:
             return []
         out: list[Output] = []
+        c = self._constants(eng)  # made again below after a re-plan
         if eng.turn is not None and now >= eng.path_start:
             out += self._end_turn(eng, now)
+            c = self._constants(eng)
         elif (
             eng.turn is None
             and eng.arrival is None
             and self.scenario.guidance.slot_frame == "leader"  # (_slot_rotates)
         ):
-            why = self._manoeuvre(eng, est)
+            why = self._manoeuvre(eng, est, c)
             if why is not None and now - eng.last_manoeuvre < MIN_REPLAN_INTERVAL_S:
                 why = None  # bounded cost: a re-plan is milliseconds (more among obstacles)
                 held = True
@@ -925,6 +931,7 @@ class Engagement:
                 eng.manoeuvring = True
                 eng.last_manoeuvre = now
                 out += self._replan(eng, now, why)
+                c = self._constants(eng)
             elif (
                 not held
                 and eng.manoeuvring
@@ -940,7 +947,7 @@ class Engagement:
                 if eng.settling >= SETTLING_REPLANS:
                     eng.manoeuvring, eng.settling = False, 0
                 out += self._replan(eng, now, "after the leader's manoeuvre")
-        c = self._constants(eng)
+                c = self._constants(eng)
         g = c.plan.scenario.guidance
         fl = self.scenario.follower  # the true limits (a re-plan may have relaxed its own)
         cos_l, sin_l = c.cos, c.sin
@@ -955,6 +962,7 @@ class Engagement:
         eps = g.position_tolerance
         path = eng.path
         k, y_path, x0, y0 = path.k, path.y_final, path.x0, path.y0
+        speed = math.hypot(f.v_north, f.v_east)  # the follower's, over ground
         if (
             c.reanchor
             and eng.turn is None
@@ -968,7 +976,7 @@ class Engagement:
             k = (1e-6 if 1e-6 > run else run) / math.log(abs(y_f - y) / eps)
             # The course hold lags its command by 1 / b_psi (heading_gain, the autopilot's
             # bandwidth as the kinematic model has it): v tau of chord lag.
-            lag = math.hypot(f.v_north, f.v_east) / g.heading_gain
+            lag = speed / g.heading_gain
             guess = k * eng.k_ratio if eng.k_ratio is not None else None
             k_needed = k
             k = pursuit_corrected_k(k, g.lead_distance, lag, guess)
@@ -1033,7 +1041,7 @@ class Engagement:
                 eng, now, est, f
             )
             course = math.atan2(ve, vn)
-        self._track_flight(eng, f, x, y)
+        self._track_flight(eng, f, x, y, speed)
         if distance < eng.min_distance:  # min(min_distance, distance)
             eng.min_distance = distance
         if eng.distance_at_tf is None and now >= t_plan:
@@ -1177,10 +1185,10 @@ class Engagement:
         out.append(Notice(now, "info", f"in formation, e_t {err:+.2f} s"))
         return out
 
-    def _track_flight(self, eng: _Engaged, f: Fix, x: float, y: float) -> None:
+    def _track_flight(self, eng: _Engaged, f: Fix, x: float, y: float, speed: float) -> None:
         """Speeds, course rate and obstacle clearance actually flown (for the summary)."""
-        # (every tick: min(a, b) and max(a, b) written as the comparisons they make)
-        speed = math.hypot(f.v_north, f.v_east)
+        # (every tick: min(a, b) and max(a, b) written as the comparisons they make; speed is
+        # hypot(v_north, v_east) of the fix)
         if speed < eng.min_speed:
             eng.min_speed = speed
         if speed > eng.max_speed:
