@@ -60,16 +60,9 @@ def square_limits(obstacle: Obstacle, big_y: float) -> ObstacleLimits:
     k_l = -(x_o - r_o) / ln(1 - (y_o + r_o)/Y)  needs x_o - r_o > 0 and y_o + r_o < Y
     k_u = -(x_o + r_o) / ln(1 - (y_o - r_o)/Y)  needs y_o - r_o > 0 (and < Y)
     """
-    x_o, y_o, r_o = obstacle.x, obstacle.y, obstacle.radius
-    left, right, bottom, top = x_o - r_o, x_o + r_o, y_o - r_o, y_o + r_o
-    if bottom >= big_y:
-        return ObstacleLimits(obstacle, None, None, False, "beyond the track line")
-    if right <= 0.0:
-        return ObstacleLimits(obstacle, None, None, False, "behind the start")
-    if top <= 0.0:
-        return ObstacleLimits(obstacle, None, None, False, "below the start")
-    k_l = -left / math.log(1.0 - top / big_y) if (left > 0.0 and top < big_y) else None
-    k_u = -right / math.log(1.0 - bottom / big_y) if bottom > 0.0 else None
+    why, k_l, k_u = _square_sides(obstacle.x, obstacle.y, obstacle.radius, big_y)
+    if why is not None:
+        return ObstacleLimits(obstacle, None, None, False, why)
     sides = []
     if k_l is None:
         sides.append("no pass above (reaches the track line or the start)")
@@ -77,6 +70,22 @@ def square_limits(obstacle: Obstacle, big_y: float) -> ObstacleLimits:
         sides.append("no pass below (spans the start's altitude line)")
     reason = "; ".join(sides) if sides else "both sides available"
     return ObstacleLimits(obstacle, k_l, k_u, True, reason)
+
+
+def _square_sides(
+    x_o: float, y_o: float, r_o: float, big_y: float
+) -> tuple[str | None, float | None, float | None]:
+    """(why it is no hindrance, or None; k_l; k_u) of [52], the numbers of square_limits."""
+    left, right, bottom, top = x_o - r_o, x_o + r_o, y_o - r_o, y_o + r_o
+    if bottom >= big_y:
+        return "beyond the track line", None, None
+    if right <= 0.0:
+        return "behind the start", None, None
+    if top <= 0.0:
+        return "below the start", None, None
+    k_l = -left / math.log(1.0 - top / big_y) if (left > 0.0 and top < big_y) else None
+    k_u = -right / math.log(1.0 - bottom / big_y) if bottom > 0.0 else None
+    return None, k_l, k_u
 
 
 def clearance(k: float, obstacle: Obstacle, big_y: float) -> float:
@@ -154,6 +163,23 @@ def reanchored_allowed(
     if big_y <= 0.0 or not obstacles:
         return k
     sign = 1.0 if gap > 0.0 else -1.0
+    # This runs every tick: first only whether k is clear of every square, on the numbers of
+    # [52] (ObstacleLimits.allowed_k().contains(k) written out: (0, k_l] U [k_u, inf), closed
+    # ends up to its tolerance). Only a blocked k needs the sets, below.
+    tol = 1e-9 * max(1.0, abs(k))
+    for o in obstacles:
+        why, k_l, k_u = _square_sides(o.x - x_c, sign * (o.y - y_c), o.radius, big_y)
+        if why is not None:
+            continue
+        if (k_l is not None and 0.0 - tol <= k <= k_l + tol) or (
+            k_u is not None and k_u < math.inf and k_u - tol <= k  # (IntervalSet.of drops inf)
+        ):
+            continue
+        if exact and clearance(k, Obstacle(o.x - x_c, sign * (o.y - y_c), o.radius), big_y) >= 0.0:
+            continue
+        break
+    else:
+        return k
     allowed = IntervalSet.from_(0.0)
     blocked = False
     for o in obstacles:
