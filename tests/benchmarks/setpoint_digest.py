@@ -1,13 +1,14 @@
 """Bit-identity check for tick optimisations: every output of the engagement core, exactly.
 
-    python tests/benchmarks/setpoint_digest.py [--out FILE] [--compare FILE]
+    python tests/benchmarks/setpoint_digest.py [--out FILE] [--compare FILE] [--only A,B] [--quick]
 
 Flies `companion simulate --model kinematic` (in-process, the CLI's own code path) on the paper
 cases, the obstacle cases (square and exact test), the open loop and manoeuvring leaders
 (turns mid-engagement and through station keeping), records every output of
 `Engagement.handle` (Setpoints as float.hex of every field, events by repr) and prints one
 SHA-256 per run. `--out` writes them as JSON; `--compare` checks them against such a file and
-exits 1 on any difference. A speed-up that changes one bit of one setpoint shows here.
+exits 1 on any difference. A speed-up that changes one bit of one setpoint shows here: run it
+with `--out` before the change and with `--compare` after. `--quick`: the first run only (CI).
 """
 
 from __future__ import annotations
@@ -107,8 +108,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path)
     ap.add_argument("--compare", type=Path)
     ap.add_argument("--only", help="comma-separated run names")
+    ap.add_argument("--quick", action="store_true", help="the first run only")
     a = ap.parse_args(argv)
-    names = a.only.split(",") if a.only else list(RUNS)
+    names = a.only.split(",") if a.only else list(RUNS)[:1] if a.quick else list(RUNS)
     got: dict[str, list] = {}
     with tempfile.TemporaryDirectory() as d:
         for name in names:
