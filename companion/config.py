@@ -17,7 +17,8 @@ from typing import Any
 from .guidance.formation import FollowerSpec, FormationSettings
 from .guidance.leader import LeaderTurn
 from .guidance.obstacles import Obstacle
-from .guidance.scenario import FollowerLimits, GuidanceParams, Scenario
+from .guidance.scenario import AIRFRAMES, FollowerLimits, GuidanceParams, Scenario
+from .montecarlo.keys import reference_markdown as montecarlo_reference
 
 
 class ConfigError(ValueError):
@@ -89,12 +90,14 @@ KEYS: tuple[Key, ...] = (
     _k("formation", "separation_abort", "float?", None, "m", "with [[followers]]: below this every follower gets failsafe_action; default: min_separation / 2", 0.0, 1e4, lo_open=True, allowed="a number > 0 and <= min_separation"),
     _k("formation", "assign", "str", "fixed", "-", "with [[followers]]: fixed: each follower takes its own slot; auto: followers matched to slots by linear assignment, then separation-checked", choices=("fixed", "auto")),
     _k("formation", "on_follower_loss", "str", "continue", "-", "with [[followers]]: a follower lost or leaving GUIDED stops alone (continue) or every follower gets failsafe_action (abort_all)", choices=("continue", "abort_all")),
+    _k("formation", "loiter_radius", "float", 60.0, "m", "with [[followers]]: the separated failsafe's loiter radius for a follower that does not report WP_LOITER_RAD when asked (PARAM_REQUEST_READ); ArduPlane's default", 0.0, 1e4, lo_open=True),
     # [follower]
     _k("follower", "min_turn_radius", "float", 25.0, "m", "R_min: C_UAV = 1/R_min bounds k [18]", 0.0, 1e5, lo_open=True),
-    _k("follower", "stall_speed", "float", 8.0, "m/s", "v_stall: lower speed bound [35]-[38]", 0.0, 200.0),
+    _k("follower", "stall_speed", "float", 8.0, "m/s", 'v_stall: lower speed bound [35]-[38]; with model = "multirotor" the default is 0 (it can hover)', 0.0, 200.0),
     _k("follower", "max_speed", "float", 30.0, "m/s", "upper speed bound of the follower", 0.0, 300.0, lo_open=True),
     _k("follower", "initial_heading_deg", "float?", None, "deg", "initial heading, clockwise from North; default: the path's psi_0 [5]", -360.0, 360.0),
     _k("follower", "initial_speed", "float?", None, "m/s", "initial airspeed; default: the speed the ideal path needs", 0.0, 300.0, lo_open=True),
+    _k("follower", "model", "str", "fixed_wing", "-", "airframe of simulate --model kinematic and of the demo's stub follower (the stub's model key): fixed_wing (course and airspeed, cannot stop) or multirotor (velocity setpoints, can hover)", choices=AIRFRAMES),
     # [guidance]
     _k("guidance", "speed_advantage", "float", 10.0, "-", "r of [19]: v_fx < v_l (r+1)/r", 0.0, 1e4, lo_open=True),
     _k("guidance", "kv", "float", 1.0, "m", "k_v of [19]; [21] gives its lower bound", 0.0, 1e5, lo_open=True),
@@ -167,7 +170,8 @@ SECTIONS = (
 )
 _BY_PATH = {k.path: k for k in KEYS}
 # Keys of the tables a formation adds; the [formation] table's own slot keys stay the Scenario's.
-_FORMATION_KEYS = ("min_separation", "separation_abort", "assign", "on_follower_loss")
+_FORMATION_KEYS = ("min_separation", "separation_abort", "assign", "on_follower_loss",
+                   "loiter_radius")
 _REQUIRED = {"obstacles.x", "obstacles.y", "obstacles.radius", "followers.sysid",
              "followers.forward_clearance", "followers.lateral_clearance"}
 _LIMIT_KEYS = ("min_turn_radius", "stall_speed", "max_speed", "initial_heading_deg", "initial_speed")
@@ -306,6 +310,10 @@ def from_dict(raw: dict[str, Any], source: str = "<dict>") -> Config:
             if key not in vals:
                 raise ConfigError(f"obstacles[{i}].{key}", None, "required")
         obstacles.append(Obstacle(vals["x"], vals["y"], vals["radius"]))
+    if fo.get("model") == "multirotor":
+        # A multirotor can hover: no lower speed bound unless one is given (the stub's
+        # multirotor flies any ground speed from 0 up to WPNAV_SPEED).
+        fo.setdefault("stall_speed", 0.0)
     follower = FollowerLimits(**fo)
     if follower.max_speed <= follower.stall_speed:
         raise ConfigError(
@@ -327,7 +335,16 @@ def from_dict(raw: dict[str, Any], source: str = "<dict>") -> Config:
         wind_east=wi.get("east", 0.0),
     )
     mavlink = MavlinkConfig(**mv)
+    if follower.model == "multirotor" and mavlink.output == "arduplane":
+        raise ConfigError(
+            "follower.model", follower.model,
+            'flown with mavlink.output = "velocity" (ArduPlane\'s GUIDED commands steer a fixed wing)',
+        )
     followers, formation = _formation(raw, fm, fm_multi, follower, guidance, mavlink)
+    if followers and follower.model != "fixed_wing":
+        # each [[followers]] table's limits start from [follower]'s, but not its airframe yet:
+        # refused rather than flown silently on the fixed wing
+        raise ConfigError("follower.model", follower.model, '"fixed_wing" with [[followers]]')
     if mavlink.signing_key is not None:
         from .link.signing import parse_key
 
@@ -388,6 +405,7 @@ def _formation(
         separation_abort=abort,
         assign=fm_multi.get("assign", "fixed"),
         on_follower_loss=fm_multi.get("on_follower_loss", "continue"),
+        loiter_radius=fm_multi.get("loiter_radius", 60.0),
     )
     if "followers" not in raw:
         return (), settings
@@ -492,9 +510,7 @@ def reference_markdown() -> str:
                 default = str(k.default).lower()
             lines.append(f"| `{k.name}` | {default} | {k.unit} | {k.allowed} | {k.meaning} |")
         lines.append("")
-    # [montecarlo] has range keys of its own; its table lives with its validator.
-    from .montecarlo.settings import reference_markdown as montecarlo_reference
-
+    # [montecarlo] has range keys of its own; its table lives beside its validator.
     return "\n".join(lines) + "\n" + montecarlo_reference()
 
 
