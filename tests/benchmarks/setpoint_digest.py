@@ -3,8 +3,8 @@
     python tests/benchmarks/setpoint_digest.py [--out FILE] [--compare FILE] [--only A,B] [--quick]
 
 Flies `companion simulate --model kinematic` (in-process, the CLI's own code path) on the paper
-cases, the obstacle cases (square and exact test), the open loop and manoeuvring leaders
-(turns mid-engagement and through station keeping), records every output of
+cases, the obstacle cases (square and exact test), the open loop, manoeuvring leaders (turns
+mid-engagement and through station keeping) and formations (one core per follower), records every output of
 `Engagement.handle` (Setpoints as float.hex of every field, events by repr) and prints one
 SHA-256 per run. `--out` writes them as JSON; `--compare` checks them against such a file and
 exits 1 on any difference. A speed-up that changes one bit of one setpoint shows here: run it
@@ -60,6 +60,10 @@ RUNS = {
     "demo-turn-80": ("configs/demo/case2.toml", TURN_LATE),
     "demo-turn-40": ("configs/demo/case2.toml", TURN_EARLY),
     "demo-turns-keep": ("configs/demo/case2.toml", TURN_KEEP),
+    # formations (fleet.Fleet: a core per follower, the formation's re-plans)
+    "formation-obstacle": ("configs/formation/obstacle.toml", ""),
+    "formation-v4-turn": ("configs/formation/v4-turn.toml", ""),
+    "formation-reversal": ("configs/formation/reversal.toml", ""),
 }
 # Flown past the simulator's usual end (10 s after arrival) by simulate_kinematic(t_end=...):
 # station keeping on the rotating slot through the turns.
