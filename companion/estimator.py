@@ -57,6 +57,9 @@ class LineEstimate(NamedTuple):
         return math.atan2(self.v_east, self.v_north)
 
 
+_new = tuple.__new__
+
+
 def _from_fix(last: Fix, at: float) -> LineEstimate:
     """Too few fixes for a line: extrapolate the newest with its own velocity."""
     dt = at - last.time
@@ -69,16 +72,26 @@ class LineFit:
 
     The least-squares sums are kept running (about a reference time, rebuilt exactly every
     REBASE changes so rounding cannot accumulate), so adding an in-order fix and estimating
-    are O(1): this runs on every telemetry sample of the guidance tick.
+    are O(1): this runs on every telemetry sample of the guidance tick. `_version` counts the
+    changes, so what is derived from the sums can be kept until the next one.
+
+    `deferred=True` keeps the updates of the sums in a list, in order, and applies them when an
+    estimate is asked for; a rebuild drops those it would overwrite and is itself deferred, on a
+    copy of the window as it was. The result is the same to the bit, and a fit that is asked
+    for rarely (the follower's: only near the slot) costs next to nothing meanwhile.
     """
 
     REBASE = 256
 
-    def __init__(self, window: float = 2.0, max_fixes: int = 400) -> None:
+    def __init__(self, window: float = 2.0, max_fixes: int = 400, deferred: bool = False) -> None:
         self.window = window
         self._fixes: deque[Fix] = deque(maxlen=max_fixes)
         self._ref = 0.0
         self._changes = 0
+        self._version = 0
+        # deferred, since the last rebuild: (fix, sign) for _acc, (new, old) for _acc_swap, and
+        # first (the window's fixes, None) when that rebuild is still to be done
+        self._pending: list[tuple] | None = [] if deferred else None
         self._zero()
 
     def _zero(self) -> None:
@@ -94,12 +107,64 @@ class LineFit:
         self._stn += sign * t * f.north
         self._ste += sign * t * f.east
 
+    def _acc_swap(self, new: Fix, old: Fix) -> None:
+        """_acc(new, +1) then _acc(old, -1) in one pass, the steady state of a stream (one fix
+        in, one out of the window): each sum becomes (sum + new term) - old term, the same two
+        roundings in the same order (sign * x is exact for sign = +-1), with one attribute
+        load and store per sum instead of two."""
+        ref = self._ref
+        t, u = new.time - ref, old.time - ref
+        self._st = self._st + t - u
+        self._stt = self._stt + t * t - u * u
+        self._sn = self._sn + new.north - old.north
+        self._se = self._se + new.east - old.east
+        self._sd = self._sd + new.down - old.down
+        self._stn = self._stn + t * new.north - u * old.north
+        self._ste = self._ste + t * new.east - u * old.east
+
+    def _acc_all(self, fixes) -> None:
+        """_acc(f, +1) for every fix, in order, the sums kept in locals (a rebuild)."""
+        ref = self._ref
+        st = stt = sn = se = sd = stn = ste = 0.0
+        for f in fixes:
+            t = f.time - ref
+            st += t
+            stt += t * t
+            sn += f.north
+            se += f.east
+            sd += f.down
+            stn += t * f.north
+            ste += t * f.east
+        self._st, self._stt, self._sn, self._se = st, stt, sn, se
+        self._sd, self._stn, self._ste = sd, stn, ste
+
+    def _change(self, f: Fix, sign: float) -> None:
+        if self._pending is None:
+            self._acc(f, sign)
+        else:
+            self._pending.append((f, sign))
+
+    def _apply_pending(self) -> None:
+        for a, b in self._pending:
+            if b is None:  # the rebuild, on the window as it was then
+                self._zero()
+                self._acc_all(a)
+            elif b.__class__ is float:
+                self._acc(a, b)
+            else:
+                self._acc_swap(a, b)
+        self._pending.clear()
+
     def _rebuild(self) -> None:
         self._ref = self._fixes[-1].time if self._fixes else 0.0
-        self._zero()
-        for f in self._fixes:
-            self._acc(f, 1.0)
         self._changes = 0
+        if self._pending is not None:
+            # Deferred: what came before is overwritten by the rebuild, which waits too.
+            self._pending.clear()
+            self._pending.append((tuple(self._fixes), None))
+            return
+        self._zero()
+        self._acc_all(self._fixes)
 
     def __len__(self) -> int:
         return len(self._fixes)
@@ -110,19 +175,33 @@ class LineFit:
 
     def add(self, fix: Fix) -> bool:
         """Insert in time order; a duplicate or a fix older than the window is dropped."""
-        fixes = self._fixes
+        fixes, t = self._fixes, fix.time
         if fixes:
-            newest = fixes[-1].time
-            if fix.time < newest - self.window:
+            newest, window = fixes[-1].time, self.window
+            if t < newest - window:
                 return False
-            if fix.time > newest + 1e-9:  # the usual case: in order
+            if t > newest + 1e-9:  # the usual case: in order
                 if len(fixes) == fixes.maxlen:
-                    self._acc(fixes[0], -1.0)
+                    self._change(fixes[0], -1.0)
                 fixes.append(fix)
-                self._acc(fix, 1.0)
-                self._changes += 1
+                cut = t - window
+                if len(fixes) > 1 and fixes[0].time < cut <= fixes[1].time:
+                    # exactly one fix leaves the window: both updates in one pass
+                    pending = self._pending
+                    if pending is None:
+                        self._acc_swap(fix, fixes.popleft())
+                    else:
+                        pending.append((fix, fixes.popleft()))
+                    self._changes += 2
+                    if self._changes >= self.REBASE:
+                        self._rebuild()
+                    self._version += 1
+                    return True  # (fixes[0] is in the window: nothing more leaves it)
+                else:
+                    self._change(fix, 1.0)
+                    self._changes += 1
             else:  # late, reordered or duplicated: rare, so the slow path is fine
-                if any(abs(f.time - fix.time) < 1e-9 for f in fixes):
+                if any(abs(f.time - t) < 1e-9 for f in fixes):
                     return False
                 items = sorted([*fixes, fix], key=lambda f: f.time)
                 fixes.clear()
@@ -133,19 +212,23 @@ class LineFit:
             self._rebuild()
         cut = fixes[-1].time - self.window
         while fixes and fixes[0].time < cut:
-            self._acc(fixes.popleft(), -1.0)
+            self._change(fixes.popleft(), -1.0)
             self._changes += 1
         if self._changes >= self.REBASE:
             self._rebuild()
+        self._version += 1
         return True
 
     def clear(self) -> None:
         self._fixes.clear()
         self._rebuild()
+        self._version += 1
 
     def estimate(self, at: float) -> LineEstimate | None:
         """Position and velocity at `at` from the fitted line (extrapolated past the newest fix:
         dead reckoning at the last course and speed)."""
+        if self._pending:
+            self._apply_pending()
         n = len(self._fixes)
         if n == 0:
             return None
@@ -167,7 +250,9 @@ class LineFit:
         n0 = (sn - vn * st) / n
         e0 = (se - ve * st) / n
         dt = at - last.time
-        return LineEstimate(at, n0 + vn * dt, e0 + ve * dt, self._sd / n, vn, ve, last.time)
+        # (LineEstimate(...) without the generated __new__'s frame: every tick builds one)
+        return _new(LineEstimate, (at, n0 + vn * dt, e0 + ve * dt, self._sd / n, vn, ve,
+                                   last.time, 0.0))
 
 
 # The least rate called a turn: 0.1 deg/s is 0.2 deg over the 2 s window, a tenth of the
@@ -199,6 +284,8 @@ class TurnFit(LineFit):
     leader is estimated exactly as before; the rate test costs a few dozen operations on the
     running sums.
     """
+
+    _turn: tuple[int, tuple | None] = (-1, None)  # (_version, turn(full=False)) last computed
 
     def _zero(self) -> None:
         super()._zero()
@@ -236,11 +323,74 @@ class TurnFit(LineFit):
         self._qnn += sign * n * n
         self._qee += sign * e * e
 
+    def _acc_swap(self, new: Fix, old: Fix) -> None:
+        # LineFit._acc_swap for all of _acc's sums: (sum + new term) - old term, as _acc(new, +1)
+        # then _acc(old, -1) round them.
+        ref = self._ref
+        pn, pe = self._pref
+        t, u = new.time - ref, old.time - ref
+        t2, u2 = t * t, u * u
+        fn, fe, gn, ge = new.north, new.east, old.north, old.east
+        n, e, m, w = fn - pn, fe - pe, gn - pn, ge - pe
+        self._st = self._st + t - u
+        self._stt = self._stt + t2 - u2
+        self._sn = self._sn + fn - gn
+        self._se = self._se + fe - ge
+        self._sd = self._sd + new.down - old.down
+        self._stn = self._stn + t * fn - u * gn
+        self._ste = self._ste + t * fe - u * ge
+        self._sttt = self._sttt + t2 * t - u2 * u
+        self._stttt = self._stttt + t2 * t2 - u2 * u2
+        self._qn = self._qn + n - m
+        self._qe = self._qe + e - w
+        self._qtn = self._qtn + t * n - u * m
+        self._qte = self._qte + t * e - u * w
+        self._sttn = self._sttn + t2 * n - u2 * m
+        self._stte = self._stte + t2 * e - u2 * w
+        self._qnn = self._qnn + n * n - m * m
+        self._qee = self._qee + e * e - w * w
+
+    def _acc_all(self, fixes) -> None:
+        # _acc(f, +1) for every fix in order (sign * x is x), the sums in locals.
+        ref = self._ref
+        pn, pe = self._pref
+        st = stt = sn = se = sd = stn = ste = 0.0
+        sttt = stttt = sttn = stte = qn = qe = qtn = qte = qnn = qee = 0.0
+        for f in fixes:
+            t = f.time - ref
+            fn, fe = f.north, f.east
+            t2 = t * t
+            st += t
+            stt += t2
+            sn += fn
+            se += fe
+            sd += f.down
+            stn += t * fn
+            ste += t * fe
+            n = fn - pn
+            e = fe - pe
+            sttt += t2 * t
+            stttt += t2 * t2
+            qn += n
+            qe += e
+            qtn += t * n
+            qte += t * e
+            sttn += t2 * n
+            stte += t2 * e
+            qnn += n * n
+            qee += e * e
+        self._st, self._stt, self._sn, self._se = st, stt, sn, se
+        self._sd, self._stn, self._ste = sd, stn, ste
+        self._sttt, self._stttt, self._sttn, self._stte = sttt, stttt, sttn, stte
+        self._qn, self._qe, self._qtn, self._qte, self._qnn, self._qee = qn, qe, qtn, qte, qnn, qee
+
     def turn(self, full: bool = True):
         """(t_c, north, east, v_north, v_east, omega, sigma_omega) of the quadratic fit at the
         window's mean time t_c, or None with too few fixes for a turn to show. With
         full=False and |omega| below MIN_TURN_RATE: (t_c, nan, nan, v_north, v_east, omega,
         inf), without the position and the residuals (a straight leader's cheap answer)."""
+        if self._pending:
+            self._apply_pending()
         fixes = self._fixes
         n = len(fixes)
         if n < 6 or fixes[-1].time - fixes[0].time < 0.5:
@@ -292,10 +442,13 @@ class TurnFit(LineFit):
     def estimate(self, at: float) -> LineEstimate | None:
         """The line's estimate while straight; on a turn, the arc through the quadratic fit's
         state at the window's centre, flown on to `at` at constant speed and course rate."""
-        fit = self.turn(full=False)
+        version, fit = self._turn
+        if version != self._version:  # else no fix came since: the same fit
+            fit = self.turn(full=False)
+            self._turn = (self._version, fit)
         if fit is None or abs(fit[5]) < max(MIN_TURN_RATE, TURN_SIGMAS * fit[6]):
-            return super().estimate(at)
-        line = super().estimate(at)
+            return LineFit.estimate(self, at)
+        line = LineFit.estimate(self, at)
         tc, n0, e0, vn, ve, omega, _ = fit
         speed = math.hypot(vn, ve)
         course = math.atan2(ve, vn)
