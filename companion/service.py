@@ -3,6 +3,11 @@
 Data flows one way: link -> typed telemetry (link.telemetry) -> local frame (geo) ->
 engagement core (engagement.py, pure) -> actions -> MAVLink (link.commands) -> link.
 This module owns every socket, task, signal and file; the core owns every decision.
+
+`BaseService` is everything the one-follower `Service` and the formation's `FleetService`
+share: the lifecycle, task supervision, stream keeping, lag metering, exit actions, the event
+log and the status line. Each subclass says only what differs: how its links are opened, how
+its core's outputs become MAVLink, and what its status line and summary show.
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ import math
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
@@ -102,12 +107,70 @@ class ServiceReport:
     events: list[dict[str, Any]] = field(default_factory=list)
 
 
-class Service:
-    """One engagement over MAVLink. `await Service(cfg).run()` returns a ServiceReport."""
+@dataclass
+class VehicleLink:
+    """One open link, its command sender, and the sysids it carries."""
+
+    link: Any
+    sender: cmd.CommandSender
+    sysids: set[int]
+
+
+def link_stats(link) -> dict[str, Any]:
+    """A link's counters for the summary."""
+    return {
+        "bad_data": link.stats.bad_data,
+        "accepted": link.stats.accepted,
+        "filtered_sysid": dict(link.stats.filtered_sysid),
+        **link.signing_counters(),
+    }
+
+
+def stream_targets(vehicles: Iterable[tuple[str, int]], rate_hz: float) -> tuple[StreamTarget, ...]:
+    """The streams asked of each vehicle: positions at the guidance rate and SYSTEM_TIME from
+    everyone (the clocks are tied through it), WIND from the followers (the first vehicle
+    is the leader)."""
+    targets: list[StreamTarget] = []
+    for i, (who, sysid) in enumerate(vehicles):
+        targets += [
+            StreamTarget(who, sysid, MSG_GLOBAL_POSITION_INT, "GLOBAL_POSITION_INT", rate_hz),
+            StreamTarget(who, sysid, MSG_SYSTEM_TIME, "SYSTEM_TIME",
+                         1e6 / SYSTEM_TIME_INTERVAL_US),
+        ]
+        if i > 0:
+            targets.append(StreamTarget(who, sysid, MSG_WIND, "WIND", 1e6 / WIND_INTERVAL_US))
+    return tuple(targets)
+
+
+def trace_row(core: Engagement, sp: Setpoint) -> TraceRow | None:
+    """The row for one setpoint of `core`, or None before both vehicles are known."""
+    f, est = core.follower, core.leader.estimate(sp.time)
+    if f is None or est is None:
+        return None
+    return TraceRow(
+        sp.time, f.north, f.east, est.north, est.east, math.hypot(f.v_north, f.v_east),
+        math.degrees(math.atan2(f.v_east, f.v_north)) % 360.0, est.speed, sp.v_north,
+        sp.v_east, sp.v_down, sp.course_deg, sp.ground_speed, sp.airspeed, sp.closing_distance,
+    )  # fmt: skip
+
+
+class BaseService:
+    """The I/O shell shared by one follower (`Service`) and a formation (`FleetService`).
+
+    `core` takes `handle(Stop|Tick)` (an Engagement, or a fleet.Fleet); `pipeline` turns
+    telemetry into its events; `vehicles` is (who, sysid) for the leader first, then each
+    follower, the first of them the master timeline. Subclasses open the links
+    (`_open_links`), turn outputs into MAVLink (`_dispatch`) and say what the status line,
+    the summary and the exit code are.
+    """
 
     def __init__(
         self,
         cfg: Config,
+        settings,
+        core,
+        pipeline,
+        vehicles: tuple[tuple[str, int], ...],
         *,
         monotonic: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
@@ -119,9 +182,13 @@ class Service:
         expected_time_rate: float | None = None,
     ) -> None:
         self.cfg = cfg
-        self.settings = settings_from_config(cfg)
-        self.core = Engagement(cfg.scenario, self.settings)
-        self.pipeline = Pipeline(self.core, cfg.mavlink.leader_sysid, cfg.mavlink.follower_sysid)
+        self.settings = settings
+        self.core = core
+        self.pipeline = pipeline
+        self._vehicles = vehicles
+        self._follower_order = tuple(sysid for _, sysid in vehicles[1:])
+        self._follower_sysids = frozenset(self._follower_order)
+        self._timeline_sysid = vehicles[1][1]
         self._origin_logged = False
         self.decoder = TelemetryDecoder()
         self._monotonic, self._wall = monotonic, wall
@@ -129,10 +196,10 @@ class Service:
             StatusWriter(status, period_s=status_period_s) if status is not None else None
         )
         self._install_signals = install_signals
-        self.links: LinkSet | None = None
         self.recorder: TlogRecorder | None = None
         self.events: EventLog | None = None
-        self.sender: cmd.CommandSender | None = None
+        self._links: list[VehicleLink] = []
+        self._link_of: dict[int, VehicleLink] = {}
         self.counts = {
             "leader_fixes": 0,
             "follower_fixes": 0,
@@ -146,7 +213,6 @@ class Service:
         # hours and must not grow in memory.
         self.trace: list[TraceRow] = []
         self._tracing = trace
-        self._plane = PlaneCommands()
         self._done = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
         self._stop_reason: str | None = None
@@ -157,31 +223,64 @@ class Service:
         self._rate_warned = False
         self._fix_span: tuple[tuple[float, float], tuple[float, float]] | None = None
         self._heard: set[int] = set()
-        m = cfg.mavlink
-        self.streams = StreamKeeper(
-            (
-                StreamTarget("leader", m.leader_sysid, MSG_GLOBAL_POSITION_INT,
-                             "GLOBAL_POSITION_INT", m.rate_hz),
-                StreamTarget("leader", m.leader_sysid, MSG_SYSTEM_TIME, "SYSTEM_TIME",
-                             1e6 / SYSTEM_TIME_INTERVAL_US),
-                StreamTarget("follower", m.follower_sysid, MSG_GLOBAL_POSITION_INT,
-                             "GLOBAL_POSITION_INT", m.rate_hz),
-                StreamTarget("follower", m.follower_sysid, MSG_SYSTEM_TIME, "SYSTEM_TIME",
-                             1e6 / SYSTEM_TIME_INTERVAL_US),
-                StreamTarget("follower", m.follower_sysid, MSG_WIND, "WIND",
-                             1e6 / WIND_INTERVAL_US),
-            )
-        )  # fmt: skip
+        self._planning = False  # a formation plan is being made: no TIMESYNC is sent
+        self._last_fix_local: dict[int, float] = {}
+        self.streams = StreamKeeper(stream_targets(vehicles, cfg.mavlink.rate_hz))
         self.rates = RateTable()
-        self.lag_meters = {"leader": LagMeter(), "follower": LagMeter()}
-        self._names = {m.leader_sysid: "leader", m.follower_sysid: "follower"}
-        if m.leader_sysid == m.follower_sysid:
-            self._names[m.leader_sysid] = "leader+follower"
+        self.lag_meters = {who: LagMeter() for who, _ in vehicles}
+        self._names: dict[int, str] = {}
+        for who, sysid in vehicles:
+            self._names[sysid] = f"{self._names[sysid]}+{who}" if sysid in self._names else who
 
     def _receive_clock(self) -> float:
         """Receive times: wall clock to the microsecond, exactly as the tlog stores them, so
         a replay of the tlog gives the engagement core identical inputs."""
         return round(self._wall() * 1e6) / 1e6
+
+    @property
+    def frame(self) -> LocalFrame | None:
+        return self.pipeline.frame
+
+    @property
+    def clock(self) -> TelemetryClock:
+        return self.pipeline.clock
+
+    # ------------------------------------------------------------ what differs
+
+    async def _open_links(self) -> None:
+        """Open the links into self._links / self._link_of (OSError, ValueError: refused)."""
+        raise NotImplementedError
+
+    def _start_fields(self) -> dict[str, Any]:
+        """The connections named in the `start` event."""
+        raise NotImplementedError
+
+    def _exit_code(self) -> int:
+        raise NotImplementedError
+
+    def _dispatch(self, outputs) -> None:
+        raise NotImplementedError
+
+    def _status_line(self) -> str:
+        raise NotImplementedError
+
+    def summary(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def _lag_outputs(self, who: str, sysid: int, now: float, lag: float):
+        """A measured link lag, as the core's event."""
+        raise NotImplementedError
+
+    def _tag(self, sysid: int | None) -> dict[str, Any]:
+        """The fields that name a follower in an event (none with one follower)."""
+        return {}
+
+    def _follower_name(self, sysid: int) -> str:
+        return "the follower"
+
+    def _mode_accepted(self, sysid: int, mode: str, now: float):
+        """A mode command the follower acknowledged, as the core's event (if it takes one)."""
+        return ()
 
     # ---------------------------------------------------------------- lifecycle
 
@@ -191,45 +290,24 @@ class Service:
             self.recorder = TlogRecorder(m.record, wall_clock=self._wall)
             self.events = EventLog.beside(m.record, wall_clock=self._wall)
         try:
-            self.links = await open_links(
-                m.leader,
-                m.follower,
-                leader_sysid=m.leader_sysid,
-                follower_sysid=m.follower_sysid,
-                companion_sysid=m.source_system or None,
-                clock=self._receive_clock,
-                recorder=self.recorder,
-                signing_key=parse_key(m.signing_key) if m.signing_key else None,
-                require_signing=m.require_signing,
-                queue_size=0,
-            )
+            await self._open_links()
         except (OSError, ValueError) as exc:
             self._log("error", text=f"cannot open links: {exc}")
             self._close_records()
             return ServiceReport(EXIT_ERROR, {"error": str(exc)}, self.event_list)
-        self.sender = cmd.CommandSender(self.links.follower)
-        self.leader_sender = (
-            self.sender if self.links.shared else cmd.CommandSender(self.links.leader)
-        )
-        self._log(
-            "start",
-            leader=m.leader,
-            follower=m.follower,
-            output=m.output,
-            config=self.cfg.source,
-            config_text=self._config_text(),
-        )
+        self._log("start", **self._start_fields(), output=m.output, config=self.cfg.source,
+                  config_text=self._config_text())
         loop = asyncio.get_running_loop()
         if self._install_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 with contextlib.suppress(NotImplementedError, RuntimeError):
                     loop.add_signal_handler(sig, self.request_stop, f"signal {sig.name}")
         try:
-            for link in self.links.distinct():
+            for vl in self._links:
                 # Called from the link's reader as each frame is parsed: no queue and no extra
                 # event-loop pass between a datagram and the setpoint it causes.
-                link.add_listener(self._on_received)
-                link.add_failure_listener(lambda why: self._fail("link", why))
+                vl.link.add_listener(self._on_received)
+                vl.link.add_failure_listener(lambda why: self._fail("link", why))
             self._spawn(self._watchdog(), "watchdog")
             self._spawn(self._keep_streams(), "streams")
             self._spawn(self._measure_lag(), "timesync")
@@ -249,21 +327,13 @@ class Service:
             for task in self._tasks:
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await task
-            self.links.close()
+            for vl in self._links:
+                vl.link.close()
             self._close_records()
         summary = self.summary()
         if self._status is not None:
             self._status.close()
-        code = EXIT_OK
-        if self.failure is not None:
-            code = EXIT_ERROR
-        elif self.core.refusal is not None:
-            code = EXIT_INFEASIBLE
-        elif self.core.state is State.FAILSAFE or (
-            self.core.end_reason and "lost" in self.core.end_reason and self._stop_reason is None
-        ):
-            code = EXIT_ERROR
-        return ServiceReport(code, summary, self.event_list)
+        return ServiceReport(self._exit_code(), summary, self.event_list)
 
     def _config_text(self) -> str | None:
         try:
@@ -339,6 +409,18 @@ class Service:
         if self.events is not None:
             self.events.close()
 
+    def _spawn_side_task(self, coro, name: str) -> None:
+        """A task that ends by itself (a command and its ACK, a plan): awaited at the end for
+        its ACK; one that raises stops the service."""
+        task = asyncio.create_task(coro, name=name)
+        task.add_done_callback(self._request_done)
+        self._mode_tasks.append(task)
+
+    def _request_done(self, task: asyncio.Task) -> None:
+        if not task.cancelled() and task.exception() is not None:
+            exc = task.exception()
+            self._fail(task.get_name(), f"{type(exc).__name__}: {exc}")
+
     # ------------------------------------------------------------------ receive
 
     def _on_received(self, rx) -> None:
@@ -365,7 +447,12 @@ class Service:
 
     def _on_telemetry(self, v) -> None:
         self._dispatch(self.pipeline.feed(v))
-        if isinstance(v, PositionSample) and v.sysid == self.cfg.mavlink.follower_sysid:
+        sysid = getattr(v, "sysid", None)
+        if isinstance(v, PositionSample):
+            if sysid in self._follower_sysids:
+                self._last_fix_local[sysid] = v.receive_time
+            if sysid != self._timeline_sysid:
+                return
             first = self._fix_span[0] if self._fix_span else (v.receive_time, v.time_boot_s)
             self._fix_span = (first, (v.receive_time, v.time_boot_s))
             if self.frame is not None and not self._origin_logged:
@@ -377,37 +464,39 @@ class Service:
             if d is not None and p.last_follower_time - p.first_time >= d:
                 self.request_stop(f"duration {d:g} s reached")
         elif isinstance(v, CommandAck):
-            if v.sysid == self.cfg.mavlink.leader_sysid and self.leader_sender is not None:
-                self.leader_sender.handle_ack(v)
-            elif self.sender is not None:
-                self.sender.handle_ack(v)
+            vl = self._link_of.get(sysid)
+            if vl is not None:
+                vl.sender.handle_ack(v)
             if v.result not in (0, 5):  # ACCEPTED, IN_PROGRESS
                 self.counts["acks_denied"] += 1
-                self._log("ack", command=v.command, result=v.result_name)
-        elif isinstance(v, StatusText) and v.sysid == self.cfg.mavlink.follower_sysid:
-            self._log("statustext", sysid=v.sysid, text=getattr(v, "text", ""))
-
-    @property
-    def frame(self) -> LocalFrame | None:
-        return self.pipeline.frame
-
-    @property
-    def clock(self) -> TelemetryClock:
-        return self.pipeline.clock
+                self._log("ack", **self._tag(sysid), command=v.command, result=v.result_name)
+        elif isinstance(v, StatusText) and sysid in self._follower_sysids:
+            self._log("statustext", sysid=sysid, **self._tag(sysid), text=getattr(v, "text", ""))
 
     async def _watchdog(self) -> None:
-        """Time passes even when telemetry stops: the clock's estimate drives timeouts."""
+        """Time passes even when telemetry stops: the clock's estimate drives timeouts. A
+        follower whose own link is silent in wall time while the master's is not is ticked
+        alone (a formation)."""
+        master = self._timeline_sysid
         while True:
             await asyncio.sleep(WATCHDOG_PERIOD_S)
             if not self.clock.started:
                 continue
             local = self._receive_clock()
+            now = self.clock.now(local)
             # Telemetry time is extrapolated from the wall clock at the learnt rate (20x against
             # the stub): a process starved of CPU for 0.1 s would "see" 2 s pass. Only a silence
             # that is also long in wall time is a lost link, not a scheduling hiccup.
-            if local - self.clock.last_local < WATCHDOG_MIN_WALL_S:
+            if local - self.clock.last_local >= WATCHDOG_MIN_WALL_S:
+                self._dispatch(self.core.handle(Tick(now)))
                 continue
-            self._dispatch(self.core.handle(Tick(self.clock.now(local))))
+            silent = [
+                s for s in self._follower_order
+                if s != master
+                and local - self._last_fix_local.get(s, -math.inf) >= WATCHDOG_MIN_WALL_S
+            ]  # fmt: skip
+            if silent:
+                self._dispatch(self.core.tick(silent, now))
 
     async def _keep_streams(self) -> None:
         """Ask each vehicle for its streams once it has been heard (pymavlink's udpin drops
@@ -420,11 +509,7 @@ class Service:
             await asyncio.sleep(0.05)
             self._check_time_rate(started)
             if not warned_silent and self._monotonic() - started > 3.0:
-                missing = [
-                    who for who, sysid in (("leader", self.cfg.mavlink.leader_sysid),
-                                           ("follower", self.cfg.mavlink.follower_sysid))
-                    if sysid not in self._heard
-                ]  # fmt: skip
+                missing = [who for who, sysid in self._vehicles if sysid not in self._heard]
                 if missing:
                     warned_silent = True
                     self._notice_console(f"nothing heard yet from the {', '.join(missing)}")
@@ -442,18 +527,13 @@ class Service:
                     self._stream_notice(action)
 
     def _spawn_request(self, target: StreamTarget) -> None:
-        task = asyncio.create_task(self._request_stream(target), name=f"stream {target.name}")
-        task.add_done_callback(self._request_done)
-        self._mode_tasks.append(task)
+        self._spawn_side_task(self._request_stream(target), f"stream {target.name}")
 
-    def _request_done(self, task: asyncio.Task) -> None:
-        if not task.cancelled() and task.exception() is not None:
-            exc = task.exception()
-            self._fail(task.get_name(), f"{type(exc).__name__}: {exc}")
+    def _link_for(self, sysid: int) -> VehicleLink:
+        return self._link_of[sysid]
 
     async def _request_stream(self, target: StreamTarget) -> None:
-        leader = target.who == "leader"
-        sender = self.leader_sender if leader else self.sender
+        sender = self._link_for(target.sysid).sender
         msg = cmd.set_message_interval(target.sysid, 1, target.msgid, target.interval_us)
         try:
             ack = await sender.send(msg)
@@ -500,14 +580,14 @@ class Service:
     async def _measure_lag(self) -> None:
         """TIMESYNC round trips to each vehicle (streams.LagMeter); the lag goes to the core,
         which stops commanding past max_telemetry_lag."""
-        m = self.cfg.mavlink
         use_target = "target_system" in mavlink2.MAVLink_timesync_message.fieldnames
         while True:
             await asyncio.sleep(TIMESYNC_PERIOD_S)
+            if self._planning:
+                continue
             local = self._monotonic()
             ts1 = int(local * 1e9)
-            for who, sysid, link in (("leader", m.leader_sysid, self.links.leader),
-                                     ("follower", m.follower_sysid, self.links.follower)):
+            for who, sysid in self._vehicles:
                 if sysid not in self._heard:
                     continue
                 self.lag_meters[who].sent(ts1, local)
@@ -517,13 +597,12 @@ class Service:
                 else:
                     msg = mavlink2.MAVLink_timesync_message(0, ts1)
                 with contextlib.suppress(LinkClosed):
-                    link.send(msg)
+                    self._link_for(sysid).link.send(msg)
 
     def _on_timesync(self, msg, sysid: int) -> None:
         if msg.tc1 == 0:
             return  # a request from someone else; the vehicles answer those
-        m = self.cfg.mavlink
-        for who, sid in (("leader", m.leader_sysid), ("follower", m.follower_sysid)):
+        for who, sid in self._vehicles:
             if sid != sysid:
                 continue
             meter = self.lag_meters[who]
@@ -532,48 +611,75 @@ class Service:
             lag = meter.lag(self.clock.rate())
             if lag is not None and self.clock.started:
                 now = self.clock.now(self._receive_clock())
-                self._dispatch(self.core.handle(LinkLag(now, who, lag)))
+                self._dispatch(self._lag_outputs(who, sysid, now, lag))
 
     # ------------------------------------------------------------------- actions
 
-    def _send_follower(self, msg) -> None:
-        self.links.follower.send(msg)
+    def _send_follower(self, msg, sysid: int | None = None) -> None:
+        """To one follower's link, or (None) once on every link that carries a follower."""
+        if sysid is not None:
+            with contextlib.suppress(LinkClosed):
+                self._link_for(sysid).link.send(msg)
+            return
+        for vl in self._links:
+            if vl.sysids & self._follower_sysids:
+                with contextlib.suppress(LinkClosed):
+                    vl.link.send(msg)
 
-    def _dispatch(self, outputs) -> None:
-        for out in outputs:
-            if isinstance(out, Setpoint):
-                self._send_setpoint(out)
-            elif isinstance(out, ModeCommand):
-                self._send_mode(out)
-            elif isinstance(out, Notice):
-                self._log("notice", severity=out.severity, text=out.text, time=out.time)
-                self._send_follower(
-                    cmd.statustext(f"companion: {out.text}"[:50], SEVERITY.get(out.severity, 6))
-                )
-                self._notice_console(out.text)
-            elif isinstance(out, Transition):
-                self._log(
-                    "transition",
-                    old=out.old.value,
-                    new=out.new.value,
-                    reason=out.reason,
-                    time=out.time,
-                )
-                if out.new is State.ENGAGING and self.core.engaged is not None:
-                    self._log_engagement()
-                if out.new in (State.ENDED, State.FAILSAFE):
-                    self._done.set()
+    def _notice(self, out: Notice, sysid: int | None = None) -> None:
+        """A core's notice: the event log, a STATUSTEXT to the follower(s), the console."""
+        self._log("notice", severity=out.severity, text=out.text, time=out.time,
+                  **self._tag(sysid))
+        who = "" if sysid is None else f"f{sysid} "
+        self._send_follower(
+            cmd.statustext(f"companion: {who}{out.text}"[:50], SEVERITY.get(out.severity, 6)),
+            sysid,
+        )
+        self._notice_console(f"{who}{out.text}")
 
-    def _log_engagement(self) -> None:
+    def _log_transition(self, out: Transition, sysid: int | None = None) -> None:
+        self._log("transition", old=out.old.value, new=out.new.value, reason=out.reason,
+                  time=out.time, **self._tag(sysid))
+
+    def _command_setpoint(self, sysid: int, sp: Setpoint, output: str, plane: PlaneCommands,
+                          boot_s: float, counts: Iterable[dict[str, int]]) -> None:
+        """One setpoint as MAVLink: SET_POSITION_TARGET_LOCAL_NED velocities stamped with the
+        follower's own boot time, or (arduplane) the GUIDED change commands it calls for."""
+        if output == "velocity":
+            self._send_follower(
+                cmd.velocity_ned(sysid, 1, sp.v_north, sp.v_east, sp.v_down,
+                                 time_boot_ms=int(round(boot_s * 1000.0))),
+                sysid,
+            )
+            return
+        for pc in plane.update(sp):
+            for c in counts:
+                c["commands"] += 1
+            if pc.kind == "heading":
+                msg = cmd.guided_change_heading(sysid, 1, pc.value)
+            elif pc.kind == "speed":
+                msg = cmd.guided_change_speed(sysid, 1, pc.value)
+            else:
+                msg = cmd.guided_change_altitude(
+                    sysid, 1, self.frame.alt0 + pc.value if self.frame else pc.value)
+            self._send_follower(msg, sysid)
+
+    def _trace(self, core: Engagement, sp: Setpoint, rows: list[TraceRow]) -> None:
+        if not self._tracing or len(rows) >= TRACE_LIMIT:
+            return
+        row = trace_row(core, sp)
+        if row is not None:
+            rows.append(row)
+
+    def _log_engagement(self, eng, start, head: dict[str, Any] | None = None, **path) -> None:
         """Everything needed to check the flight from the tlog alone (tests, replay): the
-        geometry at the start (leader relative to the follower, the plan from there) and the
-        path flown (after any turn onto it); the arrival is due at t0 + engagement_time."""
-        eng = self.core.engaged
-        sc = eng.plan.scenario
-        start = eng.start_plan if eng.start_plan is not None else eng.plan
-        st = start.scenario
+        geometry at the start (leader relative to the follower, the plan `start` from there)
+        and, in `path`, the path flown (after any turn onto it); the arrival is due at
+        t0 + engagement_time."""
+        sc, st = eng.plan.scenario, start.scenario
         self._log(
             "engagement",
+            **(head or {}),
             t0=eng.t0,
             engagement_time=eng.engagement_time,
             k=start.k,
@@ -584,11 +690,7 @@ class Service:
             leader_speed=st.leader_speed,
             forward_clearance=sc.forward_clearance,
             lateral_clearance=sc.lateral_clearance,
-            turn_in_s=eng.turn_duration,
-            path_start=eng.path_start,
-            path_k=eng.plan.k,
-            path_y_final=eng.plan.y_final,
-            path_engagement_time=eng.plan.engagement_time,
+            **path,
             origin_north=eng.frame.origin_north,
             origin_east=eng.frame.origin_east,
             frame_lat0=self.frame.lat0,
@@ -597,80 +699,36 @@ class Service:
             position_tolerance=sc.guidance.position_tolerance,
         )
 
-    def _send_setpoint(self, sp: Setpoint) -> None:
-        m = self.cfg.mavlink
-        if self.core.state not in ACTIVE:
-            return
-        self.counts["setpoints"] += 1
-        self._trace_setpoint(sp)
-        boot_ms = int(round(sp.time * 1000.0))
-        if m.output == "velocity":
-            self._send_follower(
-                cmd.velocity_ned(
-                    m.follower_sysid, 1, sp.v_north, sp.v_east, sp.v_down, time_boot_ms=boot_ms
-                )
-            )
-            return
-        for pc in self._plane.update(sp):
-            self.counts["commands"] += 1
-            if pc.kind == "heading":
-                self._send_follower(cmd.guided_change_heading(m.follower_sysid, 1, pc.value))
-            elif pc.kind == "speed":
-                self._send_follower(cmd.guided_change_speed(m.follower_sysid, 1, pc.value))
-            else:
-                alt_msl = self.frame.alt0 + pc.value if self.frame else pc.value
-                self._send_follower(cmd.guided_change_altitude(m.follower_sysid, 1, alt_msl))
-
-    def _trace_setpoint(self, sp: Setpoint) -> None:
-        if not self._tracing:
-            return
-        f = self.core.follower
-        est = self.core.leader.estimate(sp.time)
-        if not self._tracing or f is None or est is None or len(self.trace) >= TRACE_LIMIT:
-            return
-        self.trace.append(
-            TraceRow(
-                sp.time,
-                f.north,
-                f.east,
-                est.north,
-                est.east,
-                math.hypot(f.v_north, f.v_east),
-                math.degrees(math.atan2(f.v_east, f.v_north)) % 360.0,
-                est.speed,
-                sp.v_north,
-                sp.v_east,
-                sp.v_down,
-                sp.course_deg,
-                sp.ground_speed,
-                sp.airspeed,
-                sp.closing_distance,
-            )
-        )
-
-    def _send_mode(self, mc: ModeCommand) -> None:
-        vtype = self.pipeline.follower_type
+    def _command_mode(self, sysid: int, vtype: int | None, mc: ModeCommand) -> None:
+        name = self._follower_name(sysid)
         if vtype is None:
-            self._notice_console(f"cannot command {mc.mode}: follower type unknown (no HEARTBEAT)")
+            self._notice_console(f"cannot command {mc.mode} to {name}: type unknown "
+                                 "(no HEARTBEAT)")
             return
         try:
-            msg = cmd.do_set_mode(self.cfg.mavlink.follower_sysid, 1, mc.mode, vtype)
+            msg = cmd.do_set_mode(sysid, 1, mc.mode, vtype)
         except ValueError as exc:
             self._notice_console(str(exc))
             return
-        self._log("mode_command", mode=mc.mode, reason=mc.reason)
-        self._mode_tasks.append(asyncio.create_task(self._await_mode_ack(msg, mc)))
+        self._log("mode_command", **self._tag(sysid), mode=mc.mode, reason=mc.reason)
+        self._mode_tasks.append(asyncio.create_task(self._await_ack(sysid, msg, mc.mode, mc.mode)))
 
-    async def _await_mode_ack(self, msg, mc: ModeCommand) -> None:
+    async def _await_ack(self, sysid: int, msg, what: str, mode: str | None = None) -> None:
+        name = self._follower_name(sysid)
         try:
-            ack = await self.sender.send(msg)
+            ack = await self._link_for(sysid).sender.send(msg)
         except cmd.CommandTimeout:
-            self._notice_console(f"{mc.mode}: no COMMAND_ACK from the follower")
-            self._log("mode_ack", mode=mc.mode, result="timeout")
+            self._notice_console(f"{what}: no COMMAND_ACK from {name}")
+            self._log("mode_ack", **self._tag(sysid), mode=what, result="timeout")
             return
-        self._log("mode_ack", mode=mc.mode, result=ack.result_name)
+        except LinkClosed:
+            return
+        self._log("mode_ack", **self._tag(sysid), mode=what, result=ack.result_name)
+        if ack.result == 0 and mode is not None and self.clock.started:
+            now = self.clock.now(self._receive_clock())
+            self._dispatch(self._mode_accepted(sysid, mode, now))
         if ack.result != 0:
-            self._notice_console(f"follower refused {mc.mode}: {ack.result_name}")
+            self._notice_console(f"{name} refused {what}: {ack.result_name}")
 
     # ------------------------------------------------------------------- display
 
@@ -693,8 +751,142 @@ class Service:
         if self._status is None:
             return
         wall = self._monotonic()
-        if not self._status.due(wall):
+        if self._status.due(wall):
+            self._status.update(self._status_line(), wall)
+
+    def _summary_tail(self, out: dict[str, Any]) -> dict[str, Any]:
+        """What every summary ends with: counters, rates, streams, lags, links, the error."""
+        out["counts"] = dict(self.counts, **vars(self.pipeline.counts))
+        out["telemetry_rejected"] = dict(self.decoder.rejected)
+        out["time_rate"] = self.clock.rate()
+        now = self.clock.now(self._receive_clock()) if self.clock.started else 0.0
+        out["streams"] = self.streams.report(now)
+        out["message_rates_hz"] = self.rates.report(now, self._names)
+        out["telemetry_lag"] = {
+            who: {
+                **self._lag_fields(who),
+                "max_round_trip_wall_s": round(meter.max_rtt, 6),
+                "timesync_replies": meter.replies,
+            }
+            for who, meter in self.lag_meters.items()
+        }
+        out["links"] = self._links_summary()
+        out["max_telemetry_lag"] = self.cfg.mavlink.max_telemetry_lag
+        if self.failure is not None:
+            out["error"] = self.failure
+        return out
+
+    def _lag_fields(self, who: str) -> dict[str, Any]:
+        return {}
+
+    def _links_summary(self) -> dict[str, Any]:
+        return {
+            ",".join(str(s) for s in sorted(vl.sysids)): link_stats(vl.link) for vl in self._links
+        }
+
+
+# =========================================================================== one follower
+
+
+class Service(BaseService):
+    """One engagement over MAVLink. `await Service(cfg).run()` returns a ServiceReport."""
+
+    def __init__(self, cfg: Config, **kw) -> None:
+        m = cfg.mavlink
+        settings = settings_from_config(cfg)
+        core = Engagement(cfg.scenario, settings)
+        pipeline = Pipeline(core, m.leader_sysid, m.follower_sysid)
+        super().__init__(cfg, settings, core, pipeline,
+                         (("leader", m.leader_sysid), ("follower", m.follower_sysid)), **kw)
+        self.links: LinkSet | None = None
+        self.sender: cmd.CommandSender | None = None
+        self.leader_sender: cmd.CommandSender | None = None
+        self._plane = PlaneCommands()
+
+    async def _open_links(self) -> None:
+        m = self.cfg.mavlink
+        self.links = await open_links(
+            m.leader,
+            m.follower,
+            leader_sysid=m.leader_sysid,
+            follower_sysid=m.follower_sysid,
+            companion_sysid=m.source_system or None,
+            clock=self._receive_clock,
+            recorder=self.recorder,
+            signing_key=parse_key(m.signing_key) if m.signing_key else None,
+            require_signing=m.require_signing,
+            queue_size=0,
+        )
+        self.sender = cmd.CommandSender(self.links.follower)
+        self.leader_sender = (
+            self.sender if self.links.shared else cmd.CommandSender(self.links.leader)
+        )
+        follower = VehicleLink(self.links.follower, self.sender, {m.follower_sysid})
+        self._links = [follower]
+        if self.links.shared:
+            follower.sysids.add(m.leader_sysid)
+            leader = follower
+        else:
+            leader = VehicleLink(self.links.leader, self.leader_sender, {m.leader_sysid})
+            self._links.append(leader)
+        self._link_of = {m.leader_sysid: leader, m.follower_sysid: follower}
+
+    def _start_fields(self) -> dict[str, Any]:
+        m = self.cfg.mavlink
+        return {"leader": m.leader, "follower": m.follower}
+
+    def _exit_code(self) -> int:
+        if self.failure is not None:
+            return EXIT_ERROR
+        if self.core.refusal is not None:
+            return EXIT_INFEASIBLE
+        if self.core.state is State.FAILSAFE or (
+            self.core.end_reason and "lost" in self.core.end_reason and self._stop_reason is None
+        ):
+            return EXIT_ERROR
+        return EXIT_OK
+
+    def _lag_outputs(self, who: str, sysid: int, now: float, lag: float):
+        return self.core.handle(LinkLag(now, who, lag))
+
+    # ------------------------------------------------------------------- actions
+
+    def _dispatch(self, outputs) -> None:
+        for out in outputs:
+            if isinstance(out, Setpoint):
+                self._send_setpoint(out)
+            elif isinstance(out, ModeCommand):
+                self._command_mode(self.cfg.mavlink.follower_sysid, self.pipeline.follower_type,
+                                   out)
+            elif isinstance(out, Notice):
+                self._notice(out)
+            elif isinstance(out, Transition):
+                self._log_transition(out)
+                if out.new is State.ENGAGING and self.core.engaged is not None:
+                    self._log_start_of_engagement()
+                if out.new in (State.ENDED, State.FAILSAFE):
+                    self._done.set()
+
+    def _log_start_of_engagement(self) -> None:
+        eng = self.core.engaged
+        self._log_engagement(
+            eng, eng.start_plan if eng.start_plan is not None else eng.plan,
+            turn_in_s=eng.turn_duration, path_start=eng.path_start, path_k=eng.plan.k,
+            path_y_final=eng.plan.y_final, path_engagement_time=eng.plan.engagement_time,
+        )
+
+    def _send_setpoint(self, sp: Setpoint) -> None:
+        if self.core.state not in ACTIVE:
             return
+        self.counts["setpoints"] += 1
+        self._trace(self.core, sp, self.trace)
+        m = self.cfg.mavlink
+        self._command_setpoint(m.follower_sysid, sp, m.output, self._plane, sp.time,
+                               (self.counts,))
+
+    # ------------------------------------------------------------------- display
+
+    def _status_line(self) -> str:
         st = self.core.status()
 
         def f(v, fmt=".1f"):
@@ -705,47 +897,27 @@ class Service:
         pos = "GLOBAL_POSITION_INT"
         rl, rf = self.streams.rate("leader", pos, now), self.streams.rate("follower", pos, now)
         lag = self.core.lag
-        line = (
+        return (
             f"{st.state.value:<12} t {f(st.elapsed)} s  to go {f(st.time_to_go)} s  "
             f"closing {f(st.closing_distance, '.2f')} m  follower {f(st.follower_speed)} m/s  "
             f"leader {f(st.leader_speed)} m/s  pos L/F {f(rl, '.0f')}/{f(rf, '.0f')} Hz  "
             f"lag L/F {f(lag.get('leader'), '.2f')}/{f(lag.get('follower'), '.2f')} s{dr}"
         )
-        self._status.update(line, wall)
 
     def summary(self) -> dict[str, Any]:
         s = self.core.summary()
         s["model"] = "mavlink"
         s["output"] = self.cfg.mavlink.output
-        s["counts"] = dict(self.counts, **vars(self.pipeline.counts))
-        if self.links is not None:
-            s["links"] = {
-                name: {
-                    "bad_data": link.stats.bad_data,
-                    "accepted": link.stats.accepted,
-                    "filtered_sysid": dict(link.stats.filtered_sysid),
-                    **link.signing_counters(),
-                }
-                for name, link in (("follower", self.links.follower), ("leader", self.links.leader))
-            }
-        s["telemetry_rejected"] = dict(self.decoder.rejected)
-        s["time_rate"] = self.clock.rate()
-        now = self.clock.now(self._receive_clock()) if self.clock.started else 0.0
-        s["streams"] = self.streams.report(now)
-        s["message_rates_hz"] = self.rates.report(now, self._names)
-        s["telemetry_lag"] = {
-            who: {
-                "lag_s": self.core.lag.get(who),
-                "max_lag_s": self.core.max_lag.get(who),
-                "max_round_trip_wall_s": round(meter.max_rtt, 6),
-                "timesync_replies": meter.replies,
-            }
-            for who, meter in self.lag_meters.items()
-        }
-        s["max_telemetry_lag"] = self.cfg.mavlink.max_telemetry_lag
-        if self.failure is not None:
-            s["error"] = self.failure
-        return s
+        return self._summary_tail(s)
+
+    def _lag_fields(self, who: str) -> dict[str, Any]:
+        return {"lag_s": self.core.lag.get(who), "max_lag_s": self.core.max_lag.get(who)}
+
+    def _links_summary(self) -> dict[str, Any]:
+        if self.links is None:
+            return {}
+        return {"follower": link_stats(self.links.follower),
+                "leader": link_stats(self.links.leader)}
 
 
 # =========================================================================== a formation
@@ -767,64 +939,39 @@ def do_reposition(target_system: int, lat: float, lon: float, alt_msl: float, ra
     )  # fmt: skip
 
 
-@dataclass
-class _FleetLink:
-    link: Any
-    sender: cmd.CommandSender
-    sysids: set[int]
-
-
-class FleetService(Service):
+class FleetService(BaseService):
     """A formation over MAVLink (guidance.md section 11): one process, one engagement core per
     follower (fleet.Fleet), one shared leader estimate and one timeline (FleetPipeline), one
     start for all. Every follower may be on its own link or share one; each has its own output
-    profile. The one-follower Service is untouched: this class only overrides what differs."""
+    profile. Only what differs from one follower is here; the rest is BaseService."""
 
     def __init__(self, cfg: Config, **kw) -> None:
         from .fleet import Fleet, Member
         from .pipeline import FleetPipeline
 
-        super().__init__(cfg, **kw)
-        self.members = tuple(
+        m = cfg.mavlink
+        settings = settings_from_config(cfg)
+        members = tuple(
             Member(f.sysid, f.forward_clearance, f.lateral_clearance, f.limits, f.output)
             for f in cfg.followers
         )
-        self.fleet = Fleet(cfg.scenario, self.members, cfg.formation, self.settings,
-                           defer_planning=True)
-        # Service's run-time paths that call `self.core.handle(Stop/Tick)` reach the fleet.
-        self.core = self.fleet  # type: ignore[assignment]
+        fleet = Fleet(cfg.scenario, members, cfg.formation, settings, defer_planning=True)
         sysids = tuple(f.sysid for f in cfg.followers)
-        self.pipeline = FleetPipeline(self.fleet, cfg.mavlink.leader_sysid, sysids)
+        pipeline = FleetPipeline(fleet, m.leader_sysid, sysids)
+        vehicles = (("leader", m.leader_sysid),) + tuple((f"follower {s}", s) for s in sysids)
+        # `core` is the fleet: the shared paths (Stop, Tick) go to the whole formation.
+        super().__init__(cfg, settings, fleet, pipeline, vehicles, **kw)
+        self.members = members
+        self.fleet = fleet
         self.follower_cfg = {f.sysid: f for f in cfg.followers}
         self._planes = {s: PlaneCommands() for s in sysids}
         self.traces: dict[int, list[TraceRow]] = {s: [] for s in sysids}
         self.counts_by: dict[int, dict[str, int]] = {s: {"setpoints": 0, "commands": 0}
                                                     for s in sysids}
-        m = cfg.mavlink
-        targets = [
-            StreamTarget("leader", m.leader_sysid, MSG_GLOBAL_POSITION_INT,
-                         "GLOBAL_POSITION_INT", m.rate_hz),
-            StreamTarget("leader", m.leader_sysid, MSG_SYSTEM_TIME, "SYSTEM_TIME",
-                         1e6 / SYSTEM_TIME_INTERVAL_US),
-        ]
-        for s in sysids:
-            who = f"follower {s}"
-            targets += [
-                StreamTarget(who, s, MSG_GLOBAL_POSITION_INT, "GLOBAL_POSITION_INT", m.rate_hz),
-                StreamTarget(who, s, MSG_SYSTEM_TIME, "SYSTEM_TIME", 1e6 / SYSTEM_TIME_INTERVAL_US),
-                StreamTarget(who, s, MSG_WIND, "WIND", 1e6 / WIND_INTERVAL_US),
-            ]
-        self.streams = StreamKeeper(tuple(targets))
-        self.lag_meters = {"leader": LagMeter(), **{f"follower {s}": LagMeter() for s in sysids}}
-        self._names = {m.leader_sysid: "leader", **{s: f"follower {s}" for s in sysids}}
-        self._links: list[_FleetLink] = []
-        self._link_of: dict[int, _FleetLink] = {}
-        self._planning = False
-        self._last_fix_local: dict[int, float] = {}
 
     # ---------------------------------------------------------------- links
 
-    async def _open(self) -> None:
+    async def _open_links(self) -> None:
         m = self.cfg.mavlink
         wanted: dict[str, set[int]] = {}
         wanted.setdefault(m.leader.strip(), set()).add(m.leader_sysid)
@@ -849,223 +996,51 @@ class FleetService(Service):
                     queue_size=0,
                 )
                 await link.start()
-                fl = _FleetLink(link, cmd.CommandSender(link), sysids)
-                self._links.append(fl)
+                vl = VehicleLink(link, cmd.CommandSender(link), sysids)
+                self._links.append(vl)
                 for s in sysids:
-                    self._link_of[s] = fl
+                    self._link_of[s] = vl
         except BaseException:
-            for fl in self._links:
-                fl.link.close()
+            for vl in self._links:
+                vl.link.close()
             raise
 
-    def _link_for(self, sysid: int) -> _FleetLink:
-        return self._link_of[sysid]
+    def _start_fields(self) -> dict[str, Any]:
+        return {
+            "leader": self.cfg.mavlink.leader,
+            "followers": [{"sysid": f.sysid, "connection": f.connection, "output": f.output,
+                           "forward_clearance": f.forward_clearance,
+                           "lateral_clearance": f.lateral_clearance}
+                          for f in self.cfg.followers],
+        }  # fmt: skip
 
-    async def run(self) -> ServiceReport:
-        m = self.cfg.mavlink
-        if m.record:
-            self.recorder = TlogRecorder(m.record, wall_clock=self._wall)
-            self.events = EventLog.beside(m.record, wall_clock=self._wall)
-        try:
-            await self._open()
-        except (OSError, ValueError) as exc:
-            self._log("error", text=f"cannot open links: {exc}")
-            self._close_records()
-            return ServiceReport(EXIT_ERROR, {"error": str(exc)}, self.event_list)
-        self._log(
-            "start",
-            leader=m.leader,
-            followers=[{"sysid": f.sysid, "connection": f.connection, "output": f.output,
-                        "forward_clearance": f.forward_clearance,
-                        "lateral_clearance": f.lateral_clearance} for f in self.cfg.followers],
-            output=m.output,
-            config=self.cfg.source,
-            config_text=self._config_text(),
-        )
-        loop = asyncio.get_running_loop()
-        if self._install_signals:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                with contextlib.suppress(NotImplementedError, RuntimeError):
-                    loop.add_signal_handler(sig, self.request_stop, f"signal {sig.name}")
-        try:
-            for fl in self._links:
-                fl.link.add_listener(self._on_received)
-                fl.link.add_failure_listener(lambda why: self._fail("link", why))
-            self._spawn(self._watchdog(), "watchdog")
-            self._spawn(self._keep_streams(), "streams")
-            self._spawn(self._measure_lag(), "timesync")
-            if self.recorder is not None:
-                self._spawn(self.recorder.run_periodic_flush(), "tlog flush")
-            if self.events is not None:
-                self._spawn(self.events.run_periodic_flush(), "event log flush")
-            await self._done.wait()
-            await self._finish()
-        finally:
-            if self._install_signals:
-                for sig in (signal.SIGINT, signal.SIGTERM):
-                    with contextlib.suppress(NotImplementedError, RuntimeError):
-                        loop.remove_signal_handler(sig)
-            for task in self._tasks:
-                task.cancel()
-            for task in self._tasks:
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await task
-            for fl in self._links:
-                fl.link.close()
-            self._close_records()
-        summary = self.summary()
-        if self._status is not None:
-            self._status.close()
-        code = EXIT_OK
+    def _exit_code(self) -> int:
         fleet = self.fleet
         if self.failure is not None:
-            code = EXIT_ERROR
-        elif fleet.refusal is not None:
-            code = EXIT_INFEASIBLE
-        elif fleet.aborted or any(c.state is State.FAILSAFE for c in fleet.cores):
-            code = EXIT_ERROR
-        elif self._stop_reason is None and any(f.out for f in fleet.followers.values()):
-            code = EXIT_ERROR
-        return ServiceReport(code, summary, self.event_list)
+            return EXIT_ERROR
+        if fleet.refusal is not None:
+            return EXIT_INFEASIBLE
+        if fleet.aborted or any(c.state is State.FAILSAFE for c in fleet.cores):
+            return EXIT_ERROR
+        if self._stop_reason is None and any(f.out for f in fleet.followers.values()):
+            return EXIT_ERROR
+        return EXIT_OK
 
-    # ------------------------------------------------------------- receive
+    def _tag(self, sysid: int | None) -> dict[str, Any]:
+        return {} if sysid is None else {"follower": sysid}
 
-    async def _watchdog(self) -> None:
-        """As with one follower (Service._watchdog) for the master timeline; and a follower
-        whose own link is silent in wall time while the master's is not is ticked alone."""
-        master = self.fleet.master
-        while True:
-            await asyncio.sleep(WATCHDOG_PERIOD_S)
-            if not self.clock.started:
-                continue
-            local = self._receive_clock()
-            now = self.clock.now(local)
-            if local - self.clock.last_local >= WATCHDOG_MIN_WALL_S:
-                self._dispatch(self.fleet.handle(Tick(now)))
-                continue
-            silent = [
-                s for s in self.follower_cfg
-                if s != master
-                and local - self._last_fix_local.get(s, -math.inf) >= WATCHDOG_MIN_WALL_S
-            ]
-            if silent:
-                self._dispatch(self.fleet.tick(silent, now))
+    def _follower_name(self, sysid: int) -> str:
+        return f"follower {sysid}"
 
-    def _on_telemetry(self, v) -> None:
-        self._dispatch(self.pipeline.feed(v))
-        sysid = getattr(v, "sysid", None)
-        if isinstance(v, PositionSample) and sysid in self.follower_cfg:
-            self._last_fix_local[sysid] = v.receive_time
-        if isinstance(v, PositionSample) and sysid == self.fleet.master:
-            if self.frame is not None and not self._origin_logged:
-                self._origin_logged = True
-                self._log("origin", lat=self.frame.lat0, lon=self.frame.lon0, alt=self.frame.alt0)
-            self._maybe_status()
-            d = self.cfg.mavlink.duration
-            p = self.pipeline
-            if d is not None and p.last_follower_time - p.first_time >= d:
-                self.request_stop(f"duration {d:g} s reached")
-        elif isinstance(v, CommandAck):
-            fl = self._link_of.get(v.sysid)
-            if fl is not None:
-                fl.sender.handle_ack(v)
-            if v.result not in (0, 5):
-                self.counts["acks_denied"] += 1
-                self._log("ack", follower=v.sysid, command=v.command, result=v.result_name)
-        elif isinstance(v, StatusText) and sysid in self.follower_cfg:
-            self._log("statustext", sysid=v.sysid, follower=v.sysid, text=getattr(v, "text", ""))
-
-    async def _request_stream(self, target: StreamTarget) -> None:
-        sender = self._link_for(target.sysid).sender
-        msg = cmd.set_message_interval(target.sysid, 1, target.msgid, target.interval_us)
-        try:
-            ack = await sender.send(msg)
-            result = ack.result_name.removeprefix("MAV_RESULT_")
-        except cmd.CommandTimeout:
-            result = "TIMEOUT"
-        except LinkClosed:
-            return
-        self._log("stream_ack", who=target.who, message=target.name, result=result)
-        for notice in self.streams.acked(target, result):
-            self._stream_notice(notice)
-
-    async def _measure_lag(self) -> None:
-        m = self.cfg.mavlink
-        use_target = "target_system" in mavlink2.MAVLink_timesync_message.fieldnames
-        vehicles = [("leader", m.leader_sysid)] + [(f"follower {s}", s) for s in self.follower_cfg]
-        while True:
-            await asyncio.sleep(TIMESYNC_PERIOD_S)
-            if self._planning:
-                continue
-            local = self._monotonic()
-            ts1 = int(local * 1e9)
-            for who, sysid in vehicles:
-                if sysid not in self._heard:
-                    continue
-                self.lag_meters[who].sent(ts1, local)
-                self.lag_meters[who].forget_older_than(local - 30.0)
-                if use_target:
-                    msg = mavlink2.MAVLink_timesync_message(0, ts1, sysid, 1)
-                else:
-                    msg = mavlink2.MAVLink_timesync_message(0, ts1)
-                with contextlib.suppress(LinkClosed):
-                    self._link_for(sysid).link.send(msg)
-
-    def _on_timesync(self, msg, sysid: int) -> None:
-        if msg.tc1 == 0:
-            return
-        who = self._names.get(sysid)
-        if who is None or who not in self.lag_meters:
-            return
-        meter = self.lag_meters[who]
-        if meter.reply(int(msg.ts1), self._monotonic()) is None:
-            return
-        lag = meter.lag(self.clock.rate())
-        if lag is None or not self.clock.started:
-            return
-        now = self.clock.now(self._receive_clock())
+    def _lag_outputs(self, who: str, sysid: int, now: float, lag: float):
         if who == "leader":
-            self._dispatch(self.fleet.handle(LinkLag(now, "leader", lag)))
-        else:
-            self._dispatch(self.fleet.follower(sysid, LinkLag(now, "follower", lag)))
+            return self.fleet.handle(LinkLag(now, "leader", lag))
+        return self.fleet.follower(sysid, LinkLag(now, "follower", lag))
 
-    async def _keep_streams(self) -> None:
-        last_check = -math.inf
-        warned_silent = False
-        started = self._monotonic()
-        while True:
-            await asyncio.sleep(0.05)
-            self._check_time_rate(started)
-            if not warned_silent and self._monotonic() - started > 3.0:
-                missing = [who for sysid, who in self._names.items() if sysid not in self._heard]
-                if missing:
-                    warned_silent = True
-                    self._notice_console(f"nothing heard yet from the {', '.join(missing)}")
-            now = self.clock.now(self._receive_clock()) if self.clock.started else 0.0
-            first = any(t.sysid in self._heard for t in self.streams.targets)
-            if now - last_check < STREAM_CHECK_S and not (first and last_check == -math.inf):
-                continue
-            last_check = now
-            for action in self.streams.due(now, frozenset(self._heard)):
-                if isinstance(action, Request):
-                    self._log("stream_request", who=action.target.who, message=action.target.name,
-                              rate_hz=action.target.rate_hz, reason=action.reason)
-                    self._spawn_request(action.target)
-                elif isinstance(action, StreamNotice):
-                    self._stream_notice(action)
+    def _mode_accepted(self, sysid: int, mode: str, now: float):
+        return self.fleet.mode_accepted(sysid, mode, now)
 
     # -------------------------------------------------------------- actions
-
-    def _send_follower(self, msg, sysid: int | None = None) -> None:
-        """To one follower's link, or (None) once on every link that carries a follower."""
-        if sysid is not None:
-            with contextlib.suppress(LinkClosed):
-                self._link_for(sysid).link.send(msg)
-            return
-        for fl in self._links:
-            if fl.sysids & set(self.follower_cfg):
-                with contextlib.suppress(LinkClosed):
-                    fl.link.send(msg)
 
     async def _plan(self, request) -> None:
         """The formation's plan in a worker thread: telemetry keeps being read meanwhile. It
@@ -1087,11 +1062,10 @@ class FleetService(Service):
         from .fleet import Planned, PlanRequest, Reposition, SeparationSample
 
         for sysid, out in outputs:
-            tag = {} if sysid is None else {"follower": sysid}
             if isinstance(out, Setpoint):
                 self._send_fleet_setpoint(sysid, out)
             elif isinstance(out, ModeCommand):
-                self._send_fleet_mode(sysid, out)
+                self._command_mode(sysid, self.pipeline.follower_types.get(sysid), out)
             elif isinstance(out, Reposition):
                 self._send_reposition(sysid, out)
             elif isinstance(out, SeparationSample):
@@ -1103,21 +1077,11 @@ class FleetService(Service):
             elif isinstance(out, Planned):
                 self._log_plan(out)
             elif isinstance(out, PlanRequest):
-                task = asyncio.create_task(self._plan(out), name="formation plan")
-                task.add_done_callback(self._request_done)
-                self._mode_tasks.append(task)
+                self._spawn_side_task(self._plan(out), "formation plan")
             elif isinstance(out, Notice):
-                self._log("notice", severity=out.severity, text=out.text, time=out.time, **tag)
-                who = "" if sysid is None else f"f{sysid} "
-                self._send_follower(
-                    cmd.statustext(f"companion: {who}{out.text}"[:50],
-                                   SEVERITY.get(out.severity, 6)),
-                    sysid,
-                )
-                self._notice_console(f"{who}{out.text}")
+                self._notice(out, sysid)
             elif isinstance(out, Transition):
-                self._log("transition", old=out.old.value, new=out.new.value, reason=out.reason,
-                          time=out.time, **tag)
+                self._log_transition(out, sysid)
                 if sysid is not None and out.new is State.ENGAGING:
                     self._log_member_engagement(sysid)
         if self.fleet.done:
@@ -1142,32 +1106,10 @@ class FleetService(Service):
         )
 
     def _log_member_engagement(self, sysid: int) -> None:
-        core = self.fleet.followers[sysid].core
-        eng = core.engaged
-        if eng is None:
-            return
-        sc = eng.plan.scenario
-        self._log(
-            "engagement",
-            follower=sysid,
-            t0=eng.t0,
-            engagement_time=eng.engagement_time,
-            arrival_due=eng.t0 + eng.engagement_time,
-            k=eng.plan.k,
-            y_final=eng.plan.y_final,
-            leader_course_deg=sc.leader_course_deg,
-            leader_x0=sc.leader_x0,
-            leader_y0=sc.leader_y0,
-            leader_speed=sc.leader_speed,
-            forward_clearance=sc.forward_clearance,
-            lateral_clearance=sc.lateral_clearance,
-            origin_north=eng.frame.origin_north,
-            origin_east=eng.frame.origin_east,
-            frame_lat0=self.frame.lat0,
-            frame_lon0=self.frame.lon0,
-            frame_alt0=self.frame.alt0,
-            position_tolerance=sc.guidance.position_tolerance,
-        )
+        eng = self.fleet.followers[sysid].core.engaged
+        if eng is not None:
+            self._log_engagement(eng, eng.plan, head={"follower": sysid},
+                                 arrival_due=eng.t0 + eng.engagement_time)
 
     def _send_fleet_setpoint(self, sysid: int, sp: Setpoint) -> None:
         f = self.fleet.followers[sysid]
@@ -1176,55 +1118,9 @@ class FleetService(Service):
         counts = self.counts_by[sysid]
         counts["setpoints"] += 1
         self.counts["setpoints"] += 1
-        self._trace_member(sysid, sp)
-        if self.follower_cfg[sysid].output == "velocity":
-            self._send_follower(
-                cmd.velocity_ned(
-                    sysid, 1, sp.v_north, sp.v_east, sp.v_down,
-                    time_boot_ms=int(round(self.pipeline.own_time(sysid, sp.time) * 1000.0)),
-                ),
-                sysid,
-            )
-            return
-        for pc in self._planes[sysid].update(sp):
-            counts["commands"] += 1
-            self.counts["commands"] += 1
-            if pc.kind == "heading":
-                msg = cmd.guided_change_heading(sysid, 1, pc.value)
-            elif pc.kind == "speed":
-                msg = cmd.guided_change_speed(sysid, 1, pc.value)
-            else:
-                msg = cmd.guided_change_altitude(
-                    sysid, 1, self.frame.alt0 + pc.value if self.frame else pc.value)
-            self._send_follower(msg, sysid)
-
-    def _trace_member(self, sysid: int, sp: Setpoint) -> None:
-        if not self._tracing:
-            return
-        core = self.fleet.followers[sysid].core
-        f, est = core.follower, core.leader.estimate(sp.time)
-        rows = self.traces[sysid]
-        if f is None or est is None or len(rows) >= TRACE_LIMIT:
-            return
-        rows.append(TraceRow(
-            sp.time, f.north, f.east, est.north, est.east, math.hypot(f.v_north, f.v_east),
-            math.degrees(math.atan2(f.v_east, f.v_north)) % 360.0, est.speed, sp.v_north,
-            sp.v_east, sp.v_down, sp.course_deg, sp.ground_speed, sp.airspeed,
-            sp.closing_distance,
-        ))
-
-    def _send_fleet_mode(self, sysid: int, mc: ModeCommand) -> None:
-        vtype = self.pipeline.follower_types.get(sysid)
-        if vtype is None:
-            self._notice_console(f"cannot command {mc.mode} to follower {sysid}: type unknown")
-            return
-        try:
-            msg = cmd.do_set_mode(sysid, 1, mc.mode, vtype)
-        except ValueError as exc:
-            self._notice_console(str(exc))
-            return
-        self._log("mode_command", follower=sysid, mode=mc.mode, reason=mc.reason)
-        self._mode_tasks.append(asyncio.create_task(self._await_ack(sysid, msg, mc.mode, mc.mode)))
+        self._trace(f.core, sp, self.traces[sysid])
+        self._command_setpoint(sysid, sp, self.follower_cfg[sysid].output, self._planes[sysid],
+                               self.pipeline.own_time(sysid, sp.time), (counts, self.counts))
 
     def _send_reposition(self, sysid: int, r) -> None:
         f = self.fleet.followers[sysid]
@@ -1235,30 +1131,9 @@ class FleetService(Service):
         msg = do_reposition(sysid, float(lat), float(lon), alt, r.radius)
         self._mode_tasks.append(asyncio.create_task(self._await_ack(sysid, msg, "reposition")))
 
-    async def _await_ack(self, sysid: int, msg, what: str, mode: str | None = None) -> None:
-        try:
-            ack = await self._link_for(sysid).sender.send(msg)
-        except cmd.CommandTimeout:
-            self._notice_console(f"{what}: no COMMAND_ACK from follower {sysid}")
-            self._log("mode_ack", follower=sysid, mode=what, result="timeout")
-            return
-        except LinkClosed:
-            return
-        self._log("mode_ack", follower=sysid, mode=what, result=ack.result_name)
-        if ack.result == 0 and mode is not None and self.clock.started:
-            now = self.clock.now(self._receive_clock())
-            self._dispatch(self.fleet.mode_accepted(sysid, mode, now))
-        if ack.result != 0:
-            self._notice_console(f"follower {sysid} refused {what}: {ack.result_name}")
-
     # -------------------------------------------------------------- display
 
-    def _maybe_status(self) -> None:
-        if self._status is None:
-            return
-        wall = self._monotonic()
-        if not self._status.due(wall):
-            return
+    def _status_line(self) -> str:
         fleet = self.fleet
         states = " ".join(
             f"{s}:{f.core.state.value[:4]}" for s, f in fleet.followers.items()
@@ -1276,9 +1151,8 @@ class FleetService(Service):
         sep = "-" if c is None else f"{c.distance:.1f} m ({c.a}/{c.b})"
         mm = fleet.measured_min
         low = "-" if mm is None else f"{mm[0]:.1f}"
-        self._status.update(
-            f"{fleet.state.value:<8} to go {togo} s  {states}  separation {sep} "
-            f"min {low} m", wall)
+        return (f"{fleet.state.value:<8} to go {togo} s  {states}  separation {sep} "
+                f"min {low} m")
 
     def summary(self) -> dict[str, Any]:
         s = self.fleet.summary()
@@ -1289,27 +1163,4 @@ class FleetService(Service):
             f["counts"] = self.counts_by.get(f["sysid"])
         out["followers"] = s["followers"]
         out["formation"] = s["formation"]
-        out["counts"] = dict(self.counts, **vars(self.pipeline.counts))
-        out["telemetry_rejected"] = dict(self.decoder.rejected)
-        out["time_rate"] = self.clock.rate()
-        now = self.clock.now(self._receive_clock()) if self.clock.started else 0.0
-        out["streams"] = self.streams.report(now)
-        out["message_rates_hz"] = self.rates.report(now, self._names)
-        out["telemetry_lag"] = {
-            who: {"max_round_trip_wall_s": round(meter.max_rtt, 6),
-                  "timesync_replies": meter.replies}
-            for who, meter in self.lag_meters.items()
-        }
-        out["links"] = {
-            ",".join(str(s) for s in sorted(fl.sysids)): {
-                "bad_data": fl.link.stats.bad_data,
-                "accepted": fl.link.stats.accepted,
-                "filtered_sysid": dict(fl.link.stats.filtered_sysid),
-                **fl.link.signing_counters(),
-            }
-            for fl in self._links
-        }
-        out["max_telemetry_lag"] = self.cfg.mavlink.max_telemetry_lag
-        if self.failure is not None:
-            out["error"] = self.failure
-        return out
+        return self._summary_tail(out)
