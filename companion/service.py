@@ -37,7 +37,9 @@ from .engagement import (
     Transition,
     settings_from_config,
 )
+from .fleet import Fleet, Member, Planned, PlanRequest, Reposition, SeparationSample
 from .geo import LocalFrame
+from .guidance.separation import separation_at
 from .link import commands as cmd
 from .link._mav import mavlink2
 from .link.connection import LinkClosed, LinkSet, open_links
@@ -50,7 +52,7 @@ from .link.telemetry import (
     TelemetryDecoder,
 )
 from .outputs import PlaneCommands, StatusWriter
-from .pipeline import Pipeline
+from .pipeline import FleetPipeline, Pipeline
 from .streams import LagMeter, RateTable, Request, StreamKeeper, StreamNotice, StreamTarget
 
 EXIT_OK, EXIT_ERROR, EXIT_INFEASIBLE = 0, 1, 3
@@ -618,8 +620,10 @@ class BaseService:
     def _send_follower(self, msg, sysid: int | None = None) -> None:
         """To one follower's link, or (None) once on every link that carries a follower."""
         if sysid is not None:
-            with contextlib.suppress(LinkClosed):
-                self._link_for(sysid).link.send(msg)
+            try:  # every setpoint comes here: no context manager on the hot path
+                self._link_of[sysid].link.send(msg)
+            except LinkClosed:
+                pass
             return
         for vl in self._links:
             if vl.sysids & self._follower_sysids:
@@ -946,9 +950,6 @@ class FleetService(BaseService):
     profile. Only what differs from one follower is here; the rest is BaseService."""
 
     def __init__(self, cfg: Config, **kw) -> None:
-        from .fleet import Fleet, Member
-        from .pipeline import FleetPipeline
-
         m = cfg.mavlink
         settings = settings_from_config(cfg)
         members = tuple(
@@ -1059,8 +1060,6 @@ class FleetService(BaseService):
         self._dispatch(self.fleet.planned(request, plan))
 
     def _dispatch(self, outputs) -> None:
-        from .fleet import Planned, PlanRequest, Reposition, SeparationSample
-
         for sysid, out in outputs:
             if isinstance(out, Setpoint):
                 self._send_fleet_setpoint(sysid, out)
@@ -1142,8 +1141,6 @@ class FleetService(BaseService):
         togo = "-" if fleet.arrival_due is None else f"{fleet.arrival_due - now:.1f}"
         rep = None
         if fleet.state.value == "flying":
-            from .guidance.separation import separation_at
-
             pos = fleet.positions_at(now)
             if len(pos) >= 2:
                 rep = separation_at(now, pos, self.cfg.formation.min_separation)

@@ -222,20 +222,25 @@ def separation_at(
     at the same time t): the in-flight monitor of guidance.md section 11.
 
     Same answer as `separation` over one sample, in plain floats: at 20 Hz with nine vehicles
-    (36 pairs) numpy's per-call overhead would be most of the cost.
+    (36 pairs) numpy's per-call overhead would be most of the cost. It runs on the master
+    follower's fix, before the other followers' fixes of the same instant are read: the
+    pairs are made without the frozen dataclass's __init__ (one object.__setattr__ a field,
+    half of this function's time), the same values in the same frozen type.
     """
     names = list(positions)
     if len(set(names)) != len(names):
         raise ValueError(f"vehicle names must be unique: {names}")
     pts = [(float(positions[n][0]), float(positions[n][1])) for n in names]
     t = float(t)
+    hypot, new = math.hypot, object.__new__
     pairs = []
     for i, (xi, yi) in enumerate(pts):
+        a = names[i]
         for j in range(i + 1, len(pts)):
             xj, yj = pts[j]
-            d = math.hypot(xi - xj, yi - yj)
-            breach = t if d < min_separation else None
-            pairs.append(
-                PairSeparation(names[i], names[j], d, t, 0.5 * (xi + xj), 0.5 * (yi + yj), breach)
-            )
+            d = hypot(xi - xj, yi - yj)
+            p = new(PairSeparation)
+            p.__dict__.update(a=a, b=names[j], distance=d, time=t, x=0.5 * (xi + xj),
+                              y=0.5 * (yi + yj), first_breach=t if d < min_separation else None)
+            pairs.append(p)
     return SeparationReport(tuple(pairs), min_separation)

@@ -71,6 +71,7 @@ P50_TARGET_MS, P99_TARGET_MS, CPU_TARGET_PCT = 0.3, 1.0, 3.0
 FLOOR_ISSUE = "issue: p50 0.14, p99 0.32 ms"
 # Issue 11: one leader and eight followers at 20 Hz.
 FLEET_RATE_HZ, FLEET_P99_TARGET_MS, FLEET_CPU_TARGET_PCT = 20.0, 2.0, 10.0
+FLEET_HEAD_START_M = 60.0  # the followers' start behind their slots (see _follower_state)
 
 
 def follower_sysid(i: int) -> int:
@@ -230,7 +231,11 @@ class Vehicles:
         """Follower i: even ones to the leader's right (south), odd ones to its left (north),
         each pair 25 m further back and 30 m further out (formation_config's slots); with more
         than one follower all fly east, parallel (fake vehicles do not obey: converging tracks
-        would meet, and the separation monitor would rightly abort the formation)."""
+        would meet, and the separation monitor would rightly abort the formation), starting
+        FLEET_HEAD_START_M behind their slots' along-track place. They fly 3 m/s faster than
+        the leader: without that margin they pass it a second or two after the start, and the
+        plan (made on the first HEARTBEAT-and-SYSTEM_TIME second after the service connects,
+        a phase that varies by a second) was feasible in some runs and refused in others."""
         import math
 
         j = i // 2
@@ -239,7 +244,7 @@ class Vehicles:
         else:
             hdg = 90.0
         n0 = -30.0 * j if i % 2 == 0 else 200.0 + 30.0 * j
-        e0 = -25.0 * j
+        e0 = -25.0 * j - (FLEET_HEAD_START_M if fleet else 0.0)
         h = math.radians(hdg)
         vn, ve = 15.0 * math.cos(h), 15.0 * math.sin(h)
         return n0 + vn * t, e0 + ve * t, vn, ve, hdg
