@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .engagement import EngagementSettings
 from .guidance.formation import FollowerSpec, FormationSettings
 from .guidance.leader import LeaderTurn
 from .guidance.obstacles import Obstacle
@@ -73,6 +74,10 @@ def _k(
 
 
 # fmt: off
+# The engagement core's own defaults (engagement.EngagementSettings) are the [mavlink] keys' it
+# takes (settings_from_config): one source, read here by KEYS and MavlinkConfig.
+_CORE = EngagementSettings()
+
 KEYS: tuple[Key, ...] = (
     # [scenario]: the engagement frame of guidance.md section 1
     _k("scenario", "leader_x0", "float", 30.0, "m", "leader's initial along-track position x_l0 (follower at the origin)", -1e6, 1e6),
@@ -143,21 +148,21 @@ KEYS: tuple[Key, ...] = (
     _k("mavlink", "leader_sysid", "int", 1, "-", "leader's MAVLink system id", 1, 255),
     _k("mavlink", "follower_sysid", "int", 2, "-", "follower's MAVLink system id", 1, 255),
     _k("mavlink", "source_system", "int", 0, "-", "the companion's own sysid; 0: the follower's (ArduPilot routes same-sysid companions)", 0, 255),
-    _k("mavlink", "rate_hz", "float", 20.0, "Hz", "guidance and telemetry rate (ArduCopter GUIDED wants > 1/GUID_TIMEOUT)", 1.0, 100.0),
+    _k("mavlink", "rate_hz", "float", _CORE.rate_hz, "Hz", "guidance and telemetry rate (ArduCopter GUIDED wants > 1/GUID_TIMEOUT)", 1.0, 100.0),
     _k("mavlink", "output", "str", "velocity", "-", "velocity: SET_POSITION_TARGET_LOCAL_NED; arduplane: GUIDED_CHANGE_* commands", choices=("velocity", "arduplane")),
-    _k("mavlink", "takeover", "bool", False, "-", "switch the follower to GUIDED at start instead of waiting for the operator"),
-    _k("mavlink", "leader_timeout", "float", 1.0, "s", "leader telemetry age before the failsafe starts (dead reckoning)", 0.05, 60.0),
-    _k("mavlink", "failsafe_hold", "float", 3.0, "s", "time dead-reckoning the leader before failsafe_action (GUID_TIMEOUT-like)", 0.0, 600.0),
-    _k("mavlink", "follower_timeout", "float", 1.0, "s", "follower telemetry age after which commanding stops", 0.05, 60.0),
-    _k("mavlink", "failsafe_action", "str", "LOITER", "-", "mode commanded when the failsafe gives up", choices=("LOITER", "RTL", "none")),
-    _k("mavlink", "exit_action", "str", "LOITER", "-", "mode commanded on SIGINT/SIGTERM while engaged", choices=("LOITER", "RTL", "none")),
-    _k("mavlink", "altitude", "float?", None, "m", "altitude held (relative to home); default: the follower's at start", -1000.0, 10000.0),
+    _k("mavlink", "takeover", "bool", _CORE.takeover, "-", "switch the follower to GUIDED at start instead of waiting for the operator"),
+    _k("mavlink", "leader_timeout", "float", _CORE.leader_timeout, "s", "leader telemetry age before the failsafe starts (dead reckoning)", 0.05, 60.0),
+    _k("mavlink", "failsafe_hold", "float", _CORE.failsafe_hold, "s", "time dead-reckoning the leader before failsafe_action (GUID_TIMEOUT-like)", 0.0, 600.0),
+    _k("mavlink", "follower_timeout", "float", _CORE.follower_timeout, "s", "follower telemetry age after which commanding stops", 0.05, 60.0),
+    _k("mavlink", "failsafe_action", "str", _CORE.failsafe_action, "-", "mode commanded when the failsafe gives up", choices=("LOITER", "RTL", "none")),
+    _k("mavlink", "exit_action", "str", _CORE.exit_action, "-", "mode commanded on SIGINT/SIGTERM while engaged", choices=("LOITER", "RTL", "none")),
+    _k("mavlink", "altitude", "float?", _CORE.altitude, "m", "altitude held (relative to home); default: the follower's at start", -1000.0, 10000.0),
     _k("mavlink", "record", "str?", None, "-", "tlog path of everything received and sent; events go to <name>.events.jsonl", allowed="a file path"),
     _k("mavlink", "signing_key", "str?", None, "-", "MAVLink 2 signing key: 64 hex digits, a key file, or passphrase:WORDS (MAVProxy's); outgoing frames are signed", allowed="64 hex digits, a key file path, or passphrase:WORDS"),
     _k("mavlink", "require_signing", "bool", False, "-", "drop (and count) unsigned or wrongly signed frames from the vehicles; needs signing_key"),
     _k("mavlink", "duration", "float?", None, "s", "stop after this much telemetry time (default: run until stopped)", 0.0, 1e7, lo_open=True),
     _k("mavlink", "max_telemetry_lag", "float", 1.0, "s", "one-way telemetry lag (TIMESYNC round trip / 2, in telemetry seconds) past which commanding stops: failsafe_action", 0.0, 60.0, lo_open=True),
-    _k("mavlink", "hold_after_arrival", "float?", None, "s", "end this long after formation is reached (default: keep station)", 0.0, 1e7),
+    _k("mavlink", "hold_after_arrival", "float?", _CORE.hold_after_arrival, "s", "end this long after formation is reached (default: keep station)", 0.0, 1e7),
 )
 # fmt: on
 
@@ -180,20 +185,22 @@ class MavlinkConfig:
     leader_sysid: int = 1
     follower_sysid: int = 2
     source_system: int = 0
-    rate_hz: float = 20.0
+    rate_hz: float = _CORE.rate_hz
     output: str = "velocity"
-    takeover: bool = False
-    leader_timeout: float = 1.0
-    failsafe_hold: float = 3.0
-    follower_timeout: float = 1.0
-    failsafe_action: str = "LOITER"
-    exit_action: str = "LOITER"
-    altitude: float | None = None
+    takeover: bool = _CORE.takeover
+    leader_timeout: float = _CORE.leader_timeout
+    failsafe_hold: float = _CORE.failsafe_hold
+    follower_timeout: float = _CORE.follower_timeout
+    failsafe_action: str = _CORE.failsafe_action
+    exit_action: str = _CORE.exit_action
+    altitude: float | None = _CORE.altitude
     record: str | None = None
     signing_key: str | None = None
     require_signing: bool = False
     duration: float | None = None
-    hold_after_arrival: float | None = None
+    hold_after_arrival: float | None = _CORE.hold_after_arrival
+    # Not the core's default (inf: a core fed by a replay or a simulation has no link): a live
+    # link past 1 s of lag is not to be flown on.
     max_telemetry_lag: float = 1.0
 
 

@@ -11,8 +11,9 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from .config import Config, ConfigError, load
 
@@ -142,54 +143,11 @@ def stub_config_text(
 ) -> str:
     """The stub's TOML for a companion config: the leader at (x_l0, y_l0) of the engagement
     frame, the follower at home flying its initial heading and speed in AUTO, the wind."""
-    from .geo import LocalFrame
-    from .guidance.frame import EngagementFrame
-
-    s, f = cfg.scenario, cfg.scenario.follower
-    course = math.radians(s.leader_course_deg)
-    n, e = EngagementFrame(0.0, 0.0, course).to_local(s.leader_x0, s.leader_y0)
-    lat, lon, _ = LocalFrame(home[0], home[1], home[2]).from_ned(n, e, 0.0)
-    heading = f.initial_heading_deg if f.initial_heading_deg is not None else s.leader_course_deg
-    speed = f.initial_speed if f.initial_speed is not None else s.leader_speed
-    flavour = "arduplane" if cfg.mavlink.output == "arduplane" else "arducopter"
     m = cfg.mavlink
-    return f"""# written by companion demo
-speedup = {speedup!r}
-position_rate_hz = {m.rate_hz!r}
-
-[[vehicle]]
-sysid = {m.leader_sysid}
-role = "leader"
-connection = "udpout:127.0.0.1:{leader_port}"
-model = "fixed_wing"
-lat = {lat!r}
-lon = {lon!r}
-alt = 100.0
-course_deg = {s.leader_course_deg!r}
-speed = {s.leader_speed!r}
-accel = {s.leader_accel!r}
-mode = "AUTO"
-
-[[vehicle]]
-sysid = {m.follower_sysid}
-role = "follower"
-connection = "udpout:127.0.0.1:{follower_port}"
-flavour = "{flavour}"
-model = "fixed_wing"
-lat = {home[0]!r}
-lon = {home[1]!r}
-alt = 100.0
-course_deg = {heading % 360.0!r}
-speed = {speed!r}
-mode = "AUTO"
-min_turn_radius = {f.min_turn_radius!r}
-stall_speed = {f.stall_speed!r}
-max_speed = {f.max_speed!r}
-
-[wind]
-north = {s.wind_north!r}
-east = {s.wind_east!r}
-"""
+    follower = _StubFollower(m.follower_sysid, follower_port, m.output, cfg.scenario.follower,
+                             None)
+    return _stub_text(cfg, leader_port, (follower,), speedup, home, header="",
+                      physics_rate_hz=None, leader_model="fixed_wing")
 
 
 FORMATION_PHYSICS_HZ = 100.0  # sitl_stub's default physics_rate_hz
@@ -206,6 +164,33 @@ def formation_stub_config_text(
     each follower at its (x0, y0) of the same frame (the first at home), flying its initial
     heading and speed in AUTO; ArduPlane's face for the arduplane profile, ArduCopter's (on
     the fixed-wing model, said explicitly) for velocity."""
+    followers = tuple(
+        _StubFollower(fc.sysid, follower_ports[fc.sysid], fc.output, fc.limits,
+                      (0.0 if fc.x0 is None else fc.x0, 0.0 if fc.y0 is None else fc.y0))
+        for fc in cfg.followers
+    )
+    # The stub's own physics rate (100 Hz, as for one follower): at 50 Hz the arrival error
+    # of the velocity followers grows several-fold (measured: e_t up to 0.9 %). The leader
+    # keeps the stub's default model, as the formation tests and figures were measured.
+    return _stub_text(cfg, leader_port, followers, speedup, home, header=" (a formation)",
+                      physics_rate_hz=FORMATION_PHYSICS_HZ, leader_model=None)
+
+
+@dataclass(frozen=True)
+class _StubFollower:
+    """One follower of a stub config; `at` is (x0, y0) in the engagement frame, None: home."""
+
+    sysid: int
+    port: int
+    output: str
+    limits: Any  # guidance.scenario.FollowerLimits
+    at: tuple[float, float] | None
+
+
+def _stub_text(cfg: Config, leader_port: int, followers: tuple[_StubFollower, ...],
+               speedup: float, home: tuple[float, float, float], *, header: str,
+               physics_rate_hz: float | None, leader_model: str | None) -> str:
+    """The one writer behind stub_config_text and formation_stub_config_text."""
     from .geo import LocalFrame
     from .guidance.frame import EngagementFrame
 
@@ -214,40 +199,39 @@ def formation_stub_config_text(
     local = LocalFrame(home[0], home[1], home[2])
     n, e = frame.to_local(s.leader_x0, s.leader_y0)
     lat, lon, _ = local.from_ned(n, e, 0.0)
-    # The stub's own physics rate (100 Hz, as for one follower): at 50 Hz the arrival error
-    # of the velocity followers grows several-fold (measured: e_t up to 0.9 %).
-    text = f"""# written by companion demo (a formation)
+    physics = "" if physics_rate_hz is None else f"physics_rate_hz = {physics_rate_hz!r}\n"
+    model = "" if leader_model is None else f'model = "{leader_model}"\n'
+    text = f"""# written by companion demo{header}
 speedup = {speedup!r}
 position_rate_hz = {m.rate_hz!r}
-physics_rate_hz = {FORMATION_PHYSICS_HZ!r}
-
+{physics}
 [[vehicle]]
 sysid = {m.leader_sysid}
 role = "leader"
 connection = "udpout:127.0.0.1:{leader_port}"
-lat = {lat!r}
-lon = {lon!r}
+{model}lat = {float(lat)!r}
+lon = {float(lon)!r}
 alt = 100.0
 course_deg = {s.leader_course_deg!r}
 speed = {s.leader_speed!r}
 accel = {s.leader_accel!r}
 mode = "AUTO"
 """
-    for fc in cfg.followers:
-        lim = fc.limits
-        x0 = 0.0 if fc.x0 is None else fc.x0
-        y0 = 0.0 if fc.y0 is None else fc.y0
-        n, e = frame.to_local(x0, y0)
-        lat, lon, _ = local.from_ned(n, e, 0.0)
+    for fv in followers:
+        lim = fv.limits
+        if fv.at is None:
+            lat, lon = home[0], home[1]
+        else:
+            lat, lon, _ = local.from_ned(*frame.to_local(*fv.at), 0.0)
         heading = lim.initial_heading_deg if lim.initial_heading_deg is not None else (
             s.leader_course_deg)
         speed = lim.initial_speed if lim.initial_speed is not None else s.leader_speed
-        flavour = "arduplane" if fc.output == "arduplane" else "arducopter"
+        flavour = "arduplane" if fv.output == "arduplane" else "arducopter"
         text += f"""
 [[vehicle]]
-sysid = {fc.sysid}
+sysid = {fv.sysid}
 role = "follower"
-connection = "udpout:127.0.0.1:{follower_ports[fc.sysid]}"
+connection = "udpout:127.0.0.1:{fv.port}"
 flavour = "{flavour}"
 model = "fixed_wing"
 lat = {float(lat)!r}
@@ -289,20 +273,8 @@ def cmd_demo(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t_f = cfg.formation.engagement_time if cfg.followers else cfg.scenario.engagement_time
     horizon = (t_f if isinstance(t_f, float) else 100.0) * 1.5 + 60.0  # telemetry seconds
-    ports = free_udp_ports(1 + max(1, len(cfg.followers)))
-    leader_port, follower_port = ports[0], ports[1]
     stub_toml = out / "stub.toml"
-    if cfg.followers:
-        # Each follower on its own loopback link, as each would be on its own radio.
-        by_sysid = {fc.sysid: p for fc, p in zip(cfg.followers, ports[1:], strict=True)}
-        cfg = replace(cfg, followers=tuple(
-            replace(fc, connection=f"udpin:127.0.0.1:{by_sysid[fc.sysid]}")
-            for fc in cfg.followers
-        ))
-        stub_toml.write_text(
-            formation_stub_config_text(cfg, leader_port, by_sysid, args.speedup))
-    else:
-        stub_toml.write_text(stub_config_text(cfg, leader_port, follower_port, args.speedup))
+    cfg, leader_port, follower_port = _write_demo_stub(cfg, stub_toml, args.speedup)
     tlog = out / "demo.tlog"
     m = replace(
         cfg.mavlink,
@@ -320,17 +292,8 @@ def cmd_demo(args) -> int:
     started = time.monotonic()
     log = open(out / "stub.log", "w")  # noqa: SIM115 - closed below
     stub = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sitl_stub",
-            "--config",
-            str(stub_toml),
-            "--speedup",
-            str(args.speedup),
-            "--duration",
-            str(horizon + 30.0),
-        ],
+        [sys.executable, "-m", "sitl_stub", "--config", str(stub_toml),
+         "--speedup", str(args.speedup), "--duration", str(horizon + 30.0)],
         stdout=log,
         stderr=subprocess.STDOUT,
         env=dict(os.environ, PYTHONUNBUFFERED="1"),
@@ -383,6 +346,24 @@ def cmd_demo(args) -> int:
     return EXIT_OK if summary.get("reached") else EXIT_ERROR
 
 
+def _write_demo_stub(cfg: Config, stub_toml: Path, speedup: float) -> tuple[Config, int, int]:
+    """Free loopback ports for the demo and the stub's TOML on them: the config (each
+    follower of a formation on its own port, as each would be on its own radio), the leader's
+    port and the (first) follower's."""
+    ports = free_udp_ports(1 + max(1, len(cfg.followers)))
+    leader_port, follower_port = ports[0], ports[1]
+    if cfg.followers:
+        by_sysid = {fc.sysid: p for fc, p in zip(cfg.followers, ports[1:], strict=True)}
+        cfg = replace(cfg, followers=tuple(
+            replace(fc, connection=f"udpin:127.0.0.1:{by_sysid[fc.sysid]}")
+            for fc in cfg.followers
+        ))
+        stub_toml.write_text(formation_stub_config_text(cfg, leader_port, by_sysid, speedup))
+    else:
+        stub_toml.write_text(stub_config_text(cfg, leader_port, follower_port, speedup))
+    return cfg, leader_port, follower_port
+
+
 def _demo_figures(out: Path, service) -> list[Path]:
     eng = service.core.engaged
     if eng is None or not service.trace:
@@ -396,8 +377,6 @@ def _formation_figures(out: Path, service) -> list[Path]:
     """Each follower's figures (as for one follower, prefixed by its sysid), and the
     formation's: every track in the local frame, and the closest pair's distance over time
     against min_separation."""
-    if not service.trace and not any(service.traces.values()):
-        pass
     from .report import write_service_figures
 
     files: list[Path] = []
