@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
-import json
-import math
 import os
 import re
 import subprocess
@@ -14,17 +11,14 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-from pymavlink import mavutil
-
 from companion.config import Config, load
 from companion.geo import LocalFrame
-from companion.link.tlog import TlogReader
 from companion.service import FleetService
 from companion.service_cli import _stop_process, formation_stub_config_text, free_udp_ports
 from companion.testing.faultproxy import BackgroundProxy, FaultProxy
+from tests.harness import ROOT, TlogTracks, read_events, run_service, send_from_gcs
+from tests.harness import slot_distance as slot_distance  # re-exported for the tests
 
-ROOT = Path(__file__).resolve().parents[2]
 FORMATION = ROOT / "configs" / "demo" / "formation.toml"
 CROSSING = ROOT / "configs" / "formation" / "crossing.toml"
 
@@ -70,21 +64,6 @@ def fly(tmp: Path, cfg: Config, stub_toml: str, actions: list[Action] = (),
     service = FleetService(cfg, install_signals=False, status=None, errors=None)
     proxies = proxies or {}
 
-    async def scripted():
-        for at, act in sorted(actions, key=lambda a: a[0]):
-            while (service.pipeline.last_follower_time or 0.0) < at:
-                if service._done.is_set():
-                    return
-                await asyncio.sleep(0.002)
-            act(proxies, tmp)
-
-    async def main():
-        script = asyncio.create_task(scripted())
-        try:
-            return await asyncio.wait_for(service.run(), wall_limit)
-        finally:
-            script.cancel()
-
     log = open(tmp / "stub.log", "w")  # noqa: SIM115 - closed below
     background = BackgroundProxy(*proxies.values()) if proxies else contextlib.nullcontext()
     with background:
@@ -95,7 +74,7 @@ def fly(tmp: Path, cfg: Config, stub_toml: str, actions: list[Action] = (),
             env=dict(os.environ, PYTHONUNBUFFERED="1"),
         )
         try:
-            report = asyncio.run(main())
+            report = run_service(service, wall_limit, actions, (proxies, tmp))
         finally:
             _stop_process(stub)
             log.close()
@@ -115,77 +94,13 @@ def vehicle_address(tmp: Path, sysid: int) -> tuple[str, int]:
 
 def send_to_vehicle(tmp: Path, sysid: int, build) -> None:
     """A second MAVLink client (sysid 250, a GCS) talking straight to a stub vehicle."""
-    host, port = vehicle_address(tmp, sysid)
-    conn = mavutil.mavlink_connection(f"udpout:{host}:{port}", source_system=250,
-                                      source_component=190)
-    try:
-        conn.mav.send(build(conn.mav))
-    finally:
-        conn.close()
+    send_from_gcs(vehicle_address(tmp, sysid), build)
 
 
-def events(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines()]
-
-
-class TlogTracks:
-    """Every vehicle's recorded positions on one timeline (the first follower's boot clock,
-    through SYSTEM_TIME as the service maps them), in the service's local frame."""
-
-    def __init__(self, tlog: Path, frame: LocalFrame, master: int) -> None:
-        raw: dict[int, list] = {}
-        unix: dict[int, float] = {}
-        with TlogReader(tlog, types=["GLOBAL_POSITION_INT", "SYSTEM_TIME"]) as reader:
-            for _, m in reader:
-                sid = m.get_srcSystem()
-                if m.get_srcComponent() != 1:
-                    continue
-                if m.get_type() == "SYSTEM_TIME":
-                    unix.setdefault(sid, m.time_unix_usec / 1e6 - m.time_boot_ms / 1e3)
-                else:
-                    raw.setdefault(sid, []).append(
-                        (m.time_boot_ms / 1e3, m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3))
-        self.tracks: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        for sid, rows in raw.items():
-            a = np.array(sorted(rows))
-            t = a[:, 0] + unix[sid] - unix[master]
-            n, e, _ = frame.to_ned(a[:, 1], a[:, 2], a[:, 3])
-            self.tracks[sid] = (t, np.asarray(n), np.asarray(e))
-
-    def at(self, sid: int, t):
-        tt, n, e = self.tracks[sid]
-        return np.interp(t, tt, n), np.interp(t, tt, e)
-
-    def closest_approach(self, t_from: float, t_to: float, sysids=None, dt: float = 0.05):
-        """(distance, (a, b), time) of the closest pair over [t_from, t_to], sampled every dt
-        within the span every vehicle's telemetry covers."""
-        sids = sorted(sysids or self.tracks)
-        lo = max([t_from] + [self.tracks[s][0][0] for s in sids])
-        hi = min([t_to] + [self.tracks[s][0][-1] for s in sids])
-        grid = np.arange(lo, hi, dt)
-        pos = {s: self.at(s, grid) for s in sids}
-        best = (math.inf, None, None)
-        for i, a in enumerate(sids):
-            for b in sids[i + 1:]:
-                d = np.hypot(pos[a][0] - pos[b][0], pos[a][1] - pos[b][1])
-                k = int(np.argmin(d))
-                if d[k] < best[0]:
-                    best = (float(d[k]), (a, b), float(grid[k]))
-        return best
+events = read_events
 
 
 def tracks_from(tmp_or_tlog: Path, evs: list[dict], master: int) -> TlogTracks:
     origin = next(e for e in evs if e["kind"] == "origin")
     tlog = tmp_or_tlog if tmp_or_tlog.suffix == ".tlog" else tmp_or_tlog / "flight.tlog"
     return TlogTracks(tlog, LocalFrame(origin["lat"], origin["lon"], origin["alt"]), master)
-
-
-def slot_distance(tracks: TlogTracks, eng: dict, sysid: int, leader: int, t: float) -> float:
-    """A follower's distance to its slot at telemetry time t, from the recorded positions."""
-    ln, le = tracks.at(leader, t)
-    fn, fe = tracks.at(sysid, t)
-    chi = math.radians(eng["leader_course_deg"])
-    fc, lc = eng["forward_clearance"], eng["lateral_clearance"]
-    sn = ln - fc * math.cos(chi) - lc * math.sin(chi)
-    se = le - fc * math.sin(chi) + lc * math.cos(chi)
-    return float(math.hypot(fn - sn, fe - se))

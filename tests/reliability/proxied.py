@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import asyncio
 import json
-from dataclasses import replace
 from pathlib import Path
 
 from companion.config import Config, load
@@ -12,8 +10,8 @@ from companion.service import Service
 from companion.service_cli import free_udp_ports, stub_config_text
 from companion.testing.faultproxy import BackgroundProxy, FaultProxy, Faults
 from sitl_stub.world import BackgroundWorld, World
+from tests.harness import ROOT, on_loopback, run_service
 
-ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "configs" / "demo" / "case2.toml"
 SPEEDUP = 20.0
 
@@ -22,11 +20,8 @@ def fly_proxied(tmp: Path, leader: Faults | None = None, follower: Faults | None
                 actions=(), cfg: Config | None = None, stub_extra: dict | None = None,
                 service_hook=None, wall_limit: float = 90.0):
     """Fly Case 2 over MAVLink with faults; `actions` are (telemetry time, fn(proxies, world))."""
-    cfg = cfg or load(DEMO)
     lp, fp = free_udp_ports(2)
-    m = replace(cfg.mavlink, leader=f"udpin:127.0.0.1:{lp}", follower=f"udpin:127.0.0.1:{fp}",
-                record=str(tmp / "flight.tlog"), duration=180.0)
-    cfg = replace(cfg, mavlink=m)
+    cfg = on_loopback(cfg or load(DEMO), tmp, lp, fp, duration=180.0)
     none = Faults()
     proxies = {
         "leader": FaultProxy("127.0.0.1:0", ("127.0.0.1", lp), up=leader or none,
@@ -48,24 +43,6 @@ def fly_proxied(tmp: Path, leader: Faults | None = None, follower: Faults | None
             toml = toml.replace(marker, marker + lines, 1)
         (tmp / "stub.toml").write_text(toml)
         world = World.from_config(tmp / "stub.toml")
-
-        async def scripted():
-            for at, act in sorted(actions, key=lambda a: a[0]):
-                while (service.pipeline.last_follower_time or 0.0) < at:
-                    if service._done.is_set():
-                        return
-                    await asyncio.sleep(0.002)
-                res = act(proxies, world)
-                if asyncio.iscoroutine(res):
-                    await res
-
-        async def main():
-            script = asyncio.create_task(scripted())
-            try:
-                return await asyncio.wait_for(service.run(), wall_limit)
-            finally:
-                script.cancel()
-
         with BackgroundWorld(world):
-            report = asyncio.run(main())
+            report = run_service(service, wall_limit, actions, (proxies, world))
     return report, service, world, proxies
