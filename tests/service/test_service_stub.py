@@ -63,8 +63,16 @@ def test_leader_link_cut_runs_the_failsafe_sequence(tmp_path):
     assert report.exit_code == 1
     assert world.vehicle(2).mode == "LOITER"
     evs = events(tmp_path)
-    last_leader = max(m.time_boot_ms / 1e3 for _, m in tlog_messages(tmp_path, ["GLOBAL_POSITION_INT"])
-                      if m.get_srcSystem() == 1)
+    msgs = tlog_messages(tmp_path, ["GLOBAL_POSITION_INT", "SYSTEM_TIME"])
+    # The leader's last fix on the follower's boot clock (the events' timeline), through
+    # SYSTEM_TIME: the stub's vehicles boot at different times, as real ones do.
+    unix = {}
+    for _, m in msgs:
+        if m.get_type() == "SYSTEM_TIME" and m.get_srcComponent() == 1:
+            unix.setdefault(m.get_srcSystem(), m.time_unix_usec / 1e6 - m.time_boot_ms / 1e3)
+    last_leader = max(m.time_boot_ms / 1e3 for _, m in msgs
+                      if m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcSystem() == 1)
+    last_leader += unix[1] - unix[2]
     dr = next(e for e in evs if e["kind"] == "notice" and "holding its last course" in e["text"])
     fs = next(e for e in evs if e["kind"] == "transition" and e["new"] == "failsafe")
     assert dr["time"] - last_leader == pytest.approx(1.0, abs=0.15)
