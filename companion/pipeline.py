@@ -29,8 +29,28 @@ class PipelineCounts:
 CLOCK_TIE_WAIT_S = 3.0
 
 
+class _MasterTimeline:
+    """What both pipelines do with the master follower's fix (the one follower, or a
+    formation's first): anchor the local frame at the first, put the clock on its boot time,
+    and turn it into a Fix in that frame."""
+
+    def _fix(self, v: PositionSample, t: float) -> Fix:
+        n, e, d = self.frame.to_ned(v.lat, v.lon, v.alt_msl)
+        return Fix(t, float(n), float(e), float(d), v.vn, v.ve, v.vd)
+
+    def _master_sample(self, v: PositionSample) -> Fix:
+        if self.frame is None:
+            self.frame = LocalFrame(v.lat, v.lon, v.alt_msl)
+        self.clock.observe_master(v.time_boot_s, v.receive_time)
+        self.counts.follower_fixes += 1
+        if self.first_time is None:
+            self.first_time = v.time_boot_s
+        self.last_follower_time = v.time_boot_s
+        return self._fix(v, v.time_boot_s)
+
+
 @dataclass
-class Pipeline:
+class Pipeline(_MasterTimeline):
     core: Engagement
     leader_sysid: int
     follower_sysid: int
@@ -63,19 +83,8 @@ class Pipeline:
             return self.core.handle(FollowerWind(now, v.air_vn, v.air_ve))
         return []
 
-    def _fix(self, v: PositionSample, t: float) -> Fix:
-        n, e, d = self.frame.to_ned(v.lat, v.lon, v.alt_msl)
-        return Fix(t, float(n), float(e), float(d), v.vn, v.ve, v.vd)
-
     def _follower(self, v: PositionSample) -> list[Output]:
-        if self.frame is None:
-            self.frame = LocalFrame(v.lat, v.lon, v.alt_msl)
-        self.clock.observe_master(v.time_boot_s, v.receive_time)
-        self.counts.follower_fixes += 1
-        if self.first_time is None:
-            self.first_time = v.time_boot_s
-        self.last_follower_time = v.time_boot_s
-        return self.core.handle(FollowerFix(self._fix(v, v.time_boot_s)))
+        return self.core.handle(FollowerFix(self._master_sample(v)))
 
     def _leader(self, v: PositionSample) -> list[Output]:
         if self.frame is None or not self.clock.started:
@@ -97,7 +106,7 @@ class Pipeline:
 
 
 @dataclass
-class FleetPipeline:
+class FleetPipeline(_MasterTimeline):
     """Telemetry -> a formation's cores (fleet.Fleet), on one master timeline.
 
     The time base is one clock for the whole formation, not one per follower: the separation
@@ -172,19 +181,8 @@ class FleetPipeline:
             return self.fleet.follower(sysid, FollowerWind(now, v.air_vn, v.air_ve))
         return []
 
-    def _fix(self, v: PositionSample, t: float) -> Fix:
-        n, e, d = self.frame.to_ned(v.lat, v.lon, v.alt_msl)
-        return Fix(t, float(n), float(e), float(d), v.vn, v.ve, v.vd)
-
     def _master_fix(self, v: PositionSample) -> list:
-        if self.frame is None:
-            self.frame = LocalFrame(v.lat, v.lon, v.alt_msl)
-        self.clock.observe_master(v.time_boot_s, v.receive_time)
-        self.counts.follower_fixes += 1
-        if self.first_time is None:
-            self.first_time = v.time_boot_s
-        self.last_follower_time = v.time_boot_s
-        return self.fleet.follower(self.master, FollowerFix(self._fix(v, v.time_boot_s)))
+        return self.fleet.follower(self.master, FollowerFix(self._master_sample(v)))
 
     def _mapped(self, v: PositionSample) -> float | None:
         if self.frame is None or not self.clock.started:
