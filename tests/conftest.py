@@ -58,13 +58,28 @@ def _module(item) -> str:
 
 
 def _is_flight(item) -> bool:
-    return _module(item) in FLIGHT_MODULES or item.get_closest_marker("flight") is not None
+    m = _module(item)
+    return (m in FLIGHT_MODULES or m in SHARED_FLIGHT_MODULES
+            or item.get_closest_marker("flight") is not None)
 
 
 # CPU-bound tests that use both cores on their own (process pools, a dask LocalCluster, the
 # benchmarks' smoke runs): `.ci/run` runs them in a second, serial pass, with nothing beside
 # them, so that no flight ever shares the machine with one.
 EXCLUSIVE_DIRS = ("montecarlo/", "benchmarks/")
+
+
+_NICED = False
+
+
+def pytest_runtest_setup(item):
+    """Under xdist, the worker that runs the CPU-bound tests lowers its priority (and its
+    children's) once: a flight's stub and service then always get the CPU they ask for,
+    while the CPU-bound tests take what is left of the two cores."""
+    global _NICED
+    if not _NICED and os.environ.get("PYTEST_XDIST_WORKER") and not _is_flight(item):
+        _NICED = True
+        os.nice(19)
 
 
 def pytest_collection_modifyitems(config, items):
