@@ -14,12 +14,13 @@ if os.environ.get("CI"):
     settings.load_profile("ci")
 
 
-# Under pytest-xdist (CI runs `-n 3 --dist loadgroup`) the suite splits in two kinds of test.
-# A *flight* runs paced vehicles and a service in real time: it mostly sleeps (about a quarter
-# of one core), but at 20x one second of telemetry is only 50 ms of wall time, so it must not
-# share the machine with another CPU-bound test. Every other test is CPU-bound and they all
-# run in one xdist group, one after another on a single worker, while flights share the
-# other workers. Two cores then hold one CPU-bound test plus two flights.
+# Under pytest-xdist (`.ci/run`'s first pass: `-n 2 --dist loadgroup`) the suite splits in two
+# xdist groups, one per worker. A *flight* runs paced vehicles and a service in real time: it
+# mostly sleeps (about a quarter to a half of one core), but at 20x one second of telemetry is
+# only 50 ms of wall time, so it must never wait for a core. The flights run one after another
+# on one worker at normal priority; every other test is CPU-bound, and they run one after
+# another on the other worker, at nice 19 (below). Measured: two flights at once beside a
+# CPU-bound test, or a flight started from the niced worker, lose their lag or their start.
 # A module that flies is listed here, or marks itself `pytest.mark.flight`.
 FLIGHT_MODULES = frozenset({
     "faults/test_faultproxy_stub.py",
@@ -44,9 +45,9 @@ FLIGHT_MODULES = frozenset({
     "stub/test_mavsdk_mission.py",
     "test_demo_geometry.py",
 })
-# Flights whose tests share one module-scoped flight: kept together on one worker (else each
-# worker that gets one of them flies it again). The session-scoped `demo_flight` of
-# tests/replay serves CPU-bound modules too, so its users stay in the CPU group.
+# Flights whose tests share one module-scoped flight (all flights run on one worker, so the
+# flight is flown once). The session-scoped `demo_flight` of tests/replay serves CPU-bound
+# modules too, so its users stay in the CPU group.
 SHARED_FLIGHT_MODULES = frozenset({
     "replay/test_replay_formation.py",
 })
@@ -88,7 +89,4 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if _module(item).startswith(EXCLUSIVE_DIRS):
             item.add_marker(pytest.mark.exclusive)
-        if _module(item) in SHARED_FLIGHT_MODULES:
-            item.add_marker(pytest.mark.xdist_group(_module(item)))
-        elif not _is_flight(item):
-            item.add_marker(pytest.mark.xdist_group("cpu"))
+        item.add_marker(pytest.mark.xdist_group("flights" if _is_flight(item) else "cpu"))
