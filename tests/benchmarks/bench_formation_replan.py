@@ -22,8 +22,6 @@ in CI).
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import sys
 import time
@@ -39,18 +37,12 @@ from companion.formation_cli import specs_of  # noqa: E402
 from companion.formation_flight import fly_formation  # noqa: E402
 from companion.guidance.leader import LeaderTurn  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_formation import machine  # noqa: E402  (the formation benchmarks' one header)
+
 CONFIGS = ROOT / "configs" / "formation"
 
 
-def machine() -> str:
-    try:
-        load_avg = f"load average {os.getloadavg()[0]:.2f}"
-    except OSError:
-        load_avg = "load n/a"
-    return (
-        f"{platform.node()}: {platform.system()} {platform.release()} {platform.machine()}, "
-        f"{os.cpu_count()} CPUs, {load_avg}, Python {platform.python_version()}"
-    )
 
 
 def timed_flight(config: str, turns=None) -> list[tuple[float, str]]:
