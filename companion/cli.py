@@ -14,7 +14,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from .config import Config, ConfigError, load
+from companion.config import Config, ConfigError, load
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_INFEASIBLE = 0, 1, 2, 3
 
@@ -51,7 +51,7 @@ def _engagement_time_arg(text: str) -> float | str:
 def _rate_arg(text: str) -> float:
     """--rate: the bounds of mavlink.rate_hz (a tick must be longer than nothing, and the
     kinematic model steps at most at 100 Hz = 1 / PHYSICS_DT)."""
-    from .config import KEYS
+    from companion.config import KEYS
 
     key = next(k for k in KEYS if k.path == "mavlink.rate_hz")
     allowed = f"allowed {key.allowed} {key.unit} (as {key.path})"
@@ -191,7 +191,7 @@ def _plan_text(plan) -> str:
 
 
 def _load_plan(args) -> tuple[Config, Any]:
-    from .guidance.plan import make_plan, with_engagement_time
+    from companion.guidance.plan import make_plan, with_engagement_time
 
     cfg = load(args.config)
     scenario = with_engagement_time(cfg.scenario, getattr(args, "engagement_time", None))
@@ -209,8 +209,8 @@ def cmd_plan(args) -> int:
     else:
         print(_plan_text(plan))
     if args.plot:
-        from .analysis import default_feasibility_grid, feasibility_curves
-        from .report import write_feasibility_figures, write_limiting_paths_figure
+        from companion.figures.report import write_feasibility_figures, write_limiting_paths_figure
+        from companion.offline.analysis import default_feasibility_grid, feasibility_curves
 
         out = Path(args.plot)
         files: list[Path] = []
@@ -230,7 +230,7 @@ def cmd_plan(args) -> int:
 
 def _formation(args):
     """formation_cli when the config has [[followers]], else None (the one-follower path)."""
-    from . import formation_cli
+    from companion.offline import formation_cli
 
     return formation_cli if formation_cli.is_formation(args.config) else None
 
@@ -260,7 +260,7 @@ def result_line(summary: dict[str, Any]) -> str:
 def cmd_simulate(args) -> int:
     if (formation := _formation(args)) is not None:  # [[followers]]: guidance.md section 11
         return formation.simulate(args)
-    from .simulate import simulate
+    from companion.offline.simulate import simulate
 
     if args.compare_times and args.guidance == "lee":
         raise UsageError(
@@ -285,7 +285,7 @@ def cmd_simulate(args) -> int:
     rate = args.rate if args.rate is not None else cfg.mavlink.rate_hz
     compare_plans = []
     if args.compare_times:
-        from .guidance.plan import make_plan
+        from companion.guidance.plan import make_plan
 
         # All of them planned before anything is flown: a refusal costs no simulation.
         for t_f in args.compare_times:
@@ -331,7 +331,7 @@ def cmd_simulate(args) -> int:
         comparison = [dict(r.summary(), label=label) for label, _, r in runs]
         summary["comparison"] = comparison
     if args.guidance == "lee":
-        from .analysis import lee_comparison
+        from companion.offline.analysis import lee_comparison
 
         runs = lee_comparison(plan, model=args.model)
         comparison = [dict(r.summary(), label=label) for label, _, r in runs]
@@ -355,7 +355,7 @@ def cmd_simulate(args) -> int:
 def _simulate_plots(out: Path, plan, result, args, rate: float, runs: list) -> None:
     """Every figure of `simulate --plot`, each written once and all of them counted; `runs`
     are the comparison runs already flown (Lee et al.'s or --compare-times)."""
-    from . import report
+    from companion.figures import report
 
     files = report.write_flight_figures(out, plan, result, args.model)
     if plan.scenario.obstacles:
@@ -367,11 +367,11 @@ def _simulate_plots(out: Path, plan, result, args, rate: float, runs: list) -> N
         import numpy as np
         from tqdm import tqdm
 
-        from .analysis import sweep_k
+        from companion.offline.analysis import sweep_k
 
         k0 = plan.k
         ks = np.linspace(max(plan.k_min, 0.5 * k0), 1.6 * k0, 17)
-        from .outputs import progress_enabled
+        from companion.core.outputs import progress_enabled
 
         with tqdm(
             total=len(ks),
@@ -438,14 +438,14 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     sr.add_argument("config", help="TOML config with a [mavlink] section")
     sr.add_argument("--engagement-time", type=_engagement_time_arg, metavar="S")
     sr.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    sr.set_defaults(func=_lazy("companion.service_cli", "cmd_run"))
+    sr.set_defaults(func=_lazy("companion.service.commands", "cmd_run"))
 
     sd = sub.add_parser("demo", help="stub vehicles + the service on loopback (paper Case 2)")
     sd.add_argument("config", nargs="?", help="companion config (default: configs/demo/case2.toml)")
     sd.add_argument("--speedup", type=float, default=20.0, help="simulation speed-up (default 20)")
     sd.add_argument("--json", action="store_true")
     sd.add_argument("--out", metavar="DIR", default="demo-out", help="tlog, events, plots")
-    sd.set_defaults(func=_lazy("companion.service_cli", "cmd_demo"))
+    sd.set_defaults(func=_lazy("companion.service.commands", "cmd_demo"))
 
     chosen = next((a for a in (argv or []) if not a.startswith("-")), None)
     sp_r = sub.add_parser("replay", help="post-flight analysis and open-loop re-run of a tlog")
@@ -453,7 +453,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     # Their modules load only when chosen: `companion plan` must not pay for them.
     for name, parser in (("replay", sp_r), ("montecarlo", sm)):
         if chosen == name:
-            _lazy_arguments(f"companion.{name}", parser)
+            _lazy_arguments(f"companion.offline.{name}", parser)
     return p
 
 

@@ -14,12 +14,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .engagement import EngagementSettings
-from .guidance.formation import FollowerSpec, FormationSettings
-from .guidance.leader import LeaderTurn
-from .guidance.obstacles import Obstacle
-from .guidance.scenario import AIRFRAMES, FollowerLimits, GuidanceParams, Scenario
-from .montecarlo.keys import reference_markdown as montecarlo_reference
+from companion.core.engagement import EngagementSettings
+from companion.guidance.formation import FollowerSpec, FormationSettings
+from companion.guidance.leader import LeaderTurn
+from companion.guidance.obstacles import Obstacle
+from companion.guidance.scenario import AIRFRAMES, FollowerLimits, GuidanceParams, Scenario
+from companion.offline.montecarlo.keys import reference_markdown as montecarlo_reference
 
 
 class ConfigError(ValueError):
@@ -353,7 +353,7 @@ def from_dict(raw: dict[str, Any], source: str = "<dict>") -> Config:
         # refused rather than flown silently on the fixed wing
         raise ConfigError("follower.model", follower.model, '"fixed_wing" with [[followers]]')
     if mavlink.signing_key is not None:
-        from .link.signing import parse_key
+        from companion.link.signing import parse_key
 
         try:
             parse_key(mavlink.signing_key)

@@ -1,6 +1,6 @@
 """The sans-I/O engagement core's state machine, driven directly (no sockets, no clocks)."""
 
-from companion.engagement import (
+from companion.core.engagement import (
     Engagement,
     EngagementSettings,
     FollowerFix,
@@ -13,7 +13,7 @@ from companion.engagement import (
     Stop,
     Tick,
 )
-from companion.estimator import Fix
+from companion.core.estimator import Fix
 from companion.guidance.scenario import Scenario
 
 

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from companion.engagement import (
+from companion.core.engagement import (
     Engagement,
     EngagementSettings,
     FollowerFix,
@@ -18,7 +18,7 @@ from companion.engagement import (
     Setpoint,
     State,
 )
-from companion.estimator import Fix
+from companion.core.estimator import Fix
 from companion.guidance.scenario import GuidanceParams, Scenario
 from companion.guidance.turn_in import predict_turn
 

@@ -9,8 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from companion import analysis, report
 from companion.cli import main
+from companion.figures import report
+from companion.offline import analysis
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "configs" / "paper"

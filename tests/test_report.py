@@ -1,4 +1,4 @@
-"""companion.report: every figure function writes valid PNGs with the expected content.
+"""companion.figures.report: every figure function writes valid PNGs with the expected content.
 
 Small plans and flights via make_plan + simulate (the ideal model is instant; one kinematic
 run and one Lee run are shared by the module's fixtures).
@@ -15,11 +15,11 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from companion import report
+from companion.figures import report
 from companion.guidance.obstacles import Obstacle
 from companion.guidance.plan import make_plan
 from companion.guidance.scenario import FollowerLimits, Scenario
-from companion.simulate import simulate
+from companion.offline.simulate import simulate
 
 W, H = round(report.SIZE[0] * report.DPI), round(report.SIZE[1] * report.DPI)
 CASE2 = Scenario(
@@ -291,7 +291,7 @@ def test_feasibility_figures_tolerate_missing_curves(tmp_path):
 def test_import_does_not_load_matplotlib():
     """`companion plan` must not pay for matplotlib: importing report must not import it."""
     code = (
-        "import sys, companion.report, companion.guidance.plan; "
+        "import sys, companion.figures.report, companion.guidance.plan; "
         "print('matplotlib' in sys.modules)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.outputs import StatusWriter, progress_enabled
+from companion.core.outputs import StatusWriter, progress_enabled
 
 ROOT = Path(__file__).resolve().parents[1]
 CONTROL = ("\r", "\x1b")

@@ -2,7 +2,14 @@
 
 import pytest
 
-from companion.streams import LagMeter, RateMeter, Request, StreamKeeper, StreamNotice, StreamTarget
+from companion.core.streams import (
+    LagMeter,
+    RateMeter,
+    Request,
+    StreamKeeper,
+    StreamNotice,
+    StreamTarget,
+)
 
 POS = StreamTarget("leader", 1, 33, "GLOBAL_POSITION_INT", 20.0)
 WIND = StreamTarget("follower", 2, 168, "WIND", 1.0)

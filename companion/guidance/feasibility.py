@@ -12,10 +12,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .path import slope, track_line_reach
-from .roots import brent_root
-from .speed import along_track_speed, error_after, path_speed
-from .timing import LeaderMotion, engagement_time
+from companion.guidance.path import slope, track_line_reach
+from companion.guidance.roots import brent_root
+from companion.guidance.speed import along_track_speed, error_after, path_speed
+from companion.guidance.timing import LeaderMotion, engagement_time
 
 
 @dataclass(frozen=True)

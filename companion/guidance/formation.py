@@ -47,14 +47,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .intervals import IntervalSet
-from .obstacles import Obstacle
-from .path import lateral, slope
-from .plan import Plan, make_plan
-from .scenario import FollowerLimits, Scenario
-from .separation import SeparationReport, Track, separation
-from .speed import error_after
-from .timing import LeaderMotion, k_for_engagement_time
+from companion.guidance.intervals import IntervalSet
+from companion.guidance.obstacles import Obstacle
+from companion.guidance.path import lateral, slope
+from companion.guidance.plan import Plan, make_plan
+from companion.guidance.scenario import FollowerLimits, Scenario
+from companion.guidance.separation import SeparationReport, Track, separation
+from companion.guidance.speed import error_after
+from companion.guidance.timing import LeaderMotion, k_for_engagement_time
 
 LEADER = "leader"
 BIG = 1e15  # "infinite" assignment cost: linear_sum_assignment needs finite entries

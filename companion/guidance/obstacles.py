@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .intervals import IntervalSet
-from .path import lateral
-from .roots import golden_minimum
+from companion.guidance.intervals import IntervalSet
+from companion.guidance.path import lateral
+from companion.guidance.roots import golden_minimum
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .roots import brent_root
+from companion.guidance.roots import brent_root
 
 SQRT2 = math.sqrt(2.0)
 CURV_CONST = 2.0 / (3.0 * math.sqrt(3.0))  # 2/(3*sqrt(3)), the peak of [9] in units of 1/k

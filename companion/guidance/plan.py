@@ -13,14 +13,14 @@ import math
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
-from . import feasibility as feas
-from .intervals import IntervalSet
-from .obstacles import Obstacle, ObstacleLimits, exact_limits, square_limits
-from .path import initial_heading, k_min_curvature, k_min_heading, max_curvature
-from .roots import brent_root
-from .scenario import Scenario
-from .speed import error_after, kv_min
-from .timing import LeaderMotion, engagement_time, k_for_engagement_time
+from companion.guidance import feasibility as feas
+from companion.guidance.intervals import IntervalSet
+from companion.guidance.obstacles import Obstacle, ObstacleLimits, exact_limits, square_limits
+from companion.guidance.path import initial_heading, k_min_curvature, k_min_heading, max_curvature
+from companion.guidance.roots import brent_root
+from companion.guidance.scenario import Scenario
+from companion.guidance.speed import error_after, kv_min
+from companion.guidance.timing import LeaderMotion, engagement_time, k_for_engagement_time
 
 K_SEARCH_MAX = 1e6  # m; no useful path has a larger guidance constant
 

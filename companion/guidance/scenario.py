@@ -5,10 +5,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from .leader import LeaderTurn
-from .obstacles import Obstacle
+from companion.guidance.leader import LeaderTurn
+from companion.guidance.obstacles import Obstacle
 
-# The follower's airframe models: the values of sitl_stub's own `model` key (companion/airframe.py)
+# The follower's airframe models: the values of sitl_stub's own `model` key
+# (companion/offline/airframe.py)
 AIRFRAMES = ("fixed_wing", "multirotor")
 
 
@@ -19,7 +20,7 @@ class FollowerLimits:
     max_speed: float = 30.0
     initial_heading_deg: float | None = None  # geographic; None: the path's psi_0
     initial_speed: float | None = None  # None: the speed the ideal path needs
-    model: str = "fixed_wing"  # the offline simulator's airframe (companion/airframe.py)
+    model: str = "fixed_wing"  # the offline simulator's airframe (companion/offline/airframe.py)
 
 
 @dataclass(frozen=True)

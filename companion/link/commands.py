@@ -15,8 +15,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from ._mav import MAVLinkMessage, mavlink2, mavutil
-from .telemetry import CommandAck
+from companion.link._mav import MAVLinkMessage, mavlink2, mavutil
+from companion.link.telemetry import CommandAck
 
 __all__ = [
     "CommandFailed",

@@ -36,8 +36,8 @@ from collections.abc import AsyncIterator, Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
-from . import signing
-from ._mav import MAVLinkMessage, mavlink2, mavutil
+from companion.link import signing
+from companion.link._mav import MAVLinkMessage, mavlink2, mavutil
 
 __all__ = [
     "ACCEPTED_FORMS",

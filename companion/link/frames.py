@@ -28,7 +28,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ._mav import mavlink2
+from companion.link._mav import mavlink2
 
 __all__ = ["V1_MAGIC", "V2_MAGIC", "Header", "crc_extra", "crc_ok", "crc_ok_many",
            "header_at", "walk_records"]  # fmt: skip

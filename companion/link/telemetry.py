@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, TypeAlias
 
-from ._mav import mavlink2, mavutil
+from companion.link._mav import mavlink2, mavutil
 
 __all__ = [
     "CommandAck",

@@ -45,8 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from ._mav import MAVLinkMessage, mavlink2
-from .frames import crc_ok, crc_ok_many, header_at, known_ids, walk_records
+from companion.link._mav import MAVLinkMessage, mavlink2
+from companion.link.frames import crc_ok, crc_ok_many, header_at, known_ids, walk_records
 
 __all__ = ["NotATlogError", "TlogReader", "TlogStats", "message_ids"]
 

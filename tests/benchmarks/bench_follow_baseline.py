@@ -41,7 +41,7 @@ from companion.guidance.frame import EngagementFrame  # noqa: E402
 from companion.guidance.leader import LeaderTrack, LeaderTurn  # noqa: E402
 from companion.guidance.plan import make_plan  # noqa: E402
 from companion.guidance.slot import rotating_slot  # noqa: E402
-from companion.simulate import PHYSICS_DT, simulate_kinematic  # noqa: E402
+from companion.offline.simulate import PHYSICS_DT, simulate_kinematic  # noqa: E402
 from sitl_stub.models.fixed_wing import FixedWingParams, FixedWingState, step  # noqa: E402
 from sitl_stub.navigation import Velocity, velocity_command  # noqa: E402
 

@@ -33,9 +33,9 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from companion.config import load  # noqa: E402
-from companion.formation_cli import specs_of  # noqa: E402
 from companion.guidance.formation import plan_formation  # noqa: E402
 from companion.guidance.separation import separation_at  # noqa: E402
+from companion.offline.formation_cli import specs_of  # noqa: E402
 
 CONFIGS = ROOT / "configs" / "formation"
 

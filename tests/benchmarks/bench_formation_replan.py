@@ -3,7 +3,7 @@
     python tests/benchmarks/bench_formation_replan.py [--quick] [--strict]
 
 Flies the turning formation configs offline through the live coordinator
-(companion/formation_flight.py -> fleet.Fleet) and times every `Fleet._formation_replan` call:
+(companion/offline/formation_flight.py -> fleet.Fleet) and times every `Fleet._formation_replan` call:
 all followers re-planned from their current states (make_plan each) and the separation
 re-check of the re-planned ideal trajectories; when the common instant fails, the S scan too.
 The service makes this call inline on its event loop, so a re-plan that keeps the instant
@@ -31,11 +31,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-import companion.fleet as fleet_module  # noqa: E402
+import companion.core.fleet as fleet_module  # noqa: E402
 from companion.config import load  # noqa: E402
-from companion.formation_cli import specs_of  # noqa: E402
-from companion.formation_flight import fly_formation  # noqa: E402
 from companion.guidance.leader import LeaderTurn  # noqa: E402
+from companion.offline.formation_cli import specs_of  # noqa: E402
+from companion.offline.formation_flight import fly_formation  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_formation import machine  # noqa: E402  (the formation benchmarks' one header)

@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from companion.config import load  # noqa: E402
-from companion.engagement import (  # noqa: E402
+from companion.core.engagement import (  # noqa: E402
     Engagement,
     EngagementSettings,
     FollowerFix,
@@ -44,7 +44,7 @@ from companion.engagement import (  # noqa: E402
     Setpoint,
     State,
 )
-from companion.estimator import Fix  # noqa: E402
+from companion.core.estimator import Fix  # noqa: E402
 from companion.guidance.law import TrackPath, track_command  # noqa: E402
 
 RATE = 50.0

@@ -32,8 +32,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from companion.montecarlo.campaign import run_campaign  # noqa: E402
-from companion.montecarlo.settings import load_campaign  # noqa: E402
+from companion.offline.montecarlo.campaign import run_campaign  # noqa: E402
+from companion.offline.montecarlo.settings import load_campaign  # noqa: E402
 
 CONFIG = ROOT / "configs/montecarlo/case2.toml"
 TURN_CONFIG = ROOT / "configs/montecarlo/leader-turn.toml"
@@ -112,7 +112,7 @@ def leader_turn(n: int) -> tuple[float, int, int]:
 
 
 def formation(n: int, model: str) -> tuple[float, int]:
-    from companion.montecarlo.formation import SEPARATION, run_formation_campaign
+    from companion.offline.montecarlo.formation import SEPARATION, run_formation_campaign
 
     cfg, campaign = load_campaign(FORMATION_CONFIG)
     t0 = time.perf_counter()

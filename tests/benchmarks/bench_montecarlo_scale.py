@@ -37,14 +37,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from companion.montecarlo.campaign import (  # noqa: E402
+from companion.offline.montecarlo.campaign import (  # noqa: E402
     _derive,
     _empty,
     _put_rows,
     run_campaign,
 )
-from companion.montecarlo.scalar import run_many  # noqa: E402
-from companion.montecarlo.settings import draw, load_campaign  # noqa: E402
+from companion.offline.montecarlo.scalar import run_many  # noqa: E402
+from companion.offline.montecarlo.settings import draw, load_campaign  # noqa: E402
 
 CONFIG = ROOT / "configs/montecarlo/case2.toml"
 

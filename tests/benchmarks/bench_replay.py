@@ -209,7 +209,7 @@ def main() -> None:
                     help="only companion replay (e.g. to compare two versions)")
     a = ap.parse_args()
     n, repeat = (20_000, 1) if a.quick else (a.messages, a.repeat)
-    from companion.replay import _DECODED
+    from companion.offline.replay import _DECODED
 
     print(machine())
     with tempfile.TemporaryDirectory() as d:

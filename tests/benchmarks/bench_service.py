@@ -54,7 +54,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from companion.service_cli import free_udp_ports
+from companion.service.commands import free_udp_ports
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO_CONFIG = ROOT / "configs" / "demo" / "case2.toml"

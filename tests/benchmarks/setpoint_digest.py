@@ -25,11 +25,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from companion import engagement  # noqa: E402
+from companion.core import engagement  # noqa: E402
 from companion.cli import main as cli_main  # noqa: E402
 from companion.config import load  # noqa: E402
 from companion.guidance.plan import make_plan  # noqa: E402
-from companion.simulate import simulate_kinematic  # noqa: E402
+from companion.offline.simulate import simulate_kinematic  # noqa: E402
 
 TURN_LATE = "\n[leader]\nturns = [{ time = 80.0, course_change_deg = 45.0 }]\nturn_rate_deg_s = 3.0\n"
 TURN_EARLY = "\n[leader]\nturns = [{ time = 40.0, course_change_deg = 45.0 }]\nturn_rate_deg_s = 3.0\n"

@@ -13,8 +13,8 @@ from pathlib import Path
 
 from companion.config import Config, load
 from companion.geo import LocalFrame
-from companion.service import FleetService
-from companion.service_cli import _stop_process, formation_stub_config_text, free_udp_ports
+from companion.service.commands import _stop_process, formation_stub_config_text, free_udp_ports
+from companion.service.runner import FleetService
 from companion.testing.faultproxy import BackgroundProxy, FaultProxy
 from tests.harness import ROOT, TlogTracks, read_events, run_service, send_from_gcs
 from tests.harness import slot_distance as slot_distance  # re-exported for the tests

@@ -1,4 +1,4 @@
-"""The arduplane output profile (companion/outputs.py PlaneCommands): a change of heading or
+"""The arduplane output profile (companion/core/outputs.py PlaneCommands): a change of heading or
 speed smaller than the step is held at most MAX_HOLD_S (issue 11: held until the 1 s refresh,
 it put the ArduPlane faces of the formation demo millimetres off their path, +0.1 to +0.27 %
 late), and a heading command allows the follower's own turn."""
@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from companion.engagement import Setpoint
-from companion.outputs import (
+from companion.core.engagement import Setpoint
+from companion.core.outputs import (
     COURSE_STEP_DEG,
     MAX_HOLD_S,
     REFRESH_S,

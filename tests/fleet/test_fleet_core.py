@@ -1,4 +1,4 @@
-"""The formation's live coordination (companion/fleet.py), pure: events in, tagged outputs out."""
+"""The formation's live coordination (companion/core/fleet.py), pure: events in, tagged outputs out."""
 
 import math
 
@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.config import load
-from companion.engagement import (
+from companion.core.engagement import (
     FollowerFix,
     FollowerMode,
     LeaderFix,
@@ -15,8 +15,8 @@ from companion.engagement import (
     State,
     settings_from_config,
 )
-from companion.estimator import Fix
-from companion.fleet import Fleet, Member, Reposition, separated_loiter_centres
+from companion.core.estimator import Fix
+from companion.core.fleet import Fleet, Member, Reposition, separated_loiter_centres
 from companion.guidance.frame import EngagementFrame
 
 from .harness import CROSSING, FORMATION

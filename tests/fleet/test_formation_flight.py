@@ -55,7 +55,7 @@ def test_demo_formation_at_20x(tmp_path):
     The ArduPlane faces used to arrive +0.15 to +0.27 % late: the arduplane profile held its
     heading and speed commands until they moved by 0.01 deg / 5 mm/s, and on the exponential's
     tail a held command is millimetres off the path, a tenth of a second each
-    (companion/outputs.py; tests/fleet/test_arduplane_profile.py)."""
+    (companion/core/outputs.py; tests/fleet/test_arduplane_profile.py)."""
     p = subprocess.run(
         [sys.executable, "-m", "companion", "demo", str(FORMATION), "--json", "--out",
          str(tmp_path)],

@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import pytest
 
-from companion.fleet import PARAM_ATTEMPTS, LoiterRadiusReads, ParamFallback, ParamRead
+from companion.core.fleet import PARAM_ATTEMPTS, LoiterRadiusReads, ParamFallback, ParamRead
 
 from .harness import events, fly, formation_config
 

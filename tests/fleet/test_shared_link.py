@@ -12,7 +12,7 @@ from dataclasses import replace
 
 from companion.config import load
 from companion.link.tlog import TlogReader
-from companion.service_cli import _stop_process, formation_stub_config_text, free_udp_ports
+from companion.service.commands import _stop_process, formation_stub_config_text, free_udp_ports
 
 from .harness import FORMATION, ROOT, events, fly, slot_distance, tracks_from
 

@@ -6,8 +6,8 @@ from dataclasses import replace
 import pytest
 
 from companion.config import load
-from companion.formation_cli import formation_tracks, simulate_formation, specs_of
 from companion.guidance.formation import plan_formation
+from companion.offline.formation_cli import formation_tracks, simulate_formation, specs_of
 
 from .conftest import CONFIGS, ROOT, companion
 

@@ -22,7 +22,7 @@ from companion.guidance.formation import (
 from companion.guidance.plan import make_plan
 from companion.guidance.scenario import FollowerLimits
 from companion.guidance.separation import Track, separation, separation_at
-from companion.simulate import simulate_ideal
+from companion.offline.simulate import simulate_ideal
 
 from .conftest import CONFIGS, ROOT
 

@@ -1,5 +1,5 @@
 """A formation through a leader turn (guidance.md sections 11-12), flown offline through the
-live coordinator (companion/formation_flight.py -> fleet.Fleet): the slots rotate with the
+live coordinator (companion/offline/formation_flight.py -> fleet.Fleet): the slots rotate with the
 leader, every manoeuvre re-plan is the formation's, with separation re-checked before it is
 flown. Pure and offline: no network, the simulated clock only."""
 
@@ -12,13 +12,13 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from companion.config import load
-from companion.engagement import slip_target
-from companion.formation_cli import specs_of
-from companion.formation_flight import fly_formation
+from companion.core.engagement import slip_target
 from companion.guidance.formation import FollowerSpec, follower_scenario, replan_formation
 from companion.guidance.leader import LeaderTurn
 from companion.guidance.plan import make_plan
 from companion.guidance.timing import LeaderMotion
+from companion.offline.formation_cli import specs_of
+from companion.offline.formation_flight import fly_formation
 
 from .conftest import CONFIGS
 

@@ -19,7 +19,7 @@ from companion.guidance.path import k_min_curvature, k_min_heading
 from companion.guidance.plan import make_plan
 from companion.guidance.scenario import FollowerLimits, GuidanceParams, Scenario
 from companion.guidance.timing import LeaderMotion, engagement_time
-from companion.simulate import simulate_ideal
+from companion.offline.simulate import simulate_ideal
 
 
 @pytest.mark.parametrize("t_f", [60.0, 100.0, 150.0])

@@ -7,10 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from companion.analysis import lee_comparison, sweep_k
 from companion.config import load
 from companion.guidance.plan import make_plan
-from companion.simulate import simulate_kinematic
+from companion.offline.analysis import lee_comparison, sweep_k
+from companion.offline.simulate import simulate_kinematic
 
 CONFIGS = "configs/paper"
 

@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.airframe import Multirotor, airframe_for
 from companion.config import ConfigError, from_dict
 from companion.guidance.plan import make_plan
-from companion.montecarlo.campaign import vectorised_cover
-from companion.simulate import simulate, simulate_kinematic
+from companion.offline.airframe import Multirotor, airframe_for
+from companion.offline.montecarlo.campaign import vectorised_cover
+from companion.offline.simulate import simulate, simulate_kinematic
 from sitl_stub.models.multirotor import MultirotorParams
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -156,7 +156,7 @@ def test_monte_carlo_flies_a_multirotor_on_the_scalar_path():
     cfg = from_dict(_case2(model="multirotor"))
     assert "multirotor" in vectorised_cover(cfg, "kinematic")
     assert vectorised_cover(from_dict(_case2()), "kinematic") is None
-    from companion.montecarlo.scalar import run_one
+    from companion.offline.montecarlo.scalar import run_one
 
     s, f = cfg.scenario, cfg.scenario.follower
     nominal = {
@@ -200,7 +200,7 @@ def test_replace_keeps_the_model():
 
 def test_demo_stub_flies_the_same_airframe():
     # `companion demo` with the same config flies the stub's multirotor (its config parses)
-    from companion.service_cli import stub_config_text
+    from companion.service.commands import stub_config_text
     from sitl_stub.config import parse_config
 
     raw = _case2(model="multirotor")

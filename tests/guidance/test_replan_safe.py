@@ -16,7 +16,7 @@ from companion.guidance.law import pursuit_corrected_k, pursuit_decay_length
 from companion.guidance.obstacles import Obstacle, reanchored_allowed, square_limits
 from companion.guidance.plan import make_plan
 from companion.guidance.scenario import GuidanceParams
-from companion.simulate import simulate_kinematic
+from companion.offline.simulate import simulate_kinematic
 
 PAPER = Path(__file__).resolve().parents[2] / "configs" / "paper"
 

@@ -14,7 +14,7 @@ import pytest
 from companion.config import ConfigError, from_dict, load
 from companion.guidance.leader import LeaderTrack, LeaderTurn
 from companion.guidance.plan import make_plan
-from companion.simulate import simulate_kinematic
+from companion.offline.simulate import simulate_kinematic
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "configs" / "demo" / "case2.toml"

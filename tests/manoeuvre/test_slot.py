@@ -14,7 +14,7 @@ from companion.config import load
 from companion.guidance.leader import LeaderTurn
 from companion.guidance.plan import make_plan
 from companion.guidance.slot import rotating_slot, slot_limits, station_keeping_velocity
-from companion.simulate import simulate_kinematic
+from companion.offline.simulate import simulate_kinematic
 
 DEMO = Path(__file__).resolve().parents[2] / "configs" / "demo" / "case2.toml"
 V, FC, LC = 12.0, 25.0, 25.0

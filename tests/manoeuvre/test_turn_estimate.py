@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from companion.estimator import Fix, LineFit, TurnFit
+from companion.core.estimator import Fix, LineFit, TurnFit
 
 SPEED = 12.0
 RATE = math.radians(3.0)  # rad/s, clockwise: a right turn

@@ -7,8 +7,8 @@ import os
 import numpy as np
 import pytest
 
-from companion.montecarlo.campaign import run_campaign, statistics
-from companion.montecarlo.settings import draw, draw_chunks, load_campaign
+from companion.offline.montecarlo.campaign import run_campaign, statistics
+from companion.offline.montecarlo.settings import draw, draw_chunks, load_campaign
 
 from .conftest import CASE2, companion
 
@@ -108,8 +108,8 @@ def test_leader_turn_and_formation_draws_identical_on_a_local_cluster(cluster, c
     # The new draws (a leader turn from its own stream; a formation's start offsets from
     # theirs) give the same per-sample results on the cluster as in this process.
     from companion.config import from_dict
-    from companion.montecarlo.formation import run_formation_campaign
-    from companion.montecarlo.settings import parse_section
+    from companion.offline.montecarlo.formation import run_formation_campaign
+    from companion.offline.montecarlo.settings import parse_section
 
     from .conftest import ROOT
 

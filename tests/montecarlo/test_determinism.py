@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 
-from companion.montecarlo.campaign import run_campaign, statistics
-from companion.montecarlo.settings import draw, load_campaign
+from companion.offline.montecarlo.campaign import run_campaign, statistics
+from companion.offline.montecarlo.settings import draw, load_campaign
 
 from .conftest import CASE2, companion
 

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 
 from companion.config import ConfigError
-from companion.formation_cli import simulate_formation, specs_of
 from companion.guidance.formation import plan_formation
-from companion.montecarlo.formation import (
+from companion.offline.formation_cli import simulate_formation, specs_of
+from companion.offline.montecarlo.formation import (
     SEPARATION,
     pair_column,
     run_formation_campaign,
     statistics,
 )
-from companion.montecarlo.settings import RANGE_KEYS, draw, load_campaign, parse_section
+from companion.offline.montecarlo.settings import RANGE_KEYS, draw, load_campaign, parse_section
 
 from .conftest import ROOT, companion
 

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from companion.montecarlo.settings import draw, load_campaign
+from companion.offline.montecarlo.settings import draw, load_campaign
 
 from .conftest import CASE2, companion
 

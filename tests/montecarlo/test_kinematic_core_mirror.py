@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from companion.engagement import (
+from companion.core.engagement import (
     Engagement,
     EngagementSettings,
     FollowerFix,
@@ -26,14 +26,14 @@ from companion.engagement import (
     LeaderFix,
     _Engaged,
 )
-from companion.estimator import Fix, LineEstimate
+from companion.core.estimator import Fix, LineEstimate
 from companion.guidance import law
 from companion.guidance import obstacles as core_obstacles
 from companion.guidance.frame import EngagementFrame
 from companion.guidance.law import TrackPath
 from companion.guidance.plan import make_plan
-from companion.montecarlo import ideal
-from companion.montecarlo.kinematic import (
+from companion.offline.montecarlo import ideal
+from companion.offline.montecarlo.kinematic import (
     FOLLOWER_WINDOW,
     arrival_test,
     end_turn,
@@ -42,7 +42,7 @@ from companion.montecarlo.kinematic import (
     reanchored_allowed,
     start_state,
 )
-from companion.montecarlo.settings import draw, parse_section, sample_scenario
+from companion.offline.montecarlo.settings import draw, parse_section, sample_scenario
 from sitl_stub.models.fixed_wing import FixedWingState
 
 from .test_vectorised_kinematic import SHORT, _config

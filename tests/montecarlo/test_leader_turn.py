@@ -10,8 +10,8 @@ import pytest
 
 from companion.config import ConfigError, from_dict
 from companion.guidance.plan import make_plan
-from companion.montecarlo.campaign import run_campaign, run_chunk, statistics
-from companion.montecarlo.settings import (
+from companion.offline.montecarlo.campaign import run_campaign, run_chunk, statistics
+from companion.offline.montecarlo.settings import (
     RANGE_KEYS,
     draw,
     draw_chunks,
@@ -19,7 +19,7 @@ from companion.montecarlo.settings import (
     parse_section,
     sample_scenario,
 )
-from companion.simulate import simulate_kinematic
+from companion.offline.simulate import simulate_kinematic
 
 from .conftest import ROOT, companion
 
@@ -118,7 +118,7 @@ def test_ready_config_through_the_cli(tmp_path):
 
 
 def test_a_config_whose_leader_turns_sends_the_whole_campaign_to_the_scalar_path(case2_raw):
-    from companion.montecarlo.campaign import vectorised_cover
+    from companion.offline.montecarlo.campaign import vectorised_cover
 
     raw = {k: dict(v) for k, v in case2_raw.items() if k != "montecarlo"}
     raw["leader"] = {"turns": [{"time": 40.0, "course_change_deg": 45.0}], "turn_rate_deg_s": 3.0}

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from companion.montecarlo.campaign import (
+from companion.figures.montecarlo import write_figures
+from companion.offline.montecarlo.campaign import (
     INPUT_COLUMNS,
     INPUTS,
     OUTPUTS,
@@ -15,9 +16,8 @@ from companion.montecarlo.campaign import (
     run_campaign,
     statistics,
 )
-from companion.montecarlo.plots import write_figures
-from companion.montecarlo.settings import load_campaign
-from companion.montecarlo.store import TableSink, read_table
+from companion.offline.montecarlo.settings import load_campaign
+from companion.offline.montecarlo.store import TableSink, read_table
 
 from .conftest import CASE2, companion
 

@@ -10,9 +10,9 @@ import pytest
 
 from companion.config import from_dict
 from companion.guidance.plan import RefusalCode, make_plan
-from companion.montecarlo import ideal
-from companion.montecarlo.scalar import run_one
-from companion.montecarlo.settings import draw, parse_section
+from companion.offline.montecarlo import ideal
+from companion.offline.montecarlo.scalar import run_one
+from companion.offline.montecarlo.settings import draw, parse_section
 
 OBSTACLE = [{"x": 150.0, "y": 40.0, "radius": 15.0}]  # across case2's path for t_f in (76, 302)
 
@@ -90,10 +90,10 @@ def test_config_and_montecarlo_settings_import_one_way():
     # nothing of companion; settings imports config. A fresh interpreter shows the direction.
     code = (
         "import sys, companion.config as c\n"
-        "assert 'companion.montecarlo.settings' not in sys.modules\n"
+        "assert 'companion.offline.montecarlo.settings' not in sys.modules\n"
         "c.reference_markdown()\n"
-        "assert 'companion.montecarlo.settings' not in sys.modules\n"
-        "import companion.montecarlo.keys as k\n"
+        "assert 'companion.offline.montecarlo.settings' not in sys.modules\n"
+        "import companion.offline.montecarlo.keys as k\n"
         "src = open(k.__file__).read()\n"
         "assert 'from ..' not in src and 'import companion' not in src\n"
     )

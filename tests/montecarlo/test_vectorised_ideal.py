@@ -5,9 +5,9 @@ import pytest
 
 from companion.config import from_dict
 from companion.guidance.plan import make_plan
-from companion.montecarlo import ideal
-from companion.montecarlo.settings import draw, parse_section, sample_scenario
-from companion.simulate import simulate_ideal
+from companion.offline.montecarlo import ideal
+from companion.offline.montecarlo.settings import draw, parse_section, sample_scenario
+from companion.offline.simulate import simulate_ideal
 
 OBSTACLES = [
     {"x": 125.0, "y": 85.0, "radius": 8.0},

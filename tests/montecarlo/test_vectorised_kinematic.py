@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 
 from companion.config import from_dict
-from companion.montecarlo.campaign import _derive, _empty, _put_rows, run_campaign
-from companion.montecarlo.kinematic import fit_weights
-from companion.montecarlo.scalar import run_many
-from companion.montecarlo.settings import draw, parse_section
+from companion.offline.montecarlo.campaign import _derive, _empty, _put_rows, run_campaign
+from companion.offline.montecarlo.kinematic import fit_weights
+from companion.offline.montecarlo.scalar import run_many
+from companion.offline.montecarlo.settings import draw, parse_section
 
 from .conftest import CASE2
 
@@ -169,7 +169,7 @@ def test_turn_ins_among_obstacles_go_to_the_scalar_path():
 
 
 def test_fit_weights_reproduce_the_line_fit():
-    from companion.estimator import Fix, LineFit
+    from companion.core.estimator import Fix, LineFit
 
     times = np.arange(61) * 0.05
     rng = np.random.default_rng(0)

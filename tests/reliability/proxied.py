@@ -6,8 +6,8 @@ import json
 from pathlib import Path
 
 from companion.config import Config, load
-from companion.service import Service
-from companion.service_cli import free_udp_ports, stub_config_text
+from companion.service.commands import free_udp_ports, stub_config_text
+from companion.service.runner import Service
 from companion.testing.faultproxy import BackgroundProxy, FaultProxy, Faults
 from sitl_stub.world import BackgroundWorld, World
 from tests.harness import ROOT, on_loopback, run_service

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from companion.engagement import LeaderFix
+from companion.core.engagement import LeaderFix
 from companion.link.tlog import TlogReader
 from companion.testing.faultproxy import Faults
 

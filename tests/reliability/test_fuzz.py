@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from companion.config import ConfigError, from_dict
-from companion.engagement import (
+from companion.core.engagement import (
     Engagement,
     EngagementSettings,
     FollowerFix,
@@ -19,11 +19,11 @@ from companion.engagement import (
     Stop,
     Tick,
 )
-from companion.estimator import Fix
+from companion.core.estimator import Fix
+from companion.core.pipeline import Pipeline
 from companion.guidance.scenario import Scenario
 from companion.link._mav import mavlink2
 from companion.link.telemetry import TelemetryDecoder
-from companion.pipeline import Pipeline
 
 floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 sane = st.floats(-2000.0, 2000.0)

@@ -2,7 +2,7 @@
 
 import math
 
-from companion.engagement import (
+from companion.core.engagement import (
     Engagement,
     EngagementSettings,
     FollowerFix,
@@ -12,7 +12,7 @@ from companion.engagement import (
     State,
     Tick,
 )
-from companion.estimator import Fix
+from companion.core.estimator import Fix
 from companion.guidance.law import airspeed_for_ground_velocity
 from companion.guidance.scenario import Scenario
 from companion.guidance.speed import kv_min

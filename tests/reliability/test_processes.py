@@ -15,7 +15,7 @@ import pytest
 
 from companion.config import load
 from companion.link.tlog import TlogReader
-from companion.service_cli import free_udp_ports, stub_config_text
+from companion.service.commands import free_udp_ports, stub_config_text
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "configs" / "demo" / "case2.toml"

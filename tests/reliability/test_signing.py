@@ -7,7 +7,7 @@ import textwrap
 from dataclasses import replace
 
 from companion.config import load
-from companion.engagement import FollowerMode, LeaderFix
+from companion.core.engagement import FollowerMode, LeaderFix
 
 from .proxied import DEMO, fly_proxied
 
@@ -174,7 +174,7 @@ async def test_link_rejects_every_unsigned_and_wrongly_signed_frame():
 
     from companion.link.connection import Link
     from companion.link.signing import parse_key
-    from companion.service_cli import free_udp_ports
+    from companion.service.commands import free_udp_ports
 
     (port,) = free_udp_ports(1)
     link = Link(f"udpin:127.0.0.1:{port}", source_system=2, signing_key=parse_key(KEY),

@@ -39,7 +39,7 @@ def test_demo_setpoints_reproduced_within_float32(demo_flight, capsys):
     # independently: every recorded SET_POSITION_TARGET_LOCAL_NED against the re-run
     import argparse
 
-    from companion.replay import Rerun, _plan_scan, _read_events, _resolve_config, _scan
+    from companion.offline.replay import Rerun, _plan_scan, _read_events, _resolve_config, _scan
 
     args = argparse.Namespace(config=None, leader_sysid=None, follower_sysid=None, start=None)
     _, events = _read_events(demo_flight["tlog"])

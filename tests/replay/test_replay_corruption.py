@@ -151,7 +151,7 @@ def test_missing_file_exits_2(tmp_path, capsys):
 def test_fast_decoder_agrees_with_pymavlink():
     """The GLOBAL_POSITION_INT fast path: MAVLink 2 (incl. a trimmed payload), 1, signed."""
     from companion.link.frames import crc_ok
-    from companion.replay import _FastDecoder
+    from companion.offline.replay import _FastDecoder
 
     mav2 = m.MAVLink(None, srcSystem=3, srcComponent=1)
     ref = m.MAVLink(None)

@@ -23,7 +23,7 @@ import pytest
 from pymavlink import mavutil
 
 from companion.geo import LocalFrame
-from companion.replay_formation import VehicleTrack, held_arrival
+from companion.offline.replay_formation import VehicleTrack, held_arrival
 
 from .conftest import run_replay
 

@@ -9,7 +9,7 @@ import sys
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as m
 
-from companion import replay
+from companion.offline import replay
 
 from .conftest import build_records, run_replay, write_tlog
 

@@ -8,8 +8,8 @@ from pathlib import Path
 from companion.config import Config, load
 from companion.geo import LocalFrame
 from companion.link.tlog import TlogReader
-from companion.service import Service
-from companion.service_cli import free_udp_ports, stub_config_text
+from companion.service.commands import free_udp_ports, stub_config_text
+from companion.service.runner import Service
 from sitl_stub.world import BackgroundWorld, World
 from tests.harness import (
     ROOT,

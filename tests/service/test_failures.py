@@ -10,7 +10,7 @@ import json
 
 import pytest
 
-from companion.engagement import ACTIVE
+from companion.core.engagement import ACTIVE
 from companion.link.connection import Link
 from companion.link.recorder import EventLog, TlogRecorder
 from companion.link.tlog import TlogReader

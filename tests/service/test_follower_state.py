@@ -9,7 +9,7 @@ import subprocess
 import sys
 import time
 
-from companion.service import Service
+from companion.service.runner import Service
 from sitl_stub.world import BackgroundWorld, World
 
 from .harness import DEMO_PLANE, demo_config, events, slot_distance_from_tlog

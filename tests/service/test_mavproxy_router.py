@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 
 from companion.config import load
-from companion.service import Service
-from companion.service_cli import free_udp_ports, stub_config_text
+from companion.service.commands import free_udp_ports, stub_config_text
+from companion.service.runner import Service
 
 from .harness import DEMO, events, slot_distance_from_tlog
 

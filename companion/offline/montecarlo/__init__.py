@@ -39,7 +39,7 @@ def _nonnegative_int(text: str) -> int:
 
 
 def _scheduler(text: str) -> str:
-    from .settings import scheduler_address
+    from companion.offline.montecarlo.settings import scheduler_address
 
     if scheduler_address(text) is None:
         raise argparse.ArgumentTypeError(
@@ -145,7 +145,7 @@ def _write_out(out_dir: str, result, stats: dict, sink) -> list[str]:
     import json
     from pathlib import Path
 
-    from .plots import write_figures
+    from companion.figures.montecarlo import write_figures
 
     out = Path(out_dir)
     files = [str(p) for p in write_figures(out, result)]
@@ -161,7 +161,12 @@ def _run_formation(args, cfg, campaign, n, seed, model, workers, scheduler) -> i
 
     from tqdm import tqdm
 
-    from .formation import run_formation_campaign, statistics, text, write_out
+    from companion.offline.montecarlo.formation import (
+        run_formation_campaign,
+        statistics,
+        text,
+        write_out,
+    )
 
     quiet = args.json or not sys.stderr.isatty()
     with tqdm(total=n, desc=f"montecarlo formation {model}", unit="run", file=sys.stderr,
@@ -200,8 +205,8 @@ def _run_formation(args, cfg, campaign, n, seed, model, workers, scheduler) -> i
 def run(args) -> int:
     import json
 
-    from .campaign import run_campaign, statistics
-    from .settings import load_campaign
+    from companion.offline.montecarlo.campaign import run_campaign, statistics
+    from companion.offline.montecarlo.settings import load_campaign
 
     cfg, campaign = load_campaign(args.config)
     n = args.n if args.n is not None else campaign.samples
@@ -213,7 +218,7 @@ def run(args) -> int:
         return _run_formation(args, cfg, campaign, n, seed, model, workers, scheduler)
     sink = None
     if args.out:
-        from .store import TableSink
+        from companion.offline.montecarlo.store import TableSink
 
         # The per-sample table streams to samples.parquet (and .csv) chunk by chunk.
         sink = TableSink(args.out, n)

@@ -20,15 +20,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from sitl_stub.models.fixed_wing import (
-    CourseReference,
-    FixedWingCommand,
-    FixedWingParams,
-    FixedWingState,
-    step,
-)
-
-from .engagement import (
+from companion.core.engagement import (
     EngagementSettings,
     FollowerFix,
     FollowerMode,
@@ -38,13 +30,20 @@ from .engagement import (
     Notice,
     Setpoint,
 )
-from .estimator import Fix
-from .fleet import Fleet, FleetState, Member, Replanned, Reposition
-from .guidance.formation import LEADER, FollowerSpec, FormationSettings
-from .guidance.frame import EngagementFrame
-from .guidance.leader import LeaderTrack
-from .guidance.scenario import Scenario
-from .guidance.separation import SeparationReport, Track, separation
+from companion.core.estimator import Fix
+from companion.core.fleet import Fleet, FleetState, Member, Replanned, Reposition
+from companion.guidance.formation import LEADER, FollowerSpec, FormationSettings
+from companion.guidance.frame import EngagementFrame
+from companion.guidance.leader import LeaderTrack
+from companion.guidance.scenario import Scenario
+from companion.guidance.separation import SeparationReport, Track, separation
+from sitl_stub.models.fixed_wing import (
+    CourseReference,
+    FixedWingCommand,
+    FixedWingParams,
+    FixedWingState,
+    step,
+)
 
 PHYSICS_DT = 0.01  # s, the stub's physics step
 HOLD_AFTER_ARRIVAL = 10.0  # s of station keeping flown after the last arrival

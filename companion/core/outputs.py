@@ -37,7 +37,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from .engagement import Setpoint
+from companion.core.engagement import Setpoint
 
 REFRESH_S = 1.0  # telemetry seconds
 COURSE_STEP_DEG = 0.05  # sent at once: a turn's every tick

@@ -47,7 +47,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
 
-from .engagement import (
+from companion.core.engagement import (
     ACTIVE,
     MIN_REPLAN_INTERVAL_S,
     Engagement,
@@ -64,8 +64,8 @@ from .engagement import (
     Transition,
     slip_target,
 )
-from .estimator import Fix
-from .guidance.formation import (
+from companion.core.estimator import Fix
+from companion.guidance.formation import (
     LEADER,
     FollowerSpec,
     FormationPlan,
@@ -75,10 +75,10 @@ from .guidance.formation import (
     plan_formation,
     replan_formation,
 )
-from .guidance.frame import EngagementFrame
-from .guidance.scenario import FollowerLimits, Scenario
-from .guidance.separation import SeparationReport, separation_at
-from .guidance.timing import LeaderMotion
+from companion.guidance.frame import EngagementFrame
+from companion.guidance.scenario import FollowerLimits, Scenario
+from companion.guidance.separation import SeparationReport, separation_at
+from companion.guidance.timing import LeaderMotion
 
 # ArduPlane's WP_LOITER_RAD default (ArduPlane/Parameters.cpp); the stub's default too. The
 # service replaces it with each follower's own parameter when the vehicle answers.

@@ -66,8 +66,8 @@ import math
 
 import numpy as np
 
-from ..guidance.scenario import Scenario
-from .fields import KINEMATIC_FLOWN
+from companion.guidance.scenario import Scenario
+from companion.offline.montecarlo.fields import KINEMATIC_FLOWN
 
 PHYSICS_DT = 0.01  # s, simulate.PHYSICS_DT
 HOLD_AFTER_ARRIVAL = 10.0  # s, simulate.HOLD_AFTER_ARRIVAL
@@ -83,7 +83,7 @@ def unsupported(s: Scenario) -> str | None:
     """Why the whole campaign cannot be vectorised (None: it can)."""
     if s.follower.model != "fixed_wing":
         # This loop is the fixed wing's RK4 written over arrays; another airframe is flown by
-        # the scalar simulator (companion/airframe.py), one engagement at a time.
+        # the scalar simulator (companion/offline/airframe.py), one engagement at a time.
         return f"a {s.follower.model} follower (follower.model)"
     if s.leader_accel != 0.0:
         # The core plans a constant-speed leader from a 2 s line fit through accelerating
@@ -257,7 +257,7 @@ def reanchored_allowed(k, obstacles, x_c, y_c, y_final, exact: bool):
     is vectorised ([52] on the shifted, mirrored bounding squares, IntervalSet.contains'
     tolerance at the closed ends); where a k is blocked (rare) the core's own function gives
     the nearest clear k (or None: clear False, the planned path is flown)."""
-    from ..guidance import obstacles as core_obstacles
+    from companion.guidance import obstacles as core_obstacles
 
     k = np.array(k, dtype=float, copy=True)
     clear = np.ones(k.shape, dtype=bool)
@@ -402,7 +402,7 @@ def plan_from(s: Scenario, at_n, at_e, t, x_l0, y_l0, v_l, fc, lc, t_req):
     (at_n, at_e); the leader's estimate at t is taken to that frame as
     EngagementFrame.to_frame does. Returns arrays of PLAN_KEYS; `degenerate`: the follower
     on the track line there (make_plan's degenerate plan, which ideal.plan does not make)."""
-    from . import ideal
+    from companion.offline.montecarlo import ideal
 
     chi = math.radians(s.leader_course_deg)
     c, sn = math.cos(chi), math.sin(chi)
@@ -434,8 +434,8 @@ def plan_one(s: Scenario, part: dict, i: int, x_l: float, y_l: float, v_l: float
     one). x_l, y_l: the leader in the new frame; t_req: float, nan or "min"."""
     from dataclasses import replace
 
-    from ..guidance.plan import make_plan
-    from .settings import scenario_of
+    from companion.guidance.plan import make_plan
+    from companion.offline.montecarlo.settings import scenario_of
 
     if not isinstance(t_req, str) and math.isnan(t_req):
         t_req = "min"
@@ -477,7 +477,7 @@ def plan_with_turn(
     not make (the follower would start on the track line: make_plan's degenerate plan) is made
     by make_plan (plan_one). Returns (plan, turn): the plan's arrays and turn = (has_turn,
     course1, duration, d_north, d_east)."""
-    from ..guidance.turn_in import MIN_TURN_DEG
+    from companion.guidance.turn_in import MIN_TURN_DEG
 
     radius = s.follower.min_turn_radius
     m = course0.size

@@ -22,9 +22,9 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
-from .clock import TelemetryClock
-from .config import Config
-from .engagement import (
+from companion.config import Config
+from companion.core.clock import TelemetryClock
+from companion.core.engagement import (
     ACTIVE,
     Engagement,
     LinkLag,
@@ -37,7 +37,7 @@ from .engagement import (
     Transition,
     settings_from_config,
 )
-from .fleet import (
+from companion.core.fleet import (
     LOITER_RADIUS_PARAM,
     Fleet,
     LoiterRadiusReads,
@@ -49,22 +49,29 @@ from .fleet import (
     Reposition,
     SeparationSample,
 )
-from .geo import LocalFrame
-from .guidance.separation import separation_at
-from .link import commands as cmd
-from .link._mav import mavlink2
-from .link.connection import LinkClosed, LinkSet, open_links
-from .link.recorder import EventLog, TlogRecorder
-from .link.signing import parse_key
-from .link.telemetry import (
+from companion.core.outputs import PlaneCommands, StatusWriter
+from companion.core.pipeline import FleetPipeline, Pipeline
+from companion.core.streams import (
+    LagMeter,
+    RateTable,
+    Request,
+    StreamKeeper,
+    StreamNotice,
+    StreamTarget,
+)
+from companion.geo import LocalFrame
+from companion.guidance.separation import separation_at
+from companion.link import commands as cmd
+from companion.link._mav import mavlink2
+from companion.link.connection import LinkClosed, LinkSet, open_links
+from companion.link.recorder import EventLog, TlogRecorder
+from companion.link.signing import parse_key
+from companion.link.telemetry import (
     CommandAck,
     PositionSample,
     StatusText,
     TelemetryDecoder,
 )
-from .outputs import PlaneCommands, StatusWriter
-from .pipeline import FleetPipeline, Pipeline
-from .streams import LagMeter, RateTable, Request, StreamKeeper, StreamNotice, StreamTarget
 
 EXIT_OK, EXIT_ERROR, EXIT_INFEASIBLE = 0, 1, 3
 
@@ -1050,7 +1057,7 @@ class FleetService(BaseService):
             wanted.setdefault(f.connection.strip(), set()).add(f.sysid)
         key = parse_key(m.signing_key) if m.signing_key else None
         master = self.cfg.followers[0].sysid
-        from .link.connection import Link
+        from companion.link.connection import Link
 
         try:
             for i, (text, sysids) in enumerate(wanted.items()):
@@ -1118,7 +1125,7 @@ class FleetService(BaseService):
         still takes the interpreter for a good part of a second, and a TIMESYNC round trip
         measured across that time is our planning, not the link: none is sent while planning,
         and the round trips are measured afresh after it."""
-        from .guidance.formation import plan_formation
+        from companion.guidance.formation import plan_formation
 
         self._planning = True
         try:

@@ -55,15 +55,15 @@ from typing import Any
 
 import numpy as np
 
-from .config import Config
-from .engagement import ACTIVE, Setpoint, State, Stop, Transition
-from .fleet import Fleet, Member, PlanRequest
-from .geo import LocalFrame
-from .guidance.formation import LEADER, plan_formation
-from .guidance.path import lateral
-from .link.telemetry import TelemetryDecoder
-from .outputs import PlaneCommands
-from .pipeline import FleetPipeline
+from companion.config import Config
+from companion.core.engagement import ACTIVE, Setpoint, State, Stop, Transition
+from companion.core.fleet import Fleet, Member, PlanRequest
+from companion.core.outputs import PlaneCommands
+from companion.core.pipeline import FleetPipeline
+from companion.geo import LocalFrame
+from companion.guidance.formation import LEADER, plan_formation
+from companion.guidance.path import lateral
+from companion.link.telemetry import TelemetryDecoder
 
 # The recorded ends a core or the fleet reaches by itself (not re-fed as a Stop).
 _OWN_ENDS = ("station kept", "follower left GUIDED", "refused", "in formation",
@@ -343,7 +343,7 @@ class FleetScan:
 def scan(path: Path, rerun: FleetRerun | None, progress: Any) -> FleetScan:
     """Stage 1: one pass: every vehicle's positions, the companion's own frames (the
     recorded setpoints, never fed back: live it never read them), the re-run fed the rest."""
-    from . import replay as r
+    from companion.offline import replay as r
 
     reader = r._open_reader(path, r.message_ids(r._DECODED), fast=True)
     tracks: dict[int, Any] = {}
@@ -432,7 +432,7 @@ def vehicle_tracks(sc: FleetScan, sysids: list[int], master: int,
                    frame: LocalFrame) -> dict[int, VehicleTrack]:  # fmt: skip
     """Stage 2: every vehicle's track on the master's timeline: SYSTEM_TIME of both (as the
     service's clock maps them), else the least-delay offset between receive and boot time."""
-    from .replay import _track
+    from companion.offline.replay import _track
 
     out: dict[int, VehicleTrack] = {}
     uo = sc.unix_offset
@@ -596,7 +596,7 @@ class FollowerReplay:
 
 def _follower_analysis(sysid: int, rerun: FleetRerun | None, tracks: dict[int, VehicleTrack],
                        leader: int, sc: FleetScan, live: dict[int, dict]) -> FollowerReplay:
-    from .replay import _compare_plane, _compare_velocity
+    from companion.offline.replay import _compare_plane, _compare_velocity
 
     tr = tracks.get(sysid)
     rec_v = sc.rec_vel.get(sysid, np.zeros((0, 5)))
@@ -753,14 +753,14 @@ def replay_formation(args: Any, path: Path, cfg: Config | None, cfg_source: str 
                      layout: Layout | None = None) -> tuple[dict[str, Any], Any]:  # fmt: skip
     """Stages 1-5 for a formation: the JSON object and what the figures need. Without a
     config (`layout` detected from the log) only the tracks: no re-run, no arrivals."""
-    from .replay import EXIT_UNMET, NF, ReplayError, _absent, settings_for
+    from companion.offline.replay import EXIT_UNMET, NF, ReplayError, _absent, settings_for
 
     lay = layout_of(cfg) if cfg is not None else layout
     ev = formation_events(events) if events and cfg is not None else None
     rerun = FleetRerun(cfg, settings_for(cfg), ev) if cfg is not None else None
     sc = scan(path, rerun, progress)
     if sc.first_ts is None:
-        from .replay import EXIT_USAGE
+        from companion.offline.replay import EXIT_USAGE
 
         raise ReplayError(EXIT_USAGE, f"TLOG {path}: no MAVLink record in the file")
     leader = lay.leader
@@ -924,8 +924,8 @@ def write_outputs(out: Path, r: dict[str, Any], extra: Any) -> list[Path]:
 
 def _figures(out: Path, r: dict[str, Any], tracks: dict[int, VehicleTrack],
              per: list[FollowerReplay], sep: Any, leader: int) -> list[Path]:  # fmt: skip
-    from .formation_report import COLOURS, PAIR_COLOURS
-    from .report import figure, finish, save
+    from companion.figures.formation import COLOURS, PAIR_COLOURS
+    from companion.figures.report import figure, finish, save
 
     files: list[Path] = []
     form = r["formation"]

@@ -30,19 +30,19 @@ from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import NamedTuple
 
-from .estimator import Fix, LineEstimate, LineFit, TurnFit
-from .guidance.frame import EngagementFrame
-from .guidance.law import (
+from companion.core.estimator import Fix, LineEstimate, LineFit, TurnFit
+from companion.guidance.frame import EngagementFrame
+from companion.guidance.law import (
     TrackPath,
     airspeed_for_ground_velocity,
     pursuit_corrected_k,
     track_command_on,
 )
-from .guidance.obstacles import Obstacle, reanchored_allowed
-from .guidance.plan import Plan, make_plan
-from .guidance.scenario import Scenario
-from .guidance.slot import rotating_slot, slot_limits, station_keeping_velocity
-from .guidance.turn_in import MIN_TURN_DEG, TurnIn, predict_turn, wrap
+from companion.guidance.obstacles import Obstacle, reanchored_allowed
+from companion.guidance.plan import Plan, make_plan
+from companion.guidance.scenario import Scenario
+from companion.guidance.slot import rotating_slot, slot_limits, station_keeping_velocity
+from companion.guidance.turn_in import MIN_TURN_DEG, TurnIn, predict_turn, wrap
 
 
 def earliest_after(times, t: float) -> float | None:

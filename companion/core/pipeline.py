@@ -9,11 +9,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from .clock import TelemetryClock
-from .engagement import Engagement, FollowerFix, FollowerMode, FollowerWind, LeaderFix, Output
-from .estimator import Fix
-from .geo import LocalFrame
-from .link.telemetry import PositionSample, SystemTime, VehicleStatus, WindSample
+from companion.core.clock import TelemetryClock
+from companion.core.engagement import (
+    Engagement,
+    FollowerFix,
+    FollowerMode,
+    FollowerWind,
+    LeaderFix,
+    Output,
+)
+from companion.core.estimator import Fix
+from companion.geo import LocalFrame
+from companion.link.telemetry import PositionSample, SystemTime, VehicleStatus, WindSample
 
 
 @dataclass

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from .config import Config, ConfigError, load
-from .guidance.formation import (
+from companion.config import Config, ConfigError, load
+from companion.guidance.formation import (
     LEADER,
     FollowerSpec,
     FormationPlan,
@@ -30,7 +30,7 @@ from .guidance.formation import (
     plan_formation,
     planned_k,
 )
-from .guidance.separation import SeparationReport, Track, separation
+from companion.guidance.separation import SeparationReport, Track, separation
 
 EXIT_OK, EXIT_INFEASIBLE = 0, 3
 
@@ -202,7 +202,7 @@ def simulate_formation(
     frame. Common times are the samples of the shortest run (every run starts at t = 0 with
     the same step), other runs interpolated onto them.
     """
-    from .simulate import simulate
+    from companion.offline.simulate import simulate
 
     leader = fplan.leader
     results = tuple(simulate(fp.plan, model=model, rate_hz=rate_hz) for fp in fplan.followers)
@@ -300,7 +300,7 @@ def _follower_extra(fp) -> dict[str, Any]:
 
 
 def plan_output(fplan: FormationPlan) -> dict[str, Any]:
-    from .cli import plan_json
+    from companion.cli import plan_json
 
     followers = [dict(plan_json(fp.plan), **_follower_extra(fp)) for fp in fplan.followers]
     out = dict(followers[0])
@@ -363,7 +363,7 @@ def plan_text(fplan: FormationPlan) -> str:
 
 
 def _result_lines(sim: FormationSimulation, fplan: FormationPlan) -> list[str]:
-    from .cli import result_line
+    from companion.cli import result_line
 
     lines = [
         f"{fp.spec.name}: {result_line(r.summary())}"
@@ -392,7 +392,7 @@ def plan(args) -> int:
     else:
         print(plan_text(fplan))
     if getattr(args, "plot", None) and fplan.checked_engagement_time is not None:
-        from .formation_report import write_formation_figures
+        from companion.figures.formation import write_formation_figures
 
         files = write_formation_figures(Path(args.plot), fplan, formation_tracks(fplan))
         print(f"wrote {len(files)} figures to {args.plot}", file=sys.stderr)
@@ -436,7 +436,7 @@ def simulate(args) -> int:
     sim = simulate_formation(fplan, model=args.model, rate_hz=rate)
     out = simulate_output(fplan, sim)
     if getattr(args, "plot", None):
-        from .formation_report import write_formation_figures
+        from companion.figures.formation import write_formation_figures
 
         files = write_formation_figures(Path(args.plot), fplan, sim.tracks)
         print(f"wrote {len(files)} figures to {args.plot}", file=sys.stderr)
@@ -450,7 +450,7 @@ def simulate(args) -> int:
 
 
 def simulate_output(fplan: FormationPlan, sim: FormationSimulation) -> dict[str, Any]:
-    from .cli import plan_json
+    from companion.cli import plan_json
 
     followers = [
         dict(r.summary(), **_follower_extra(fp))
@@ -485,7 +485,7 @@ def flight_tracks(flight) -> FormationTracks:
 def flight_output(fplan: FormationPlan, flight) -> dict[str, Any]:
     """simulate's JSON for a formation flown through the Fleet: per follower the core's own
     keys (as `run`), the formation's keys with the measured separation and the re-plans."""
-    from .cli import plan_json
+    from companion.cli import plan_json
 
     errors = flight.slot_error_after_arrival()
     followers = []
@@ -523,7 +523,7 @@ def flight_output(fplan: FormationPlan, flight) -> dict[str, Any]:
 
 
 def _flight_lines(fplan: FormationPlan, flight) -> list[str]:
-    from .cli import result_line
+    from companion.cli import result_line
 
     lines = [f"{f.name}: {result_line(dict(f.summary, model='kinematic'))}"
              for f in flight.followers]
@@ -552,14 +552,14 @@ def _flight_lines(fplan: FormationPlan, flight) -> list[str]:
 def _simulate_turning(args, cfg: Config, fplan: FormationPlan, rate: float) -> int:
     """The formation through `[leader] turns`, flown by the live coordinator (fleet.Fleet):
     the slots rotate with the leader, every manoeuvre re-plan re-checks separation."""
-    from .formation_flight import fly_formation
+    from companion.offline.formation_flight import fly_formation
 
     settings = fplan.settings
     flight = fly_formation(cfg.scenario, [fp.spec for fp in fplan.followers],
                            replace(settings, assign="fixed"), rate_hz=rate)
     out = flight_output(fplan, flight)
     if getattr(args, "plot", None):
-        from .formation_report import write_formation_figures, write_slot_figure
+        from companion.figures.formation import write_formation_figures, write_slot_figure
 
         tracks = flight_tracks(flight)
         files = write_formation_figures(Path(args.plot), fplan, tracks)

@@ -12,17 +12,17 @@ import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from ..config import Config
-from .fields import FIELDS
-from .settings import sample_scenario
+from companion.config import Config
+from companion.offline.montecarlo.fields import FIELDS
+from companion.offline.montecarlo.settings import sample_scenario
 
 
 def run_one(cfg: Config, samples: dict[str, Any], i: int, model: str, rate_hz: float) -> dict:
     """Plan and fly engagement i; a dict of FIELDS plus feasible / reason / reached."""
     import numpy as np
 
-    from ..guidance.plan import make_plan
-    from ..simulate import simulate_ideal, simulate_kinematic
+    from companion.guidance.plan import make_plan
+    from companion.offline.simulate import simulate_ideal, simulate_kinematic
 
     plan = make_plan(sample_scenario(cfg, samples, i))
     row: dict[str, Any] = {name: math.nan for name in FIELDS}
@@ -36,7 +36,7 @@ def run_one(cfg: Config, samples: dict[str, Any], i: int, model: str, rate_hz: f
     d_tf = float(np.interp(t_f, tr.t, tr.closing_distance)) if t_f is not None else math.nan
     if model == "ideal" and t_f is not None and plan.k is not None:
         # The ideal state at t_f exactly (not interpolated): the closed form.
-        from ..guidance.speed import error_after
+        from companion.guidance.speed import error_after
 
         s = plan.scenario
         lead = plan.leader

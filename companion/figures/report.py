@@ -20,15 +20,15 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .guidance.path import curvature, lateral
+from companion.guidance.path import curvature, lateral
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-    from .guidance.obstacles import Obstacle
-    from .guidance.plan import Plan
-    from .simulate import SimulationResult
+    from companion.guidance.obstacles import Obstacle
+    from companion.guidance.plan import Plan
+    from companion.offline.simulate import SimulationResult
 
 DPI = 110
 SIZE = (7.0, 4.5)  # inches; 770 x 495 pixels at DPI
@@ -112,7 +112,7 @@ def headline(ax: Axes, what: str, context: str = "") -> None:
         ax.set_title(context, fontsize=8.5)
 
 
-# the private names: formation_report.py imports them, tests/test_report.py spies on _save (so
+# the private names: figures/formation.py imports them, tests/test_report.py spies on _save (so
 # the figures here save through it)
 _figure, _save, _title = figure, save, headline
 
@@ -415,7 +415,7 @@ def _speed_figure(fl: _Flight) -> Path:
 
 def _vfx_figure(fl: _Flight) -> Path:
     """v_fx vs along-track error [19]."""
-    from .guidance.speed import along_track_speed
+    from companion.guidance.speed import along_track_speed
 
     tr, g = fl.result.trace, fl.plan.scenario.guidance
     fig, ax = figure()

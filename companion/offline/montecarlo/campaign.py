@@ -23,11 +23,11 @@ from typing import Any
 
 import numpy as np
 
-from ..config import Config
-from . import ideal
-from .fields import FAILURES, FIELDS, IDEAL_FLOWN, OUTPUTS, STAT_FIELDS
-from .scalar import run_one
-from .settings import ALL_RANGE_KEYS, Campaign, draw_chunks, turns_drawn
+from companion.config import Config
+from companion.offline.montecarlo import ideal
+from companion.offline.montecarlo.fields import FAILURES, FIELDS, IDEAL_FLOWN, OUTPUTS, STAT_FIELDS
+from companion.offline.montecarlo.scalar import run_one
+from companion.offline.montecarlo.settings import ALL_RANGE_KEYS, Campaign, draw_chunks, turns_drawn
 
 CHUNK = 2500  # vectorised samples per task (memory, and a progress bar that moves)
 KINEMATIC_CHUNK = 5000  # vectorised kinematic samples per task (~2 KB of state each)
@@ -104,7 +104,7 @@ def vectorised_cover(cfg: Config, model: str) -> str | None:
     """None when the vectorised model covers the campaign, else why it does not."""
     if model == "ideal":
         return None
-    from .kinematic import unsupported
+    from companion.offline.montecarlo.kinematic import unsupported
 
     return unsupported(cfg.scenario)
 
@@ -136,7 +136,7 @@ def run_chunk(
             arrays["min_airspeed"] = fl["min_speed"]  # no wind in the ideal model
             scalar = fl["scalar"].copy()
         else:
-            from . import kinematic
+            from companion.offline.montecarlo import kinematic
 
             # A drawn leader turn is not covered by the vectorised loop: those samples are
             # left out of it and flown one by one by the scalar path (the core's re-plan).
@@ -309,7 +309,7 @@ def run_campaign(
     if turns and model == "ideal":
         # The ideal follower flies a fixed line (simulate refuses it too): only the engagement
         # core follows a turning leader.
-        from ..config import ConfigError
+        from companion.config import ConfigError
 
         if turns_drawn(campaign):
             key, value = "montecarlo.leader_turn_deg", list(campaign.ranges["leader_turn_deg"])
@@ -321,7 +321,7 @@ def run_campaign(
     vectorised = note is None
     sample_note = None
     if vectorised and model == "kinematic" and turns_drawn(campaign):
-        from .kinematic import TURNING
+        from companion.offline.montecarlo.kinematic import TURNING
 
         sample_note = TURNING
     # A campaign of drawn leader turns is flown sample by sample: size it as a scalar one.

@@ -9,10 +9,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from .guidance import feasibility as feas
-from .guidance.plan import Plan, make_plan
-from .guidance.scenario import Scenario
-from .simulate import SimulationResult, simulate_ideal, simulate_kinematic
+from companion.guidance import feasibility as feas
+from companion.guidance.plan import Plan, make_plan
+from companion.guidance.scenario import Scenario
+from companion.offline.simulate import SimulationResult, simulate_ideal, simulate_kinematic
 
 
 def sweep_k(

@@ -22,11 +22,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from companion.core.engagement import Setpoint
+from companion.guidance.scenario import FollowerLimits, GuidanceParams
 from sitl_stub.models import fixed_wing as fw
 from sitl_stub.models import multirotor as mr
-
-from .engagement import Setpoint
-from .guidance.scenario import FollowerLimits, GuidanceParams
 
 FACE_SPEED = 1.0  # m/s: above it the multirotor turns to face its travel (multirotor_flight.py)
 

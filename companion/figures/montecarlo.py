@@ -1,4 +1,4 @@
-"""Figures of a campaign (PNG, the Figure API of companion.report): histograms of e_t and of
+"""Figures of a campaign (PNG, the Figure API of companion.figures.report): histograms of e_t and of
 the terminal error, scatter of e_t against k and against wind speed."""
 
 from __future__ import annotations
@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..report import FOLLOWER, LIMIT, figure, headline, save
-from .campaign import Result
+from companion.figures.report import FOLLOWER, LIMIT, figure, headline, save
+from companion.offline.montecarlo.campaign import Result
 
 SCATTER_MAX = 50_000  # markers per group in a scatter plot
 

@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..config import Config, ConfigError, from_dict, read_toml
-from ..guidance.leader import LeaderTurn
-from .keys import (  # noqa: F401  (MODELS, OTHER_KEYS, scheduler_address: for callers)
+from companion.config import Config, ConfigError, from_dict, read_toml
+from companion.guidance.leader import LeaderTurn
+from companion.offline.montecarlo.keys import (  # noqa: F401  (MODELS, OTHER_KEYS, scheduler_address: for callers)
     _OTHER,
     _RANGE,
     ALL_RANGE_KEYS,

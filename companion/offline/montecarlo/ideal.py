@@ -31,10 +31,10 @@ import math
 
 import numpy as np
 
-from ..guidance.path import CURV_CONST, SQRT2, k_min_heading
-from ..guidance.plan import RefusalCode
-from ..guidance.scenario import Scenario
-from .fields import IDEAL_FLOWN
+from companion.guidance.path import CURV_CONST, SQRT2, k_min_heading
+from companion.guidance.plan import RefusalCode
+from companion.guidance.scenario import Scenario
+from companion.offline.montecarlo.fields import IDEAL_FLOWN
 
 TAU = 1e-4  # s, Algorithm 2's tolerance (plan._catch_up_bound)
 HOLD = 10.0  # s simulated after t_f (simulate.HOLD_AFTER_ARRIVAL)

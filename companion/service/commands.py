@@ -15,13 +15,13 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from .config import Config, ConfigError, load
+from companion.config import Config, ConfigError, load
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_INFEASIBLE = 0, 1, 2, 3
 
 # ArduPilot SITL's default home (CMAC, Canberra), what `sim_vehicle.py` starts at.
 DEMO_HOME = (-35.3632621, 149.1652374, 584.0)
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DEFAULT_DEMO_CONFIG = REPO / "configs" / "demo" / "case2.toml"
 
 
@@ -97,7 +97,7 @@ def formation_result_lines(s: dict) -> str:
 
 def _service_for(cfg: Config):
     """The one-follower Service, or the formation's with [[followers]]."""
-    from .service import FleetService, Service
+    from companion.service.runner import FleetService, Service
 
     return FleetService if cfg.followers else Service
 
@@ -191,8 +191,8 @@ def _stub_text(cfg: Config, leader_port: int, followers: tuple[_StubFollower, ..
                speedup: float, home: tuple[float, float, float], *, header: str,
                physics_rate_hz: float | None, leader_model: str | None) -> str:
     """The one writer behind stub_config_text and formation_stub_config_text."""
-    from .geo import LocalFrame
-    from .guidance.frame import EngagementFrame
+    from companion.geo import LocalFrame
+    from companion.guidance.frame import EngagementFrame
 
     s, m = cfg.scenario, cfg.mavlink
     frame = EngagementFrame(0.0, 0.0, math.radians(s.leader_course_deg))
@@ -371,7 +371,7 @@ def _demo_figures(out: Path, service) -> list[Path]:
     eng = service.core.engaged
     if eng is None or not service.trace:
         return []
-    from .report import write_service_figures
+    from companion.figures.report import write_service_figures
 
     return write_service_figures(out, eng.plan, eng.frame, service.trace, "demo")
 
@@ -380,7 +380,7 @@ def _formation_figures(out: Path, service) -> list[Path]:
     """Each follower's figures (as for one follower, prefixed by its sysid), and the
     formation's: every track in the local frame, and the closest pair's distance over time
     against min_separation."""
-    from .report import write_service_figures
+    from companion.figures.report import write_service_figures
 
     files: list[Path] = []
     for sysid, rows in service.traces.items():

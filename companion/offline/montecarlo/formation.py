@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from ..config import Config, ConfigError
-from .settings import Campaign, draw_chunks
+from companion.config import Config, ConfigError
+from companion.offline.montecarlo.settings import Campaign, draw_chunks
 
 JITTER_STREAM = 2  # the start offsets' stream: default_rng([seed, JITTER_STREAM])
 CHUNK = 4  # engagements per task: each costs a formation plan and F flights
@@ -95,8 +95,8 @@ def draw_formation_chunks(cfg: Config, campaign: Campaign, n: int, seed: int, si
 
 def fly_one(cfg: Config, part: dict[str, np.ndarray], i: int, model: str, rate_hz: float) -> dict:
     """Plan and fly engagement i of a chunk: one row of the per-sample table."""
-    from ..formation_cli import simulate_formation, specs_of
-    from ..guidance.formation import plan_formation
+    from companion.guidance.formation import plan_formation
+    from companion.offline.formation_cli import simulate_formation, specs_of
 
     def v(key: str) -> float:
         return float(part[key][i])
@@ -223,7 +223,7 @@ def run_formation_campaign(
     and one single-follower simulation per follower)."""
     import time
 
-    from .campaign import _executor, _ordered
+    from companion.offline.montecarlo.campaign import _executor, _ordered
 
     check(cfg, campaign, model)
     t0 = time.perf_counter()
@@ -260,7 +260,7 @@ def run_formation_campaign(
 
 def statistics(result: FormationResult, config_path: str | None = None) -> dict[str, Any]:
     """The JSON object of `companion montecarlo --json` for a formation campaign."""
-    from .campaign import describe
+    from companion.offline.montecarlo.campaign import describe
 
     a = result.arrays
     feasible, reached = a["feasible"], a["reached"] & a["feasible"]
@@ -341,7 +341,7 @@ def write_out(out_dir: str, result: FormationResult, stats: dict, cfg: Config) -
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from .plots import _hist
+    from companion.figures.montecarlo import _hist
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -21,11 +21,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .report import LEADER, WIDE, _draw_obstacles, _figure, _save, _title
+from companion.figures.report import LEADER, WIDE, _draw_obstacles, _figure, _save, _title
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
-    from .formation_cli import FormationTracks
-    from .guidance.formation import FormationPlan
+    from companion.guidance.formation import FormationPlan
+    from companion.offline.formation_cli import FormationTracks
 
 
 def _context(fplan: FormationPlan, tracks: FormationTracks) -> str:
@@ -93,7 +93,7 @@ def _tracks_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks) -> 
 
 def _obstacles(fplan: FormationPlan):
     """The obstacles in the formation frame (each follower's scenario has them shifted)."""
-    from .guidance.obstacles import Obstacle
+    from companion.guidance.obstacles import Obstacle
 
     fp = fplan.followers[0]
     return tuple(
@@ -102,7 +102,7 @@ def _obstacles(fplan: FormationPlan):
 
 
 def _separation_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks) -> Path:
-    from .guidance.separation import pair_distances, pair_indices
+    from companion.guidance.separation import pair_distances, pair_indices
 
     fig, ax = _figure()
     vehicles = tracks.tracks()

@@ -51,8 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from .config import Config, ConfigError, from_dict, load
-from .engagement import (
+from companion.config import Config, ConfigError, from_dict, load
+from companion.core.engagement import (
     ACTIVE,
     Engagement,
     FollowerMode,
@@ -62,15 +62,15 @@ from .engagement import (
     Transition,
     settings_from_config,
 )
-from .geo import LocalFrame
-from .guidance.path import lateral
-from .link._mav import mavlink2, mavutil
-from .link.frames import IFLAG_SIGNED, SIGNATURE_LEN, V1_HEADER, V2_HEADER, V2_MAGIC
-from .link.recorder import events_path_for
-from .link.telemetry import TelemetryDecoder, VehicleStatus, mode_name
-from .link.tlog import NotATlogError, TlogReader, message_ids
-from .outputs import PlaneCommands
-from .pipeline import Pipeline
+from companion.core.outputs import PlaneCommands
+from companion.core.pipeline import Pipeline
+from companion.geo import LocalFrame
+from companion.guidance.path import lateral
+from companion.link._mav import mavlink2, mavutil
+from companion.link.frames import IFLAG_SIGNED, SIGNATURE_LEN, V1_HEADER, V2_HEADER, V2_MAGIC
+from companion.link.recorder import events_path_for
+from companion.link.telemetry import TelemetryDecoder, VehicleStatus, mode_name
+from companion.link.tlog import NotATlogError, TlogReader, message_ids
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_UNMET = 0, 1, 2, 3
 
@@ -908,7 +908,7 @@ def _run_replay(args) -> int:
     if sc.first_ts is None:
         raise ReplayError(EXIT_USAGE, f"TLOG {path}: no MAVLink record in the file")
     if cfg is None and args.leader_sysid is None and args.follower_sysid is None:
-        from .replay_formation import detect_layout
+        from companion.offline.replay_formation import detect_layout
 
         targets = set(sc.sp_targets) | set(sc.other_sp_targets)
         layout = detect_layout(targets, sorted(s for s in sc.tracks if s != GCS_SYSID))
@@ -956,7 +956,7 @@ def _run_formation_replay(args, path: Path, cfg: Config | None, cfg_source: str 
                           layout: Any = None) -> int:  # fmt: skip
     """A formation's log ([[followers]] in the config, or without a config several followers
     commanded): replay_formation.py."""
-    from . import replay_formation as rf
+    from companion.offline import replay_formation as rf
 
     ignored = [("--leader-sysid", args.leader_sysid), ("--follower-sysid", args.follower_sysid),
                ("--start", args.start)]  # fmt: skip
@@ -1412,7 +1412,7 @@ def _write_outputs(out: Path, rows: dict[str, Any], r: dict[str, Any]) -> list[P
 
 
 def _figures(out: Path, rows: dict[str, Any], r: dict[str, Any]) -> list[Path]:
-    from .report import figure, finish, save  # matplotlib: only with --out
+    from companion.figures.report import figure, finish, save  # matplotlib: only with --out
 
     files: list[Path] = []
     eng = "x" in rows

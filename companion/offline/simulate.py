@@ -3,7 +3,7 @@
 Three followers:
 - `ideal`: the ideal dynamics [22]-[23], integrated in closed form (speed.error_after is the
   exact solution), with the spatial path [1] followed exactly;
-- `kinematic`: the airframe `follower.model` names (companion/airframe.py): sitl_stub's
+- `kinematic`: the airframe `follower.model` names (companion/offline/airframe.py): sitl_stub's
   Beard-McLain fixed-wing model (the very model the stub flies over MAVLink) fed course and
   airspeed, or its multirotor fed the velocity setpoints, steered by the service's engagement
   core with wind, [39]-[50];
@@ -20,11 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sitl_stub.models.fixed_wing import CourseReference, FixedWingCommand
-
-from .airframe import Multirotor, airframe_for
-from .config import ConfigError
-from .engagement import (
+from companion.config import ConfigError
+from companion.core.engagement import (
     Engagement,
     EngagementSettings,
     FollowerFix,
@@ -35,14 +32,16 @@ from .engagement import (
     Setpoint,
     Transition,
 )
-from .estimator import Fix
-from .guidance.frame import EngagementFrame
-from .guidance.law import TrackPath, airspeed_for_ground_velocity, track_command
-from .guidance.leader import LeaderTrack
-from .guidance.path import curvature, lateral, slope
-from .guidance.plan import Plan
-from .guidance.roots import brent_root
-from .guidance.speed import along_track_speed, error_after, path_speed
+from companion.core.estimator import Fix
+from companion.guidance.frame import EngagementFrame
+from companion.guidance.law import TrackPath, airspeed_for_ground_velocity, track_command
+from companion.guidance.leader import LeaderTrack
+from companion.guidance.path import curvature, lateral, slope
+from companion.guidance.plan import Plan
+from companion.guidance.roots import brent_root
+from companion.guidance.speed import along_track_speed, error_after, path_speed
+from companion.offline.airframe import Multirotor, airframe_for
+from sitl_stub.models.fixed_wing import CourseReference, FixedWingCommand
 
 PHYSICS_DT = 0.01  # s; the stub's physics step too
 HOLD_AFTER_ARRIVAL = 10.0  # s of station keeping simulated after arrival
@@ -254,7 +253,7 @@ def simulate_kinematic(
     """Closed loop on the Beard-McLain model with wind [39]-[50], or on the multirotor.
 
     The guidance runs at rate_hz with its command held between ticks (as over MAVLink); the
-    airframe (`follower.model`, companion/airframe.py) integrates at PHYSICS_DT.
+    airframe (`follower.model`, companion/offline/airframe.py) integrates at PHYSICS_DT.
     `guidance="lee"` flies Lee et al.'s law instead (a heading law: the fixed wing only).
     """
     s, g, f = plan.scenario, plan.scenario.guidance, plan.scenario.follower

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .campaign import chunk_table
+from companion.offline.montecarlo.campaign import chunk_table
 
 CSV_MAX_ROWS = 200_000  # above this samples.csv is not written (Parquet only): ~60 MB of text
 
