@@ -22,6 +22,13 @@ Design notes (why, with sources checked):
   ArduPilot ``MAV_GCS_SYSID``/``SYSID_MYGCS`` default) and using it would make the
   autopilot treat our heartbeats as a second ground station.
 * MAVLink 2 is always emitted (v20 dialect instance per link); MAVLink 1 is parsed.
+* Fairness between links: a readable link reads at most ``MAX_READS_PER_WAKEUP`` datagrams
+  before the event loop serves the next ready one, so a backlog (the loop held up by a
+  formation's plan, or a loaded host) is worked off in arrival order across links. A link
+  drained whole first makes one vehicle's telemetry leap seconds ahead of another's: at 20x a
+  256-datagram batch was 4 s of one follower's telemetry processed before the leader's, and
+  the core saw a "leader telemetry lost" that never happened
+  (tests/link/test_link_connection.py::test_links_work_off_a_backlog_in_arrival_order).
 """
 
 from __future__ import annotations
@@ -127,6 +134,11 @@ def parse_endpoint(text: str) -> Endpoint:
 UDP_KINDS = ("udpin", "udpout", "udp", "udpbcast")
 
 
+# Datagrams read per readiness callback (see "Fairness between links" above). A vehicle
+# sends about 50 a telemetry second: 8 is under 0.2 s of one vehicle's telemetry, at any speed-up.
+MAX_READS_PER_WAKEUP = 8
+
+
 class LinkClosed(ConnectionError):
     """Raised by ``Link.recv`` once the link is closed and its queue is drained."""
 
@@ -182,7 +194,7 @@ class Link:
         clock: Callable[[], float] = time.monotonic,
         recorder: Recorder | None = None,
         queue_size: int = 4096,
-        max_reads_per_wakeup: int = 256,
+        max_reads_per_wakeup: int = MAX_READS_PER_WAKEUP,
         signing_key: bytes | None = None,
         require_signing: bool = False,
         signing_link_id: int = 0,

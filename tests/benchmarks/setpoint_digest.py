@@ -25,9 +25,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from companion.core import engagement  # noqa: E402
 from companion.cli import main as cli_main  # noqa: E402
 from companion.config import load  # noqa: E402
+from companion.core import engagement  # noqa: E402
 from companion.guidance.plan import make_plan  # noqa: E402
 from companion.offline.simulate import simulate_kinematic  # noqa: E402
 

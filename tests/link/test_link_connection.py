@@ -234,3 +234,49 @@ async def test_receive_latency_p50(vehicles: list[FakeVehicle]) -> None:
     # timing asserted in a test fails on a loaded machine and proves nothing.
     assert len(lat_total) == 300
     assert all(0.0 <= r <= t for r, t in zip(lat_reader, lat_total, strict=True))
+
+
+async def _backlog_skew(max_reads: int | None, vehicles: list[FakeVehicle]) -> int:
+    """Two links (a leader's and a follower's), a backlog of N frames queued on each while
+    the event loop is held up, interleaved in the order they were sent; returns the largest
+    lead one link's processed frames took over the other's while the backlog was worked
+    off."""
+    n = 120
+    kw = {} if max_reads is None else {"max_reads_per_wakeup": max_reads}
+    order: list[int] = []
+    links = []
+    for sysid in (1, 2):
+        port = free_port()
+        link = Link(f"udpin:127.0.0.1:{port}", source_system=200 + sysid, queue_size=0, **kw)
+        await link.start(heartbeat_period_s=None)
+        link.add_listener(lambda rx: order.append(rx.msg.get_srcSystem()))
+        links.append((link, FakeVehicle(f"udpout:127.0.0.1:{port}", sysid=sysid)))
+    vehicles += [v for _, v in links]
+    try:
+        for i in range(n):  # no await: the loop is held up while both backlogs build
+            for _, veh in links:
+                veh.mav.system_time_send(i, i)
+        deadline = time.monotonic() + 10.0
+        while len(order) < 2 * n and time.monotonic() < deadline:
+            await asyncio.sleep(0.005)
+        assert len(order) == 2 * n, f"only {len(order)} of {2 * n} frames arrived"
+        seen = {1: 0, 2: 0}
+        skew = 0
+        for src in order:
+            seen[src] += 1
+            skew = max(skew, abs(seen[1] - seen[2]))
+        return skew
+    finally:
+        for link, _ in links:
+            link.close()
+
+
+async def test_links_work_off_a_backlog_in_arrival_order(vehicles: list[FakeVehicle]) -> None:
+    """A backlog on two links is worked off in arrival order across them, to within one
+    read batch: the core never sees one vehicle's telemetry leap ahead of another's (at 20x
+    the old 256-datagram batch put a follower 4 s ahead of its leader: a false "leader
+    telemetry lost"). The old batch size, measured the same way, shows the leap."""
+    from companion.link.connection import MAX_READS_PER_WAKEUP
+
+    assert await _backlog_skew(None, vehicles) <= 2 * MAX_READS_PER_WAKEUP
+    assert await _backlog_skew(256, vehicles) >= 100  # one link drained whole first
