@@ -64,32 +64,34 @@ from .engagement import (
 )
 from .geo import LocalFrame
 from .guidance.path import lateral
-from .link._mav import mavlink2, mavutil
-from .link.frames import IFLAG_SIGNED, SIGNATURE_LEN, V1_HEADER, V2_HEADER, V2_MAGIC
+from .link._mav import mavutil
 from .link.recorder import events_path_for
 from .link.telemetry import TelemetryDecoder, VehicleStatus, mode_name
-from .link.tlog import NotATlogError, TlogReader, message_ids
+from .link.tlog import NotATlogError, message_ids
 from .outputs import PlaneCommands
 from .pipeline import Pipeline
+from .replay_scan import (  # noqa: F401 - _FastDecoder, _light_class: the tests' names
+    COMPANION_COMPID,
+    DECODED,
+    NF,
+    PLANE_KIND,
+    TRACK_FIELDS,
+    LogScan,
+    Seen,
+    _FastDecoder,
+    _Gpi,
+    _light_class,
+    open_reader,
+    scan,
+)
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_UNMET = 0, 1, 2, 3
 
-COMPANION_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER, link/connection.py DEFAULT_COMPONENT_ID
 WARMUP_FIXES = 200  # per vehicle, > the 64-sample clock filters + the 2 s leader line fit
 RING_SIZE = 8192  # relevant messages kept for the warm-up
 ENGAGE_MARGIN_US = 1_000_000  # start feeding this long (wall) before the recorded engagement
 RING_WINDOW_US = 300_000_000  # with the engagement known beforehand, fixes older are not kept
 GCS_SYSID = 255
-
-# GLOBAL_POSITION_INT fields kept per sample (int64 each), in this order
-TRACK_FIELDS = ("ts_us", "time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz",
-                "hdg")  # fmt: skip
-NF = len(TRACK_FIELDS)
-
-MSG_GPI = 33
-CMD_SPEED, CMD_ALTITUDE, CMD_HEADING = 43000, 43001, 43002
-PLANE_KIND = {CMD_HEADING: "heading", CMD_SPEED: "speed", CMD_ALTITUDE: "altitude"}
-
 
 class ReplayError(Exception):
     """A message for stderr and an exit status."""
@@ -203,107 +205,13 @@ def run(args: argparse.Namespace) -> int:
         return exc.code
 
 
-# ----------------------------------------------------------------------- fast decode
+# ----------------------------------------------------------------------- the reader
 
 
-def _field(i: int) -> property:
-    return property(lambda self: self._t[i])
-
-
-class _Gpi:
-    """GLOBAL_POSITION_INT as TelemetryDecoder reads it (the hot message: a quarter of a
-    typical tlog), unpacked with one struct call instead of pymavlink's generic decode; the
-    fields stay in the tuple ``_t`` (TRACK_FIELDS[1:] order) until someone reads them."""
-
-    __slots__ = ("_t", "_src", "_comp", "_timestamp", "_buf")
-    time_boot_ms, lat, lon, alt, relative_alt, vx, vy, vz, hdg = (_field(i) for i in range(9))
-
-    def get_type(self) -> str:
-        return "GLOBAL_POSITION_INT"
-
-    def get_srcSystem(self) -> int:  # noqa: N802 - pymavlink's name
-        return self._src
-
-    def get_srcComponent(self) -> int:  # noqa: N802
-        return self._comp
-
-    def get_msgId(self) -> int:  # noqa: N802
-        return MSG_GPI
-
-    def get_msgbuf(self) -> bytes:
-        return bytes(self._buf)
-
-
-def _light_class(cls: Any) -> type:
-    """A slotted stand-in for a pymavlink message class without arrays: the wire tuple in
-    ``_t``, fields as properties in pymavlink's own order map (what MAVLink.decode does)."""
-
-    def getter(i: int) -> property:
-        return property(lambda self: self._t[i])
-
-    name = cls.msgname
-    ns: dict[str, Any] = {
-        "__slots__": ("_t", "_src", "_comp", "_timestamp", "_buf"),
-        "get_type": lambda self: name,
-        "get_srcSystem": lambda self: self._src,
-        "get_srcComponent": lambda self: self._comp,
-        "get_msgId": lambda self: cls.id,
-        "get_msgbuf": lambda self: bytes(self._buf),
-    }
-    for i, field in enumerate(cls.fieldnames):
-        ns[field] = getter(cls.orders[i])
-    return type("_Light" + cls.__name__, (), ns)
-
-
-class _FastDecoder:
-    """Stands in for TlogReader's MAVLink.decode: GLOBAL_POSITION_INT, HEARTBEAT,
-    SYSTEM_TIME and WIND unpacked with pymavlink's own struct (and its own field order),
-    every other id by pymavlink. It gets only frames `link.frames` has split and whose CRC
-    (with CRC_EXTRA) TlogReader has already checked, so it checks only the length; a signature
-    is accepted unverified, as by pymavlink without a key."""
-
-    def __init__(self, mav: Any) -> None:
-        m = mavlink2
-        self._generic = mav.decode
-        self._types: dict[int, tuple[Any, int, type]] = {}
-        gpi = m.MAVLink_global_position_int_message
-        assert list(gpi.orders) == list(range(len(gpi.fieldnames)))  # _t is TRACK_FIELDS[1:]
-        for cls in (gpi, m.MAVLink_heartbeat_message, m.MAVLink_system_time_message,
-                    m.MAVLink_wind_message):  # fmt: skip
-            light = _Gpi if cls is gpi else _light_class(cls)
-            self._types[cls.id] = (cls.unpacker.unpack_from, cls.unpacker.size, light)
-
-    def decode(self, buf: bytearray) -> Any:
-        if buf[0] == V2_MAGIC:
-            spec = self._types.get(buf[7] | (buf[8] << 8) | (buf[9] << 16))
-            if spec is None:
-                return self._generic(buf)
-            hlen, sig = V2_HEADER, SIGNATURE_LEN if buf[2] & IFLAG_SIGNED else 0
-            src, comp = buf[5], buf[6]
-        else:
-            spec = self._types.get(buf[5])
-            if spec is None:
-                return self._generic(buf)
-            hlen, sig, src, comp = V1_HEADER, 0, buf[3], buf[4]
-        unpack, size, light = spec
-        plen = buf[1]
-        end = hlen + plen
-        if end + 2 + sig != len(buf):
-            raise ValueError("invalid MAVLink length")
-        m = light()
-        if plen >= size:
-            m._t = unpack(buf, hlen)
-        else:  # MAVLink 2 trims trailing zero bytes of the payload
-            m._t = unpack(bytes(buf[hlen:end]) + bytes(size - plen))
-        m._src = src
-        m._comp = comp
-        m._buf = buf
-        return m
-
-
-def _open_reader(path: Path, msg_ids: Any, fast: bool) -> Any:
+def _open_reader(path: Path, msg_ids: Any = None, fast: bool = True) -> Any:
+    """A TlogReader (the fast decoder; every id without `msg_ids`), or ReplayError(2)."""
     try:
-        reader = TlogReader(path, msg_ids=msg_ids, wrap_decoder=_FastDecoder if fast else None)
+        reader = open_reader(path, msg_ids, fast)
     except NotATlogError as exc:
         raise ReplayError(EXIT_USAGE, str(exc)) from None
     except OSError as exc:
@@ -398,7 +306,7 @@ SETPOINT_COLUMNS = ("time", "v_north", "v_east", "v_down", "course_deg", "ground
 class Scan:
     """Everything the one pass over the file collected."""
 
-    tracks: dict[int, Any]  # sysid -> array('q') of TRACK_FIELDS
+    tracks: dict[int, np.ndarray]  # sysid -> (n, NF) int64 of TRACK_FIELDS, file order
     first_fix: dict[int, Any]  # sysid -> first accepted PositionSample
     unix_offset: dict[int, float]  # sysid -> UNIX - boot time (SYSTEM_TIME)
     guided: frozenset[int]
@@ -602,21 +510,21 @@ def _detect(scan: Any, leader: int | None, follower: int | None) -> tuple[int, i
     return leader, follower
 
 
-_DECODED = ("GLOBAL_POSITION_INT", "HEARTBEAT", "SYSTEM_TIME", "WIND", "FOLLOW_TARGET",
-            "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_INT")  # fmt: skip
+_DECODED = DECODED  # the bench's name
 _STATEFUL = ("HEARTBEAT", "SYSTEM_TIME", "WIND")  # the core/clock keep only their latest
 _SETPOINT_TYPES = ("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_INT")
 
 
 class _Scanner:
-    """The one pass over the file, in three phases per message: collect (tracks, the
-    companion's own setpoints, modes, clocks), before the re-run keep the recent history for
-    its warm-up, once it starts feed the re-run until the core has ENDED."""
+    """The one-follower replay's side of the one pass (`replay_scan.scan`), in three phases:
+    collect (the companion's own setpoints, modes), before the re-run keep the recent history
+    for its warm-up, once it starts feed the re-run until the core has ENDED."""
 
     def __init__(self, plan: ScanPlan) -> None:
         self.plan = plan
         self.cfg = plan.cfg
         self.leader, self.follower = plan.leader, plan.follower
+        self.csys = plan.companion_sysid
         self.trigger_at = None if plan.trigger_us is None else plan.trigger_us - ENGAGE_MARGIN_US
         self.on_setpoint = plan.trigger_on_setpoint
         self.stops = list(plan.stops)
@@ -628,113 +536,87 @@ class _Scanner:
         self.rerun: _Rerun | None = None
         self.feeding = False
         self.finished = plan.cfg is None  # nothing to re-run without a config
+        self.seen: Seen | None = None
         # what is collected
-        self.tracks: dict[int, Any] = {}
-        self.first_fix: dict[int, Any] = {}
-        self.first_dec: dict[int, TelemetryDecoder] = {}
-        self.unix_offset: dict[int, float] = {}
         self.guided: set[int] = set()
         self.heartbeat_sysids: set[int] = set()
         self.autopilot_sysids: set[int] = set()
         self.companion: set[tuple[int, int]] = set()
         self.sp_targets: dict[int, int] = {}
         self.other_sp_targets: dict[int, int] = {}
-        self.rec_vel = array("d")
-        self.rec_plane: list[tuple[str, float, int]] = []
         self.sysid_source: str | None = None
         self.detected_at_start: tuple[int, int] | None = None
-        self.first_ts: int | None = None
         self.start_ts: int | None = None
 
     def run(self, path: Path, progress: Any) -> Scan:
-        reader = _open_reader(path, message_ids(_DECODED), fast=True)
-        n = 0
-        last_ts = None
-        tick = 1 << 15
-        mask = tick - 1
-        own_comp = COMPANION_COMPID
-        csys = self.plan.companion_sysid
-        tracks, first_fix = self.tracks, self.first_fix
-        gpi_class = _Gpi
-        try:
-            for ts, msg in reader:
-                n += 1
-                if progress is not None and not n & mask:
-                    progress.update(tick)
-                if self.first_ts is None:
-                    self._first_record(ts)
-                last_ts = ts
-                if msg.__class__ is gpi_class and msg._comp != own_comp:
-                    # the hot path: a quarter of a typical log
-                    src = msg._src
-                    tr = tracks.get(src)
-                    if tr is None:
-                        tr = tracks[src] = array("q")
-                    tr.append(ts)
-                    tr.extend(msg._t)
-                    if src not in first_fix:
-                        self._first_fix(src, ts, msg)
-                    if self.finished:
-                        continue
-                    if not self.feeding and (self.trigger_at is None or ts < self.trigger_at):
-                        if ts >= self.ring_from:
-                            self.ring.append((n, ts, msg))
-                        continue
-                    typ, comp = "GLOBAL_POSITION_INT", msg._comp
-                else:
-                    typ, src, comp = msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent()
-                    if typ == "GLOBAL_POSITION_INT":
-                        pass
-                    elif comp == own_comp and (csys is None or src == csys):
-                        if not self._own_setpoint(ts, typ, msg):
-                            continue
-                    else:
-                        self._collect(typ, src, comp, msg)
-                if self.finished:
-                    continue
-                if not self.feeding and self.trigger_at is not None and ts >= self.trigger_at:
-                    self._try_start(ts)
-                if self.feeding:
-                    self._feed(ts, msg, src, comp, csys)
-                elif typ in _STATEFUL:
-                    h = self.hist.get((src, typ))
-                    if h is None:
-                        h = self.hist[(src, typ)] = deque(maxlen=RING_SIZE // 8)
-                    h.append((n, ts, msg))
-                else:
-                    self.ring.append((n, ts, msg))
-            if self.feeding and self.pending_mode_us is not None:
-                self.rerun.mode(self.pending_mode_us, "GUIDED")
-        finally:
-            reader.close()
-            if progress is not None:
-                progress.update(n % tick)
-        return self._result(reader.stats, n, last_ts)
+        return self._result(scan(_open_reader(path, message_ids(DECODED)), self, progress))
 
-    # --- phases ------------------------------------------------------------------
-    def _first_record(self, ts: int) -> None:
-        self.first_ts = ts
+    # --- replay_scan.Consumer -------------------------------------------------------
+    @property
+    def fixes_from(self) -> float:
+        if self.finished:
+            return math.inf  # the tracks are all the scan needs to collect
+        if self.feeding or self.trigger_at is None:
+            return -math.inf  # every fix: fed, or kept (the engagement not known yet)
+        return self.ring_from
+
+    @property
+    def tracks(self) -> set[int]:
+        """The systems that have sent fixes so far (what `_detect` reads)."""
+        return self.seen.systems()
+
+    def begin(self, first_ts: int, seen: Seen) -> None:
+        self.seen = seen
         if self.plan.start_offset_us is not None:
-            self.trigger_at = self.pending_mode_us = ts + self.plan.start_offset_us
+            self.trigger_at = self.pending_mode_us = first_ts + self.plan.start_offset_us
         if self.trigger_at is not None:
             self.ring_from = self.trigger_at - RING_WINDOW_US
 
-    def _first_fix(self, src: int, ts: int, msg: Any) -> None:
-        d = self.first_dec.get(src) or self.first_dec.setdefault(src, TelemetryDecoder())
-        v = d.decode(msg, ts / 1e6)
-        if v is not None:
-            self.first_fix[src] = v
+    def record(self, n: int, ts: int, typ: str, src: int, comp: int, msg: Any) -> None:
+        if typ == "GLOBAL_POSITION_INT" and comp != COMPANION_COMPID:
+            if self.finished:
+                return
+            if not self.feeding and (self.trigger_at is None or ts < self.trigger_at):
+                if ts >= self.ring_from:
+                    self.ring.append((n, ts, msg))
+                return
+        elif typ == "GLOBAL_POSITION_INT":
+            pass
+        elif comp == COMPANION_COMPID and (self.csys is None or src == self.csys):
+            if not self._own_setpoint(ts, typ, msg):
+                return
+        else:
+            self._collect(typ, src, comp, msg)
+        if self.finished:
+            return
+        if not self.feeding and self.trigger_at is not None and ts >= self.trigger_at:
+            self._try_start(ts)
+        if self.feeding:
+            self._feed(ts, msg, src, comp)
+        elif typ in _STATEFUL:
+            h = self.hist.get((src, typ))
+            if h is None:
+                h = self.hist[(src, typ)] = deque(maxlen=RING_SIZE // 8)
+            h.append((n, ts, msg))
+        else:
+            self.ring.append((n, ts, msg))
+
+    def end(self) -> None:
+        if self.feeding and self.pending_mode_us is not None:
+            self.rerun.mode(self.pending_mode_us, "GUIDED")
+
+    # --- phases ------------------------------------------------------------------
+    def _own(self, src: int) -> bool:
+        """Are component-191 frames of `src` this re-run's companion's?"""
+        return self.csys is None or src == self.csys
 
     def _own_setpoint(self, ts: int, typ: str, msg: Any) -> bool:
-        """A frame the companion sent: record it if it is a setpoint; True if it is the one
-        that starts the re-run (the engagement known from the first recorded setpoint)."""
+        """A frame the companion sent (recorded by the scan if it is a setpoint): True if it
+        is the one that starts the re-run (the engagement known from the first recorded
+        setpoint)."""
         self.companion.add((msg.get_srcSystem(), COMPANION_COMPID))
-        if typ == "SET_POSITION_TARGET_LOCAL_NED":
-            self.rec_vel.extend((ts, msg.time_boot_ms, msg.vx, msg.vy, msg.vz))
-        elif typ == "COMMAND_INT" and msg.command in PLANE_KIND:
-            kind = PLANE_KIND[msg.command]
-            self.rec_plane.append((kind, msg.z if kind == "altitude" else msg.param2, ts))
-        else:
+        if not (typ == "SET_POSITION_TARGET_LOCAL_NED"
+                or (typ == "COMMAND_INT" and msg.command in PLANE_KIND)):  # fmt: skip
             return False
         self.sp_targets[msg.target_system] = self.sp_targets.get(msg.target_system, 0) + 1
         if self.on_setpoint and not self.feeding and not self.finished:
@@ -747,9 +629,6 @@ class _Scanner:
         if comp == COMPANION_COMPID and typ in _SETPOINT_TYPES:
             t_ = msg.target_system
             self.other_sp_targets[t_] = self.other_sp_targets.get(t_, 0) + 1
-        elif typ == "SYSTEM_TIME":
-            if msg.time_unix_usec > 0 and src not in self.unix_offset:
-                self.unix_offset[src] = msg.time_unix_usec / 1e6 - msg.time_boot_ms / 1000.0
         elif typ == "HEARTBEAT":
             self.heartbeat_sysids.add(src)
             if comp == 1 and msg.autopilot != 8:  # MAV_AUTOPILOT_INVALID
@@ -782,17 +661,18 @@ class _Scanner:
     def _try_start(self, ts: int) -> None:
         if self.leader is None or self.follower is None:
             self._resolve_sysids()
-        if self.follower is None or self.leader is None or self.follower not in self.first_fix:
+        origin = None if self.follower is None else self.seen.first_fix(self.follower)
+        if self.leader is None or origin is None:
             return  # nothing happens before the origin fix
         self.rerun = _Rerun(self.cfg, self.leader, self.follower,
                             synthetic_mode=self.plan.start_offset_us is not None)
-        self.rerun.warm_up(self.ring, self.hist, self.first_fix[self.follower], self.stops)
+        self.rerun.warm_up(self.ring, self.hist, origin, self.stops)
         self.ring.clear()
         self.hist.clear()
         self.start_ts = ts
         self.feeding = True
 
-    def _feed(self, ts: int, msg: Any, src: int, comp: int, csys: int | None) -> None:
+    def _feed(self, ts: int, msg: Any, src: int, comp: int) -> None:
         rerun = self.rerun
         while self.stops and ts > self.stops[0][0]:
             _, t_stop, why = self.stops.pop(0)
@@ -800,24 +680,25 @@ class _Scanner:
         if self.pending_mode_us is not None and ts >= self.pending_mode_us:
             rerun.mode(self.pending_mode_us, "GUIDED")
             self.pending_mode_us = None
-        if comp != COMPANION_COMPID or (csys is not None and src != csys):
+        if comp != COMPANION_COMPID or not self._own(src):
             rerun.feed(ts, msg)  # never the companion's own frames: live it never read them
         if rerun.done:
             self.finished = True
             self.feeding = False
 
-    def _result(self, stats: Any, n: int, last_ts: int | None) -> Scan:
+    def _result(self, log: LogScan) -> Scan:
+        own = self._own
         return Scan(
-            tracks=self.tracks, first_fix=self.first_fix, unix_offset=self.unix_offset,
+            tracks=log.tracks, first_fix=log.first_fix, unix_offset=log.unix_offset(own),
             guided=frozenset(self.guided), heartbeat_sysids=frozenset(self.heartbeat_sysids),
             autopilot_sysids=frozenset(self.autopilot_sysids),
             companion=frozenset(self.companion), sp_targets=self.sp_targets,
-            other_sp_targets=self.other_sp_targets, first_ts=self.first_ts, last_ts=last_ts,
-            decoded=n, rec_vel=np.frombuffer(self.rec_vel, dtype=np.float64).reshape(-1, 5),
-            rec_plane=tuple(self.rec_plane),
+            other_sp_targets=self.other_sp_targets, first_ts=log.first_ts,
+            last_ts=log.last_ts, decoded=log.decoded, rec_vel=log.own_velocity_of(own),
+            rec_plane=tuple((k, v, t) for s, _, k, v, t in log.own_plane if own(s)),
             rerun=self.rerun.result() if self.rerun is not None else None,
             sysid_source=self.sysid_source, detected_at_start=self.detected_at_start,
-            stats=stats, start_ts=self.start_ts,
+            stats=log.stats, start_ts=self.start_ts,
         )  # fmt: skip
 
 
@@ -1085,7 +966,7 @@ def _clean(o: Any) -> Any:
 
 
 def _track(sc: Scan, sysid: int) -> np.ndarray:
-    a = np.frombuffer(sc.tracks[sysid], dtype=np.int64).reshape(-1, NF)
+    a = sc.tracks[sysid]
     lat, lon, alt = a[:, 2] * 1e-7, a[:, 3] * 1e-7, a[:, 4] * 1e-3
     v = a[:, 6:9] * 0.01
     ok = (
@@ -1298,8 +1179,8 @@ def _result(sc: Scan, cfg: Config | None, tr: Tracks | None, an: EngagementAnaly
     kinds = {k: int(v) for k, v in st.counters.items() if v}
     res: dict[str, Any] = {
         "messages": int(st.records),
-        "leader_samples": len(sc.tracks[leader]) // NF,
-        "follower_samples": len(sc.tracks[follower]) // NF,
+        "leader_samples": len(sc.tracks[leader]),
+        "follower_samples": len(sc.tracks[follower]),
         "setpoints_recorded": 0,
         "setpoints_computed": 0,
         "engagement_start_s": None,

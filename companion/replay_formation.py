@@ -62,8 +62,11 @@ from .geo import LocalFrame
 from .guidance.formation import LEADER, plan_formation
 from .guidance.path import lateral
 from .link.telemetry import TelemetryDecoder
+from .link.tlog import message_ids
 from .outputs import PlaneCommands
 from .pipeline import FleetPipeline
+from .replay_scan import COMPANION_COMPID, DECODED
+from .replay_scan import scan as scan_log
 
 # The recorded ends a core or the fleet reaches by itself (not re-fed as a Stop).
 _OWN_ENDS = ("station kept", "follower left GUIDED", "refused", "in formation",
@@ -329,7 +332,7 @@ class FleetRerun:
 class FleetScan:
     """What the one pass over the file collected."""
 
-    tracks: dict[int, Any]  # sysid -> array('q') of replay.TRACK_FIELDS
+    tracks: dict[int, np.ndarray]  # sysid -> (n, NF) int64 of replay_scan.TRACK_FIELDS
     first_fix: dict[int, Any]
     unix_offset: dict[int, float]
     rec_vel: dict[int, np.ndarray]  # target -> (n, 5): ts, time_boot_ms, vx, vy, vz
@@ -340,68 +343,46 @@ class FleetScan:
     rerun: FleetRerun | None
 
 
+class _Feed:
+    """The formation replay's side of the one pass (`replay_scan.scan`): the re-run is fed
+    every frame but the companion's own, from the first record until the fleet is done."""
+
+    def __init__(self, rerun: FleetRerun | None) -> None:
+        self.rerun = rerun
+
+    @property
+    def fixes_from(self) -> float:
+        return -math.inf if self.rerun is not None and not self.rerun.done else math.inf
+
+    def begin(self, first_ts: int, seen: Any) -> None:
+        pass
+
+    def record(self, n: int, ts: int, typ: str, src: int, comp: int, msg: Any) -> None:
+        if comp == COMPANION_COMPID and typ != "GLOBAL_POSITION_INT":
+            return  # never fed: live the service never decoded its own frames
+        if self.rerun is not None and not self.rerun.done:
+            self.rerun.feed(ts, msg)
+
+    def end(self) -> None:
+        if self.rerun is not None:
+            self.rerun.finish()  # actions recorded after the last frame
+
+
 def scan(path: Path, rerun: FleetRerun | None, progress: Any) -> FleetScan:
     """Stage 1: one pass: every vehicle's positions, the companion's own frames (the
     recorded setpoints, never fed back: live it never read them), the re-run fed the rest."""
-    from . import replay as r
+    from .replay import _open_reader
 
-    reader = r._open_reader(path, r.message_ids(r._DECODED), fast=True)
-    tracks: dict[int, Any] = {}
-    first_fix: dict[int, Any] = {}
-    unix: dict[int, float] = {}
-    rec_vel: dict[int, array] = {}
+    log = scan_log(_open_reader(path, message_ids(DECODED)), _Feed(rerun), progress)
+    vel, targets = log.own_velocity, log.own_velocity[:, 1]
     rec_plane: dict[int, list] = {}
-    first_ts = last_ts = None
-    own = r.COMPANION_COMPID
-    dec = TelemetryDecoder()
-    n = 0
-    try:
-        for ts, msg in reader:
-            n += 1
-            if progress is not None and not n & 0x7FFF:
-                progress.update(0x8000)
-            if first_ts is None:
-                first_ts = ts
-            last_ts = ts
-            if msg.__class__ is r._Gpi:
-                src, comp = msg._src, msg._comp
-                if comp != own:
-                    tr = tracks.get(src)
-                    if tr is None:
-                        tr = tracks[src] = array("q")
-                    tr.append(ts)
-                    tr.extend(msg._t)
-                    if src not in first_fix:
-                        v = dec.decode(msg, ts / 1e6)
-                        if v is not None:
-                            first_fix[src] = v
-            else:
-                typ, src, comp = msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent()
-                if comp == own:
-                    if typ == "SET_POSITION_TARGET_LOCAL_NED":
-                        rec_vel.setdefault(msg.target_system, array("d")).extend(
-                            (ts, msg.time_boot_ms, msg.vx, msg.vy, msg.vz))
-                    elif typ == "COMMAND_INT" and msg.command in r.PLANE_KIND:
-                        kind = r.PLANE_KIND[msg.command]
-                        rec_plane.setdefault(msg.target_system, []).append(
-                            (kind, msg.z if kind == "altitude" else msg.param2, ts))
-                    continue  # never fed: live the service never decoded its own frames
-                if (typ == "SYSTEM_TIME" and msg.time_unix_usec > 0 and src not in unix):
-                    unix[src] = msg.time_unix_usec / 1e6 - msg.time_boot_ms / 1000.0
-            if rerun is not None and not rerun.done:
-                rerun.feed(ts, msg)
-        if rerun is not None:
-            rerun.finish()
-    finally:
-        reader.close()
-        if progress is not None:
-            progress.update(n & 0x7FFF)
+    for _, target, kind, value, ts in log.own_plane:
+        rec_plane.setdefault(target, []).append((kind, value, ts))
     return FleetScan(
-        tracks=tracks, first_fix=first_fix, unix_offset=unix,
-        rec_vel={t: np.frombuffer(a, dtype=np.float64).reshape(-1, 5)
-                 for t, a in rec_vel.items()},
+        tracks=log.tracks, first_fix=log.first_fix, unix_offset=log.unix_offset(lambda s: True),
+        rec_vel={int(t): vel[targets == t][:, 2:] for t in np.unique(targets).tolist()},
         rec_plane={t: tuple(v) for t, v in rec_plane.items()},
-        first_ts=first_ts, last_ts=last_ts, stats=reader.stats, rerun=rerun,
+        first_ts=log.first_ts, last_ts=log.last_ts, stats=log.stats, rerun=rerun,
     )  # fmt: skip
 
 
@@ -753,7 +734,7 @@ def replay_formation(args: Any, path: Path, cfg: Config | None, cfg_source: str 
                      layout: Layout | None = None) -> tuple[dict[str, Any], Any]:  # fmt: skip
     """Stages 1-5 for a formation: the JSON object and what the figures need. Without a
     config (`layout` detected from the log) only the tracks: no re-run, no arrivals."""
-    from .replay import EXIT_UNMET, NF, ReplayError, _absent, settings_for
+    from .replay import EXIT_UNMET, ReplayError, _absent, settings_for
 
     lay = layout_of(cfg) if cfg is not None else layout
     ev = formation_events(events) if events and cfg is not None else None
@@ -785,8 +766,8 @@ def replay_formation(args: Any, path: Path, cfg: Config | None, cfg_source: str 
     starts = [rerun.engage_ts[s] for s in sysids if s in rerun.engage_ts] if rerun else []
     res: dict[str, Any] = {
         "messages": int(st.records),
-        "leader_samples": len(sc.tracks[leader]) // NF,
-        "follower_samples": len(sc.tracks[master]) // NF,
+        "leader_samples": len(sc.tracks[leader]),
+        "follower_samples": len(sc.tracks[master]),
         "setpoints_recorded": sum(f.fields["setpoints_recorded"] for f in per),
         "setpoints_computed": sum(f.fields["setpoints_computed"] for f in per),
         "engagement_start_s": (min(starts) - sc.first_ts) / 1e6 if starts else None,

@@ -31,7 +31,7 @@ import numpy as np
 from ._mav import mavlink2
 
 __all__ = ["V1_MAGIC", "V2_MAGIC", "Header", "crc_extra", "crc_ok", "crc_ok_many",
-           "header_at", "walk_records"]  # fmt: skip
+           "header_at", "payloads", "walk_records"]  # fmt: skip
 
 V2_MAGIC, V1_MAGIC = 0xFD, 0xFE
 IFLAG_SIGNED = 0x01  # MAVLINK_IFLAG_SIGNED
@@ -105,11 +105,13 @@ def walk_records(a: np.ndarray, pos: int, n: int, prefix: int,
 
     This is the tlog reader's hot loop, vectorised: every offset whose magic byte is in place
     is a candidate, numpy works out each candidate's end and whether the next record lines up
-    there, and the only Python left is following the chain from `pos` (one list look-up a
-    record); the candidates inside payloads are never visited."""
+    there, and the only Python left is following the chain from `pos`, a run of records
+    whose successors are the next candidates at a time; the candidates inside payloads are
+    never visited."""
     hi = min(n, pos + window)
     seg = a[pos + prefix : min(n, hi + prefix)]
-    r = np.flatnonzero((seg == V2_MAGIC) | (seg == V1_MAGIC)) + pos
+    r = np.flatnonzero(seg >= V2_MAGIC)  # 0xFD, 0xFE and (dropped next) 0xFF: one compare
+    r = r[seg[r] != 0xFF] + pos
     if not len(r) or r[0] != pos:
         return r[:0], pos, pos >= n
     q = r + prefix
@@ -123,19 +125,56 @@ def walk_records(a: np.ndarray, pos: int, n: int, prefix: int,
     nm = a[np.minimum(end + prefix, top)]
     lines_up = (end == n) | ((end + prefix < n) & ((nm == V2_MAGIC) | (nm == V1_MAGIC)))
     ok = head_ok & ~(v2 & ((inc & 0xFE) != 0)) & lines_up  # other incompat flags: no frame
-    j = np.searchsorted(r, end)
-    nxt = np.where((j < len(r)) & (r[np.minimum(j, len(r) - 1)] == end), j, -1)
-    ok_l, nxt_l = ok.tolist(), nxt.tolist()
-    chain: list[int] = []
-    append = chain.append
-    i = 0
-    while ok_l[i]:
-        append(i)
-        i = nxt_l[i]
-        if i < 0:  # the end of the buffer, or a record that starts past the window
-            stop = int(end[chain[-1]])
-            return r[chain], stop, True
-    return r[chain], int(r[i]), False
+    # Following the chain: nearly always a record's successor is the next candidate, so a
+    # run of such records is taken whole, and Python only visits the breaks: the records
+    # followed by a candidate that stands inside a frame (a magic byte in a payload or a
+    # timestamp: about one record in eight) and the records that end the chain.
+    follows = np.zeros(len(r), bool)
+    follows[:-1] = ok[:-1] & (r[1:] == end[:-1])
+    brk = np.flatnonzero(~follows)  # holds the last candidate
+    j = np.searchsorted(r, end[brk])  # where each break leads, if anywhere
+    lands = (j < len(r)) & (r[np.minimum(j, len(r) - 1)] == end[brk])
+    nxt_brk = np.searchsorted(brk, j)  # the first break at or after it
+    ok_l, to_l = ok[brk].tolist(), np.where(lands, nxt_brk, -1).tolist()
+    brk_l, j_l = brk.tolist(), j.tolist()
+    run_lo: list[int] = []
+    run_hi: list[int] = []
+    i = b = 0
+    while True:
+        k = brk_l[b]  # i .. k-1 follow each other; k does not lead to k + 1
+        if not ok_l[b]:
+            if k > i:
+                run_lo.append(i)
+                run_hi.append(k)
+            return r[_ranges(run_lo, run_hi)], int(r[k]), False
+        run_lo.append(i)
+        run_hi.append(k + 1)
+        if to_l[b] < 0:  # the end of the buffer, or a record that starts past the window
+            return r[_ranges(run_lo, run_hi)], int(end[k]), True
+        i, b = j_l[b], to_l[b]
+
+
+def _ranges(lo: list[int], hi: list[int]) -> np.ndarray:
+    """The indices of the ranges [lo, hi) one after the other (increasing, disjoint)."""
+    if not lo:
+        return np.zeros(0, np.int64)
+    a, b = np.array(lo, np.int64), np.array(hi, np.int64)
+    lens = b - a
+    return np.repeat(a - np.cumsum(lens) + lens, lens) + np.arange(int(lens.sum()))
+
+
+def payloads(a: np.ndarray, at: np.ndarray, plen: np.ndarray, size: int) -> np.ndarray:
+    """The payloads at offsets `at` (lengths `plen`) of many frames, as the rows of an
+    (n, size) uint8 array: zero-padded, as MAVLink 2 trims a payload's trailing zeros, and
+    cut to `size` (a newer dialect's extensions), as pymavlink's unpack does."""
+    out = np.zeros((len(at), size), np.uint8)
+    plen = np.minimum(plen, size)
+    for length in np.unique(plen).tolist():
+        rows = np.flatnonzero(plen == length)
+        if length:
+            view = np.lib.stride_tricks.sliding_window_view(a, length)
+            out[rows, :length] = view[at[rows]]  # one memcpy per frame
+    return out
 
 
 # -------------------------------------------------------------------------------- CRC

@@ -41,14 +41,14 @@ import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from ._mav import MAVLinkMessage, mavlink2
-from .frames import crc_ok, crc_ok_many, header_at, known_ids, walk_records
+from .frames import crc_ok, crc_ok_many, header_at, known_ids, payloads, walk_records
 
-__all__ = ["NotATlogError", "TlogReader", "TlogStats", "message_ids"]
+__all__ = ["Block", "NotATlogError", "TlogReader", "TlogStats", "message_ids"]
 
 _TS = struct.Struct(">Q")
 _WINDOW_US = 3 * 24 * 3600 * 1_000_000
@@ -57,6 +57,18 @@ _SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
 _KNOWN: dict[int, Any] = mavlink2.mavlink_map
 _PROBE_BYTES = 1 << 16  # how far into the file we look for a first valid record
 _WINDOW = 1 << 22  # bytes walked, then CRC-checked together (bounds the block's arrays)
+
+
+class Block(NamedTuple):
+    """The requested good records of one window of the file, in file order (a NamedTuple of
+    arrays, one entry a record): what `TlogReader.blocks` yields."""
+
+    ts: np.ndarray  # record time, microseconds (int64)
+    start: np.ndarray  # offset of the frame's magic byte in the file
+    end: np.ndarray  # offset just past the frame (signature included)
+    msgid: np.ndarray
+    sysid: np.ndarray
+    compid: np.ndarray
 
 
 class NotATlogError(ValueError):
@@ -205,11 +217,36 @@ class TlogReader:
 
     # --- iteration -----------------------------------------------------------------
     def __iter__(self) -> Iterator[tuple[int, MAVLinkMessage]]:
-        """Blocks of records found by header (`frames.walk_records`), each block's CRCs checked
-        at once (`frames.crc_ok_many`), then the requested ids decoded; damage in between is
-        handled one record at a time by `_repair` (the rules in the module docstring)."""
-        mm = self._mm
-        if mm is None:
+        """``(timestamp_us, message)`` of every requested good record, in file order."""
+        mm, decode = self._mm, self._decode
+        st, c = self.stats, self.stats.counters
+        for blk in self.blocks():
+            decoded = 0
+            try:
+                for t, s, e in zip(blk.ts.tolist(), blk.start.tolist(), blk.end.tolist(),
+                                   strict=True):  # fmt: skip
+                    try:
+                        msg = decode(bytearray(mm[s:e]))
+                    except Exception:
+                        # the CRC is right but pymavlink cannot unpack the payload
+                        c["crc_mismatch"] += 1
+                        st.bad_frames += 1
+                        st.records -= 1
+                        continue
+                    msg._timestamp = t * 1e-6
+                    decoded += 1
+                    yield t, msg
+            finally:
+                st.decoded += decoded
+                st.skipped = st.records - st.decoded - c["unknown_msgid"]
+
+    def blocks(self) -> Iterator[Block]:
+        """The requested good records, a block (window) at a time, as arrays: records found
+        by header (`frames.walk_records`), each block's CRCs checked at once
+        (`frames.crc_ok_many`) and counted; damage in between is handled one record at a
+        time by `_repair` (the rules in the module docstring). Decode a record with `decode`
+        or many of one id with `unpack`: what is not decoded is not counted as decoded."""
+        if self._mm is None:
             return
         n = self._size
         pos = 0
@@ -222,7 +259,7 @@ class TlogReader:
                 if cut < len(r):  # that record is garbage: _repair resyncs past it (rare)
                     r, ts, stop, clean = r[:cut], ts[:cut], int(r[cut]), False
                 if len(r):
-                    yield from self._emit(r, ts, last_ts)
+                    yield self._block(r, ts, last_ts)
                     last_ts = int(ts[-1])
             pos = stop
             if clean or pos >= n:
@@ -231,8 +268,40 @@ class TlogReader:
             if one is not None:
                 r = np.array([one], np.int64)
                 ts = self._timestamps(r)
-                yield from self._emit(r, ts, last_ts)
+                yield self._block(r, ts, last_ts)
                 last_ts = int(ts[0])
+
+    def decode(self, start: int, end: int, ts: int) -> MAVLinkMessage | None:
+        """The frame ``[start, end)`` of a block's record decoded (``_timestamp`` from `ts`),
+        or None if pymavlink cannot unpack it although its CRC is right (a crc_mismatch)."""
+        mm = self._mm
+        assert mm is not None
+        st = self.stats
+        try:
+            msg = self._decode(bytearray(mm[start:end]))
+        except Exception:
+            st.counters["crc_mismatch"] += 1
+            st.bad_frames += 1
+            st.records -= 1
+            st.skipped -= 1
+            return None
+        msg._timestamp = ts * 1e-6
+        st.decoded += 1
+        st.skipped -= 1
+        return msg
+
+    def unpack(self, blk: Block, sel: np.ndarray, cls: Any) -> np.ndarray:
+        """The payloads of the block's records `sel` (all of message class `cls`, pymavlink's)
+        as one numpy structured array in wire order, counted as decoded: a struct unpack of
+        many frames at once. Only classes without array fields (``cls.unpacker.format``
+        of plain scalars); a payload cannot fail to unpack (zero-padded, as MAVLink 2 trims)."""
+        dtype = _wire_dtype(cls)
+        start = blk.start[sel]
+        hlen = np.where(self._a[start] == _V2, 10, 6)
+        raw = payloads(self._a, start + hlen, self._a[start + 1], dtype.itemsize)
+        self.stats.decoded += len(start)
+        self.stats.skipped -= len(start)
+        return raw.view(dtype).reshape(-1)
 
     def _timestamps(self, r: np.ndarray) -> np.ndarray:
         a = self._a
@@ -270,9 +339,9 @@ class TlogReader:
         st.bad_frames += 1
         return None, nxt
 
-    def _emit(self, r: np.ndarray, ts: np.ndarray,
-              last_ts: int | None) -> Iterator[tuple[int, MAVLinkMessage]]:
-        """Check the CRC of every record of a block, count, decode the requested good ones."""
+    def _block(self, r: np.ndarray, ts: np.ndarray, last_ts: int | None) -> Block:
+        """Check the CRC of every record of a block and count; the requested good ones.
+        They are counted as skipped until decoded (`decode`, `unpack`)."""
         a = self._a
         st, c = self.stats, self.stats.counters
         q = r + 8
@@ -303,27 +372,28 @@ class TlogReader:
         if self._wanted_by_id is not None:
             wanted &= self._wanted_by_id[np.where(known, msgid, 0)]
         sel = np.flatnonzero(wanted)
-        mm, decode = self._mm, self._decode
-        assert mm is not None
-        length = np.where(v2, 12 + 13 * (inc != 0), 8) + plen
-        decoded = 0
-        try:
-            for t, s, e in zip(ts[sel].tolist(), q[sel].tolist(), (q + length)[sel].tolist(),
-                               strict=True):
-                try:
-                    msg = decode(bytearray(mm[s:e]))
-                except Exception:
-                    # the CRC is right but pymavlink cannot unpack the payload
-                    c["crc_mismatch"] += 1
-                    st.bad_frames += 1
-                    st.records -= 1
-                    continue
-                msg._timestamp = t * 1e-6
-                decoded += 1
-                yield t, msg
-        finally:
-            st.decoded += decoded
-            st.skipped = st.records - st.decoded - c["unknown_msgid"]
+        st.skipped = st.records - st.decoded - c["unknown_msgid"]
+        q = q[sel]
+        length = np.where(v2, 12 + 13 * (inc != 0), 8)[sel] + plen[sel]
+        v1 = ~v2[sel]
+        return Block(ts[sel], q, q + length, msgid[sel],
+                     a[np.where(v1, q + 3, q + 5)].astype(np.int64),
+                     a[np.where(v1, q + 4, q + 6)].astype(np.int64))
+
+
+_WIRE_TYPES = {"B": "u1", "b": "i1", "H": "<u2", "h": "<i2", "I": "<u4", "i": "<i4",
+               "Q": "<u8", "q": "<i8", "f": "<f4", "d": "<f8", "c": "S1"}  # fmt: skip
+
+
+def _wire_dtype(cls: Any) -> np.dtype:
+    """numpy's dtype of a pymavlink message class's wire payload (its struct format)."""
+    fmt = cls.unpacker.format
+    fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
+    codes = fmt.lstrip("<")
+    if any(ch not in _WIRE_TYPES for ch in codes):
+        raise ValueError(f"{cls.msgname}: array fields, no bulk unpack ({fmt})")
+    return np.dtype([(name, _WIRE_TYPES[ch]) for name, ch in zip(cls.ordered_fieldnames,
+                                                                  codes, strict=True)])
 
 
 def _first_out_of_window(ts: np.ndarray, last_ts: int | None) -> int:
