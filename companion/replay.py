@@ -1126,7 +1126,7 @@ def _compare_velocity(rec: np.ndarray, comp: np.ndarray) -> dict[str, Any]:
     out: dict[str, Any] = {
         "setpoints_matched": int(m.sum()),
         "setpoints_unmatched_recorded": int((~m).sum()),
-        "setpoints_unmatched_computed": int(len(comp) - len(np.unique(ci))),
+        "setpoints_unmatched_computed": int(len(comp) - len(set(ci.tolist()))),
     }
     if not len(diff):
         return out | {"max_setpoint_difference": None, "setpoints_within_float32": False}

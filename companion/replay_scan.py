@@ -26,7 +26,14 @@ from typing import Any, Protocol
 import numpy as np
 
 from .link._mav import mavlink2
-from .link.frames import IFLAG_SIGNED, SIGNATURE_LEN, V1_HEADER, V2_HEADER, V2_MAGIC
+from .link.frames import (
+    IFLAG_SIGNED,
+    SIGNATURE_LEN,
+    V1_HEADER,
+    V2_HEADER,
+    V2_MAGIC,
+    small_unique,
+)
 from .link.telemetry import TelemetryDecoder
 from .link.tlog import Block, TlogReader, message_ids
 
@@ -202,7 +209,7 @@ class LogScan:
     def own_velocity_of(self, own: Any) -> np.ndarray:
         """(n, 5): ts, time_boot_ms, vx, vy, vz of the setpoints of the systems `own(src)`."""
         v = self.own_velocity
-        mine = [s for s in np.unique(v[:, 0]).tolist() if own(int(s))]
+        mine = [s for s in set(v[:, 0].tolist()) if own(int(s))]
         return v[np.isin(v[:, 0], mine)][:, 2:]
 
 
@@ -227,7 +234,7 @@ class _Collector:
         for c, name in enumerate(TRACK_FIELDS[1:], 1):
             rows[:, c] = p[name]
         src = blk.sysid[sel]
-        for s in np.unique(src).tolist():
+        for s in small_unique(src):
             mine = np.flatnonzero(src == s)
             r = rows[mine]
             self.chunks.setdefault(s, []).append(r)

@@ -31,7 +31,7 @@ import numpy as np
 from ._mav import mavlink2
 
 __all__ = ["V1_MAGIC", "V2_MAGIC", "Header", "crc_extra", "crc_ok", "crc_ok_many",
-           "header_at", "payloads", "walk_records"]  # fmt: skip
+           "header_at", "payloads", "small_unique", "walk_records"]  # fmt: skip
 
 V2_MAGIC, V1_MAGIC = 0xFD, 0xFE
 IFLAG_SIGNED = 0x01  # MAVLINK_IFLAG_SIGNED
@@ -154,6 +154,12 @@ def walk_records(a: np.ndarray, pos: int, n: int, prefix: int,
         i, b = j_l[b], to_l[b]
 
 
+def small_unique(x: np.ndarray) -> list[int]:
+    """The distinct values of small non-negative integers (frame lengths, ids below 2^16,
+    system ids), ascending: np.unique without its import of numpy.ma (15 ms a process)."""
+    return np.flatnonzero(np.bincount(x)).tolist() if len(x) else []
+
+
 def _ranges(lo: list[int], hi: list[int]) -> np.ndarray:
     """The indices of the ranges [lo, hi) one after the other (increasing, disjoint)."""
     if not lo:
@@ -169,7 +175,7 @@ def payloads(a: np.ndarray, at: np.ndarray, plen: np.ndarray, size: int) -> np.n
     cut to `size` (a newer dialect's extensions), as pymavlink's unpack does."""
     out = np.zeros((len(at), size), np.uint8)
     plen = np.minimum(plen, size)
-    for length in np.unique(plen).tolist():
+    for length in small_unique(plen):
         rows = np.flatnonzero(plen == length)
         if length:
             view = np.lib.stride_tricks.sliding_window_view(a, length)
@@ -249,7 +255,7 @@ def crc_ok_many(a: np.ndarray, starts: np.ndarray, crc_len: np.ndarray,
     ok = np.zeros(len(starts), bool)
     if not len(starts):
         return ok
-    for length in np.unique(crc_len).tolist():
+    for length in small_unique(crc_len):
         rows_of = np.flatnonzero(crc_len == length)
         nb = length - 1  # CRC'd frame bytes (after the magic); CRC_EXTRA makes nb + 1
         window = np.lib.stride_tricks.sliding_window_view(a, nb)

@@ -14,7 +14,6 @@ Durability: the file is buffered; it is flushed on a write when at least
 
 from __future__ import annotations
 
-import asyncio
 import json
 import math
 import struct
@@ -83,6 +82,8 @@ class _Flushing:
 
     async def run_periodic_flush(self) -> None:
         """Background task: flush pending data within ``flush_interval_s`` while idle."""
+        import asyncio  # here: a replay reads events_path_for without the event loop's imports
+
         while not self.closed:
             await asyncio.sleep(self.flush_interval_s / 2)
             if self._dirty:
