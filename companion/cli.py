@@ -257,6 +257,20 @@ def result_line(summary: dict[str, Any]) -> str:
     )
 
 
+def simulate_refused(args, refusal: str, feasible: Any, why: str = "", *,
+                     first: dict[str, Any] | None = None,
+                     last: dict[str, Any] | None = None) -> int:  # fmt: skip
+    """`companion simulate` refused before flying: the refusal on stderr and, with --json,
+    the one object that says so (`first`'s keys before the refusal, `last`'s after the
+    feasible set); exit 3."""
+    print(f"companion simulate: {why}{refusal}", file=sys.stderr)
+    if args.json:
+        print(json.dumps({"model": args.model, "reached": False, **(first or {}),
+                          "refusal": refusal, "feasible_engagement_time": feasible.to_json(),
+                          **(last or {})}))  # fmt: skip
+    return EXIT_INFEASIBLE
+
+
 def cmd_simulate(args) -> int:
     if (formation := _formation(args)) is not None:  # [[followers]]: guidance.md section 11
         return formation.simulate(args)
@@ -269,19 +283,7 @@ def cmd_simulate(args) -> int:
         )
     cfg, plan = _load_plan(args)
     if not plan.feasible:
-        print(f"companion simulate: {plan.refusal}", file=sys.stderr)
-        if args.json:
-            print(
-                json.dumps(
-                    {
-                        "model": args.model,
-                        "reached": False,
-                        "refusal": plan.refusal,
-                        "feasible_engagement_time": plan.feasible_engagement_time.to_json(),
-                    }
-                )
-            )
-        return EXIT_INFEASIBLE
+        return simulate_refused(args, plan.refusal, plan.feasible_engagement_time)
     rate = args.rate if args.rate is not None else cfg.mavlink.rate_hz
     compare_plans = []
     if args.compare_times:
@@ -297,23 +299,9 @@ def cmd_simulate(args) -> int:
                 )
             )
             if not p_t.feasible:
-                print(f"companion simulate: --compare-times {t_f:g}: {p_t.refusal}",
-                      file=sys.stderr)  # fmt: skip
-                if args.json:
-                    print(
-                        json.dumps(
-                            {
-                                "model": args.model,
-                                "reached": False,
-                                "engagement_time": t_f,
-                                "refusal": p_t.refusal,
-                                "feasible_engagement_time": (
-                                    p_t.feasible_engagement_time.to_json()
-                                ),
-                            }
-                        )
-                    )
-                return EXIT_INFEASIBLE
+                return simulate_refused(args, p_t.refusal, p_t.feasible_engagement_time,
+                                        f"--compare-times {t_f:g}: ",
+                                        first={"engagement_time": t_f})  # fmt: skip
             compare_plans.append((t_f, p_t))
     result = simulate(plan, model=args.model, guidance=args.guidance, rate_hz=rate)
     summary = result.summary()

@@ -416,20 +416,10 @@ def simulate(args) -> int:
             "flown with --model kinematic only (the formation through the live coordinator)",
         )
     if not fplan.feasible:
-        print(f"companion simulate: {fplan.refusal}", file=sys.stderr)
-        if args.json:
-            print(
-                json.dumps(
-                    {
-                        "model": args.model,
-                        "reached": False,
-                        "refusal": fplan.refusal,
-                        "feasible_engagement_time": fplan.common_set.to_json(),
-                        "formation": formation_json(fplan),
-                    }
-                )
-            )
-        return EXIT_INFEASIBLE
+        from .cli import simulate_refused
+
+        return simulate_refused(args, fplan.refusal, fplan.common_set,
+                                last={"formation": formation_json(fplan)})  # fmt: skip
     rate = args.rate if getattr(args, "rate", None) is not None else cfg.mavlink.rate_hz
     if turns:
         return _simulate_turning(args, cfg, fplan, rate)
@@ -440,13 +430,7 @@ def simulate(args) -> int:
 
         files = write_formation_figures(Path(args.plot), fplan, sim.tracks)
         print(f"wrote {len(files)} figures to {args.plot}", file=sys.stderr)
-    if args.json:
-        print(json.dumps(out))
-    else:
-        print("\n".join(_result_lines(sim, fplan)))
-        for w in fplan.warnings:
-            print(f"warning: {w}", file=sys.stderr)
-    return EXIT_OK
+    return _print_result(args, out, _result_lines(sim, fplan), fplan)
 
 
 def simulate_output(fplan: FormationPlan, sim: FormationSimulation) -> dict[str, Any]:
@@ -565,10 +549,15 @@ def _simulate_turning(args, cfg: Config, fplan: FormationPlan, rate: float) -> i
         files = write_formation_figures(Path(args.plot), fplan, tracks)
         files.append(write_slot_figure(Path(args.plot), fplan, tracks, flight))
         print(f"wrote {len(files)} figures to {args.plot}", file=sys.stderr)
+    return _print_result(args, out, _flight_lines(fplan, flight), fplan)
+
+
+def _print_result(args: Any, out: dict[str, Any], lines: list[str], fplan: FormationPlan) -> int:
+    """A flown formation's result: the JSON object, or the text and the plan's warnings."""
     if args.json:
         print(json.dumps(out))
     else:
-        print("\n".join(_flight_lines(fplan, flight)))
+        print("\n".join(lines))
         for w in fplan.warnings:
             print(f"warning: {w}", file=sys.stderr)
     return EXIT_OK

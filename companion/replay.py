@@ -170,20 +170,22 @@ def _check_live_url(url: str) -> None:
         raise ReplayError(EXIT_USAGE, f"--live {url}: {allowed}")
 
 
+def _refuse_options(given: list[tuple[str, Any]], why: str) -> None:
+    """ReplayError(2) naming the first of the (option, value) pairs that was given."""
+    for option, value in given:
+        if value is not None:
+            raise ReplayError(EXIT_USAGE, f"{option} {value}: {why}")
+
+
 def _check_usage(args: argparse.Namespace) -> None:
     """Options that would otherwise be silently ignored."""
     if args.live:
         _check_live_url(args.live)
-        ignored = [("--out", args.out), ("--config", args.config), ("--start", args.start),
-                   ("--leader-sysid", args.leader_sysid),
-                   ("--follower-sysid", args.follower_sysid)]  # fmt: skip
-        for option, value in ignored:
-            if value is not None:
-                raise ReplayError(
-                    EXIT_USAGE,
-                    f"{option} {value}: not used with --live (which only streams the frames); "
-                    "allowed with --live: --rate, --json",
-                )
+        _refuse_options([("--out", args.out), ("--config", args.config),
+                         ("--start", args.start), ("--leader-sysid", args.leader_sysid),
+                         ("--follower-sysid", args.follower_sysid)],
+                        "not used with --live (which only streams the frames); allowed with "
+                        "--live: --rate, --json")  # fmt: skip
     elif args.rate is not None:
         raise ReplayError(
             EXIT_USAGE, f"--rate {args.rate:g}: the time scale of --live; pass --live URL or "
@@ -839,15 +841,11 @@ def _run_formation_replay(args, path: Path, cfg: Config | None, cfg_source: str 
     commanded): replay_formation.py."""
     from . import replay_formation as rf
 
-    ignored = [("--leader-sysid", args.leader_sysid), ("--follower-sysid", args.follower_sysid),
-               ("--start", args.start)]  # fmt: skip
-    for option, value in ignored:
-        if value is not None:
-            raise ReplayError(
-                EXIT_USAGE,
-                f"{option} {value}: not used for a formation log (the config's [[followers]] "
-                "and mavlink.leader_sysid name every vehicle); allowed: --config, --json, --out",
-            )
+    _refuse_options([("--leader-sysid", args.leader_sysid),
+                     ("--follower-sysid", args.follower_sysid), ("--start", args.start)],
+                    "not used for a formation log (the config's [[followers]] and "
+                    "mavlink.leader_sysid name every vehicle); allowed: --config, --json, "
+                    "--out")  # fmt: skip
     progress = _progress(args)
     try:
         result, extra = rf.replay_formation(args, path, cfg, cfg_source, events_path, events,
@@ -1172,28 +1170,31 @@ def _rows(tr: Tracks | None, an: EngagementAnalysis | None,
     return rows
 
 
-def _result(sc: Scan, cfg: Config | None, tr: Tracks | None, an: EngagementAnalysis | None,
-            cmp: Comparison | None, args, leader: int, follower: int) -> dict[str, Any]:
-    """Stage 5: the JSON object (the keys the README lists), from the stages' values."""
+def log_result(sc: Any, leader: int, follower: int, **engagement: Any) -> dict[str, Any]:
+    """The keys every replay's JSON object starts with (a Scan or a FleetScan), in the
+    README's order: the log's counts, `engagement`'s keys, the damage and the systems."""
     st = sc.stats
     kinds = {k: int(v) for k, v in st.counters.items() if v}
-    res: dict[str, Any] = {
+    return {
         "messages": int(st.records),
         "leader_samples": len(sc.tracks[leader]),
         "follower_samples": len(sc.tracks[follower]),
-        "setpoints_recorded": 0,
-        "setpoints_computed": 0,
-        "engagement_start_s": None,
-        "engagement_time_actual": None,
-        "reached": False,
+        **engagement,
         "bad_frames": int(st.bad_frames),
         "bad_frame_kinds": {k: kinds[k] for k in ("crc_mismatch", "garbage", "truncated")
                             if k in kinds},  # fmt: skip
         "counters": kinds,
         "duration_s": (sc.last_ts - sc.first_ts) / 1e6,
         "systems": sorted(sc.tracks),
-        "output": cfg.mavlink.output if cfg is not None else None,
     }
+
+
+def _result(sc: Scan, cfg: Config | None, tr: Tracks | None, an: EngagementAnalysis | None,
+            cmp: Comparison | None, args, leader: int, follower: int) -> dict[str, Any]:
+    """Stage 5: the JSON object (the keys the README lists), from the stages' values."""
+    res = log_result(sc, leader, follower, setpoints_recorded=0, setpoints_computed=0,
+                     engagement_start_s=None, engagement_time_actual=None, reached=False)
+    res["output"] = cfg.mavlink.output if cfg is not None else None
     if tr is None:
         return res
     if tr.time_alignment is not None:

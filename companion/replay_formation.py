@@ -734,7 +734,7 @@ def replay_formation(args: Any, path: Path, cfg: Config | None, cfg_source: str 
                      layout: Layout | None = None) -> tuple[dict[str, Any], Any]:  # fmt: skip
     """Stages 1-5 for a formation: the JSON object and what the figures need. Without a
     config (`layout` detected from the log) only the tracks: no re-run, no arrivals."""
-    from .replay import EXIT_UNMET, ReplayError, _absent, settings_for
+    from .replay import EXIT_UNMET, ReplayError, _absent, log_result, settings_for
 
     lay = layout_of(cfg) if cfg is not None else layout
     ev = formation_events(events) if events and cfg is not None else None
@@ -760,25 +760,17 @@ def replay_formation(args: Any, path: Path, cfg: Config | None, cfg_source: str 
         live = {f.get("sysid"): f for f in ev.live.get("followers", []) if isinstance(f, dict)}
     per = [_follower_analysis(s, rerun, tracks, leader, sc, live) for s in sysids]
     form, sep = _formation_fields(lay, rerun, per, tracks, leader, master, ev)
-    st = sc.stats
-    kinds = {k: int(v) for k, v in st.counters.items() if v}
     first = per[0].fields
     starts = [rerun.engage_ts[s] for s in sysids if s in rerun.engage_ts] if rerun else []
-    res: dict[str, Any] = {
-        "messages": int(st.records),
-        "leader_samples": len(sc.tracks[leader]),
-        "follower_samples": len(sc.tracks[master]),
-        "setpoints_recorded": sum(f.fields["setpoints_recorded"] for f in per),
-        "setpoints_computed": sum(f.fields["setpoints_computed"] for f in per),
-        "engagement_start_s": (min(starts) - sc.first_ts) / 1e6 if starts else None,
-        "engagement_time_actual": first.get("engagement_time_actual"),
-        "reached": all(f.fields.get("reached") for f in per),
-        "bad_frames": int(st.bad_frames),
-        "bad_frame_kinds": {k: kinds[k] for k in ("crc_mismatch", "garbage", "truncated")
-                            if k in kinds},  # fmt: skip
-        "counters": kinds,
-        "duration_s": (sc.last_ts - sc.first_ts) / 1e6,
-        "systems": sorted(sc.tracks),
+    res = log_result(
+        sc, leader, master,
+        setpoints_recorded=sum(f.fields["setpoints_recorded"] for f in per),
+        setpoints_computed=sum(f.fields["setpoints_computed"] for f in per),
+        engagement_start_s=(min(starts) - sc.first_ts) / 1e6 if starts else None,
+        engagement_time_actual=first.get("engagement_time_actual"),
+        reached=all(f.fields.get("reached") for f in per),
+    )  # fmt: skip
+    res |= {
         "output": lay.output,
         "time_alignment": {str(s): t.alignment for s, t in tracks.items()},
         "state": form["state"],

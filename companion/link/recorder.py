@@ -37,13 +37,17 @@ def events_path_for(tlog_path: str | Path) -> Path:
 class _Flushing:
     """A record file flushed at least every `flush_interval_s` of wall time (tlog, events)."""
 
-    def __init__(self, path: str | Path, binary: bool, wall_clock: Callable[[], float],
-                 flush_interval_s: float) -> None:
+    _BINARY: bool  # a tlog (bytes) or JSON lines (text)
+
+    def __init__(self, path: str | Path, *, wall_clock: Callable[[], float] = time.time,
+                 flush_interval_s: float = 0.5) -> None:  # fmt: skip
         if not flush_interval_s > 0:
             raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s}")
         self.path = Path(path)
         # closed in close()
-        self._f: Any = open(self.path, "wb") if binary else open(self.path, "w", encoding="utf-8")  # noqa: SIM115
+        binary = self._BINARY
+        encoding = None if binary else "utf-8"
+        self._f: Any = open(self.path, "wb" if binary else "w", encoding=encoding)  # noqa: SIM115
         self._clock = wall_clock
         self.flush_interval_s = flush_interval_s
         self._last_flush = wall_clock()
@@ -93,15 +97,8 @@ class _Flushing:
 class TlogRecorder(_Flushing):
     """Append every received and sent frame to a tlog."""
 
-    def __init__(
-        self,
-        path: str | Path,
-        *,
-        wall_clock: Callable[[], float] = time.time,
-        flush_interval_s: float = 0.5,
-    ) -> None:
-        super().__init__(path, True, wall_clock, flush_interval_s)
-        self.records = 0
+    _BINARY = True
+    records = 0  # frames written (set on the instance by record)
 
     def record(self, msgbuf: bytes | bytearray, when: float | None = None) -> None:
         """Write one frame stamped `when` (the link's receive time), else the wall clock now.
@@ -121,15 +118,8 @@ class TlogRecorder(_Flushing):
 class EventLog(_Flushing):
     """JSON lines: ``{"t": <wall s>, "kind": ..., **fields}``, one per event."""
 
-    def __init__(
-        self,
-        path: str | Path,
-        *,
-        wall_clock: Callable[[], float] = time.time,
-        flush_interval_s: float = 0.5,
-    ) -> None:
-        super().__init__(path, False, wall_clock, flush_interval_s)
-        self.events = 0
+    _BINARY = False
+    events = 0  # events written (set on the instance by write)
 
     @classmethod
     def beside(cls, tlog_path: str | Path, **kw: Any) -> EventLog:
