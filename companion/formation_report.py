@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .report import LEADER, WIDE, _draw_obstacles, _figure, _save, _title
+from .report import LEADER, RUN_COLOURS, WIDE, _draw_obstacles, _figure, _save, _title
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from .formation_cli import FormationTracks
@@ -36,18 +36,8 @@ def _context(fplan: FormationPlan, tracks: FormationTracks) -> str:
     )
 
 
-# Follower colours: the leader is blue, so blue stays out of the cycle.
-COLOURS = (
-    "tab:red",
-    "tab:green",
-    "tab:purple",
-    "tab:orange",
-    "tab:brown",
-    "tab:pink",
-    "tab:olive",
-    "tab:cyan",
-    "black",
-)
+# Follower colours: report's run colours but blue (the leader is blue), black last.
+COLOURS = tuple(c for c in RUN_COLOURS if c != "tab:blue") + ("black",)
 
 # Pair colours: black is the limits', grey the follower-leader pairs'.
 PAIR_COLOURS = COLOURS[:-1] + ("tab:blue", "gold", "darkred", "teal", "navy", "lime")

@@ -211,6 +211,17 @@ class TelemetryDecoder:
             self.accepted[mtype] += 1
         return out
 
+    def _origin(self, msg: Any, t: float, compid: bool = True) -> dict[str, Any]:
+        """The fields a status value starts with: who sent it (sysid, compid) and when (the
+        vehicle's latest boot time, the receive time)."""
+        sysid = msg.get_srcSystem()
+        head: dict[str, Any] = {"sysid": sysid}
+        if compid:
+            head["compid"] = msg.get_srcComponent()
+        head["time_boot_s"] = self.last_time_boot_s.get(sysid)
+        head["receive_time"] = t
+        return head
+
     # --- individual decoders ---------------------------------------------------------
     def _position_ok(self, lat: float, lon: float, alt: float, v: tuple[float, ...]) -> bool:
         if not _finite(lat, lon, alt, *v):
@@ -295,12 +306,8 @@ class TelemetryDecoder:
         if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID or msg.type in _NON_VEHICLE_TYPES:
             self.ignored["HEARTBEAT_non_autopilot"] += 1
             return None
-        sysid = msg.get_srcSystem()
         return VehicleStatus(
-            sysid=sysid,
-            compid=msg.get_srcComponent(),
-            time_boot_s=self.last_time_boot_s.get(sysid),
-            receive_time=t,
+            **self._origin(msg, t),
             type=msg.type,
             autopilot=msg.autopilot,
             base_mode=msg.base_mode,
@@ -330,11 +337,8 @@ class TelemetryDecoder:
             self._reject("direction_out_of_range")
             return None
         r = math.radians(d)
-        sysid = msg.get_srcSystem()
         return WindSample(
-            sysid=sysid,
-            time_boot_s=self.last_time_boot_s.get(sysid),
-            receive_time=t,
+            **self._origin(msg, t, compid=False),
             direction_from_deg=d,
             speed=s,
             speed_z=sz,
@@ -343,12 +347,8 @@ class TelemetryDecoder:
         )
 
     def _command_ack(self, msg: Any, t: float) -> CommandAck:
-        sysid = msg.get_srcSystem()
         return CommandAck(
-            sysid=sysid,
-            compid=msg.get_srcComponent(),
-            time_boot_s=self.last_time_boot_s.get(sysid),
-            receive_time=t,
+            **self._origin(msg, t),
             command=msg.command,
             result=msg.result,
             result_name=_result_name(msg.result),
@@ -362,12 +362,8 @@ class TelemetryDecoder:
         text = msg.text
         if isinstance(text, bytes | bytearray):
             text = text.decode("utf-8", errors="replace")
-        sysid = msg.get_srcSystem()
         return StatusText(
-            sysid=sysid,
-            compid=msg.get_srcComponent(),
-            time_boot_s=self.last_time_boot_s.get(sysid),
-            receive_time=t,
+            **self._origin(msg, t),
             severity=msg.severity,
             text=text.rstrip("\x00"),
             id=int(getattr(msg, "id", 0)),

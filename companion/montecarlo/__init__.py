@@ -156,8 +156,6 @@ def _write_out(out_dir: str, result, stats: dict, sink) -> list[str]:
 
 def _run_formation(args, cfg, campaign, n, seed, model, workers, scheduler) -> int:
     """A config with [[followers]]: a formation campaign (formation.py)."""
-    import json
-
     from tqdm import tqdm
 
     from .formation import run_formation_campaign, statistics, text, write_out
@@ -179,6 +177,17 @@ def _run_formation(args, cfg, campaign, n, seed, model, workers, scheduler) -> i
     stats = statistics(result, config_path=str(args.config))
     if args.out:
         stats["files"] = write_out(args.out, result, stats, cfg)
+    return _report(args, stats, text, lambda: (
+        "no drawn formation has a feasible plan "
+        f"({stats['refused_separation']} refused for separation, "
+        f"{stats['refused_follower']} by a follower's own limits)"))  # fmt: skip
+
+
+def _report(args, stats: dict[str, Any], text: Any, none_feasible: Any) -> int:
+    """A campaign's statistics: the JSON object or `text(stats)` on stdout; exit 3 with
+    `none_feasible()` on stderr when no drawn sample had a feasible plan."""
+    import json
+
     if args.json:
         print(json.dumps(stats))
     else:
@@ -186,19 +195,12 @@ def _run_formation(args, cfg, campaign, n, seed, model, workers, scheduler) -> i
         if args.out:
             print(f"wrote {len(stats['files'])} files to {args.out}", file=sys.stderr)
     if stats["feasible"] == 0:
-        print(
-            "companion montecarlo: no drawn formation has a feasible plan "
-            f"({stats['refused_separation']} refused for separation, "
-            f"{stats['refused_follower']} by a follower's own limits)",
-            file=sys.stderr,
-        )
+        print(f"companion montecarlo: {none_feasible()}", file=sys.stderr)
         return EXIT_INFEASIBLE
     return EXIT_OK
 
 
 def run(args) -> int:
-    import json
-
     from .campaign import run_campaign, statistics
     from .settings import load_campaign
 
@@ -263,19 +265,6 @@ def run(args) -> int:
         )
     stats = statistics(result, config_path=str(args.config))
     if args.out:
-        files = _write_out(args.out, result, stats, sink)
-        stats["files"] = files
-    if args.json:
-        print(json.dumps(stats))
-    else:
-        print(_text(stats))
-        if args.out:
-            print(f"wrote {len(stats['files'])} files to {args.out}", file=sys.stderr)
-    if stats["feasible"] == 0:
-        print(
-            "companion montecarlo: no drawn engagement has a feasible plan "
-            f"(infeasible by: {stats['infeasible_by']})",
-            file=sys.stderr,
-        )
-        return EXIT_INFEASIBLE
-    return EXIT_OK
+        stats["files"] = _write_out(args.out, result, stats, sink)
+    return _report(args, stats, _text, lambda: (
+        f"no drawn engagement has a feasible plan (infeasible by: {stats['infeasible_by']})"))

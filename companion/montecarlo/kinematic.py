@@ -137,23 +137,31 @@ def _exp(z):
 
 def project(yf, amp, k, x0, x, y):
     """law.project per sample: 6 Newton steps, each sample stopping where the scalar one does."""
-    xp = x.copy()
-    live = np.ones(x.shape, dtype=bool)
-    for _ in range(6):
+
+    def g_h(xp):
         ex = amp * _exp(-(xp - x0) / k)
         yp = yf - ex
         d1 = ex / k
         d2 = -d1 / k
-        g = (xp - x) + (yp - y) * d1
-        h = 1.0 + d1 * d1 + (yp - y) * d2
-        live &= h > 1e-9
+        return (xp - x) + (yp - y) * d1, 1.0 + d1 * d1 + (yp - y) * d2
+
+    return _newton(x.copy(), g_h)
+
+
+def _newton(x, f_df):
+    """6 Newton steps per sample, each sample stopping where the scalar loop does: at a
+    derivative <= 1e-9 (not stepped) or after a step below 1e-9."""
+    live = np.ones(x.shape, dtype=bool)
+    for _ in range(6):
+        f, df = f_df(x)
+        live &= df > 1e-9
         with np.errstate(divide="ignore", invalid="ignore"):
-            step = g / h
-        xp = np.where(live, xp - step, xp)
+            step = f / df
+        x = np.where(live, x - step, x)
         live &= ~(np.abs(step) < 1e-9)
         if not live.any():
             break
-    return xp
+    return x
 
 
 def _path_y(yf, amp, k, x0, x):
@@ -180,19 +188,13 @@ def virtual_target(yf, y0, k, x0, x, y, lead):
         xs, ys, ks, x0s, yfs, amps = x[sel], y[sel], k[sel], x0[sel], yf[sel], amp[sel]
         cs, d1s = cross[sel], d1[sel]
         t = xp[sel] + np.sqrt(lead * lead - cs * cs) / np.sqrt(1.0 + d1s * d1s)
-        live = np.ones(sel.size, dtype=bool)
-        for _ in range(6):
+
+        def f_df(t):
             yt = _path_y(yfs, amps, ks, x0s, t)
-            f = (t - xs) ** 2 + (yt - ys) ** 2 - lead * lead
-            df = 2.0 * (t - xs) + 2.0 * (yt - ys) * _path_dy(amps, ks, x0s, t)
-            live &= df > 1e-9
-            with np.errstate(divide="ignore", invalid="ignore"):
-                step = f / df
-            t = np.where(live, t - step, t)
-            live &= ~(np.abs(step) < 1e-9)
-            if not live.any():
-                break
-        xt[sel] = t
+            return ((t - xs) ** 2 + (yt - ys) ** 2 - lead * lead,
+                    2.0 * (t - xs) + 2.0 * (yt - ys) * _path_dy(amps, ks, x0s, t))  # fmt: skip
+
+        xt[sel] = _newton(t, f_df)
     yt = np.where(near, _path_y(yf, amp, k, x0, xt), yp)
     return xt, yt, d1
 
