@@ -812,21 +812,14 @@ def write_sweep_figure(
 
 # -------------------------------------------------------------------------- feasibility
 
-_PARAM_LABELS = {
-    "y_final": ("y_f", "m"),
-    "y_f": ("y_f", "m"),
-    "forward_clearance": ("f_c", "m"),
-    "f_c": ("f_c", "m"),
-    "k": ("k", "m"),
-    "kv": ("k_v", "m"),
-    "k_v": ("k_v", "m"),
-    "leader_speed": ("v_l", "m/s"),
-    "v_l": ("v_l", "m/s"),
-    "v_stall": ("v_stall", "m/s"),
-    "stall_speed": ("v_stall", "m/s"),
-    "r": ("r", ""),
-    "position_tolerance": ("ε_p", "m"),
-}
+# A parameter's symbol and unit, by its symbol (or key) ...
+_PARAM_LABELS = {"y_f": ("y_f", "m"), "f_c": ("f_c", "m"), "k": ("k", "m"), "k_v": ("k_v", "m"),
+                 "v_l": ("v_l", "m/s"), "v_stall": ("v_stall", "m/s"), "r": ("r", ""),
+                 "position_tolerance": ("ε_p", "m")}  # fmt: skip
+# ... and by the config's name for it
+_PARAM_LABELS |= {name: _PARAM_LABELS[sym] for name, sym in (
+    ("y_final", "y_f"), ("forward_clearance", "f_c"), ("kv", "k_v"), ("leader_speed", "v_l"),
+    ("stall_speed", "v_stall"))}  # fmt: skip
 
 
 def _params_text(params: dict) -> str:
