@@ -19,8 +19,6 @@ asserted in CI).
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -32,24 +30,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from machine import machine  # noqa: E402 - the benchmarks' one header (this folder)
+
 from companion.config import load  # noqa: E402
 from companion.formation_cli import specs_of  # noqa: E402
 from companion.guidance.formation import plan_formation  # noqa: E402
 from companion.guidance.separation import separation_at  # noqa: E402
 
 CONFIGS = ROOT / "configs" / "formation"
-
-
-def machine() -> str:
-    try:
-        load_avg = f"load average {os.getloadavg()[0]:.2f}"
-    except OSError:
-        load_avg = "load n/a"
-    return (
-        f"{platform.node()}: {platform.system()} {platform.release()} {platform.machine()}, "
-        f"{os.cpu_count()} CPUs, {load_avg}, "
-        f"Python {platform.python_version()} ({platform.python_implementation()})"
-    )
 
 
 def time_plan(config: str, t_f, assign: str, repeat: int) -> tuple[float, bool, int]:

@@ -38,7 +38,7 @@ from companion.formation_flight import fly_formation  # noqa: E402
 from companion.guidance.leader import LeaderTurn  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_formation import machine  # noqa: E402  (the formation benchmarks' one header)
+from machine import machine  # noqa: E402 - the benchmarks' one header (this folder)
 
 CONFIGS = ROOT / "configs" / "formation"
 

@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -33,6 +31,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+
+from machine import machine  # noqa: E402 - the benchmarks' one header (this folder)
 
 from companion.config import load  # noqa: E402
 from companion.engagement import (  # noqa: E402
@@ -48,14 +48,6 @@ from companion.estimator import Fix  # noqa: E402
 from companion.guidance.law import TrackPath, track_command  # noqa: E402
 
 RATE = 50.0
-
-
-def machine() -> str:
-    return (
-        f"{platform.node()}: {platform.system()} {platform.release()} {platform.machine()}, "
-        f"{os.cpu_count()} CPUs, {platform.processor() or 'cpu n/a'}, "
-        f"Python {platform.python_version()} ({platform.python_implementation()})"
-    )
 
 
 def _engaged_core():

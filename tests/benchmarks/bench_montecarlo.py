@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -32,19 +31,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from machine import machine  # noqa: E402 - the benchmarks' one header (this folder)
+
 from companion.montecarlo.campaign import run_campaign  # noqa: E402
 from companion.montecarlo.settings import load_campaign  # noqa: E402
 
 CONFIG = ROOT / "configs/montecarlo/case2.toml"
 TURN_CONFIG = ROOT / "configs/montecarlo/leader-turn.toml"
 FORMATION_CONFIG = ROOT / "configs/montecarlo/formation-v4.toml"
-
-
-def machine() -> str:
-    return (
-        f"{platform.node()}: {platform.system()} {platform.release()} {platform.machine()}, "
-        f"{os.cpu_count()} CPUs, Python {platform.python_version()}, numpy {np.__version__}"
-    )
 
 
 def rk4_reference(n: int, steps: int) -> float:

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -36,6 +35,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+
+from machine import machine  # noqa: E402 - the benchmarks' one header (this folder)
 
 from companion.montecarlo.campaign import (  # noqa: E402
     _derive,
@@ -57,13 +58,6 @@ _RSS_WRAPPER = (
     "print(u.ru_maxrss, u.ru_utime + u.ru_stime, file=sys.stderr)\n"
     "sys.exit(p.returncode)\n"
 )
-
-
-def machine() -> str:
-    return (
-        f"{platform.node()}: {platform.system()} {platform.release()} {platform.machine()}, "
-        f"{os.cpu_count()} CPUs, Python {platform.python_version()}, numpy {np.__version__}"
-    )
 
 
 def load() -> str:

@@ -31,6 +31,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from machine import machine  # the benchmarks' one header (this folder)
+
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "configs" / "demo" / "case2.toml"
 T0_US = 1_800_000_000_000_000
@@ -187,17 +189,6 @@ def best_of(cmd: list[str], repeat: int) -> dict:
     return best
 
 
-def machine() -> str:
-    import platform
-
-    import numpy
-
-    return (f"machine: {platform.node()}, {platform.system()} {platform.release()} "
-            f"{platform.machine()}, {os.cpu_count()} CPUs, load average "
-            f"{os.getloadavg()[0]:.1f}, Python {platform.python_version()} "
-            f"({platform.python_implementation()}), numpy {numpy.__version__}")
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--messages", type=int, default=1_000_000)
@@ -211,7 +202,7 @@ def main() -> None:
     n, repeat = (20_000, 1) if a.quick else (a.messages, a.repeat)
     from companion.replay import _DECODED
 
-    print(machine())
+    print(f"machine: {machine()}")
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         path, layout = generate(Path(d), n)

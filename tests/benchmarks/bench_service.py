@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import signal
 import statistics
 import struct
@@ -53,6 +52,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from machine import machine  # the benchmarks' one header (this folder)
 
 from companion.service_cli import free_udp_ports
 
@@ -76,17 +77,6 @@ FLEET_HEAD_START_M = 60.0  # the followers' start behind their slots (see _follo
 
 def follower_sysid(i: int) -> int:
     return FOLLOWER_SYSID + i
-
-
-def machine() -> str:
-    load = ""
-    if hasattr(os, "getloadavg"):
-        load = ", load {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
-    return (
-        f"{platform.node()}: {platform.system()} {platform.release()} {platform.machine()}, "
-        f"{os.cpu_count()} CPUs, {platform.processor() or 'cpu n/a'}, "
-        f"Python {platform.python_version()} ({platform.python_implementation()}){load}"
-    )
 
 
 def cpu_seconds(pid: int) -> float:

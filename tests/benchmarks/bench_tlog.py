@@ -102,10 +102,11 @@ def main() -> None:
         _child(*a.child)
         return
     sys.path.insert(0, str(Path(__file__).parent))
-    from bench_replay import best_of, machine
+    from bench_replay import best_of
+    from machine import machine
 
     n, repeat = (20_000, 1) if a.quick else (a.messages, a.repeat)
-    print(machine())
+    print(f"machine: {machine()}")
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "bench.tlog"
         t0 = time.perf_counter()
