@@ -158,11 +158,18 @@ print(n)
 """
 
 
+# The children's environment: as this process's, or (--bytecode-cache) with Python's bytecode
+# cache on, in a temporary folder. A pip-installed package is byte-compiled at install time;
+# an editable checkout run with PYTHONDONTWRITEBYTECODE=1 compiles companion's modules from
+# source in every process (about 0.1 s of a replay's start-up).
+CHILD_ENV: dict[str, str] | None = None
+
+
 def run_child(cmd: list[str]) -> dict:
     """Wall time and peak RSS (MB, that child's ru_maxrss) of one child process."""
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         t0 = time.perf_counter()
-        p = subprocess.Popen(cmd, stdout=out, stderr=err, cwd=ROOT)
+        p = subprocess.Popen(cmd, stdout=out, stderr=err, cwd=ROOT, env=CHILD_ENV)
         _, status, ru = os.wait4(p.pid, 0)
         wall = time.perf_counter() - t0
         p.returncode = os.waitstatus_to_exitcode(status)
@@ -196,6 +203,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="20,000 messages, one run of each")
     ap.add_argument("--skip-all-types", action="store_true",
                     help="skip pymavlink decoding every type (the slowest run)")
+    ap.add_argument("--bytecode-cache", action="store_true",
+                    help="children with Python's bytecode cache (in a temporary folder, one "
+                         "warm-up run first), as an installed package runs")  # fmt: skip
     ap.add_argument("--replay-only", action="store_true",
                     help="only companion replay (e.g. to compare two versions)")
     a = ap.parse_args()
@@ -209,8 +219,17 @@ def main() -> None:
         print(f"generated {n:,} messages ({os.path.getsize(path) / 1e6:.1f} MB, "
               f"{layout['duration_s']:.0f} s of flight, engaged at {layout['engage_s']} s) "
               f"in {time.perf_counter() - t0:.1f} s; best of {repeat} runs each")
-        ours = best_of([sys.executable, "-m", "companion", "replay", str(path), "--json"],
-                       repeat)
+        replay_cmd = [sys.executable, "-m", "companion", "replay", str(path), "--json"]
+        if a.bytecode_cache:
+            global CHILD_ENV
+            CHILD_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+            CHILD_ENV["PYTHONPYCACHEPREFIX"] = str(Path(d) / "pycache")
+            run_child(replay_cmd)  # the warm-up that writes the cache
+            print("children with the bytecode cache (PYTHONPYCACHEPREFIX, after one warm-up)")
+        else:
+            print("children as this process's environment (PYTHONDONTWRITEBYTECODE="
+                  f"{os.environ.get('PYTHONDONTWRITEBYTECODE', 'unset')})")
+        ours = best_of(replay_cmd, repeat)
         res = json.loads(ours["stdout"])
         rows = [("companion replay --json", ours, n)]
         if a.replay_only:
