@@ -1,10 +1,11 @@
 """`companion replay TLOG`: post-flight analysis and open-loop re-run of the guidance.
 
-One streaming pass over the tlog (companion.link.tlog.TlogReader: memory-mapped, only the
-needed message ids decoded, damaged records counted and skipped):
+One streaming pass over the tlog (`replay_scan.scan`, the pass the formation replay makes too,
+over companion.link.tlog.TlogReader: memory-mapped, every frame's CRC checked, only the needed
+message ids decoded, damaged records counted and skipped):
 
 * every GLOBAL_POSITION_INT of every system goes into a compact int64 array (80 bytes a
-  sample; the tracks of the analysis);
+  sample; the tracks of the analysis), a block of the file at a time with numpy;
 * the frames the companion SENT (srcComponent 191) are the "setpoints recorded"; they are
   never fed back as inputs (the live service never decodes its own frames);
 * the open-loop re-run feeds the recorded inputs, ``TelemetryDecoder().decode(msg, ts/1e6)``
