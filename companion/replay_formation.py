@@ -380,7 +380,7 @@ def scan(path: Path, rerun: FleetRerun | None, progress: Any) -> FleetScan:
         rec_plane.setdefault(target, []).append((kind, value, ts))
     return FleetScan(
         tracks=log.tracks, first_fix=log.first_fix, unix_offset=log.unix_offset(lambda s: True),
-        rec_vel={int(t): vel[targets == t][:, 2:] for t in np.unique(targets).tolist()},
+        rec_vel={int(t): vel[targets == t][:, 2:] for t in sorted(set(targets.tolist()))},
         rec_plane={t: tuple(v) for t, v in rec_plane.items()},
         first_ts=log.first_ts, last_ts=log.last_ts, stats=log.stats, rerun=rerun,
     )  # fmt: skip
