@@ -5,6 +5,7 @@ import struct
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as m2
@@ -243,3 +244,45 @@ def test_empty_file(tmp_path: Path) -> None:
     p.write_bytes(b"")
     out, st = read_all(p)
     assert out == [] and st.records == 0
+
+
+def test_bulk_unpack_agrees_with_pymavlink_on_trimmed_v1_and_signed_frames(tmp_path: Path) -> None:
+    """`TlogReader.unpack` (many payloads at once, what the replay's tracks use) gives
+    pymavlink's field values: MAVLink 2 frames whose zero tail is trimmed (hdg, vz, vy = 0),
+    MAVLink 1 frames, signed frames, magic bytes inside payloads and timestamps; and the
+    records it unpacks count as decoded."""
+    rng = random.Random(15)
+    from pymavlink.dialects.v10 import ardupilotmega as m1
+
+    v2, v1 = mav(3), m1.MAVLink(None, srcSystem=4, srcComponent=1)
+    signed = mav(5)
+    signed.signing.secret_key = bytes(range(32))
+    signed.signing.sign_outgoing = True
+    signed.signing.link_id = 1
+    records = []
+    for i in range(300):
+        fields = (i * 20, rng.choice([-353621474, 0xFDFEFD, -0x0203FE]), rng.randrange(-2**31, 2**31),
+                  rng.randrange(-10**6, 10**6), rng.choice([0, 0xFEFE]), rng.choice([0, -253]),
+                  rng.choice([0, 0x7EFD]), 0 if i % 3 else -2, 0 if i % 2 else 35999)
+        who = (v2, v1, signed)[i % 3]
+        d = m1 if who is v1 else m2
+        msg = d.MAVLink_global_position_int_message(*fields)
+        records.append(rec(T0 + i * 0xFD00 + 0xFE, bytes(msg.pack(who))))
+        records.append(rec(T0 + i * 0xFD00 + 0xFF,
+                           bytes(d.MAVLink_heartbeat_message(1, 3, 217, 15, 4, 3).pack(who))))
+    p = write(tmp_path / "bulk.tlog", records)
+    gpi = m2.MAVLink_global_position_int_message
+    with TlogReader(p) as r:
+        rows = []
+        for blk in r.blocks():
+            sel = np.flatnonzero(blk.msgid == gpi.id)
+            rows.extend(r.unpack(blk, sel, gpi).tolist())
+        st = r.stats
+    assert st.bad_frames == 0 and st.records == 600 and st.decoded == 300
+    assert st.counters["mavlink1"] == 200 and st.counters["signed"] == 200
+    assert any(r_[8] == 0xFD and r_[9] < 28 and r_[15] == gpi.id for r_ in records)  # trimmed
+    conn = mavutil.mavlink_connection(str(p))
+    theirs = []
+    while (m := conn.recv_match(type="GLOBAL_POSITION_INT")) is not None:
+        theirs.append(tuple(getattr(m, f) for f in gpi.ordered_fieldnames))
+    assert rows == theirs and len(rows) == 300
