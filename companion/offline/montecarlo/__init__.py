@@ -14,28 +14,27 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Any
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_INFEASIBLE = 0, 1, 2, 3
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be >= 1")
-    return v
+def _int_at_least(low: int) -> Any:
+    """An argparse type: an integer >= `low`, one line for each error."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"{text!r}: must be >= {low}")
+        return v
+
+    return parse
 
 
-def _nonnegative_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be >= 0")
-    return v
+_positive_int, _nonnegative_int = _int_at_least(1), _int_at_least(0)
 
 
 def _scheduler(text: str) -> str:
@@ -157,8 +156,6 @@ def _write_out(out_dir: str, result, stats: dict, sink) -> list[str]:
 
 def _run_formation(args, cfg, campaign, n, seed, model, workers, scheduler) -> int:
     """A config with [[followers]]: a formation campaign (formation.py)."""
-    import json
-
     from tqdm import tqdm
 
     from companion.offline.montecarlo.formation import (
@@ -185,6 +182,17 @@ def _run_formation(args, cfg, campaign, n, seed, model, workers, scheduler) -> i
     stats = statistics(result, config_path=str(args.config))
     if args.out:
         stats["files"] = write_out(args.out, result, stats, cfg)
+    return _report(args, stats, text, lambda: (
+        "no drawn formation has a feasible plan "
+        f"({stats['refused_separation']} refused for separation, "
+        f"{stats['refused_follower']} by a follower's own limits)"))  # fmt: skip
+
+
+def _report(args, stats: dict[str, Any], text: Any, none_feasible: Any) -> int:
+    """A campaign's statistics: the JSON object or `text(stats)` on stdout; exit 3 with
+    `none_feasible()` on stderr when no drawn sample had a feasible plan."""
+    import json
+
     if args.json:
         print(json.dumps(stats))
     else:
@@ -192,19 +200,12 @@ def _run_formation(args, cfg, campaign, n, seed, model, workers, scheduler) -> i
         if args.out:
             print(f"wrote {len(stats['files'])} files to {args.out}", file=sys.stderr)
     if stats["feasible"] == 0:
-        print(
-            "companion montecarlo: no drawn formation has a feasible plan "
-            f"({stats['refused_separation']} refused for separation, "
-            f"{stats['refused_follower']} by a follower's own limits)",
-            file=sys.stderr,
-        )
+        print(f"companion montecarlo: {none_feasible()}", file=sys.stderr)
         return EXIT_INFEASIBLE
     return EXIT_OK
 
 
 def run(args) -> int:
-    import json
-
     from companion.offline.montecarlo.campaign import run_campaign, statistics
     from companion.offline.montecarlo.settings import load_campaign
 
@@ -269,19 +270,6 @@ def run(args) -> int:
         )
     stats = statistics(result, config_path=str(args.config))
     if args.out:
-        files = _write_out(args.out, result, stats, sink)
-        stats["files"] = files
-    if args.json:
-        print(json.dumps(stats))
-    else:
-        print(_text(stats))
-        if args.out:
-            print(f"wrote {len(stats['files'])} files to {args.out}", file=sys.stderr)
-    if stats["feasible"] == 0:
-        print(
-            "companion montecarlo: no drawn engagement has a feasible plan "
-            f"(infeasible by: {stats['infeasible_by']})",
-            file=sys.stderr,
-        )
-        return EXIT_INFEASIBLE
-    return EXIT_OK
+        stats["files"] = _write_out(args.out, result, stats, sink)
+    return _report(args, stats, _text, lambda: (
+        f"no drawn engagement has a feasible plan (infeasible by: {stats['infeasible_by']})"))
