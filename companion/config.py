@@ -96,6 +96,7 @@ KEYS: tuple[Key, ...] = (
     _k("formation", "assign", "str", "fixed", "-", "with [[followers]]: fixed: each follower takes its own slot; auto: followers matched to slots by linear assignment, then separation-checked", choices=("fixed", "auto")),
     _k("formation", "on_follower_loss", "str", "continue", "-", "with [[followers]]: a follower lost or leaving GUIDED stops alone (continue) or every follower gets failsafe_action (abort_all)", choices=("continue", "abort_all")),
     _k("formation", "loiter_radius", "float", 60.0, "m", "with [[followers]]: the separated failsafe's loiter radius for a follower that does not report WP_LOITER_RAD when asked (PARAM_REQUEST_READ); ArduPlane's default", 0.0, 1e4, lo_open=True),
+    _k("formation", "failsafe_altitude_step", "float", 0.0, "m", "with [[followers]]: altitude layers of the separated failsafe: follower k (its slot's index, 0 first) loiters k x this above the highest follower at the failsafe, so circles and the flights onto them are apart vertically too; 0: every follower keeps its altitude", 0.0, 1e3),
     # [follower]
     _k("follower", "min_turn_radius", "float", 25.0, "m", "R_min: C_UAV = 1/R_min bounds k [18]", 0.0, 1e5, lo_open=True),
     _k("follower", "stall_speed", "float", 8.0, "m/s", 'v_stall: lower speed bound [35]-[38]; with model = "multirotor" the default is 0 (it can hover)', 0.0, 200.0),
@@ -176,7 +177,7 @@ SECTIONS = (
 _BY_PATH = {k.path: k for k in KEYS}
 # Keys of the tables a formation adds; the [formation] table's own slot keys stay the Scenario's.
 _FORMATION_KEYS = ("min_separation", "separation_abort", "assign", "on_follower_loss",
-                   "loiter_radius")
+                   "loiter_radius", "failsafe_altitude_step")
 _REQUIRED = {"obstacles.x", "obstacles.y", "obstacles.radius", "followers.sysid",
              "followers.forward_clearance", "followers.lateral_clearance"}
 _LIMIT_KEYS = ("min_turn_radius", "stall_speed", "max_speed", "initial_heading_deg", "initial_speed")
@@ -413,6 +414,7 @@ def _formation(
         assign=fm_multi.get("assign", "fixed"),
         on_follower_loss=fm_multi.get("on_follower_loss", "continue"),
         loiter_radius=fm_multi.get("loiter_radius", 60.0),
+        failsafe_altitude_step=fm_multi.get("failsafe_altitude_step", 0.0),
     )
     if "followers" not in raw:
         return (), settings

@@ -117,13 +117,15 @@ class Member:
 
 @dataclass(frozen=True)
 class Reposition:
-    """Loiter at (north, east) of the local frame, radius R: MAV_CMD_DO_REPOSITION."""
+    """Loiter at (north, east) of the local frame, radius R: MAV_CMD_DO_REPOSITION; at `up` m
+    above the local origin (its altitude layer), or None: at the follower's own altitude."""
 
     time: float
     north: float
     east: float
     radius: float
     reason: str
+    up: float | None = None
 
 
 @dataclass(frozen=True)
@@ -214,6 +216,31 @@ def _at(fix: Fix, t: float) -> tuple[float, float]:
     return (fix.north + fix.v_north * dt, fix.east + fix.v_east * dt)
 
 
+def _at3(fix: Fix, t: float) -> tuple[float, float, float]:
+    """(north, east, down) carried to t: separation is measured in 3-D (altitude layers)."""
+    dt = t - fix.time
+    return (fix.north + fix.v_north * dt, fix.east + fix.v_east * dt, fix.down + fix.v_down * dt)
+
+
+def altitude_layers(
+    slots: Sequence[int], altitudes: Sequence[float], step: float, base: float | None = None
+) -> tuple[float, list[float]]:
+    """The separated failsafe's altitude layers: (base, the altitude of each follower), the
+    follower of slot index k at base + k * step, base the highest of `altitudes` unless given
+    (the layers of a formation are fixed by its first failsafe: a follower sent later takes
+    its own layer on the same base, so no two layers ever coincide).
+
+    Upwards only: ArduPlane in GUIDED climbs to a higher target at once but glides down to a
+    lower one along the whole leg to the new point (ArduPlane/altitude.cpp setup_alt_slope:
+    "glide down slowly if above target altitude, but ascend more rapidly if below it"), and
+    ArduCopter flies the straight 3-D line to a DO_REPOSITION target (ModeGuided::
+    set_destination), so a climb opens the vertical gap at least as early as a descent would,
+    and never takes a failing formation towards the ground."""
+    if base is None:
+        base = max(altitudes)
+    return base, [base + k * step for k in slots]
+
+
 @dataclass
 class _Follower:
     member: Member
@@ -224,6 +251,7 @@ class _Follower:
     released: bool = False  # the core has been handed its mode: it flies
     out: bool = False  # stopped alone (lost, left GUIDED, refused): no longer commanded
     loiter: tuple[float, float] | None = None  # the separated failsafe centre, once given
+    loiter_up: float | None = None  # its altitude layer (m above the origin), if layered
     loiter_radius: float = DEFAULT_LOITER_RADIUS
 
 
@@ -277,6 +305,10 @@ class Fleet:
         self.watch_until: float | None = None
         self._reserved: dict[int, tuple[float, float]] = {}
         self._reserved_at = -math.inf
+        self._layer_base: float | None = None  # m above the origin, fixed by the first failsafe
+        # Pairs below separation_abort while no follower is left to abort (all in failsafe):
+        # reported once each (re-armed past it + SEPARATION_HYSTERESIS).
+        self.breached_in_failsafe: set[tuple[str, str]] = set()
         # Manoeuvre re-plans of the formation (guidance.md sections 11-12).
         self.replans: list[Replanned] = []
         self.arrival_slip = 0.0  # s the common arrival instant moved on re-plans
@@ -350,8 +382,8 @@ class Fleet:
             out += self._run(f, event)
             if self.state is FleetState.WAITING:
                 out += self._try_start(event.fix.time)
-            elif sysid == self.master and (
-                self.state is FleetState.FLYING or self.watch_until is not None
+            elif (self.state is FleetState.FLYING or self.watch_until is not None) and (
+                sysid == self.master or self._monitors(sysid, event.fix.time)
             ):
                 out += self._monitor(event.fix.time)
             return out + self._check_done()
@@ -604,7 +636,30 @@ class Fleet:
             self._reserved = {g.member.sysid: c for g, c in zip(group, centres, strict=False)}
             self._reserved_at = mc.time
         f.loiter = self._reserved.pop(f.member.sysid)
-        return Reposition(mc.time, f.loiter[0], f.loiter[1], f.loiter_radius, mc.reason)
+        f.loiter_up = self._layer(f, mc.time)
+        return Reposition(mc.time, f.loiter[0], f.loiter[1], f.loiter_radius, mc.reason,
+                          f.loiter_up)
+
+    def _slot_index(self, f: _Follower) -> int:
+        """The follower's slot index (assign = "auto" may have moved it), else its place."""
+        if self.plan is not None:
+            for fp in self.plan.followers:
+                if fp.spec.sysid == f.member.sysid:
+                    return fp.slot_index
+        return self.order.index(f.member.sysid)
+
+    def _layer(self, f: _Follower, t: float) -> float | None:
+        """The follower's altitude layer (m above the origin; altitude_layers), or None
+        without layers (failsafe_altitude_step = 0). The base is the highest follower with
+        telemetry at the formation's first failsafe, and stays."""
+        step = self.formation.failsafe_altitude_step
+        if step <= 0.0:
+            return None
+        if self._layer_base is None:
+            ups = [-_at3(g.fix, t)[2] for g in self._each() if g.fix is not None]
+            self._layer_base = max(ups) if ups else 0.0
+        _, (up,) = altitude_layers([self._slot_index(f)], [], step, self._layer_base)
+        return up
 
     def set_loiter_radius(self, sysid: int, radius: float) -> None:
         """WP_LOITER_RAD as the vehicle reports it (PARAM_VALUE), or the configured fallback.
@@ -696,18 +751,32 @@ class Fleet:
 
     # ------------------------------------------------------------- the monitor
 
-    def positions_at(self, t: float) -> dict[str, tuple[float, float]]:
-        """Every vehicle with fresh telemetry, carried to the instant t."""
-        pos: dict[str, tuple[float, float]] = {}
+    def positions_at(self, t: float) -> dict[str, tuple[float, float, float]]:
+        """Every vehicle with fresh telemetry, carried to the instant t: (north, east, down),
+        for the separation is a distance in space (the failsafe's altitude layers)."""
+        pos: dict[str, tuple[float, float, float]] = {}
         est = self.leader.estimate(t) if len(self.leader) else None
         latest = self.leader.latest
         fresh = latest is not None and t - latest.time <= self.settings.leader_timeout
         if est is not None and fresh:
-            pos[LEADER] = (est.north, est.east)
+            pos[LEADER] = (est.north, est.east, latest.down)
         for f in self._each():
             if f.fix is not None and t - f.fix.time <= self.settings.follower_timeout:
-                pos[f.member.name] = _at(f.fix, t)
+                pos[f.member.name] = _at3(f.fix, t)
         return pos
+
+    def _monitors(self, sysid: int, t: float) -> bool:
+        """Whether this follower's fix at t runs the monitor: the master's (the timeline's), or,
+        while the master's telemetry is stale (lost, its link cut), the first follower in order
+        with fresh telemetry, so the monitor never stops while anyone is flying."""
+        if sysid == self.master:
+            return True
+        timeout = self.settings.follower_timeout
+        for s in self.order:
+            g = self.followers[s]
+            if g.fix is not None and t - g.fix.time <= timeout:
+                return s == sysid
+        return False
 
     def _monitor(self, t: float) -> list[Tagged]:
         pos = self.positions_at(t)
@@ -735,13 +804,38 @@ class Fleet:
             elif p.distance >= d_min + SEPARATION_HYSTERESIS:
                 self.breached.discard(key)
         abort_at = self.formation.abort_distance
-        if c.distance < abort_at and not self.aborted and any(
-            f.core.state in ACTIVE for f in self._each()
-        ):
-            out += self.abort(t, (
-                f"{c.a} and {c.b} {c.distance:.1f} m apart, below separation_abort {abort_at:g} m"
-            ))
+        if c.distance < abort_at:
+            if any(f.core.state in ACTIVE for f in self._each()):
+                if not self.aborted:
+                    out += self.abort(t, (f"{c.a} and {c.b} {c.distance:.1f} m apart, below "
+                                          f"separation_abort {abort_at:g} m"))
+            else:
+                out += self._breach_in_failsafe(t, rep, abort_at)
+        elif self.breached_in_failsafe:
+            self._rearm_in_failsafe(rep, abort_at)
         return out
+
+    def _breach_in_failsafe(self, t: float, rep: SeparationReport, abort_at: float):
+        """Below separation_abort with no follower left to abort (every one in failsafe, on its
+        separated loiter, or stopped): nothing more can be commanded that is known to be
+        safer than the loiters already given, but it is said, every pair once (critical:
+        event and STATUSTEXT), so a failsafe that brings two vehicles together is never
+        silent."""
+        out: list[Tagged] = []
+        for p in rep.pairs:
+            key = (p.a, p.b)
+            if p.distance < abort_at and key not in self.breached_in_failsafe:
+                self.breached_in_failsafe.add(key)
+                out.append((None, Notice(t, "critical", (
+                    f"separation {p.a}/{p.b} {p.distance:.1f} m below separation_abort "
+                    f"{abort_at:g} m in the failsafe (no follower left to abort)"))))
+        self._rearm_in_failsafe(rep, abort_at)
+        return out
+
+    def _rearm_in_failsafe(self, rep: SeparationReport, abort_at: float) -> None:
+        for p in rep.pairs:
+            if p.distance >= abort_at + SEPARATION_HYSTERESIS:
+                self.breached_in_failsafe.discard((p.a, p.b))
 
     # ----------------------------------------------------------------- the end
 

@@ -1199,11 +1199,18 @@ class FleetService(BaseService):
                                self.pipeline.own_time(sysid, sp.time), (counts, self.counts))
 
     def _send_reposition(self, sysid: int, r) -> None:
+        """The separated loiter as DO_REPOSITION, at the follower's altitude layer if it has
+        one (AMSL, MAV_FRAME_GLOBAL: both ArduPlane and ArduCopter fly the given altitude, the
+        Plane as an absolute altitude, GCS_MAVLink_Plane.cpp handle_command_int_do_reposition
+        `change_alt_frame(ABSOLUTE)`), else at its current altitude."""
         f = self.fleet.followers[sysid]
-        alt = self.frame.alt0 - f.fix.down if f.fix is not None else self.frame.alt0
+        if r.up is not None:
+            alt = self.frame.alt0 + r.up
+        else:
+            alt = self.frame.alt0 - f.fix.down if f.fix is not None else self.frame.alt0
         lat, lon, _ = self.frame.from_ned(r.north, r.east, 0.0)
         self._log("mode_command", follower=sysid, mode="GUIDED loiter", reason=r.reason,
-                  north=r.north, east=r.east, radius=r.radius)
+                  north=r.north, east=r.east, radius=r.radius, alt=alt)
         msg = do_reposition(sysid, float(lat), float(lon), alt, r.radius)
         self._mode_tasks.append(asyncio.create_task(self._await_ack(sysid, msg, "reposition")))
 

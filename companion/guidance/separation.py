@@ -216,10 +216,12 @@ def separation(
 
 
 def separation_at(
-    t: float, positions: Mapping[str, tuple[float, float]], min_separation: float
+    t: float, positions: Mapping[str, tuple[float, ...]], min_separation: float
 ) -> SeparationReport:
     """The separation of every pair at one instant (a live telemetry sample per vehicle, all
-    at the same time t): the in-flight monitor of guidance.md section 11.
+    at the same time t): the in-flight monitor of guidance.md section 11. A position is
+    (x, y), or (x, y, z) for the distance in space (the live monitor: the failsafe's altitude
+    layers); the pair's x, y stay its horizontal midpoint.
 
     Same answer as `separation` over one sample, in plain floats: at 20 Hz with nine vehicles
     (36 pairs) numpy's per-call overhead would be most of the cost. It runs on the master
@@ -230,15 +232,16 @@ def separation_at(
     names = list(positions)
     if len(set(names)) != len(names):
         raise ValueError(f"vehicle names must be unique: {names}")
-    pts = [(float(positions[n][0]), float(positions[n][1])) for n in names]
+    pts = [(float(p[0]), float(p[1]), float(p[2]) if len(p) > 2 else 0.0)
+           for p in (positions[n] for n in names)]
     t = float(t)
     hypot, new = math.hypot, object.__new__
     pairs = []
-    for i, (xi, yi) in enumerate(pts):
+    for i, (xi, yi, zi) in enumerate(pts):
         a = names[i]
         for j in range(i + 1, len(pts)):
-            xj, yj = pts[j]
-            d = hypot(xi - xj, yi - yj)
+            xj, yj, zj = pts[j]
+            d = hypot(xi - xj, yi - yj, zi - zj)
             p = new(PairSeparation)
             p.__dict__.update(a=a, b=names[j], distance=d, time=t, x=0.5 * (xi + xj),
                               y=0.5 * (yi + yj), first_breach=t if d < min_separation else None)

@@ -185,3 +185,125 @@ def test_a_silent_follower_is_found_lost_from_the_masters_time():
     assert core3.state is State.ENDED and "follower telemetry lost" in core3.end_reason
     assert fleet.followers[3].out
     assert all(fleet.followers[s].core.state is State.ENGAGING for s in (2, 4, 5))
+
+
+def _released(formation=None, downs=None):
+    """A fleet flown 1.5 s (released at 0.5 s), and a Sky whose followers fly at `downs`."""
+    cfg, fleet = _fleet(**(formation or {}))
+    sky = Sky(cfg)
+    if downs:
+        base = Sky.fix
+
+        def fix(state, t, _base=base):
+            f = _base(state, t)
+            for sysid, s in sky.followers.items():
+                if s is state and sysid in downs:
+                    return Fix(f.time, f.north, f.east, downs[sysid], f.v_north, f.v_east, 0.0)
+            return f
+        sky.fix = fix
+    _, t = _run(fleet, sky, 0.5)
+    for sysid in (2, 3, 4, 5):
+        fleet.follower(sysid, FollowerMode(t, "GUIDED", True))
+    _, t = _run(fleet, sky, t + 1.0, t_start=t)
+    return cfg, fleet, sky, t
+
+
+def _without_leader(fleet, sky, t, t_end):
+    """The leader falls silent: the followers' fixes and the watchdog's ticks go on."""
+    from companion.engagement import Tick
+
+    out = []
+    while t < t_end:
+        out += fleet.handle(Tick(t))
+        for sysid, state in sky.followers.items():
+            out += fleet.follower(sysid, FollowerFix(sky.fix(state, t)))
+        t = round(t + DT, 6)
+    return out, t
+
+
+def test_altitude_layers_by_slot_index_above_the_highest():
+    from companion.fleet import altitude_layers
+
+    base, ups = altitude_layers([0, 2, 1], [100.0, 130.0, 90.0], 20.0)
+    assert base == 130.0 and ups == [130.0, 170.0, 150.0]
+    # A later failsafe keeps the first one's base: its layer is its own, never another's.
+    assert altitude_layers([3], [400.0], 20.0, base=130.0) == (130.0, [190.0])
+
+
+def test_leader_lost_every_follower_loiters_on_its_own_layer():
+    """A silent leader: every follower's separated loiter is at its slot's layer, k x step
+    above the highest follower (follower 4 flies 12 m above the others); the circles are
+    2 R + d_min apart as without layers."""
+    step = 20.0
+    downs = {2: -100.0, 3: -100.0, 4: -112.0, 5: -100.0}
+    cfg, fleet, sky, t = _released({"failsafe_altitude_step": step}, downs)
+    out, t = _without_leader(fleet, sky, t, t + 8.0)
+    loiters = {s: o for s, o in out if isinstance(o, Reposition)}
+    assert set(loiters) == {2, 3, 4, 5}
+    slots = {fp.spec.sysid: fp.slot_index for fp in fleet.plan.followers}
+    for sysid, o in loiters.items():
+        assert o.up == 112.0 + slots[sysid] * step, (sysid, o.up)
+    ups = sorted(o.up for o in loiters.values())
+    assert all(b - a >= step for a, b in zip(ups, ups[1:], strict=False))
+    centres = [(o.north, o.east) for o in loiters.values()]
+    for i, a in enumerate(centres):
+        for b in centres[i + 1:]:
+            assert math.dist(a, b) >= 2 * 60.0 + cfg.formation.min_separation - 1e-6
+    assert all(f.core.state is State.FAILSAFE for f in fleet.followers.values())
+
+
+def test_without_layers_every_follower_loiters_at_its_own_altitude():
+    _, fleet, sky, t = _released()
+    out, _ = _without_leader(fleet, sky, t, t + 8.0)
+    loiters = [o for _, o in out if isinstance(o, Reposition)]
+    assert len(loiters) == 4 and all(o.up is None for o in loiters)
+
+
+def test_separation_is_measured_in_space():
+    """Two followers 5 m apart horizontally but 30 m apart vertically are 30.4 m apart: no
+    warning; the same two at one altitude are 5 m apart."""
+    from companion.guidance.separation import separation_at
+
+    rep = separation_at(0.0, {"a": (0.0, 0.0, -100.0), "b": (3.0, 4.0, -130.0)}, 15.0)
+    assert rep.closest.distance == math.sqrt(925.0) and rep.ok
+    rep = separation_at(0.0, {"a": (0.0, 0.0), "b": (3.0, 4.0)}, 15.0)
+    assert rep.closest.distance == 5.0 and not rep.ok
+
+
+def test_below_separation_abort_in_the_failsafe_is_still_reported():
+    """Every follower in failsafe (the leader lost) and on its loiter: two of them then come
+    within separation_abort. Nothing is left to abort, but the monitor still runs (the watch
+    after the failsafe) and says so, once for the pair, critical."""
+    cfg, fleet, sky, t = _released()
+    out, t = _without_leader(fleet, sky, t, t + 8.0)
+    assert all(f.core.state is State.FAILSAFE for f in fleet.followers.values())
+    assert fleet.watch_until is not None and not fleet.done
+    # Follower 3 reported 3 m from follower 2: the master's next fix runs the monitor.
+    f2 = sky.fix(sky.followers[2], t)
+    fleet.follower(3, FollowerFix(Fix(t, f2.north + 3.0, f2.east, f2.down, f2.v_north,
+                                      f2.v_east, 0.0)))
+    out = fleet.follower(2, FollowerFix(f2))
+    crit = [o for _, o in out if getattr(o, "severity", None) == "critical"]
+    assert len(crit) == 1 and "follower 2/follower 3" in crit[0].text
+    assert "separation_abort" in crit[0].text and "failsafe" in crit[0].text
+    # Still close at the next fix: said once, not every fix.
+    t2 = round(t + DT, 6)
+    f2 = sky.fix(sky.followers[2], t2)
+    fleet.follower(3, FollowerFix(Fix(t2, f2.north + 3.0, f2.east, f2.down, 0.0, 0.0, 0.0)))
+    out = fleet.follower(2, FollowerFix(f2))
+    assert not [o for _, o in out if getattr(o, "severity", None) == "critical"]
+    assert fleet.measured_min[0] < cfg.formation.abort_distance
+
+
+def test_the_monitor_goes_on_when_the_master_falls_silent():
+    """The master follower (2) stops reporting: the monitor runs on the next follower's fixes
+    (its separation samples go on, in the same timeline)."""
+    from companion.fleet import SeparationSample
+
+    cfg, fleet, sky, t = _released()
+    sky.followers.pop(2)
+    out, t = _run(fleet, sky, t + 3.0, t_start=t)
+    samples = [o for _, o in out if isinstance(o, SeparationSample)]
+    late = [s for s in samples if s.time > t - 1.5]
+    assert late, [s.time for s in samples]
+    assert all("follower 2" not in (p.a, p.b) for s in late for p in s.report.pairs)
