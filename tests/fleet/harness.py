@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import re
 import subprocess
@@ -11,8 +12,11 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from companion.config import Config, load
 from companion.geo import LocalFrame
+from companion.link.tlog import TlogReader
 from companion.service import FleetService
 from companion.service_cli import _stop_process, formation_stub_config_text, free_udp_ports
 from companion.testing.faultproxy import BackgroundProxy, FaultProxy
@@ -104,3 +108,50 @@ def tracks_from(tmp_or_tlog: Path, evs: list[dict], master: int) -> TlogTracks:
     origin = next(e for e in evs if e["kind"] == "origin")
     tlog = tmp_or_tlog if tmp_or_tlog.suffix == ".tlog" else tmp_or_tlog / "flight.tlog"
     return TlogTracks(tlog, LocalFrame(origin["lat"], origin["lon"], origin["alt"]), master)
+
+
+class TlogTracks3D(TlogTracks):
+    """TlogTracks with each vehicle's altitude too (GLOBAL_POSITION_INT `alt`, AMSL): the
+    separation in space, for a failsafe with altitude layers."""
+
+    def __init__(self, tlog: Path, frame: LocalFrame, master: int) -> None:
+        super().__init__(tlog, frame, master)
+        rows: dict[int, list] = {}
+        with TlogReader(tlog, types=["GLOBAL_POSITION_INT"]) as reader:
+            for _, m in reader:
+                if m.get_srcComponent() == 1:
+                    rows.setdefault(m.get_srcSystem(), []).append(
+                        (m.time_boot_ms / 1e3, m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3))
+        self.down = {}
+        for sid, r in rows.items():
+            a = np.array(sorted(r))
+            _, _, d = frame.to_ned(a[:, 1], a[:, 2], a[:, 3])
+            self.down[sid] = np.asarray(d)  # same rows, same order as self.tracks[sid]
+
+    def at3(self, sid: int, t):
+        tt, n, e = self.tracks[sid]
+        return np.interp(t, tt, n), np.interp(t, tt, e), np.interp(t, tt, self.down[sid])
+
+    def closest_approach_3d(self, t_from: float, t_to: float, sysids, dt: float = 0.05):
+        """(distance, (a, b), time) of the closest pair in space over [t_from, t_to]: every
+        vehicle's recorded fixes interpolated at the same instants (every dt, within the span
+        every one's telemetry covers)."""
+        sids = sorted(sysids)
+        lo = max([t_from] + [self.tracks[s][0][0] for s in sids])
+        hi = min([t_to] + [self.tracks[s][0][-1] for s in sids])
+        grid = np.arange(lo, hi, dt)
+        pos = {s: self.at3(s, grid) for s in sids}
+        best = (math.inf, None, None)
+        for i, a in enumerate(sids):
+            for b in sids[i + 1:]:
+                d = np.sqrt(sum((pos[a][k] - pos[b][k]) ** 2 for k in range(3)))
+                k = int(np.argmin(d))
+                if d[k] < best[0]:
+                    best = (float(d[k]), (a, b), float(grid[k]))
+        return best
+
+
+def tracks3d_from(tmp: Path, evs: list[dict], master: int) -> TlogTracks3D:
+    origin = next(e for e in evs if e["kind"] == "origin")
+    return TlogTracks3D(tmp / "flight.tlog", LocalFrame(origin["lat"], origin["lon"],
+                                                        origin["alt"]), master)

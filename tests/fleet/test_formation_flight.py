@@ -18,6 +18,7 @@ from .harness import (
     formation_config,
     send_to_vehicle,
     slot_distance,
+    tracks3d_from,
     tracks_from,
 )
 
@@ -166,11 +167,17 @@ def test_a_follower_switched_to_loiter_stops_alone(tmp_path):
     assert not report.summary["formation"]["aborted"]
 
 
-def test_leader_lost_every_follower_loiters_separated(tmp_path):
+@pytest.mark.parametrize("step", [0.0, 20.0], ids=["no-layers", "layers-20m"])
+def test_leader_lost_every_follower_loiters_separated(tmp_path, step):
     """A leader-link cut: every follower in failsafe, each loitering round a centre pushed out
-    along its slot offset; the separation measured from the tlog after the cut (the loiter
-    circles flown for the watch time after it) stays >= min_separation."""
-    cfg, stub, proxies = formation_config(tmp_path, proxied=(1,), speedup=FAULT_SPEEDUP)
+    along its slot offset, with failsafe_altitude_step > 0 on its own altitude layer too. The
+    separation is measured from the tlog alone, in space: every follower's GLOBAL_POSITION_INT
+    (latitude, longitude and altitude) interpolated at the same instants, from the leader's
+    last recorded fix (so the dead-reckoned hold, the flight onto the circles and the circles
+    flown for the watch time are all in it) to the end of the recording; it stays >=
+    min_separation."""
+    cfg, stub, proxies = formation_config(tmp_path, proxied=(1,), speedup=FAULT_SPEEDUP,
+                                          formation={"failsafe_altitude_step": step})
 
     def silence_leader(proxies, tmp):
         proxies[1].cut("both")
@@ -179,15 +186,33 @@ def test_leader_lost_every_follower_loiters_separated(tmp_path):
     per = _arrivals(report.summary)
     assert all(f["state"] == "failsafe" for f in per.values()), per
     evs = events(tmp_path / "flight.events.jsonl")
-    loiters = [e for e in evs if e["kind"] == "mode_command" and e["mode"] == "GUIDED loiter"]
-    assert {e["follower"] for e in loiters} == {2, 3, 4, 5}
+    loiters = {e["follower"]: e for e in evs
+               if e["kind"] == "mode_command" and e["mode"] == "GUIDED loiter"}
+    assert set(loiters) == {2, 3, 4, 5}
     acks = {e["follower"] for e in evs if e["kind"] == "mode_ack" and e["mode"] == "reposition"
             and e["result"] == "MAV_RESULT_ACCEPTED"}
     assert acks == {2, 3, 4, 5}
-    tracks = tracks_from(tmp_path, evs, master=2)
-    t_cut = min(e["time"] for e in evs if e["kind"] == "transition" and e["new"] == "failsafe")
-    d, pair, _ = tracks.closest_approach(t_cut, float("inf"), sysids=[2, 3, 4, 5])
-    assert d >= cfg.formation.min_separation, (d, pair)
-    # The circles were flown: at least 30 s of telemetry recorded after the failsafe.
-    assert tracks.tracks[2][0][-1] - t_cut >= 30.0
+    tracks = tracks3d_from(tmp_path, evs, master=2)
+    t_cut = tracks.tracks[LEADER][0][-1]  # the leader's last fix the service recorded
+    t_failsafe = min(e["time"] for e in evs
+                     if e["kind"] == "transition" and e["new"] == "failsafe")
+    assert t_cut < t_failsafe  # the window holds the hold before the failsafe, and the transit
+    d, pair, t = tracks.closest_approach_3d(t_cut, float("inf"), sysids=[2, 3, 4, 5])
+    assert d >= cfg.formation.min_separation, (d, pair, t)
+    # The circles were flown: at least 30 s of every follower's telemetry after the failsafe.
+    assert min(tracks.tracks[s][0][-1] for s in (2, 3, 4, 5)) - t_failsafe >= 30.0
+    # The monitor said nothing was closer than separation_abort in the failsafe.
+    assert not [e for e in evs if e["kind"] == "notice" and "in the failsafe" in e["text"]]
+    if step > 0.0:
+        # Every follower reached its layer (the recorded altitude), the layers step apart.
+        alts = {s: e["alt"] for s, e in loiters.items()}
+        for s, alt in alts.items():
+            up_end = -tracks.down[s][-1] + tracks_origin_alt(evs)
+            assert up_end == pytest.approx(alt, abs=2.0), (s, up_end, alt)
+        ups = sorted(alts.values())
+        assert all(b - a >= step - 1e-6 for a, b in zip(ups, ups[1:], strict=False))
     assert report.exit_code == 1
+
+
+def tracks_origin_alt(evs) -> float:
+    return next(e for e in evs if e["kind"] == "origin")["alt"]
