@@ -226,9 +226,12 @@ def altitude_layers(
     slots: Sequence[int], altitudes: Sequence[float], step: float, base: float | None = None
 ) -> tuple[float, list[float]]:
     """The separated failsafe's altitude layers: (base, the altitude of each follower), the
-    follower of slot index k at base + k * step, base the highest of `altitudes` unless given
-    (the layers of a formation are fixed by its first failsafe: a follower sent later takes
-    its own layer on the same base, so no two layers ever coincide).
+    follower of slot index k at base + (k + 1) * step, base the highest of `altitudes` unless
+    given. Layer 0 is the formation's own altitude: a follower sent to its loiter alone (its
+    own link lost, a false leader loss on its core) is at least one step above every follower
+    still flying the formation, whose paths its circle and its flight onto it were never
+    checked against. The base is fixed by the formation's first failsafe: a follower sent
+    later takes its own layer on the same base, so no two layers ever coincide.
 
     Upwards only: ArduPlane in GUIDED climbs to a higher target at once but glides down to a
     lower one along the whole leg to the new point (ArduPlane/altitude.cpp setup_alt_slope:
@@ -238,7 +241,7 @@ def altitude_layers(
     and never takes a failing formation towards the ground."""
     if base is None:
         base = max(altitudes)
-    return base, [base + k * step for k in slots]
+    return base, [base + (k + 1) * step for k in slots]
 
 
 @dataclass

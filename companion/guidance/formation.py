@@ -97,8 +97,9 @@ class FormationSettings:
     # m: the separated failsafe's loiter radius for a follower that does not report its
     # WP_LOITER_RAD (the service asks each one); ArduPlane's default (ArduPlane/Parameters.cpp)
     loiter_radius: float = 60.0
-    # m between the separated failsafe's altitude layers: follower k (its slot's index) loiters
-    # k x this above the highest follower of the formation at its failsafe; 0: no layers
+    # m between the separated failsafe's altitude layers: follower k (its slot's index, from 0)
+    # loiters (k + 1) x this above the highest follower at the formation's first failsafe;
+    # 0: no layers (fleet.altitude_layers)
     failsafe_altitude_step: float = 0.0
     hold: float = 10.0  # s after t_f over which separation is checked (station keeping)
     sample_dt: float = 0.05  # s between trajectory samples; minima refined in-step

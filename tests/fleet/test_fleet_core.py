@@ -225,14 +225,15 @@ def test_altitude_layers_by_slot_index_above_the_highest():
     from companion.fleet import altitude_layers
 
     base, ups = altitude_layers([0, 2, 1], [100.0, 130.0, 90.0], 20.0)
-    assert base == 130.0 and ups == [130.0, 170.0, 150.0]
+    # Layer 0 is the formation's own altitude: the first failsafe layer is one step above it.
+    assert base == 130.0 and ups == [150.0, 190.0, 170.0]
     # A later failsafe keeps the first one's base: its layer is its own, never another's.
-    assert altitude_layers([3], [400.0], 20.0, base=130.0) == (130.0, [190.0])
+    assert altitude_layers([3], [400.0], 20.0, base=130.0) == (130.0, [210.0])
 
 
 def test_leader_lost_every_follower_loiters_on_its_own_layer():
-    """A silent leader: every follower's separated loiter is at its slot's layer, k x step
-    above the highest follower (follower 4 flies 12 m above the others); the circles are
+    """A silent leader: every follower's separated loiter is at its slot's layer, (k + 1) x
+    step above the highest follower (follower 4 flies 12 m above the others); the circles are
     2 R + d_min apart as without layers."""
     step = 20.0
     downs = {2: -100.0, 3: -100.0, 4: -112.0, 5: -100.0}
@@ -242,7 +243,7 @@ def test_leader_lost_every_follower_loiters_on_its_own_layer():
     assert set(loiters) == {2, 3, 4, 5}
     slots = {fp.spec.sysid: fp.slot_index for fp in fleet.plan.followers}
     for sysid, o in loiters.items():
-        assert o.up == 112.0 + slots[sysid] * step, (sysid, o.up)
+        assert o.up == 112.0 + (slots[sysid] + 1) * step, (sysid, o.up)
     ups = sorted(o.up for o in loiters.values())
     assert all(b - a >= step for a, b in zip(ups, ups[1:], strict=False))
     centres = [(o.north, o.east) for o in loiters.values()]
@@ -307,3 +308,25 @@ def test_the_monitor_goes_on_when_the_master_falls_silent():
     late = [s for s in samples if s.time > t - 1.5]
     assert late, [s.time for s in samples]
     assert all("follower 2" not in (p.a, p.b) for s in late for p in s.report.pairs)
+
+
+def test_a_follower_stopped_alone_loiters_above_those_flying_on():
+    """Follower 3's core alone finds the leader lost (as a follower's clock run ahead makes
+    it): its separated loiter is a step above every follower, the others fly on at theirs;
+    the formation's later failsafe puts the others on layers of their own, none on 3's."""
+    step = 20.0
+    cfg, fleet, sky, t = _released({"failsafe_altitude_step": step})
+    core3 = fleet.followers[3].core
+    lost_at = core3.leader.latest.time + 10.0  # its own view: the leader 10 s old
+    out = fleet.tick([3], lost_at)
+    out += fleet.tick([3], lost_at + 0.1)
+    mine = [o for s, o in out if isinstance(o, Reposition)]
+    assert [s for s, o in out if isinstance(o, Reposition)] == [3] and len(mine) == 1
+    assert mine[0].up == 100.0 + (fleet._slot_index(fleet.followers[3]) + 1) * step
+    assert mine[0].up >= 100.0 + step  # above every follower still flying
+    assert all(fleet.followers[s].core.state in (State.ENGAGING, State.IN_FORMATION)
+               for s in (2, 4, 5))
+    out, t = _without_leader(fleet, sky, t, t + 8.0)
+    ups = {s: o.up for s, o in out if isinstance(o, Reposition)}
+    assert set(ups) == {2, 4, 5}
+    assert len(set(ups.values()) | {mine[0].up}) == 4
