@@ -21,8 +21,15 @@ from dataclasses import dataclass
 # after a 0.2 s stall, the watchdog's time ran tens of seconds ahead (a silent follower ticked
 # alone found the leader lost), and a follower not yet tied through SYSTEM_TIME was mapped
 # seconds ahead of its time (tests/fleet/test_fleet_clock.py).
+#
+# The rate is the lesser of two such lines': one over RATE_BUCKETS (immune to any stall shorter
+# than about half of it) and one over the last PACE_BUCKETS (a sped-up stub starved of the CPU
+# runs below its pace for a while, and the TIMESYNC lag and the watchdog want its present pace,
+# not the long-run one). A burst can only raise the short line's slope, a slower source only
+# lower it; the lesser never runs the watchdog's time ahead of the vehicles'.
 BUCKET_S = 1.0  # s of telemetry one kept sample stands for
 RATE_BUCKETS = 128  # kept for the rate: 2 min of telemetry (6.4 s of wall time at 20x)
+PACE_BUCKETS = 6  # the recent pace: the last 6 s of telemetry (0.3 s of wall time at 20x)
 OFFSET_BUCKETS = 32  # kept for each source's least offset: 32 s (1.6 s of wall time at 20x)
 
 
@@ -76,6 +83,7 @@ class TelemetryClock:
         self._kept: deque[ClockSample] = deque(maxlen=RATE_BUCKETS)
         self._bucket: tuple[int, ClockSample] | None = None
         self._line: tuple[ClockSample, float] | None = None  # support_line(self._kept)
+        self._rate: float | None = None  # the lesser of the long and the recent line's rates
 
     @property
     def started(self) -> bool:
@@ -88,7 +96,7 @@ class TelemetryClock:
                 self._master.clear()
                 self._offsets.clear()
                 self._kept.clear()
-                self._bucket, self._line = None, None
+                self._bucket, self._line, self._rate = None, None, None
             else:
                 return
         sample = ClockSample(telemetry, local)
@@ -98,11 +106,15 @@ class TelemetryClock:
             if self._bucket is not None:
                 # A finished bucket: learn the line again (once a bucket, O(RATE_BUCKETS)).
                 self._kept.append(self._bucket[1])
-                self._line = support_line(list(self._kept))
+                kept = list(self._kept)
+                self._line = support_line(kept)
+                pace = support_line(kept[-PACE_BUCKETS:])
+                if self._line is not None:
+                    self._rate = self._line[1] if pace is None else min(self._line[1], pace[1])
             self._bucket = (bucket, sample)
-        elif self._line is not None:
+        elif self._rate is not None:
             kept = self._bucket[1]
-            r = self._line[1]
+            r = self._rate
             if local - telemetry / r < kept.local - kept.telemetry / r:
                 self._bucket = (bucket, sample)  # received less late than the one kept
 
@@ -113,10 +125,10 @@ class TelemetryClock:
 
     def rate(self) -> float:
         """Telemetry seconds per local second (1 in flight, the speed-up against the stub):
-        the support line's once two buckets are finished (support_line), until then the
-        first and last of the recent samples."""
-        if self._line is not None:
-            return self._line[1]
+        the lesser of the support lines' once two buckets are finished (support_line), until
+        then the first and last of the recent samples."""
+        if self._rate is not None:
+            return self._rate
         if len(self._master) < 2:
             return 1.0
         first, last = self._master[0], self._master[-1]

@@ -947,6 +947,13 @@ class Service(BaseService):
 
 MAV_CMD_DO_REPOSITION = 192  # common.xml
 MAV_DO_REPOSITION_FLAGS_CHANGE_MODE = 1
+# Datagrams one formation link reads before the event loop turns to the next. After a stall of
+# the process each link holds a backlog (0.2 s of wall time is 4 s of telemetry at 20x): read
+# 256 at a time (the Link's default) the followers' backlogs were read out before the leader's,
+# every follower's core met fixes 4 s newer than the leader's latest and found the leader lost
+# (tests/fleet/test_fair_reads.py). A few at a time the links are read in turn, each at most
+# this many datagrams (0.2 s of telemetry) ahead of another; an idle link reads one anyway.
+FLEET_READS_PER_WAKEUP = 4
 
 
 def do_reposition(target_system: int, lat: float, lon: float, alt_msl: float, radius: float):
@@ -1065,6 +1072,7 @@ class FleetService(BaseService):
                     require_signing=m.require_signing,
                     signing_link_id=i,
                     queue_size=0,
+                    max_reads_per_wakeup=FLEET_READS_PER_WAKEUP,
                 )
                 await link.start()
                 vl = VehicleLink(link, cmd.CommandSender(link), sysids)

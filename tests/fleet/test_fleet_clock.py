@@ -48,10 +48,11 @@ def _reads(stalls, seed, seconds=120.0):
 def _fly(reads):
     """Feed the clock as FleetPipeline does; the worst errors of the follower's mapped times
     (either way), of the watchdog's `now` ahead of the true master time (behind it is only
-    what is not read yet: a backlog) and of the rate."""
+    what is not read yet: a backlog) and of the rate above the true one (below, for a few
+    seconds after a stall, the watchdog and the TIMESYNC lag are late, never early)."""
     clock = TelemetryClock()
-    worst_map = worst_rate = 0.0
-    worst_now = -math.inf
+    worst_map = 0.0
+    worst_now = worst_rate = -math.inf
     for local, src, t in reads:
         if src == "master":
             clock.observe_master(t, local)
@@ -64,7 +65,7 @@ def _fly(reads):
             # are sent, so the master's true time then is at least (local + 0.01) x speed-up.
             true_now = (local + 0.01) * SPEEDUP
             worst_now = max(worst_now, clock.now(local + 0.01) - true_now)
-            worst_rate = max(worst_rate, clock.rate() / SPEEDUP - 1.0, key=abs)
+            worst_rate = max(worst_rate, clock.rate() / SPEEDUP - 1.0)
     return worst_map, worst_now, worst_rate
 
 
@@ -73,20 +74,40 @@ def _fly(reads):
 def test_a_stall_moves_no_clock(stall, first):
     """A stall of `stall` s of wall time (4-20 s of telemetry) at 60 s, its backlog read with
     either link first: the follower's mapped times, the watchdog's time and the rate stay
-    what they were (within 20 ms of telemetry, 2 %), and the watchdog's time is never ahead
-    of the vehicles' by more than 20 ms. Before: the follower up to 8 s off, the watchdog up
-    to 45 s ahead, the rate 100 times too large."""
+    what they were (within 20 ms of telemetry), and neither the watchdog's time nor the rate
+    is ever ahead (20 ms, 2 %). Before: the follower up to 8 s off, the watchdog up to 45 s
+    ahead, the rate 100 times too large."""
     worst_map, worst_now, worst_rate = _fly(_reads([(3.0, stall, first)], seed=1))
     assert abs(worst_map) < 0.02, worst_map
     assert worst_now < 0.02, worst_now
-    assert abs(worst_rate) < 0.02, worst_rate
+    assert worst_rate < 0.02, worst_rate
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_jitter_alone_keeps_the_timeline(seed):
     """No stall, only the delays of a busy loopback (1 ms on average): within 20 ms."""
     worst_map, worst_now, worst_rate = _fly(_reads([], seed))
-    assert abs(worst_map) < 0.02 and worst_now < 0.02 and abs(worst_rate) < 0.02
+    assert abs(worst_map) < 0.02 and worst_now < 0.02 and worst_rate < 0.02
+
+
+def test_a_source_slower_than_its_pace_is_followed():
+    """A stub starved of the CPU runs at 13x for 20 s of its telemetry, then at 20x again (no
+    stall of ours: every datagram read at once): within 7 s of telemetry the rate is the
+    source's own pace, and the watchdog's time is never more than 0.1 s ahead of it."""
+    clock = TelemetryClock()
+    sent, t, worst_now = 0.0, 0.0, -math.inf
+    paces = []
+    while t < 120.0:
+        pace = 13.0 if 60.0 <= t < 80.0 else SPEEDUP
+        clock.observe_master(t, sent + 0.0005)
+        worst_now = max(worst_now, clock.now(sent + 0.01) - (t + 0.01 * pace))
+        paces.append((t, pace, clock.rate()))
+        t, sent = round(t + 1 / HZ, 6), sent + 1 / HZ / pace
+    assert worst_now < 0.1, worst_now
+    # 7 s: clock.PACE_BUCKETS (6 s of telemetry) and the bucket being filled
+    settled = [(t, p, r) for t, p, r in paces if 67.0 <= t < 80.0 or t >= 87.0]
+    assert len(settled) > 600
+    assert all(abs(r / p - 1.0) < 0.02 for _, p, r in settled)
 
 
 def test_the_support_line_is_the_least_delay_one():
