@@ -85,8 +85,9 @@ from .guidance.timing import LeaderMotion
 DEFAULT_LOITER_RADIUS = 60.0
 SEPARATION_HYSTERESIS = 1.0  # m above min_separation before a pair's warning is re-armed
 SEPARATION_LOG_PERIOD = 1.0  # s of telemetry time between "separation" events
-# Telemetry seconds the service stays after sending the followers to separated loiters: two
-# circles of 60 m at 12 m/s, enough to fly to the circle and round it once.
+# Telemetry seconds the service stays, monitoring, after a failsafe sent the followers to their
+# separated loiters (or elsewhere): two circles of 60 m at 12 m/s, enough to fly to the circle
+# and round it once.
 LOITER_WATCH_S = 60.0
 RESERVE_S = 5.0  # s: loiter centres computed together are kept this long for the others
 TRACE_LIMIT = 200_000  # closest-pair samples kept for the figures (about 3 h at 20 Hz)
@@ -850,7 +851,11 @@ class Fleet:
                 self.state = FleetState.ENDED
                 reasons = {f.core.end_reason for f in self._each()}
                 self.end_reason = "; ".join(sorted(r for r in reasons if r))
-                if any(f.loiter is not None for f in self._each()):
+                # Followers sent anywhere by a failsafe (a separated loiter, or RTL, which
+                # takes them all to their homes) are still flying near each other: the monitor
+                # keeps measuring and reporting them for the watch time.
+                if any(f.loiter is not None or f.core.state is State.FAILSAFE
+                       for f in self._each()):
                     self.watch_until = self._now + LOITER_WATCH_S
                 return [(None, Transition(self._now, State.ENGAGING, State.ENDED,
                                           f"formation ended: {self.end_reason}"))]

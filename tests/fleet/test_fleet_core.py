@@ -330,3 +330,27 @@ def test_a_follower_stopped_alone_loiters_above_those_flying_on():
     ups = {s: o.up for s, o in out if isinstance(o, Reposition)}
     assert set(ups) == {2, 4, 5}
     assert len(set(ups.values()) | {mine[0].up}) == 4
+
+
+def test_the_monitor_watches_a_failsafe_of_any_action():
+    """failsafe_action = "RTL": no separated loiter, but every follower is still flying, now
+    towards its home; the formation is watched (separation samples) as after the loiters."""
+    from dataclasses import replace
+
+    from companion.fleet import SeparationSample
+
+    cfg, fleet = _fleet()
+    fleet.settings = replace(fleet.settings, failsafe_action="RTL")
+    for f in fleet.followers.values():
+        f.core.settings = replace(f.core.settings, failsafe_action="RTL")
+    sky = Sky(cfg)
+    _, t = _run(fleet, sky, 0.5)
+    for sysid in (2, 3, 4, 5):
+        fleet.follower(sysid, FollowerMode(t, "GUIDED", True))
+    _, t = _run(fleet, sky, t + 1.0, t_start=t)
+    out, t = _without_leader(fleet, sky, t, t + 8.0)
+    assert not [o for _, o in out if isinstance(o, Reposition)]
+    assert {s for s, o in out if isinstance(o, ModeCommand) and o.mode == "RTL"} == {2, 3, 4, 5}
+    assert fleet.watch_until is not None and not fleet.done
+    out, _ = _without_leader(fleet, sky, t, t + 3.0)
+    assert [o for _, o in out if isinstance(o, SeparationSample)]
