@@ -813,7 +813,9 @@ class Fleet:
                 if not self.aborted:
                     out += self.abort(t, (f"{c.a} and {c.b} {c.distance:.1f} m apart, below "
                                           f"separation_abort {abort_at:g} m"))
-            else:
+            elif self.watch_until is not None or any(
+                f.core.state is State.FAILSAFE for f in self._each()
+            ):
                 out += self._breach_in_failsafe(t, rep, abort_at)
         elif self.breached_in_failsafe:
             self._rearm_in_failsafe(rep, abort_at)
