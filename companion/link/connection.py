@@ -134,9 +134,11 @@ def parse_endpoint(text: str) -> Endpoint:
 UDP_KINDS = ("udpin", "udpout", "udp", "udpbcast")
 
 
-# Datagrams read per readiness callback (see "Fairness between links" above). A vehicle
-# sends about 50 a telemetry second: 8 is under 0.2 s of one vehicle's telemetry, at any speed-up.
-MAX_READS_PER_WAKEUP = 8
+# Datagrams read per readiness callback (see "Fairness between links" above): a few, so no
+# link is read more than a fraction of a second of telemetry ahead of another (an idle link
+# reads one anyway). Measured on a 5 s backlog of 20 Hz telemetry on every link of a
+# formation: the followers' worst lead over the leader 0.2 s at 4 a wakeup, 4.95 s at 256.
+MAX_READS_PER_WAKEUP = 4
 
 
 class LinkClosed(ConnectionError):
