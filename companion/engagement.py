@@ -30,7 +30,7 @@ from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import NamedTuple
 
-from .estimator import Fix, LineEstimate, LineFit, TurnFit
+from .estimator import Fix, LineEstimate, LineFit, TurnFit, line_fit_reading
 from .guidance.frame import EngagementFrame
 from .guidance.law import (
     TrackPath,
@@ -1083,11 +1083,17 @@ class Engagement:
         climb = climb if climb > -st.max_climb else -st.max_climb
         distance = math.hypot(x_d - x, y_f - y)
         # The fitted track matters only near the arrival test: skip the fit elsewhere.
-        if distance < 10.0 * eps + 1.0 and len(self.follower_fit) >= 5:
-            smooth = self.follower_fit.estimate(now)
+        fit = self.follower_fit
+        if distance < 10.0 * eps + 1.0 and len(fit) >= 5:
+            smooth = fit.estimate(now)
             if smooth is not None:
                 xs, ys = eng.frame.to_frame(smooth.north, smooth.east)
-                distance = math.hypot(x_d - xs, y_f - ys)
+                # The gap to the track line closes as e^(-v_l t / k) on the path: a line
+                # through its last 3 s reads it short at the newest fix (estimator.
+                # line_fit_reading), by 0.04 s of arrival at k = 210 m. The path's k, not the
+                # tick's re-anchored one (that one carries the fix's quantisation).
+                reading = line_fit_reading(len(fit), fit.span, v_l / path.k)
+                distance = math.hypot(x_d - xs, (y_f - ys) / reading)
         if self.state is State.IN_FORMATION and self._slot_rotates and not eng.on_slot:
             # A straight leader: the track line of the last plan is the slot's line, and the
             # same law keeps station as before. Once the leader manoeuvres, that line is stale.

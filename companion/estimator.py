@@ -173,6 +173,12 @@ class LineFit:
     def latest(self) -> Fix | None:
         return self._fixes[-1] if self._fixes else None
 
+    @property
+    def span(self) -> float:
+        """Seconds from the oldest fix in the window to the newest (0 with fewer than two)."""
+        fixes = self._fixes
+        return fixes[-1].time - fixes[0].time if len(fixes) > 1 else 0.0
+
     def add(self, fix: Fix) -> bool:
         """Insert in time order; a duplicate or a fix older than the window is dropped."""
         fixes, t = self._fixes, fix.time
@@ -253,6 +259,36 @@ class LineFit:
         # (LineEstimate(...) without the generated __new__'s frame: every tick builds one)
         return _new(LineEstimate, (at, n0 + vn * dt, e0 + ve * dt, self._sd / n, vn, ve,
                                    last.time, 0.0))
+
+
+def line_fit_reading(n: int, span: float, rate: float) -> float:
+    """What a least-squares line through n equally spaced samples over `span` seconds reads at
+    the newest sample, as a fraction of the true value, when the signal decays as e^(-rate t).
+
+    A line under-reads a convex signal at the end of its window: for the closing gap on the
+    exponential's tail (rate = v / k) the follower's 3 s fit reads the gap 0.25 % short at
+    k = 210 m, 0.6 mm of eps_p = 0.25 m, which is 0.04 s of arrival at that gap's closing speed
+    (the arrival came that much early, offline and over MAVLink). Dividing the fitted gap by this
+    reading removes it; the fit keeps its averaging of the 1 cm quantisation.
+
+    With samples of ages j*d (j = 0 the newest, d = span / (n - 1)) and q = e^(rate d), the line's
+    value at age 0 is mean(q^j) - j_bar * sum((j - j_bar) q^j) / sum((j - j_bar)^2), in closed form
+    (expm1 keeps the sums accurate down to x = rate d = 1e-6; below, its second-order series
+    1 - x^2 (n - 1)(n - 2) / 12). 1 where there is nothing to correct (rate or span 0, fewer
+    than 3 samples), and where the decay is so fast over the window (reading < 0.5: a time
+    constant under about a third of the window) that a line is no measure of it."""
+    x = rate * span / (n - 1) if n > 2 else 0.0
+    if not x > 0.0:
+        return 1.0
+    if x < 1e-6:
+        return 1.0 - x * x * (n - 1) * (n - 2) / 12.0
+    e1 = math.expm1(x)
+    en = math.expm1(n * x)
+    s0 = en / e1  # sum of q^j, j = 0..n-1
+    s1 = (n * (en + 1.0) * e1 - en * (e1 + 1.0)) / (e1 * e1)  # sum of j q^j
+    j_bar = 0.5 * (n - 1)
+    reading = s0 / n - j_bar * (s1 - j_bar * s0) / (n * (n * n - 1) / 12.0)
+    return reading if reading >= 0.5 else 1.0
 
 
 # The least rate called a turn: 0.1 deg/s is 0.2 deg over the 2 s window, a tenth of the

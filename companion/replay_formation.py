@@ -57,6 +57,7 @@ import numpy as np
 
 from .config import Config
 from .engagement import ACTIVE, Setpoint, State, Stop, Transition
+from .estimator import line_fit_reading
 from .fleet import Fleet, Member, PlanRequest
 from .geo import LocalFrame
 from .guidance.formation import LEADER, plan_formation
@@ -527,17 +528,21 @@ def held_arrival(t: np.ndarray, distance: np.ndarray, north: np.ndarray, east: n
 
 
 def _fits_at(tr: VehicleTrack, times: np.ndarray,
-             window: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+             window: float) -> tuple[np.ndarray, ...]:  # fmt: skip
     """Positions at `times` from lines through the fixes of the `window` seconds up to each
-    (the core's LineFit, evaluated at the instant): (north, east, ok). Vectorised over the
-    instants in blocks, each window centred on its instant (no precision lost on long logs)."""
+    (the core's LineFit, evaluated at the instant): (north, east, ok, n, span), the last two
+    the number of fixes in each line and the seconds they span. Vectorised over the instants
+    in blocks, each window centred on its instant (no precision lost on long logs)."""
     lo = np.searchsorted(tr.t, times - window, side="right")
     hi = np.searchsorted(tr.t, times, side="right")
     north = np.full(len(times), np.nan)
     east = np.full(len(times), np.nan)
     ok = np.zeros(len(times), dtype=bool)
+    count = hi - lo
+    spans = np.where(hi > lo, tr.t[np.maximum(hi - 1, 0)] - tr.t[np.minimum(lo, len(tr.t) - 1)],
+                     0.0) if len(tr.t) else np.zeros(len(times))  # fmt: skip
     if not len(times):
-        return north, east, ok
+        return north, east, ok, count, spans
     width = int((hi - lo).max())
     step = max(1, (1 << 18) // max(width, 1))  # about 2 MB a block and array
     for b in range(0, len(times), step):
@@ -561,7 +566,7 @@ def _fits_at(tr: VehicleTrack, times: np.ndarray,
             slope = (n * sty - st * sy) / safe
             out[sl] = np.where(good, (sy - slope * st) / np.where(n > 0, n, 1.0), np.nan)
         ok[sl] = good
-    return north, east, ok
+    return north, east, ok, count, spans
 
 
 def slot_distance(tr: VehicleTrack, lt: VehicleTrack, eng: Any,
@@ -576,12 +581,17 @@ def slot_distance(tr: VehicleTrack, lt: VehicleTrack, eng: Any,
     f_c, y_f = eng.plan.scenario.forward_clearance, eng.plan.y_final
     closing = np.hypot(lx - f_c - x, y_f - y)
     near = np.nonzero(np.isfinite(closing) & (closing < 10.0 * eps + 1.0))[0]
-    fn, fe, f_ok = _fits_at(tr, tr.t[near], FOLLOWER_FIT_S)
-    ln_, le_, l_ok = _fits_at(lt, tr.t[near], LEADER_FIT_S)
+    fn, fe, f_ok, f_n, f_span = _fits_at(tr, tr.t[near], FOLLOWER_FIT_S)
+    ln_, le_, l_ok, _, _ = _fits_at(lt, tr.t[near], LEADER_FIT_S)
     good = f_ok & l_ok
     xs, ys = eng.frame.to_frame(fn[good], fe[good])
     lxs, _ = eng.frame.to_frame(ln_[good], le_[good])
-    closing[near[good]] = np.hypot(lxs - f_c - xs, y_f - ys)
+    # The gap to the track line divided by the line's reading of the path's decay, as the core
+    # does (estimator.line_fit_reading at the leader's speed over the path's k).
+    v_l = eng.plan.scenario.leader_speed
+    reading = np.array([line_fit_reading(int(n), float(sp), v_l / eng.path.k)
+                        for n, sp in zip(f_n[good], f_span[good], strict=True)])
+    closing[near[good]] = np.hypot(lxs - f_c - xs, (y_f - ys) / reading)
     return closing, np.asarray(x), np.asarray(y)
 
 

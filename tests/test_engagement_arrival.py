@@ -4,6 +4,7 @@ what the follower is doing. The core driven directly with synthetic telemetry.""
 
 import math
 
+import numpy as np
 import pytest
 
 from companion.engagement import (
@@ -18,9 +19,10 @@ from companion.engagement import (
     Setpoint,
     State,
 )
-from companion.estimator import Fix
+from companion.estimator import Fix, LineFit, line_fit_reading
 from companion.guidance.scenario import GuidanceParams, Scenario
 from companion.guidance.turn_in import predict_turn
+from companion.montecarlo import kinematic
 
 DT = 0.05
 G = GuidanceParams(position_tolerance=0.25, heading_tolerance_deg=0.25, speed_tolerance=0.25)
@@ -82,6 +84,46 @@ def test_an_arrival_that_holds_counts_from_its_first_crossing():
     assert core.engaged.arrival == pytest.approx(CROSSING, abs=0.1)
     entered = [o for o in out if getattr(o, "new", None) is State.IN_FORMATION]
     assert entered and entered[0].time >= core.engaged.arrival + G.arrival_hold - 1e-9
+
+
+def test_the_arrival_on_the_paths_own_decay_is_its_crossing():
+    """The closing gap decaying as the planned path makes it decay (e^(-v_l t / k)): the
+    arrival is the crossing of eps_p to a few ms. A line through the last 3 s under-reads a
+    decaying gap at its newest fix (by (v_l/k)^2 (3 s)^2 / 12 of it: 0.07 s of arrival at this
+    k); estimator.line_fit_reading takes that out."""
+    core = _start()
+    first = []
+
+    def on_path(t):
+        if core.engaged is None:
+            return -10.0
+        tau = core.engaged.path.k / 12.0
+        if not first:
+            first.append(t)
+        return -10.0 * math.exp(-(t - first[0]) / tau)
+
+    _fly(core, on_path, 200.0)
+    tau = core.engaged.path.k / 12.0
+    crossing = first[0] + tau * math.log(10.0 / 0.25)
+    assert core.state is State.IN_FORMATION
+    assert core.engaged.arrival == pytest.approx(crossing, abs=0.005)
+
+
+def test_line_fit_reading_is_the_line_fits_own():
+    """line_fit_reading is what LineFit reads at its newest fix of a decaying signal, as a
+    fraction of the signal there; the vectorised loop's copy is the same function."""
+    for rate in (1e-9, 1e-4, 0.05, 0.089, 0.3):
+        fit = LineFit(window=3.0)
+        ts = [i * DT for i in range(200)]
+        for t in ts:
+            fit.add(Fix(t, 5.0 * math.exp(-rate * t), 12.0 * t, -100.0, 0.0, 12.0))
+        est = fit.estimate(ts[-1])
+        true = 5.0 * math.exp(-rate * ts[-1])
+        reading = line_fit_reading(len(fit), fit.span, rate)
+        assert est.north / true == pytest.approx(reading, rel=1e-9), rate
+        assert kinematic.line_fit_reading(len(fit), fit.span, np.array([rate]))[0] == \
+            pytest.approx(reading, rel=1e-12)
+    assert line_fit_reading(61, 3.0, 0.0) == 1.0 and line_fit_reading(2, 3.0, 0.1) == 1.0
 
 
 def test_course_off_delays_the_arrival_until_it_holds():

@@ -663,22 +663,47 @@ def end_turn(st, ending, t, s: Scenario, part: dict, cs) -> None:
         _use_plan(st, i, k, pl.y_final, q["origin_n"][j], q["origin_e"][j], t, cs)
 
 
+def line_fit_reading(n: int, span: float, rate: np.ndarray) -> np.ndarray:
+    """estimator.line_fit_reading for an array of rates (n and span shared): the same
+    expressions, element by element."""
+    rate = np.asarray(rate, dtype=float)
+    x = rate * span / (n - 1) if n > 2 else np.zeros(rate.shape)
+    out = np.ones(rate.shape)
+    small = (x > 0.0) & (x < 1e-6)
+    out[small] = 1.0 - x[small] * x[small] * (n - 1) * (n - 2) / 12.0
+    big = x >= 1e-6
+    if big.any():
+        xb = x[big]
+        e1 = np.expm1(xb)
+        en = np.expm1(n * xb)
+        s0 = en / e1
+        s1 = (n * (en + 1.0) * e1 - en * (e1 + 1.0)) / (e1 * e1)
+        j_bar = 0.5 * (n - 1)
+        reading = s0 / n - j_bar * (s1 - j_bar * s0) / (n * (n * n - 1) / 12.0)
+        out[big] = np.where(reading >= 0.5, reading, 1.0)
+    return out
+
+
 def core_distance(st, sel, x, y, x_d, eps, fit, cs):
     """Engagement._setpoint's closing distance for the samples sel: on the fix, replaced near
     the slot (< FIT_NEAR eps_p + 1 m, with >= 5 fixes in the follower's LineFit) by the one on
-    the fitted track at the newest fix. fit(rows) -> (north, east) of the fitted position, or
-    None when the fit has fewer than 5 fixes."""
+    the fitted track at the newest fix, its gap to the track line divided by the line's
+    reading of the path's decay (line_fit_reading at rate v_l / k of the path). fit(rows) ->
+    (north, east, n, span) of the fitted position and of the fit's fixes, or None when the
+    fit has fewer than 5 fixes."""
     x_d, x, y, y_f = x_d[sel], x[sel], y[sel], st["path_yf"][sel]
     d = np.hypot(x_d - x, y_f - y)
     near = np.nonzero(d < FIT_NEAR * eps + 1.0)[0]
     if near.size:
         got = fit(sel[near])
         if got is not None:
-            fn, fe = got
+            fn, fe, n_fit, span = got
             c, sn = cs
-            dn, de = fn - st["o_n"][sel[near]], fe - st["o_e"][sel[near]]
+            rows = sel[near]
+            dn, de = fn - st["o_n"][rows], fe - st["o_e"][rows]
             xs, ys = dn * c + de * sn, dn * sn - de * c
-            d[near] = np.hypot(x_d[near] - xs, y_f[near] - ys)
+            reading = line_fit_reading(n_fit, span, st["v_l"][rows] / st["path_k"][rows])
+            d[near] = np.hypot(x_d[near] - xs, (y_f[near] - ys) / reading)
     return d
 
 
@@ -1173,7 +1198,7 @@ def _core_arrival_step(st, x, y, x_d, t, i_tick, g, chi, times, ring, cs):
         for wj, cj in zip(w.tolist(), cols.tolist(), strict=True):
             fn += wj * hn[:, cj]
             fe += wj * he[:, cj]
-        return fn, fe
+        return fn, fe, i_tick + 1 - first, float(times[i_tick] - times[first])
 
     d = core_distance(st, watch, x, y, x_d, eps, fit, cs)
     st["hist_d"][watch, i_tick % ring] = d
