@@ -37,18 +37,26 @@ def _arrivals(summary):
     return {f["sysid"]: f for f in summary["followers"]}
 
 
-# Issue 11 targets |e_t| <= 0.2 % and an arrival spread <= 0.2 s at 20x. Most runs meet them
-# (README), but at 20x each millisecond of a follower's command round trip in wall time is
-# 20 ms of flight, and the arrivals scatter by about +-0.2 % from run to run (measured: e_t
-# -0.21 to +0.16 %, spreads 0.05-0.37 s), so the target is a benchmark figure; what every
-# run must hold is 0.5 % and 0.5 s.
-E_T_BOUND_PCT, SPREAD_BOUND_S = 0.5, 0.5
+# Issue 11's targets for the demo at 20x: |e_t| <= 0.2 % for every follower, arrival spread
+# <= 0.2 s. What used to scatter the arrivals by +-0.2 % (up to +3 % for one follower) was the
+# demo's geometry, not the link: followers 2 and 3 flew at their track line until the release,
+# which comes later on a loaded host, and k came out 260-2300 m, where 1 mm of position is
+# 0.1-0.8 s of arrival (configs/demo/formation.toml); and the 3 s line fit read the closing gap
+# short, 0.04 s early (estimator.line_fit_reading). Measured since, at load 2-3: e_t -0.126 to
+# +0.080 %, spread 0.036-0.164 s in every run that completed (5). A run on a host short of CPU
+# can still end on a lag failsafe (leader telemetry lost, telemetry lag) before arriving: that
+# is the machine's, not the accuracy's, and fails `reached == 4` whatever these bounds.
+E_T_BOUND_PCT, SPREAD_BOUND_S = 0.2, 0.2
+# The fault flights (10x): a follower lost or switched away; the others' arrival, with the
+# disturbance of a link cut or a mode change next to them, is held to the former 0.5 %.
+FAULT_E_T_BOUND_PCT = 0.5
 
 
 def test_demo_formation_at_20x(tmp_path):
     """companion demo configs/demo/formation.toml: four followers (two ArduCopter faces, two
-    ArduPlane faces) each |e_t| <= 0.5 %, arrival spread <= 0.5 s (see E_T_BOUND_PCT), and
-    from the tlog: every follower within 2 eps_p of its slot at the common planned instant,
+    ArduPlane faces) each |e_t| <= 0.2 %, arrival spread <= 0.2 s (see E_T_BOUND_PCT), and
+    from the tlog: the same for the arrivals measured on the recorded tracks (companion
+    replay), every follower within 2 eps_p of its slot at the common planned instant,
     and the minimum separation (every pair and the leader, the whole recording) >=
     min_separation.
 
@@ -88,6 +96,24 @@ def test_demo_formation_at_20x(tmp_path):
     # The service's own monitor agrees with the tlog to within a metre.
     measured = form["min_separation"]["measured"]
     assert measured["distance"] == pytest.approx(d, abs=1.0)
+    # The arrivals from the tlog: `companion replay` runs the core's held-arrival test on each
+    # follower's recorded track against the leader's (replay_formation.held_arrival), not on
+    # the service's own numbers.
+    r = subprocess.run(
+        [sys.executable, "-m", "companion", "replay", str(tmp_path / "demo.tlog"), "--json"],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    replayed = json.loads(r.stdout)
+    arrivals = []
+    for f in replayed["followers"]:
+        eng = engs[f["sysid"]]
+        actual = f["engagement_time_actual_tracks"]
+        assert actual is not None, f["sysid"]
+        e_t = 100.0 * (actual - eng["engagement_time"]) / eng["engagement_time"]
+        assert abs(e_t) <= E_T_BOUND_PCT, (f["sysid"], e_t)
+        arrivals.append(f["arrival_time_tracks"])
+    assert max(arrivals) - min(arrivals) <= SPREAD_BOUND_S
     figures = {p.split("/")[-1] for p in out["figures"]}
     assert "demo-formation.png" in figures and "demo-f2_tracks.png" in figures
 
@@ -139,7 +165,7 @@ def test_one_followers_link_cut_the_others_arrive_on_time(tmp_path):
     engs = _engagements(evs)
     for sysid in (2, 4, 5):
         assert per[sysid]["reached"], per[sysid]["end_reason"]
-        assert abs(per[sysid]["engagement_time_error_pct"]) <= E_T_BOUND_PCT
+        assert abs(per[sysid]["engagement_time_error_pct"]) <= FAULT_E_T_BOUND_PCT
         eng = engs[sysid]
         assert slot_distance(tracks, eng, sysid, LEADER, eng["arrival_due"]) <= 1.0
     notes = [e for e in evs if e["kind"] == "notice" and e.get("follower") == 3]
