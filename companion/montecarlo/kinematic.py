@@ -37,7 +37,8 @@ arrival within 1e-6 s and the same verdict on 610 random samples):
   (`plan_one`: a degenerate plan after the turn, an infeasible re-plan at the turn's end).
 - The core's arrival, which only matters with `replan` (re-anchoring runs until the core's
   CONFIRMED arrival): the closing distance on the raw fix, and below 10 eps_p + 1 m on the
-  follower's fitted track (LineFit, 3 s window, evaluated at the newest fix)
+  follower's fitted track (LineFit, 3 s window, evaluated at the newest fix; the gap to the
+  track line divided by the line's reading of the path's decay, `line_fit_reading`)
   (`core_distance`); Engagement._arrival_test (`arrival_test`): the candidate at the first
   crossing of eps_p interpolated in the tick, dropped above 2 eps_p, confirmed after
   arrival_hold when the least-squares velocity through the held fixes (`held_velocity`,
