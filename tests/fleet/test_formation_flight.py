@@ -43,7 +43,7 @@ def _arrivals(summary):
 # which comes later on a loaded host, and k came out 260-2300 m, where 1 mm of position is
 # 0.1-0.8 s of arrival (configs/demo/formation.toml); and the 3 s line fit read the closing gap
 # short, 0.04 s early (estimator.line_fit_reading). Measured since, at load 2-3: e_t -0.126 to
-# +0.080 %, spread 0.036-0.164 s in every run that completed (5). A run on a host short of CPU
+# +0.080 %, spread 0.036-0.164 s in every run that completed (7). A run on a host short of CPU
 # can still end on a lag failsafe (leader telemetry lost, telemetry lag) before arriving: that
 # is the machine's, not the accuracy's, and fails `reached == 4` whatever these bounds.
 E_T_BOUND_PCT, SPREAD_BOUND_S = 0.2, 0.2
