@@ -127,6 +127,57 @@ HALF_PI = math.pi / 2.0
 TWO_PI = 2.0 * math.pi
 
 
+def implausible(who: str, fix: Fix, previous: Fix | None) -> str | None:
+    """Why a fix is rejected, or None: what no aircraft reports (NaN/inf, positions beyond
+    telemetry range, speeds and jumps faster than an aircraft flies). The jump test runs
+    against the newest fix whichever way the time difference points: a late, duplicated or
+    back-dated datagram is checked like any other, so no arbitrary position reaches the
+    leader's line fit. Pure: a formation judges a leader fix once for all its cores."""
+    t, north, east = fix.time, fix.north, fix.east
+    # The usual case in one expression: every number in range, so finite (NaN fails every
+    # comparison, and no speed with an inf or NaN component is <= MAX_SPEED). Else the
+    # tests one by one, which name the reason.
+    if not (
+        -MAX_TELEMETRY_TIME <= t <= MAX_TELEMETRY_TIME
+        and -MAX_RANGE <= north <= MAX_RANGE
+        and -MAX_RANGE <= east <= MAX_RANGE
+        and -MAX_RANGE <= fix.down <= MAX_RANGE
+        and math.hypot(fix.v_north, fix.v_east, fix.v_down) <= MAX_SPEED
+    ):
+        why = _implausible_values(who, fix)
+        if why is not None:
+            return why
+    if previous is not None:
+        dt = abs(t - previous.time)
+        jump = math.hypot(north - previous.north, east - previous.east)
+        if jump > MAX_SPEED * dt + JUMP_SLACK:
+            return f"{who}_jump"
+    return None
+
+
+def _implausible_values(who: str, fix: Fix) -> str | None:
+    """implausible's value tests one by one: finite, in range, no faster than MAX_SPEED."""
+    isfinite = math.isfinite
+    if not (
+        isfinite(fix.time)
+        and isfinite(fix.north)
+        and isfinite(fix.east)
+        and isfinite(fix.down)
+        and isfinite(fix.v_north)
+        and isfinite(fix.v_east)
+        and isfinite(fix.v_down)
+    ):
+        return f"{who}_not_finite"
+    if (
+        abs(fix.time) > MAX_TELEMETRY_TIME
+        or max(abs(fix.north), abs(fix.east), abs(fix.down)) > MAX_RANGE
+    ):
+        return f"{who}_out_of_range"
+    if math.hypot(fix.v_north, fix.v_east, fix.v_down) > MAX_SPEED:
+        return f"{who}_speed"
+    return None
+
+
 @dataclass(frozen=True)
 class EngagementSettings:
     rate_hz: float = 20.0
@@ -167,6 +218,17 @@ def settings_from_config(cfg) -> EngagementSettings:
 @dataclass(frozen=True)
 class LeaderFix:
     fix: Fix
+
+
+@dataclass(frozen=True)
+class SharedLeaderFix:
+    """A leader fix already judged and added to a leader fit this core shares with others
+    (fleet.Fleet: one estimate for the formation, fitted once per fix, not once per core).
+    `rejected`: the reason it was refused (`implausible`), counted by every core as its own
+    LeaderFix would have been; None: it is in the shared fit."""
+
+    fix: Fix
+    rejected: str | None = None
 
 
 @dataclass(frozen=True)
@@ -398,6 +460,14 @@ class Engagement:
                 if self._dead_reckoning and self.state in ACTIVE:
                     self._dead_reckoning = False
                     out.append(Notice(fix.time, "info", "leader telemetry regained"))
+        elif isinstance(event, SharedLeaderFix):
+            # Judged and added once for every core that shares self.leader: the same
+            # counts and notice as the LeaderFix branch above, without the fit's work.
+            if event.rejected is not None:
+                self._reject(event.rejected)
+            elif self._dead_reckoning and self.state in ACTIVE:
+                self._dead_reckoning = False
+                out.append(Notice(event.fix.time, "info", "leader telemetry regained"))
         elif isinstance(event, FollowerFix):
             fix, previous = event.fix, self.follower
             if not self._plausible("follower", fix, previous):
@@ -433,54 +503,12 @@ class Engagement:
         self.rejected[why] = self.rejected.get(why, 0) + 1
 
     def _plausible(self, who: str, fix: Fix, previous: Fix | None) -> bool:
-        """Reject what no aircraft reports: NaN/inf, positions beyond telemetry range, speeds
-        and jumps faster than an aircraft flies. The jump test runs against the newest fix
-        whichever way the time difference points: a late, duplicated or back-dated datagram is
-        checked like any other, so no arbitrary position reaches the leader's line fit."""
-        t, north, east = fix.time, fix.north, fix.east
-        # The usual case in one expression: every number in range, so finite (NaN fails every
-        # comparison, and no speed with an inf or NaN component is <= MAX_SPEED). Else the
-        # tests one by one, which name the reason.
-        if not (
-            -MAX_TELEMETRY_TIME <= t <= MAX_TELEMETRY_TIME
-            and -MAX_RANGE <= north <= MAX_RANGE
-            and -MAX_RANGE <= east <= MAX_RANGE
-            and -MAX_RANGE <= fix.down <= MAX_RANGE
-            and math.hypot(fix.v_north, fix.v_east, fix.v_down) <= MAX_SPEED
-        ) and not self._plausible_values(who, fix):
-            return False
-        if previous is not None:
-            dt = abs(t - previous.time)
-            jump = math.hypot(north - previous.north, east - previous.east)
-            if jump > MAX_SPEED * dt + JUMP_SLACK:
-                self._reject(f"{who}_jump")
-                return False
-        return True
-
-    def _plausible_values(self, who: str, fix: Fix) -> bool:
-        """_plausible's value tests one by one: finite, in range, no faster than MAX_SPEED."""
-        isfinite = math.isfinite
-        if not (
-            isfinite(fix.time)
-            and isfinite(fix.north)
-            and isfinite(fix.east)
-            and isfinite(fix.down)
-            and isfinite(fix.v_north)
-            and isfinite(fix.v_east)
-            and isfinite(fix.v_down)
-        ):
-            self._reject(f"{who}_not_finite")
-            return False
-        if (
-            abs(fix.time) > MAX_TELEMETRY_TIME
-            or max(abs(fix.north), abs(fix.east), abs(fix.down)) > MAX_RANGE
-        ):
-            self._reject(f"{who}_out_of_range")
-            return False
-        if math.hypot(fix.v_north, fix.v_east, fix.v_down) > MAX_SPEED:
-            self._reject(f"{who}_speed")
-            return False
-        return True
+        """`implausible`, the reason counted."""
+        why = implausible(who, fix, previous)
+        if why is None:
+            return True
+        self._reject(why)
+        return False
 
     def _plausible_wind(self, ev: FollowerWind) -> bool:
         """Wind gets the same treatment as positions: finite and within what a small UAV can

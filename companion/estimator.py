@@ -224,9 +224,13 @@ class LineFit:
         self._rebuild()
         self._version += 1
 
-    def estimate(self, at: float) -> LineEstimate | None:
-        """Position and velocity at `at` from the fitted line (extrapolated past the newest fix:
-        dead reckoning at the last course and speed)."""
+    # (_version, the line at the newest fix): (n0, e0, down, vn, ve, t_newest), or the newest
+    # Fix itself when there are too few fixes for a line, or None with none
+    _line: tuple = (-1, None)
+
+    def _fit_line(self):
+        """The fitted line at the newest fix (what estimate extrapolates), made once per
+        change of the window: a formation asks for it once per core and fix."""
         if self._pending:
             self._apply_pending()
         n = len(self._fixes)
@@ -234,7 +238,7 @@ class LineFit:
             return None
         last = self._fixes[-1]
         if n < 3 or last.time - self._fixes[0].time < 0.2:
-            return _from_fix(last, at)
+            return last
         # The sums are about self._ref; shift them to t0 = newest fix: t' = t - d.
         d = last.time - self._ref
         st = self._st - n * d
@@ -244,15 +248,28 @@ class LineFit:
         sn, se = self._sn, self._se
         det = n * stt - st * st
         if det <= 0.0:
-            return _from_fix(last, at)
+            return last
         vn = (n * stn - st * sn) / det
         ve = (n * ste - st * se) / det
         n0 = (sn - vn * st) / n
         e0 = (se - ve * st) / n
-        dt = at - last.time
+        return (n0, e0, self._sd / n, vn, ve, last.time)
+
+    def estimate(self, at: float) -> LineEstimate | None:
+        """Position and velocity at `at` from the fitted line (extrapolated past the newest fix:
+        dead reckoning at the last course and speed)."""
+        version, line = self._line
+        if version != self._version:  # else no fix came since: the same line
+            line = self._fit_line()
+            self._line = (self._version, line)
+        if line is None:
+            return None
+        if line.__class__ is not tuple:
+            return _from_fix(line, at)
+        n0, e0, down, vn, ve, t_last = line
+        dt = at - t_last
         # (LineEstimate(...) without the generated __new__'s frame: every tick builds one)
-        return _new(LineEstimate, (at, n0 + vn * dt, e0 + ve * dt, self._sd / n, vn, ve,
-                                   last.time, 0.0))
+        return _new(LineEstimate, (at, n0 + vn * dt, e0 + ve * dt, down, vn, ve, t_last, 0.0))
 
 
 # The least rate called a turn: 0.1 deg/s is 0.2 deg over the 2 s window, a tenth of the

@@ -58,13 +58,15 @@ from .engagement import (
     ModeCommand,
     Notice,
     Output,
+    SharedLeaderFix,
     State,
     Stop,
     Tick,
     Transition,
+    implausible,
     slip_target,
 )
-from .estimator import Fix
+from .estimator import Fix, TurnFit
 from .guidance.formation import (
     LEADER,
     FollowerSpec,
@@ -89,6 +91,7 @@ SEPARATION_LOG_PERIOD = 1.0  # s of telemetry time between "separation" events
 # circles of 60 m at 12 m/s, enough to fly to the circle and round it once.
 LOITER_WATCH_S = 60.0
 RESERVE_S = 5.0  # s: loiter centres computed together are kept this long for the others
+_STOPPED = (State.ENDED, State.FAILSAFE)  # a core that commands nothing any more
 TRACE_LIMIT = 200_000  # closest-pair samples kept for the figures (about 3 h at 20 Hz)
 
 
@@ -209,6 +212,19 @@ def separated_loiter_centres(
     ]
 
 
+def _pair_distances(positions: dict[str, tuple[float, float]]) -> list[tuple[str, str, float]]:
+    """(a, b, distance) of every pair, in separation_at's order and with its arithmetic (the
+    in-flight monitor runs on the master's fix, before the other followers' fixes of the same
+    instant are read: it must cost little)."""
+    items = [(n, float(p[0]), float(p[1])) for n, p in positions.items()]
+    hypot = math.hypot
+    out = []
+    for i, (a, xi, yi) in enumerate(items):
+        for b, xj, yj in items[i + 1:]:
+            out.append((a, b, hypot(xi - xj, yi - yj)))
+    return out
+
+
 def _at(fix: Fix, t: float) -> tuple[float, float]:
     dt = t - fix.time
     return (fix.north + fix.v_north * dt, fix.east + fix.v_east * dt)
@@ -241,6 +257,10 @@ class Fleet:
 
     def __post_init__(self) -> None:
         core_settings = replace(self.settings, takeover=False)  # the formation takes over
+        # One leader estimate for the formation (every core is fed the same fixes on the same
+        # timeline): judged and fitted once per leader fix, and its turn fit made once per fix
+        # for all cores instead of once in each (handle: SharedLeaderFix).
+        self.leader_fit = TurnFit(window=2.0)
         self.followers: dict[int, _Follower] = {}
         for m in self.members:
             sc = replace(
@@ -253,8 +273,10 @@ class Fleet:
             # Every manoeuvre re-plan is the formation's: all followers together, separation
             # re-checked before any new plan is flown (guidance.md sections 11-12).
             core.replanner = self._formation_replan
+            core.leader = self.leader_fit
             self.followers[m.sysid] = _Follower(m, core)
         self.order = [m.sysid for m in self.members]
+        self._flist = [self.followers[s] for s in self.order]  # in order, for the hot loops
         self.master = self.order[0]
         self.state = FleetState.WAITING
         self.plan: FormationPlan | None = None
@@ -293,16 +315,21 @@ class Fleet:
 
     @property
     def leader(self):
-        """The leader's line fit: every core is fed the same fixes on the same timeline, so
-        every core's estimate is this one."""
-        return self.followers[self.master].core.leader
+        """The leader's fit, shared by every core (they are fed the same fixes on the same
+        timeline)."""
+        return self.leader_fit
 
     def handle(self, event) -> list[Tagged]:
         """LeaderFix, Tick, Stop and the leader's LinkLag: for the whole formation."""
         out: list[Tagged] = []
         if isinstance(event, LeaderFix):
-            for f in self._each():
-                out += self._run(f, event)
+            fix, fit = event.fix, self.leader_fit
+            why = implausible("leader", fix, fit.latest)
+            if why is None:
+                fit.add(fix)
+            shared = SharedLeaderFix(fix, why)
+            for f in self._flist:
+                out += self._run(f, shared)
             if self.state is FleetState.WAITING:
                 out += self._try_start(event.fix.time)
             return out
@@ -714,32 +741,44 @@ class Fleet:
         if len(pos) < 2:
             return []
         d_min = self.formation.min_separation
-        rep = separation_at(t, pos, d_min)
-        c = rep.closest
+        # separation_at's pairs as plain (a, b, distance), the same hypot of the same floats
+        # in the same order: the report (one object a pair) is made only when it is logged.
+        pairs = _pair_distances(pos)
+        c = pairs[0]  # the closest: the first of the least distance, as report.closest
+        for p in pairs:
+            if p[2] < c[2]:
+                c = p
+        ca, cb, cd = c
+        rep = None
         if len(self.separation_trace) < TRACE_LIMIT:
-            self.separation_trace.append((t, c.distance))
-        if self.measured_min is None or c.distance < self.measured_min[0]:
-            self.measured_min = (c.distance, (c.a, c.b), t)
+            self.separation_trace.append((t, cd))
+        if self.measured_min is None or cd < self.measured_min[0]:
+            self.measured_min = (cd, (ca, cb), t)
         out: list[Tagged] = []
         if t - self._last_sep_log >= SEPARATION_LOG_PERIOD:
             self._last_sep_log = t
+            rep = separation_at(t, pos, d_min)
             out.append((None, SeparationSample(t, rep)))
-        for p in rep.pairs:
-            key = (p.a, p.b)
-            if p.distance < d_min and key not in self.breached:
-                self.breached.add(key)
-                out.append((None, SeparationSample(t, rep)))
-                out.append((None, Notice(t, "warning", (
-                    f"separation {p.a}/{p.b} {p.distance:.1f} m below min_separation {d_min:g} m"
-                ))))
-            elif p.distance >= d_min + SEPARATION_HYSTERESIS:
-                self.breached.discard(key)
+        rearm = d_min + SEPARATION_HYSTERESIS
+        if cd < rearm or self.breached:  # else no pair is below the limit or held breached
+            for a, b, d in pairs:
+                key = (a, b)
+                if d < d_min and key not in self.breached:
+                    self.breached.add(key)
+                    if rep is None:
+                        rep = separation_at(t, pos, d_min)
+                    out.append((None, SeparationSample(t, rep)))
+                    out.append((None, Notice(t, "warning", (
+                        f"separation {a}/{b} {d:.1f} m below min_separation {d_min:g} m"
+                    ))))
+                elif d >= rearm:
+                    self.breached.discard(key)
         abort_at = self.formation.abort_distance
-        if c.distance < abort_at and not self.aborted and any(
+        if cd < abort_at and not self.aborted and any(
             f.core.state in ACTIVE for f in self._each()
         ):
             out += self.abort(t, (
-                f"{c.a} and {c.b} {c.distance:.1f} m apart, below separation_abort {abort_at:g} m"
+                f"{ca} and {cb} {cd:.1f} m apart, below separation_abort {abort_at:g} m"
             ))
         return out
 
@@ -748,15 +787,17 @@ class Fleet:
     def _check_done(self) -> list[Tagged]:
         if self.state is not FleetState.FLYING:
             return []
-        if all(f.core.state in (State.ENDED, State.FAILSAFE) or f.out for f in self._each()):
-            if all(f.released or f.out for f in self._each()):
-                self.state = FleetState.ENDED
-                reasons = {f.core.end_reason for f in self._each()}
-                self.end_reason = "; ".join(sorted(r for r in reasons if r))
-                if any(f.loiter is not None for f in self._each()):
-                    self.watch_until = self._now + LOITER_WATCH_S
-                return [(None, Transition(self._now, State.ENGAGING, State.ENDED,
-                                          f"formation ended: {self.end_reason}"))]
+        for f in self._flist:  # all(ended or out), written out: this runs on every fix
+            if not (f.out or f.core.state in _STOPPED):
+                return []
+        if all(f.released or f.out for f in self._each()):
+            self.state = FleetState.ENDED
+            reasons = {f.core.end_reason for f in self._each()}
+            self.end_reason = "; ".join(sorted(r for r in reasons if r))
+            if any(f.loiter is not None for f in self._each()):
+                self.watch_until = self._now + LOITER_WATCH_S
+            return [(None, Transition(self._now, State.ENGAGING, State.ENDED,
+                                      f"formation ended: {self.end_reason}"))]
         return []
 
     def _replan_min(self) -> dict | None:

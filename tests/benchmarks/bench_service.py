@@ -385,6 +385,9 @@ class Run:
     startup_s: float = float("nan")
     note: str = ""
     details: list[str] = field(default_factory=list)
+    # p50 ms of each follower's fixes, in the order of the burst (a formation: each place in
+    # the burst waits for the fixes sent before it)
+    by_place: list[float] = field(default_factory=list)
 
 
 def percentile(sorted_xs: list[float], q: float) -> float:
@@ -493,6 +496,9 @@ def run_once(kind: str, a, tmp: Path, index: int, n: int = 1) -> Run:
         text = service_config(lp, fps[0], rate) if n == 1 else formation_config(lp, fps, rate)
         cfg.write_text(text, encoding="utf-8")
         argv = [sys.executable, "-m", "companion", "run", str(cfg)]
+        if a.profile:  # cProfile of the whole service process (startup and planning too)
+            prof = Path(a.profile) / f"service-{n}-{index}.prof"
+            argv[1:1] = ["-m", "cProfile", "-o", str(prof)]
     out_path, err_path = tmp / f"{kind}-{n}-{index}.out", tmp / f"{kind}-{n}-{index}.err"
     with open(out_path, "w") as out, open(err_path, "w") as err:
         t_start = time.perf_counter()
@@ -532,6 +538,11 @@ def run_once(kind: str, a, tmp: Path, index: int, n: int = 1) -> Run:
     run.sent, run.matched, run.window_s = len(window), len(lat), wall
     run.p50_ms, run.p99_ms = percentile(lat, 50), percentile(lat, 99)
     run.max_ms = lat[-1] if lat else float("nan")
+    if n > 1:
+        for i in range(n):
+            mine = sorted((veh.received[k] - veh.sent[k]) / 1e6
+                          for k in window if k[0] == i and k in veh.received)
+            run.by_place.append(percentile(mine, 50))
     run.cpu_pct = 100.0 * (c1 - c0) / wall
     run.client_cpu_pct = 100.0 * (cc1 - cc0) / wall
     if not lat:
@@ -590,6 +601,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--startup-timeout", type=float, default=30.0)
     p.add_argument("--only", choices=("floor", "service"), default=None)
     p.add_argument("--quick", action="store_true", help="smoke run: 1 repeat, 1 s + 1 s")
+    p.add_argument("--profile", metavar="DIR", default=None,
+                   help="run the service under cProfile, writing DIR/service-N-I.prof (the "
+                        "latencies then include the profiler's cost: figures not meaningful)")
     p.add_argument(
         "--floor-server", nargs=3, metavar=("LPORT", "FPORTS", "LIFETIME"), help=argparse.SUPPRESS
     )
@@ -669,6 +683,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"{fmt(r.client_cpu_pct, '.2f')} %, {r.matched}/{r.sent}, "
                 f"{fmt(r.startup_s, '.2f')} s {r.note}".rstrip()
             )
+            if r.by_place:
+                print("#       p50 ms by place in the burst: "
+                      + " ".join(fmt(x) for x in r.by_place))
     if failed_diag:
         print("\n".join(failed_diag), file=sys.stderr)
         return 1
