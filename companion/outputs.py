@@ -34,10 +34,13 @@ minimum radius at the commanded airspeed (the radius the plan respects, [18]).
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 from typing import Any
 
 from .engagement import Setpoint
+from .link._mav import mavlink2
+from .link.commands import TYPE_MASK_VELOCITY
 
 REFRESH_S = 1.0  # telemetry seconds
 COURSE_STEP_DEG = 0.05  # sent at once: a turn's every tick
@@ -152,3 +155,74 @@ class StatusWriter:
 def progress_enabled(stream: Any, quiet: bool) -> bool:
     """Progress bars (tqdm) only on a terminal: on a pipe or a log they are control bytes."""
     return not quiet and _isatty(stream)
+
+
+# ------------------------------------------------- velocity setpoints, packed with less work
+
+_SPT = mavlink2.MAVLink_set_position_target_local_ned_message
+_SPT_HEADER = struct.Struct("<BBBBBBBHB")  # MAVLink 2: magic, len, flags x2, seq, ids, msgid
+_SPT_CRC_EXTRA = bytes((_SPT.crc_extra,))
+_finite = math.isfinite
+
+
+class VelocitySetpoint(_SPT):
+    """SET_POSITION_TARGET_LOCAL_NED with velocities only: link/commands.velocity_ned's message
+    (the same fields, so the same datagram to the byte), made and packed with less work, as a
+    formation sends one per follower fix, each in the burst of the others' fixes.
+
+    `make` fills the fields without the generated __init__; `pack` is pymavlink's
+    (`MAVLink_message._pack`: MAVLink 2, trailing zero bytes of the payload cut, X.25 CRC with
+    CRC_EXTRA) in one struct call a part, without the header object's round trip. A signed or
+    MAVLink 1 link goes through pymavlink's own pack (tests/service/test_velocity_setpoint.py
+    compares the two)."""
+
+    @classmethod
+    def make(cls, target_system: int, target_component: int, vn: float, ve: float, vd: float,
+             time_boot_ms: int) -> VelocitySetpoint:
+        if not (_finite(vn) and _finite(ve) and _finite(vd)):
+            for name, v in (("vn", vn), ("ve", ve), ("vd", vd)):
+                if not _finite(v):
+                    raise ValueError(f"{name} must be finite, got {v}")
+        m = cls.__new__(cls)
+        d = m.__dict__
+        d.update(_BLANK)
+        d["time_boot_ms"] = time_boot_ms & 0xFFFFFFFF
+        d["target_system"] = target_system
+        d["target_component"] = target_component
+        d["vx"], d["vy"], d["vz"] = float(vn), float(ve), float(vd)
+        return m
+
+    def pack(self, mav: Any, force_mavlink1: bool = False) -> bytes:
+        if force_mavlink1 or mav.signing.sign_outgoing:
+            return super().pack(mav, force_mavlink1=force_mavlink1)
+        payload = self.unpacker.pack(
+            self.time_boot_ms, self.x, self.y, self.z, self.vx, self.vy, self.vz, self.afx,
+            self.afy, self.afz, self.yaw, self.yaw_rate, self.type_mask, self.target_system,
+            self.target_component, self.coordinate_frame,
+        )
+        plen = len(payload)
+        while plen > 1 and payload[plen - 1] == 0:
+            plen -= 1
+        if plen != len(payload):
+            payload = payload[:plen]
+        seq, src, comp = mav.seq, mav.srcSystem, mav.srcComponent
+        head = _SPT_HEADER.pack(253, plen, 0, 0, seq, src, comp, _SPT.id & 0xFFFF, _SPT.id >> 16)
+        body = head + payload
+        crc = mavlink2.x25crc(body[1:] + _SPT_CRC_EXTRA).crc
+        buf = body + crc.to_bytes(2, "little")
+        d = self.__dict__
+        d["_header"] = mavlink2.MAVLink_header(_SPT.id, 0, 0, plen, seq, src, comp)
+        d["_payload"] = payload
+        d["_crc"] = crc
+        d["_msgbuf"] = bytearray(buf)
+        return buf
+
+
+def _blank() -> dict:
+    m = _SPT(0, 0, 0, mavlink2.MAV_FRAME_LOCAL_NED, TYPE_MASK_VELOCITY,
+             0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # fmt: skip
+    return dict(m.__dict__)  # (pack replaces the header, as pymavlink's own does)
+
+
+_BLANK = _blank()
+

@@ -132,6 +132,7 @@ class FleetPipeline(_MasterTimeline):
     # follower -> (master time - its own boot time) of its latest fix: setpoints go out stamped
     # with the follower's own time_boot_ms, as with one follower (the fix they answer).
     own_offset: dict[int, float] = field(default_factory=dict)
+    _sources: dict[int, str] = field(default_factory=dict, repr=False)  # _source's, made once
 
     def own_time(self, sysid: int, t: float) -> float:
         """A master-timeline instant on follower `sysid`'s own boot clock."""
@@ -146,9 +147,14 @@ class FleetPipeline(_MasterTimeline):
         return self.follower_types.get(self.master)
 
     def _source(self, sysid: int) -> str:
-        if sysid == self.master:
-            return "master"
-        return "leader" if sysid == self.leader_sysid else f"follower {sysid}"
+        name = self._sources.get(sysid)
+        if name is None:  # (once a vehicle: every fix asks)
+            if sysid == self.master:
+                name = "master"
+            else:
+                name = "leader" if sysid == self.leader_sysid else f"follower {sysid}"
+            self._sources[sysid] = name
+        return name
 
     def feed(self, v) -> list:
         sysid = getattr(v, "sysid", None)

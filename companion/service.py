@@ -62,7 +62,7 @@ from .link.telemetry import (
     StatusText,
     TelemetryDecoder,
 )
-from .outputs import PlaneCommands, StatusWriter
+from .outputs import PlaneCommands, StatusWriter, VelocitySetpoint
 from .pipeline import FleetPipeline, Pipeline
 from .streams import LagMeter, RateTable, Request, StreamKeeper, StreamNotice, StreamTarget
 
@@ -1194,9 +1194,18 @@ class FleetService(BaseService):
         counts = self.counts_by[sysid]
         counts["setpoints"] += 1
         self.counts["setpoints"] += 1
-        self._trace(f.core, sp, self.traces[sysid])
-        self._command_setpoint(sysid, sp, self.follower_cfg[sysid].output, self._planes[sysid],
-                               self.pipeline.own_time(sysid, sp.time), (counts, self.counts))
+        if self._tracing:
+            self._trace(f.core, sp, self.traces[sysid])
+        output = self.follower_cfg[sysid].output
+        boot_s = self.pipeline.own_time(sysid, sp.time)
+        if output == "velocity":
+            # _command_setpoint's velocity setpoint, the same datagram, made with less work:
+            # each follower's waits for those of the fixes before it in the burst (outputs.py)
+            self._send_follower(VelocitySetpoint.make(
+                sysid, 1, sp.v_north, sp.v_east, sp.v_down, int(round(boot_s * 1000.0))), sysid)
+            return
+        self._command_setpoint(sysid, sp, output, self._planes[sysid], boot_s,
+                               (counts, self.counts))
 
     def _send_reposition(self, sysid: int, r) -> None:
         f = self.fleet.followers[sysid]
