@@ -228,9 +228,25 @@ class LineFit:
     # Fix itself when there are too few fixes for a line, or None with none
     _line: tuple = (-1, None)
 
-    def _fit_line(self):
-        """The fitted line at the newest fix (what estimate extrapolates), made once per
-        change of the window: a formation asks for it once per core and fix."""
+    def estimate(self, at: float) -> LineEstimate | None:
+        """Position and velocity at `at` from the fitted line (extrapolated past the newest fix:
+        dead reckoning at the last course and speed). The line itself is fitted once per change
+        of the window: a formation's cores all ask for it on every fix."""
+        version, line = self._line
+        if version != self._version:  # else no fix came since: the same line
+            line = self._line_now()
+            self._line = (self._version, line)
+        if line is None:
+            return None
+        if line.__class__ is not tuple:
+            return _from_fix(line, at)
+        n0, e0, down, vn, ve, t_last = line
+        dt = at - t_last
+        # (LineEstimate(...) without the generated __new__'s frame: every tick builds one)
+        return _new(LineEstimate, (at, n0 + vn * dt, e0 + ve * dt, down, vn, ve, t_last, 0.0))
+
+    def _line_now(self):
+        """The fitted line at the newest fix (what estimate extrapolates)."""
         if self._pending:
             self._apply_pending()
         n = len(self._fixes)
@@ -254,22 +270,6 @@ class LineFit:
         n0 = (sn - vn * st) / n
         e0 = (se - ve * st) / n
         return (n0, e0, self._sd / n, vn, ve, last.time)
-
-    def estimate(self, at: float) -> LineEstimate | None:
-        """Position and velocity at `at` from the fitted line (extrapolated past the newest fix:
-        dead reckoning at the last course and speed)."""
-        version, line = self._line
-        if version != self._version:  # else no fix came since: the same line
-            line = self._fit_line()
-            self._line = (self._version, line)
-        if line is None:
-            return None
-        if line.__class__ is not tuple:
-            return _from_fix(line, at)
-        n0, e0, down, vn, ve, t_last = line
-        dt = at - t_last
-        # (LineEstimate(...) without the generated __new__'s frame: every tick builds one)
-        return _new(LineEstimate, (at, n0 + vn * dt, e0 + ve * dt, down, vn, ve, t_last, 0.0))
 
 
 # The least rate called a turn: 0.1 deg/s is 0.2 deg over the 2 s window, a tenth of the

@@ -27,6 +27,7 @@ class PipelineCounts:
 # SYSTEM_TIME comes at 1 Hz once requested (ArduPilot EXTENDED_STATUS); a vehicle without GPS
 # time sends none that is usable, and the latency filter of clock.py takes over after this.
 CLOCK_TIE_WAIT_S = 3.0
+_object_new = object.__new__
 
 
 class _MasterTimeline:
@@ -36,7 +37,18 @@ class _MasterTimeline:
 
     def _fix(self, v: PositionSample, t: float) -> Fix:
         n, e, d = self.frame.to_ned(v.lat, v.lon, v.alt_msl)
-        return Fix(t, float(n), float(e), float(d), v.vn, v.ve, v.vd)
+        # Fix(t, n, e, d, vn, ve, vd) without the frozen dataclass's __init__ (an
+        # object.__setattr__ a field): the same value, made for every sample of every vehicle
+        fix = _object_new(Fix)
+        f = fix.__dict__
+        f["time"] = t
+        f["north"] = float(n)
+        f["east"] = float(e)
+        f["down"] = float(d)
+        f["v_north"] = v.vn
+        f["v_east"] = v.ve
+        f["v_down"] = v.vd
+        return fix
 
     def _master_sample(self, v: PositionSample) -> Fix:
         if self.frame is None:
