@@ -234,7 +234,28 @@ class LineFit:
         of the window: a formation's cores all ask for it on every fix."""
         version, line = self._line
         if version != self._version:  # else no fix came since: the same line
-            line = self._line_now()
+            if self._pending:
+                self._apply_pending()
+            fixes = self._fixes
+            n = len(fixes)
+            if n == 0:
+                line = None
+            else:
+                last = line = fixes[-1]
+                if not (n < 3 or last.time - fixes[0].time < 0.2):  # else: the newest fix
+                    # The sums are about self._ref; shift them to t0 = newest fix: t' = t - d.
+                    d = last.time - self._ref
+                    st = self._st - n * d
+                    stt = self._stt - 2.0 * d * self._st + n * d * d
+                    stn = self._stn - d * self._sn
+                    ste = self._ste - d * self._se
+                    sn, se = self._sn, self._se
+                    det = n * stt - st * st
+                    if not det <= 0.0:  # else the newest fix, with its own velocity
+                        vn = (n * stn - st * sn) / det
+                        ve = (n * ste - st * se) / det
+                        line = ((sn - vn * st) / n, (se - ve * st) / n, self._sd / n, vn, ve,
+                                last.time)
             self._line = (self._version, line)
         if line is None:
             return None
@@ -244,32 +265,6 @@ class LineFit:
         dt = at - t_last
         # (LineEstimate(...) without the generated __new__'s frame: every tick builds one)
         return _new(LineEstimate, (at, n0 + vn * dt, e0 + ve * dt, down, vn, ve, t_last, 0.0))
-
-    def _line_now(self):
-        """The fitted line at the newest fix (what estimate extrapolates)."""
-        if self._pending:
-            self._apply_pending()
-        n = len(self._fixes)
-        if n == 0:
-            return None
-        last = self._fixes[-1]
-        if n < 3 or last.time - self._fixes[0].time < 0.2:
-            return last
-        # The sums are about self._ref; shift them to t0 = newest fix: t' = t - d.
-        d = last.time - self._ref
-        st = self._st - n * d
-        stt = self._stt - 2.0 * d * self._st + n * d * d
-        stn = self._stn - d * self._sn
-        ste = self._ste - d * self._se
-        sn, se = self._sn, self._se
-        det = n * stt - st * st
-        if det <= 0.0:
-            return last
-        vn = (n * stn - st * sn) / det
-        ve = (n * ste - st * se) / det
-        n0 = (sn - vn * st) / n
-        e0 = (se - ve * st) / n
-        return (n0, e0, self._sd / n, vn, ve, last.time)
 
 
 # The least rate called a turn: 0.1 deg/s is 0.2 deg over the 2 s window, a tenth of the

@@ -502,7 +502,9 @@ def run_once(kind: str, a, tmp: Path, index: int, n: int = 1) -> Run:
     out_path, err_path = tmp / f"{kind}-{n}-{index}.out", tmp / f"{kind}-{n}-{index}.err"
     with open(out_path, "w") as out, open(err_path, "w") as err:
         t_start = time.perf_counter()
-        proc = subprocess.Popen(argv, stdout=out, stderr=err, cwd=ROOT)
+        nice = a.nice
+        proc = subprocess.Popen(argv, stdout=out, stderr=err, cwd=ROOT,
+                                preexec_fn=(lambda: os.nice(nice)) if nice else None)
         veh = Vehicles(lp, fps, rate)
         run = Run(name, ok=False)
         try:
@@ -601,6 +603,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--startup-timeout", type=float, default=30.0)
     p.add_argument("--only", choices=("floor", "service"), default=None)
     p.add_argument("--quick", action="store_true", help="smoke run: 1 repeat, 1 s + 1 s")
+    p.add_argument("--nice", type=int, default=0,
+                   help="both servers (floor and service) at this nice value (negative: root; "
+                        "a scheduling priority the deployment may give the service)")
     p.add_argument("--profile", metavar="DIR", default=None,
                    help="run the service under cProfile, writing DIR/service-N-I.prof (the "
                         "latencies then include the profiler's cost: figures not meaningful)")
