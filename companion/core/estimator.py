@@ -230,35 +230,47 @@ class LineFit:
         self._rebuild()
         self._version += 1
 
+    # (_version, the line at the newest fix): (n0, e0, down, vn, ve, t_newest), or the newest
+    # Fix itself when there are too few fixes for a line, or None with none
+    _line: tuple = (-1, None)
+
     def estimate(self, at: float) -> LineEstimate | None:
         """Position and velocity at `at` from the fitted line (extrapolated past the newest fix:
-        dead reckoning at the last course and speed)."""
-        if self._pending:
-            self._apply_pending()
-        n = len(self._fixes)
-        if n == 0:
+        dead reckoning at the last course and speed). The line itself is fitted once per change
+        of the window: a formation's cores all ask for it on every fix."""
+        version, line = self._line
+        if version != self._version:  # else no fix came since: the same line
+            if self._pending:
+                self._apply_pending()
+            fixes = self._fixes
+            n = len(fixes)
+            if n == 0:
+                line = None
+            else:
+                last = line = fixes[-1]
+                if not (n < 3 or last.time - fixes[0].time < 0.2):  # else: the newest fix
+                    # The sums are about self._ref; shift them to t0 = newest fix: t' = t - d.
+                    d = last.time - self._ref
+                    st = self._st - n * d
+                    stt = self._stt - 2.0 * d * self._st + n * d * d
+                    stn = self._stn - d * self._sn
+                    ste = self._ste - d * self._se
+                    sn, se = self._sn, self._se
+                    det = n * stt - st * st
+                    if not det <= 0.0:  # else the newest fix, with its own velocity
+                        vn = (n * stn - st * sn) / det
+                        ve = (n * ste - st * se) / det
+                        line = ((sn - vn * st) / n, (se - ve * st) / n, self._sd / n, vn, ve,
+                                last.time)
+            self._line = (self._version, line)
+        if line is None:
             return None
-        last = self._fixes[-1]
-        if n < 3 or last.time - self._fixes[0].time < 0.2:
-            return _from_fix(last, at)
-        # The sums are about self._ref; shift them to t0 = newest fix: t' = t - d.
-        d = last.time - self._ref
-        st = self._st - n * d
-        stt = self._stt - 2.0 * d * self._st + n * d * d
-        stn = self._stn - d * self._sn
-        ste = self._ste - d * self._se
-        sn, se = self._sn, self._se
-        det = n * stt - st * st
-        if det <= 0.0:
-            return _from_fix(last, at)
-        vn = (n * stn - st * sn) / det
-        ve = (n * ste - st * se) / det
-        n0 = (sn - vn * st) / n
-        e0 = (se - ve * st) / n
-        dt = at - last.time
+        if line.__class__ is not tuple:
+            return _from_fix(line, at)
+        n0, e0, down, vn, ve, t_last = line
+        dt = at - t_last
         # (LineEstimate(...) without the generated __new__'s frame: every tick builds one)
-        return _new(LineEstimate, (at, n0 + vn * dt, e0 + ve * dt, self._sd / n, vn, ve,
-                                   last.time, 0.0))
+        return _new(LineEstimate, (at, n0 + vn * dt, e0 + ve * dt, down, vn, ve, t_last, 0.0))
 
 
 def line_fit_reading(n: int, span: float, rate: float) -> float:

@@ -34,6 +34,7 @@ class PipelineCounts:
 # SYSTEM_TIME comes at 1 Hz once requested (ArduPilot EXTENDED_STATUS); a vehicle without GPS
 # time sends none that is usable, and the latency filter of clock.py takes over after this.
 CLOCK_TIE_WAIT_S = 3.0
+_object_new = object.__new__
 
 
 class _MasterTimeline:
@@ -43,7 +44,18 @@ class _MasterTimeline:
 
     def _fix(self, v: PositionSample, t: float) -> Fix:
         n, e, d = self.frame.to_ned(v.lat, v.lon, v.alt_msl)
-        return Fix(t, float(n), float(e), float(d), v.vn, v.ve, v.vd)
+        # Fix(t, n, e, d, vn, ve, vd) without the frozen dataclass's __init__ (an
+        # object.__setattr__ a field): the same value, made for every sample of every vehicle
+        fix = _object_new(Fix)
+        f = fix.__dict__
+        f["time"] = t
+        f["north"] = float(n)
+        f["east"] = float(e)
+        f["down"] = float(d)
+        f["v_north"] = v.vn
+        f["v_east"] = v.ve
+        f["v_down"] = v.vd
+        return fix
 
     def _master_sample(self, v: PositionSample) -> Fix:
         if self.frame is None:
@@ -139,6 +151,7 @@ class FleetPipeline(_MasterTimeline):
     # follower -> (master time - its own boot time) of its latest fix: setpoints go out stamped
     # with the follower's own time_boot_ms, as with one follower (the fix they answer).
     own_offset: dict[int, float] = field(default_factory=dict)
+    _sources: dict[int, str] = field(default_factory=dict, repr=False)  # _source's, made once
 
     def own_time(self, sysid: int, t: float) -> float:
         """A master-timeline instant on follower `sysid`'s own boot clock."""
@@ -153,9 +166,14 @@ class FleetPipeline(_MasterTimeline):
         return self.follower_types.get(self.master)
 
     def _source(self, sysid: int) -> str:
-        if sysid == self.master:
-            return "master"
-        return "leader" if sysid == self.leader_sysid else f"follower {sysid}"
+        name = self._sources.get(sysid)
+        if name is None:  # (once a vehicle: every fix asks)
+            if sysid == self.master:
+                name = "master"
+            else:
+                name = "leader" if sysid == self.leader_sysid else f"follower {sysid}"
+            self._sources[sysid] = name
+        return name
 
     def feed(self, v) -> list:
         sysid = getattr(v, "sysid", None)

@@ -49,7 +49,7 @@ from companion.core.fleet import (
     Reposition,
     SeparationSample,
 )
-from companion.core.outputs import PlaneCommands, StatusWriter
+from companion.core.outputs import PlaneCommands, StatusWriter, VelocitySetpoint
 from companion.core.pipeline import FleetPipeline, Pipeline
 from companion.core.streams import (
     LagMeter,
@@ -1201,9 +1201,18 @@ class FleetService(BaseService):
         counts = self.counts_by[sysid]
         counts["setpoints"] += 1
         self.counts["setpoints"] += 1
-        self._trace(f.core, sp, self.traces[sysid])
-        self._command_setpoint(sysid, sp, self.follower_cfg[sysid].output, self._planes[sysid],
-                               self.pipeline.own_time(sysid, sp.time), (counts, self.counts))
+        if self._tracing:
+            self._trace(f.core, sp, self.traces[sysid])
+        output = self.follower_cfg[sysid].output
+        boot_s = self.pipeline.own_time(sysid, sp.time)
+        if output == "velocity":
+            # _command_setpoint's velocity setpoint, the same datagram, made with less work:
+            # each follower's waits for those of the fixes before it in the burst (outputs.py)
+            self._send_follower(VelocitySetpoint.make(
+                sysid, 1, sp.v_north, sp.v_east, sp.v_down, int(round(boot_s * 1000.0))), sysid)
+            return
+        self._command_setpoint(sysid, sp, output, self._planes[sysid], boot_s,
+                               (counts, self.counts))
 
     def _send_reposition(self, sysid: int, r) -> None:
         """The separated loiter as DO_REPOSITION, at the follower's altitude layer if it has
