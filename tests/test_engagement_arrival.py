@@ -2,6 +2,7 @@
 and held (not a crossing); past max_telemetry_lag nothing more is commanded; the plan is made on
 what the follower is doing. The core driven directly with synthetic telemetry."""
 
+import itertools
 import math
 
 import numpy as np
@@ -192,3 +193,24 @@ def test_the_plan_flies_the_turn_onto_the_path_first_and_keeps_the_arrival_insta
     assert any("measured course 270.0 deg" in n and "turn" in n for n in notes)
     sp = [o for o in out if isinstance(o, Setpoint)][0]
     assert sp.course_deg == pytest.approx(math.degrees(eng.turn.course1) % 360.0)
+
+
+def test_past_t_f_the_command_stays_on_the_curve_being_flown():
+    """Not yet arrived at t_f (a follower that fell behind its exponential): the command keeps
+    the curve the follower was flying, re-anchored where it is, instead of jumping back to the
+    path planned at the start. Seen in 20x formation flights: that jump turned the ArduPlane
+    faces 0.7 deg off the leader's course just past t_f, and the course test held their
+    arrival ~3 s (e_t +2.7 %)."""
+    slow = 3.0 * TAU  # the follower closes three times slower than planned
+
+    def behind(t):
+        return -10.0 * math.exp(-(t - 1.5) / slow) if t > 1.5 else -10.0
+
+    core = _start()
+    out = _fly(core, behind, 0.5 + 104.0)
+    t_plan = core.engaged.t0 + core.engaged.engagement_time
+    assert core.engaged.arrival is None  # still behind at t_f: the case in question
+    sps = [o for o in out if isinstance(o, Setpoint) and t_plan - 2.0 <= o.time <= t_plan + 2.0]
+    assert sps and sps[0].time < t_plan < sps[-1].time
+    steps = [abs(b.course_deg - a.course_deg) for a, b in itertools.pairwise(sps)]
+    assert max(steps) < 0.02, max(steps)

@@ -400,6 +400,7 @@ class _Engaged:
     limits_noted: bool = False
     on_slot: bool = False  # station keeping on the rotating slot (the leader manoeuvred)
     k_ratio: float | None = None  # last tick's pursuit-corrected k' / k' (a warm start)
+    reanchored_k: float | None = None  # the k last flown re-anchored (kept past t_f)
     slot_n: int = 0  # station keeping on the rotating slot: samples, sum of squares, max
     slot_sq: float = 0.0
     slot_max: float = 0.0
@@ -1074,6 +1075,26 @@ class Engagement:
                 k = reanchored_allowed(k, c.obstacles, x, y, y_f, exact=c.exact)
             if k is not None:
                 y_path, x0, y0 = y_f, x, y  # TrackPath(k, y_f, x, y)
+                eng.reanchored_k = k
+            else:
+                k = path.k
+        elif (
+            c.reanchor
+            and eng.reanchored_k is not None
+            and eng.turn is None
+            and eng.arrival is None
+            and abs(y_f - y) > eps
+        ):
+            # Past t_f and not yet arrived: the exponential the follower was flying, through
+            # where it is now (the same k: the same curve, if it is on it). Falling back to
+            # the path planned at the start instead put the command on another curve, up to
+            # 0.7 deg off in recorded 20x flights, whose course error then held the arrival
+            # test for ~3 s (tests/test_engagement_arrival.py).
+            k = eng.reanchored_k
+            if c.obstacles:
+                k = reanchored_allowed(k, c.obstacles, x, y, y_f, exact=c.exact)
+            if k is not None:
+                y_path, x0, y0 = y_f, x, y
             else:
                 k = path.k
         cmd = track_command_on(

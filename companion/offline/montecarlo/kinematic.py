@@ -17,7 +17,8 @@ arrival within 1e-6 s and the same verdict on 610 random samples):
   (confirmed) arrival or t_plan: k' (law.reanchored_k) corrected for the pursuit's chord and
   the course lag (law.pursuit_corrected_k, warm-started from last tick's ratio as the core
   keeps it in eng.k_ratio), then checked against the obstacles' squares
-  (obstacles.reanchored_allowed: the nearest clear k, else the planned path). Each frame the
+  (obstacles.reanchored_allowed: the nearest clear k, else the planned path); past t_plan and
+  not yet arrived, the last re-anchored k through where the follower is. Each frame the
   core makes is held as its origin. The core's manoeuvre re-plan and rotating slot never fire
   for a straight constant-speed leader (see `unsupported`); a fixed k goes to the scalar path.
 - The leader's line fit: the leader of a campaign flies a straight line at constant speed, so
@@ -914,6 +915,8 @@ def fly(
         "last_d": np.full(m, np.nan),
         # eng.k_ratio: last re-anchoring's pursuit-corrected k' / k' (nan: None), a warm start.
         "k_ratio": np.full(m, np.nan),
+        # eng.reanchored_k: the k last flown re-anchored (nan: None), kept past t_plan.
+        "re_k": np.full(m, np.nan),
     }
     cs = (c, sn)
     _use_plan(
@@ -1012,9 +1015,31 @@ def fly(
                         k_re, moved, x, y, path_yf, g.obstacle_test == "exact"
                     )
                     redo &= clear
+                st["re_k"] = np.where(redo, k_re, st["re_k"])
                 path_k = np.where(redo, k_re, path_k)
                 path_x0 = np.where(redo, x, 0.0)
                 path_y0 = np.where(redo, y, 0.0)
+            # Past t_plan, not yet arrived: the last re-anchored k, through where it is now.
+            past = (
+                (~st["core_done"]) & (t >= t_plan) & (np.abs(path_yf - y) > eps)
+                & np.isfinite(st["re_k"])
+            )
+            if any_turning:
+                past &= ~turning
+            if past.any():
+                k_past = st["re_k"]
+                if obstacles:
+                    o_x, o_y = st["o_x"], st["o_n"] * sn - st["o_e"] * c
+                    moved = [(ox - o_x, oy - o_y, r_o) for ox, oy, r_o in obstacles]
+                    k_past, clear = reanchored_allowed(
+                        k_past, moved, x, y, path_yf, g.obstacle_test == "exact"
+                    )
+                    past &= clear
+                path_k = np.where(past, k_past, path_k)
+                x0_now = np.zeros(x.shape) if path_x0 is None else path_x0
+                y0_now = np.zeros(x.shape) if path_y0 is None else path_y0
+                path_x0 = np.where(past, x, x0_now)
+                path_y0 = np.where(past, y, y0_now)
         if path_x0 is None:
             path_x0 = path_y0 = np.zeros(x.shape)
         psi, vg_cmd = track_command(
@@ -1180,8 +1205,8 @@ def _core_arrival_step(st, x, y, x_d, t, i_tick, g, chi, times, ring, cs):
     ended: the closing distance (core_distance, the follower's LineFit of the fixes within
     FOLLOWER_WINDOW s of the newest, the same float test as LineFit.add's cut), the arrival
     test (arrival_test) once their turn is flown, and the distance kept for the next tick's
-    interpolation (eng.last_distance). From t_plan on, re-anchoring is over whatever the
-    arrival: those samples are done too."""
+    interpolation (eng.last_distance). Until the arrival: past t_plan the core keeps the last
+    re-anchored k while it has not arrived (Engagement._setpoint), so the test goes on."""
     watch = np.nonzero(~st["core_done"])[0]
     if watch.size == 0:
         return
@@ -1209,4 +1234,3 @@ def _core_arrival_step(st, x, y, x_d, t, i_tick, g, chi, times, ring, cs):
     if after.any():
         arrival_test(st, watch[after], d[after], t, i_tick, g, chi, times, ring)
     st["last_d"][watch] = d
-    st["core_done"] |= ~st["turning"] & (t >= st["t_plan"])
