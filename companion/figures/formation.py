@@ -25,10 +25,10 @@ from companion.figures.report import (
     LEADER,
     RUN_COLOURS,
     WIDE,
-    _draw_obstacles,
-    _figure,
-    _save,
-    _title,
+    draw_obstacles,
+    figure,
+    headline,
+    save,
 )
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -56,7 +56,7 @@ def _colour(i: int) -> str:
 
 
 def _tracks_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks) -> Path:
-    fig, (ax, zoom) = _figure(WIDE, 1, 2)
+    fig, (ax, zoom) = figure(WIDE, 1, 2)
     t_f = tracks.engagement_time
     # the join: up to when the last follower is within 1 m of its slot (or t_f / 2)
     within = [np.nonzero(f.closing_distance < 1.0)[0] for f in tracks.followers]
@@ -73,7 +73,7 @@ def _tracks_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks) -> 
             else:
                 a.axhline(f.slot_y, color=c, ls="-.", lw=0.7, alpha=0.6)
             a.plot(*f.start, marker="o", color=c, ms=5)
-        _draw_obstacles(a, _obstacles(fplan), legend=a is ax)
+        draw_obstacles(a, _obstacles(fplan), legend=a is ax)
         a.set_xlabel("X along the leader's course (m)")
         a.set_ylabel("Y to the leader's left (m)")
     for i, f in enumerate(tracks.followers):
@@ -85,8 +85,8 @@ def _tracks_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks) -> 
     ax.plot([], [], ls="none", marker="o", color="0.3", label="starts")
     zoom.set_title("the join", fontsize=8.5)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.0, -0.13), ncols=5, borderaxespad=0.0)
-    _title(ax, "Formation: every track, its track line and its slot", _context(fplan, tracks))
-    return _save(fig, out / "formation_tracks.png")
+    headline(ax, "Formation: every track, its track line and its slot", _context(fplan, tracks))
+    return save(fig, out / "formation_tracks.png")
 
 
 def _obstacles(fplan: FormationPlan):
@@ -102,7 +102,7 @@ def _obstacles(fplan: FormationPlan):
 def _separation_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks) -> Path:
     from companion.guidance.separation import pair_distances, pair_indices
 
-    fig, ax = _figure()
+    fig, ax = figure()
     vehicles = tracks.tracks()
     d = pair_distances(vehicles)
     ii, jj = pair_indices(len(vehicles))
@@ -144,12 +144,12 @@ def _separation_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks)
     ax.set_xlabel("t (s)")
     ax.set_ylabel("separation (m)")
     ax.legend(fontsize=6.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
-    _title(ax, "Separation of every pair", _context(fplan, tracks))
-    return _save(fig, out / "formation_separation.png")
+    headline(ax, "Separation of every pair", _context(fplan, tracks))
+    return save(fig, out / "formation_separation.png")
 
 
 def _closing_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks) -> Path:
-    fig, ax = _figure()
+    fig, ax = figure()
     for i, f in enumerate(tracks.followers):
         ax.semilogy(
             tracks.t,
@@ -164,8 +164,8 @@ def _closing_figure(out: Path, fplan: FormationPlan, tracks: FormationTracks) ->
     ax.set_xlabel("t (s)")
     ax.set_ylabel("closing distance to the slot (m)")
     ax.legend(fontsize=7.5)
-    _title(ax, "Each follower's closing distance", _context(fplan, tracks))
-    return _save(fig, out / "formation_closing.png")
+    headline(ax, "Each follower's closing distance", _context(fplan, tracks))
+    return save(fig, out / "formation_closing.png")
 
 
 def write_formation_figures(
@@ -185,7 +185,7 @@ def write_slot_figure(out_dir: Path, fplan: FormationPlan, tracks: FormationTrac
     """formation_slots.png: the error to the rotating slot (log), the leader's course, and
     each manoeuvre re-plan of the formation (kept: grey ticks; moved: orange; refused: red)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    fig, ax = _figure()
+    fig, ax = figure()
     for i, f in enumerate(tracks.followers):
         ax.semilogy(tracks.t, np.maximum(f.closing_distance, 1e-4), color=_colour(i), lw=1.1,
                     label=f.name)
@@ -200,5 +200,5 @@ def write_slot_figure(out_dir: Path, fplan: FormationPlan, tracks: FormationTrac
     course.plot(tracks.t, flight.leader_course_deg, color=LEADER, lw=1.0, ls="--")
     course.set_ylabel("leader's course change (deg)", color=LEADER)
     ax.legend(fontsize=7, loc="upper right")
-    _title(ax, "Slots rotating with the leader", _context(fplan, tracks))
-    return _save(fig, out_dir / "formation_slots.png")
+    headline(ax, "Slots rotating with the leader", _context(fplan, tracks))
+    return save(fig, out_dir / "formation_slots.png")

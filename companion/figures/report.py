@@ -112,8 +112,8 @@ def headline(ax: Axes, what: str, context: str = "") -> None:
         ax.set_title(context, fontsize=8.5)
 
 
-# the private names: figures/formation.py imports them, tests/test_report.py spies on _save (so
-# the figures here save through it)
+# the figures here call these names: tests/test_report.py and test_figures_written.py spy on
+# _save (every PNG this module writes goes through it)
 _figure, _save, _title = figure, save, headline
 
 
@@ -163,7 +163,7 @@ def _slot(plan: Plan, t: float) -> tuple[float, float]:
     return float(plan.leader.x(t)) - plan.scenario.forward_clearance, plan.y_final
 
 
-def _draw_obstacles(
+def draw_obstacles(
     ax: Axes, obstacles: Sequence[Obstacle], numbered: bool | None = None, legend: bool = True
 ) -> None:
     """Circles and their bounding squares [51]; numbered when there are several."""
@@ -317,7 +317,7 @@ def _trajectories(ax: Axes, plan: Plan, result: SimulationResult) -> None:
             zorder=5,
             label=label,
         )
-    _draw_obstacles(ax, plan.scenario.obstacles)
+    draw_obstacles(ax, plan.scenario.obstacles)
     ax.set_xlabel("X (m), along the leader's course")
     ax.set_ylabel("Y (m), to the leader's left")
 
@@ -609,7 +609,7 @@ def _overlay_trajectories(ax: Axes, rs: _Runs, zoom: bool) -> None:
         ax.plot([], [], "*", color="0.6", ms=10, mec="black", mew=0.5, ls="none",
                 label="slot at arrival")  # fmt: skip
     _track_line(ax, rs.plan.y_final)
-    _draw_obstacles(ax, rs.plan.scenario.obstacles)
+    draw_obstacles(ax, rs.plan.scenario.obstacles)
     ax.set_xlabel("X (m), along the leader's course")
     ax.set_ylabel("Y (m), to the leader's left")
 
@@ -744,7 +744,7 @@ def write_limiting_paths_figure(out_dir: Path, plan: Plan, name: str) -> Path:
             label=f"planned k = {plan.k:.2f} m",
         )
     _track_line(ax, plan.y_final)
-    _draw_obstacles(ax, obstacles, legend=False)
+    draw_obstacles(ax, obstacles, legend=False)
     ax.plot(0.0, 0.0, "o", color="black", ms=5)
     ax.set_xlim(0.0, x_end)
     lo, hi = sorted((0.0, plan.y_final))
@@ -958,6 +958,6 @@ def _service_tracks(plan, frame, col: dict[str, np.ndarray], t: np.ndarray, done
         ax.plot([lx[i_tf] - s.forward_clearance], [plan.y_final], "ks", mfc="none", ms=9,
                 label="slot at planned t_f")  # fmt: skip
     if s.obstacles:
-        _draw_obstacles(ax, s.obstacles)
+        draw_obstacles(ax, s.obstacles)
     return done(fig, ax, "tracks", "x (m, along the leader's course)", "y (m)",
                 "tracks in the engagement frame (axes not to scale)")  # fmt: skip

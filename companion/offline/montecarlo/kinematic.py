@@ -255,6 +255,16 @@ def pursuit_corrected_k(k_needed, lead: float, lag, guess):
     return out
 
 
+def _allowed_in_frame(k, mask, st, obstacles, x, y, y_final, cs, obstacle_test: str):
+    """reanchored_allowed in each sample's core frame (the start's obstacles moved to its
+    origin): (k, mask with the samples whose re-anchored path is not clear taken out)."""
+    c, sn = cs
+    o_x, o_y = st["o_x"], st["o_n"] * sn - st["o_e"] * c
+    moved = [(ox - o_x, oy - o_y, r_o) for ox, oy, r_o in obstacles]
+    k, clear = reanchored_allowed(k, moved, x, y, y_final, obstacle_test == "exact")
+    return k, mask & clear
+
+
 def reanchored_allowed(k, obstacles, x_c, y_c, y_final, exact: bool):
     """obstacles.reanchored_allowed per sample: (k, clear). `obstacles`: (x, y, radius) of
     each obstacle in the core's current frame, arrays per sample. The test of every sample
@@ -1008,13 +1018,9 @@ def fly(
                     ratio = np.where(np.isfinite(k_re) & (k_needed > 0.0), k_re / k_needed, np.nan)
                 st["k_ratio"] = np.where(redo, ratio, st["k_ratio"])
                 if obstacles:
-                    # In the core's frame: the start's obstacles moved to its origin.
-                    o_x, o_y = st["o_x"], st["o_n"] * sn - st["o_e"] * c
-                    moved = [(ox - o_x, oy - o_y, r_o) for ox, oy, r_o in obstacles]
-                    k_re, clear = reanchored_allowed(
-                        k_re, moved, x, y, path_yf, g.obstacle_test == "exact"
+                    k_re, redo = _allowed_in_frame(
+                        k_re, redo, st, obstacles, x, y, path_yf, (c, sn), g.obstacle_test
                     )
-                    redo &= clear
                 st["re_k"] = np.where(redo, k_re, st["re_k"])
                 path_k = np.where(redo, k_re, path_k)
                 path_x0 = np.where(redo, x, 0.0)
@@ -1029,12 +1035,9 @@ def fly(
             if past.any():
                 k_past = st["re_k"]
                 if obstacles:
-                    o_x, o_y = st["o_x"], st["o_n"] * sn - st["o_e"] * c
-                    moved = [(ox - o_x, oy - o_y, r_o) for ox, oy, r_o in obstacles]
-                    k_past, clear = reanchored_allowed(
-                        k_past, moved, x, y, path_yf, g.obstacle_test == "exact"
+                    k_past, past = _allowed_in_frame(
+                        k_past, past, st, obstacles, x, y, path_yf, (c, sn), g.obstacle_test
                     )
-                    past &= clear
                 path_k = np.where(past, k_past, path_k)
                 x0_now = np.zeros(x.shape) if path_x0 is None else path_x0
                 y0_now = np.zeros(x.shape) if path_y0 is None else path_y0
