@@ -1050,53 +1050,37 @@ class Engagement:
         path = eng.path
         k, y_path, x0, y0 = path.k, path.y_final, path.x0, path.y0
         speed = math.hypot(f.v_north, f.v_east)  # the follower's, over ground
-        if (
-            c.reanchor
-            and eng.turn is None
-            and eng.arrival is None
-            and now < t_plan
-            and abs(y_f - y) > eps
-        ):
-            x_slot_tf = x_d + v_l * (t_plan - now)
-            # law.reanchored_k (its gap <= eps_p case is excluded above)
-            run = x_slot_tf - x
-            k = (1e-6 if 1e-6 > run else run) / math.log(abs(y_f - y) / eps)
-            # The course hold lags its command by 1 / b_psi (heading_gain, the autopilot's
-            # bandwidth as the kinematic model has it): v tau of chord lag.
-            lag = speed / g.heading_gain
-            guess = k * eng.k_ratio if eng.k_ratio is not None else None
-            k_needed = k
-            k = pursuit_corrected_k(k, g.lead_distance, lag, guess)
-            eng.k_ratio = k / k_needed if math.isfinite(k) and k_needed > 0.0 else None
+        if c.reanchor and eng.turn is None and eng.arrival is None and abs(y_f - y) > eps:
+            if now < t_plan:
+                x_slot_tf = x_d + v_l * (t_plan - now)
+                # law.reanchored_k (its gap <= eps_p case is excluded above)
+                run = x_slot_tf - x
+                k_re = (1e-6 if 1e-6 > run else run) / math.log(abs(y_f - y) / eps)
+                # The course hold lags its command by 1 / b_psi (heading_gain, the autopilot's
+                # bandwidth as the kinematic model has it): v tau of chord lag.
+                lag = speed / g.heading_gain
+                guess = k_re * eng.k_ratio if eng.k_ratio is not None else None
+                k_needed = k_re
+                k_re = pursuit_corrected_k(k_re, g.lead_distance, lag, guess)
+                eng.k_ratio = (
+                    k_re / k_needed if math.isfinite(k_re) and k_needed > 0.0 else None
+                )
+            else:
+                # Past t_f and not yet arrived: the exponential the follower was flying,
+                # through where it is now (the same k: the same curve, if it is on it).
+                # Falling back to the path planned at the start instead put the command on
+                # another curve, up to 0.7 deg off in recorded 20x flights, whose course error
+                # then held the arrival test for ~3 s (tests/test_engagement_arrival.py).
+                k_re = eng.reanchored_k
             # The re-anchored path is a new path: checked against every obstacle before it is
             # flown ([52] on the shifted exponential), else the nearest k that is clear, else
             # the planned path (checked when it was planned). No obstacles: nothing to check.
-            if c.obstacles:
-                k = reanchored_allowed(k, c.obstacles, x, y, y_f, exact=c.exact)
-            if k is not None:
-                y_path, x0, y0 = y_f, x, y  # TrackPath(k, y_f, x, y)
-                eng.reanchored_k = k
-            else:
-                k = path.k
-        elif (
-            c.reanchor
-            and eng.reanchored_k is not None
-            and eng.turn is None
-            and eng.arrival is None
-            and abs(y_f - y) > eps
-        ):
-            # Past t_f and not yet arrived: the exponential the follower was flying, through
-            # where it is now (the same k: the same curve, if it is on it). Falling back to
-            # the path planned at the start instead put the command on another curve, up to
-            # 0.7 deg off in recorded 20x flights, whose course error then held the arrival
-            # test for ~3 s (tests/test_engagement_arrival.py).
-            k = eng.reanchored_k
-            if c.obstacles:
-                k = reanchored_allowed(k, c.obstacles, x, y, y_f, exact=c.exact)
-            if k is not None:
-                y_path, x0, y0 = y_f, x, y
-            else:
-                k = path.k
+            if k_re is not None and c.obstacles:
+                k_re = reanchored_allowed(k_re, c.obstacles, x, y, y_f, exact=c.exact)
+            if k_re is not None:
+                k, y_path, x0, y0 = k_re, y_f, x, y  # TrackPath(k', y_f, x, y)
+                if now < t_plan:
+                    eng.reanchored_k = k_re
         cmd = track_command_on(
             k,
             y_path,
