@@ -52,14 +52,32 @@ def run_service(service, wall_limit: float, actions: Sequence[Action] = (), args
             if asyncio.iscoroutine(res):
                 await res
 
+    def action_failed(task: asyncio.Task) -> None:
+        # An action that raises (a bounded wait that ran out, an assertion) ends the flight at
+        # once, and its error is the test's: never a flight that goes on and fails elsewhere.
+        if not task.cancelled() and task.exception() is not None:
+            service.request_stop(f"test action failed: {task.exception()!r}")
+
     async def main():
         script = asyncio.create_task(scripted())
+        script.add_done_callback(action_failed)
         try:
-            return await asyncio.wait_for(service.run(), wall_limit)
+            report = await asyncio.wait_for(service.run(), wall_limit)
         finally:
-            script.cancel()
+            if not script.done():
+                script.cancel()
+        if not script.cancelled() and script.exception() is not None:
+            raise script.exception()
+        return report
 
     return asyncio.run(main())
+
+
+def assert_reached(report) -> None:
+    """The flight reached formation; if not, the failure says how the flight ended."""
+    s = report.summary
+    assert s["reached"], {k: s.get(k) for k in (
+        "end_reason", "stop_reason", "state", "elapsed", "links", "max_lag_s", "exit")}
 
 
 def send_from_gcs(address: tuple[str, int], build) -> None:

@@ -7,6 +7,7 @@ import pytest
 from companion.core.engagement import LeaderFix
 from companion.link.tlog import TlogReader
 from companion.testing.faultproxy import Faults
+from tests.harness import assert_reached
 
 from .proxied import fly_proxied
 
@@ -20,8 +21,8 @@ def test_loss_and_delay_still_reach_formation(tmp_path):
     f = Faults(loss=0.2, delay_s=0.1, jitter_s=0.05)
     report, service, _, proxies = fly_proxied(tmp_path, f, f)
     s = report.summary
+    assert_reached(report)
     print(f"loss+delay: e_t {s['engagement_time_error_pct']:+.3f} %")
-    assert s["reached"], s["end_reason"]
     assert abs(s["engagement_time_error_pct"]) <= 1.0
     for p in proxies.values():
         assert p.stats["up"]["dropped"] > 100 and p.stats["up"]["delayed"] > 1000
@@ -52,7 +53,7 @@ def test_corruption_never_crashes_and_no_setpoint_from_a_bad_frame(tmp_path):
     assert setpoints and set(setpoints) - {round(t0 * 1000)} <= fixes
     print(f"corruption: bad frames {s['links']['follower']['bad_data']}"
           f" + {s['links']['leader']['bad_data']}, e_t {s['engagement_time_error_pct']:+.3f} %")
-    assert s["reached"]
+    assert_reached(report)
 
 
 def test_leader_cut_for_3_s_then_restored(tmp_path):
@@ -68,7 +69,7 @@ def test_leader_cut_for_3_s_then_restored(tmp_path):
     assert any("regained" in t for t in notices)
     assert not [e for e in evs if e["kind"] == "transition" and e["new"] == "failsafe"]
     print(f"leader cut 3 s: e_t {report.summary['engagement_time_error_pct']:+.3f} %")
-    assert report.summary["reached"]
+    assert_reached(report)
     assert abs(report.summary["engagement_time_error_pct"]) <= 1.0
 
 
@@ -96,7 +97,7 @@ def test_duplicated_and_reordered_telemetry_never_moves_the_estimate_backwards(t
     follower_times = [b for _, b in seen if b is not None]
     assert leader_times == sorted(leader_times)
     assert follower_times == sorted(follower_times)
-    assert report.summary["reached"]
+    assert_reached(report)
     assert report.summary["rejected"].get("follower_old", 0) > 0  # duplicates were refused
 
 

@@ -8,6 +8,7 @@ from dataclasses import replace
 
 from companion.config import load
 from companion.core.engagement import FollowerMode, LeaderFix
+from tests.harness import assert_reached
 
 from .proxied import DEMO, fly_proxied
 
@@ -122,7 +123,9 @@ def test_forged_unsigned_leader_position_changes_nothing(tmp_path):
     report, service, _, _ = fly_proxied(tmp_path, cfg=_signed_config(), stub_extra=STUB_SIGNING,
                                         actions=[(30.0, forge)],
                                         service_hook=_hooked(events, forge))
+    assert FORGERS, "the flight ended before the forgery"
     _forgers_done()
+    assert_reached(report)
     s = report.summary
     leader = [e.fix for e in events if isinstance(e, LeaderFix)]
     assert leader
@@ -135,7 +138,7 @@ def test_forged_unsigned_leader_position_changes_nothing(tmp_path):
     # checked on a bare link below).
     assert s["links"]["leader"]["rejected"] >= 20
     assert s["links"]["leader"]["signed"] > 1000  # the real leader's frames, verified
-    assert s["reached"] and abs(s["engagement_time_error_pct"]) <= 0.5
+    assert abs(s["engagement_time_error_pct"]) <= 0.5
 
 
 def test_third_system_with_the_wrong_key_cannot_take_the_follower(tmp_path):
@@ -147,13 +150,14 @@ def test_third_system_with_the_wrong_key_cannot_take_the_follower(tmp_path):
     report, service, _, _ = fly_proxied(tmp_path, cfg=_signed_config(), stub_extra=STUB_SIGNING,
                                         actions=[(30.0, forge)],
                                         service_hook=_hooked(events, forge))
+    assert FORGERS, "the flight ended before the forgery"
     _forgers_done()
+    assert_reached(report)
     s = report.summary
     modes = {e.mode for e in events if isinstance(e, FollowerMode)}
     assert "LOITER" not in modes
     assert s["links"]["follower"]["bad_signature"] >= 20
     assert s["links"]["follower"]["rejected"] == s["links"]["follower"]["bad_signature"]
-    assert s["reached"]
 
 
 def test_outgoing_frames_are_signed(tmp_path):
@@ -161,7 +165,7 @@ def test_outgoing_frames_are_signed(tmp_path):
 
     report, service, world, _ = fly_proxied(tmp_path, cfg=_signed_config(10.0),
                                             stub_extra=STUB_SIGNING)
-    assert report.summary["reached"]
+    assert_reached(report)
     with TlogReader(tmp_path / "flight.tlog", types=["SET_POSITION_TARGET_LOCAL_NED"]) as r:
         n = sum(1 for _ in r)
         signed = r.stats.counters.get("signed", 0)
