@@ -214,3 +214,30 @@ def test_past_t_f_the_command_stays_on_the_curve_being_flown():
     assert sps and sps[0].time < t_plan < sps[-1].time
     steps = [abs(b.course_deg - a.course_deg) for a, b in itertools.pairwise(sps)]
     assert max(steps) < 0.02, max(steps)
+
+
+def test_the_last_tick_before_t_f_keeps_a_flyable_command():
+    """A follower 3 mm outside eps_p as t_f comes, on its slot along the track: the re-anchored
+    k' = run / ln(gap / eps_p) is 0 / 0 there. Recorded in a 20x formation flight: on the tick
+    30 us before t_f, k' came out 1e-4 m, the speed command went to max_speed (30 m/s), and,
+    kept past t_f, flew the follower 8 m past its slot (e_t +3 to +11 %). In the last
+    REANCHOR_HOLD_S the k flown before is kept, to t_f and past it."""
+    gap = G.position_tolerance + 0.003
+
+    def outside(t):
+        return -gap - (10.0 - gap) * math.exp(-(t - 1.5) / 5.0) if t > 1.5 else -10.0
+
+    core = Engagement(Scenario(engagement_time=100.0 + 3e-5, guidance=G), EngagementSettings())
+    for i in range(10):
+        t = i * DT
+        core.handle(LeaderFix(Fix(t, 100.0, 30.0 + 12.0 * t, -100.0, 0.0, 12.0)))
+    core.handle(FollowerMode(0.45, "GUIDED", True))
+    out = _fly(core, outside, 0.5 + 103.0)
+    eng = core.engaged
+    t_plan = eng.t0 + eng.engagement_time
+    sps = [o for o in out if isinstance(o, Setpoint) and t_plan - 3.0 <= o.time <= t_plan + 2.0]
+    assert any(0.0 < t_plan - sp.time < 1e-3 for sp in sps)  # the tick in question
+    assert max(abs(sp.ground_speed - 12.0) for sp in sps) < 0.5
+    steps = [abs(b.course_deg - a.course_deg) for a, b in itertools.pairwise(sps)]
+    assert max(steps) < 0.02, max(steps)
+    assert eng.reanchored_k is not None and eng.reanchored_k > 50.0

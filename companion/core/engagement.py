@@ -123,6 +123,9 @@ SLIP_MARGIN = 0.01  # of the time left
 # every 0.67 s, and a noisy or hostile leader stream must not make every tick a re-plan.
 MIN_REPLAN_INTERVAL_S = 0.5
 SETTLING_REPLANS = 3  # re-plans, one fit window apart, once a leader manoeuvre has ended
+# The re-anchored k' = run / ln(gap / eps_p) (guidance.md section 10) is 0 / 0 as t -> t_f:
+# in the last second it is computed no more, and the last one is flown to the end.
+REANCHOR_HOLD_S = 1.0  # telemetry seconds before t_f
 HALF_PI = math.pi / 2.0
 TWO_PI = 2.0 * math.pi
 
@@ -1051,7 +1054,8 @@ class Engagement:
         k, y_path, x0, y0 = path.k, path.y_final, path.x0, path.y0
         speed = math.hypot(f.v_north, f.v_east)  # the follower's, over ground
         if c.reanchor and eng.turn is None and eng.arrival is None and abs(y_f - y) > eps:
-            if now < t_plan:
+            fresh = now < t_plan - REANCHOR_HOLD_S
+            if fresh:
                 x_slot_tf = x_d + v_l * (t_plan - now)
                 # law.reanchored_k (its gap <= eps_p case is excluded above)
                 run = x_slot_tf - x
@@ -1066,11 +1070,15 @@ class Engagement:
                     k_re / k_needed if math.isfinite(k_re) and k_needed > 0.0 else None
                 )
             else:
-                # Past t_f and not yet arrived: the exponential the follower was flying,
-                # through where it is now (the same k: the same curve, if it is on it).
-                # Falling back to the path planned at the start instead put the command on
-                # another curve, up to 0.7 deg off in recorded 20x flights, whose course error
-                # then held the arrival test for ~3 s (tests/test_engagement_arrival.py).
+                # In the last REANCHOR_HOLD_S before t_f, and past it while not yet arrived:
+                # the exponential the follower was flying, through where it is now (the same
+                # k: the same curve, if it is on it). Re-anchored to the end, k' = run /
+                # ln(gap / eps_p) is 0 / 0: in recorded 20x flights it fell to 1e-4 m on the
+                # last tick (the gap 3 mm above eps_p, the run 3 mm), the command went to
+                # max_speed and, kept past t_f, flew the follower 8 m past its slot: +3 to
+                # +11 % late (tests/test_engagement_arrival.py). Falling back to the path
+                # planned at the start instead put the command on another curve, up to 0.7
+                # deg off, whose course error then held the arrival test for ~3 s.
                 k_re = eng.reanchored_k
             # The re-anchored path is a new path: checked against every obstacle before it is
             # flown ([52] on the shifted exponential), else the nearest k that is clear, else
@@ -1079,7 +1087,7 @@ class Engagement:
                 k_re = reanchored_allowed(k_re, c.obstacles, x, y, y_f, exact=c.exact)
             if k_re is not None:
                 k, y_path, x0, y0 = k_re, y_f, x, y  # TrackPath(k', y_f, x, y)
-                if now < t_plan:
+                if fresh:
                     eng.reanchored_k = k_re
         cmd = track_command_on(
             k,

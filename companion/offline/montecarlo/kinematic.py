@@ -68,6 +68,7 @@ import math
 
 import numpy as np
 
+from companion.core.engagement import REANCHOR_HOLD_S
 from companion.guidance.scenario import Scenario
 from companion.offline.montecarlo.fields import KINEMATIC_FLOWN
 
@@ -1002,7 +1003,8 @@ def fly(
             st["hist_n"][:, slot] = north
             st["hist_e"][:, slot] = east
             t_plan = st["t_plan"]
-            redo = (~st["core_done"]) & (t < t_plan) & (np.abs(path_yf - y) > eps)
+            # (the core's REANCHOR_HOLD_S: no new k' in the last second before t_plan)
+            redo = (~st["core_done"]) & (t < t_plan - REANCHOR_HOLD_S) & (np.abs(path_yf - y) > eps)
             if any_turning:
                 redo &= ~turning
             if redo.any():
@@ -1025,9 +1027,10 @@ def fly(
                 path_k = np.where(redo, k_re, path_k)
                 path_x0 = np.where(redo, x, 0.0)
                 path_y0 = np.where(redo, y, 0.0)
-            # Past t_plan, not yet arrived: the last re-anchored k, through where it is now.
+            # In the last second and past t_plan, not yet arrived: the last re-anchored k,
+            # through where it is now.
             past = (
-                (~st["core_done"]) & (t >= t_plan) & (np.abs(path_yf - y) > eps)
+                (~st["core_done"]) & (t >= t_plan - REANCHOR_HOLD_S) & (np.abs(path_yf - y) > eps)
                 & np.isfinite(st["re_k"])
             )
             if any_turning:
