@@ -67,6 +67,8 @@ def _is_flight(item) -> bool:
 # CPU-bound tests that use both cores on their own (process pools, a dask LocalCluster, the
 # benchmarks' smoke runs): `.ci/run` runs them in a second, serial pass, with nothing beside
 # them, so that no flight ever shares the machine with one.
+# A test marks itself `pytest.mark.exclusive` when it needs the machine to itself for another
+# reason (the formation demo at 20x: tests/fleet/test_formation_flight.py).
 EXCLUSIVE_DIRS = ("montecarlo/", "benchmarks/")
 
 

@@ -53,6 +53,11 @@ E_T_BOUND_PCT, SPREAD_BOUND_S = 0.2, 0.2
 FAULT_E_T_BOUND_PCT = 0.5
 
 
+# The demo at 20x runs five vehicles in one stub and the service for four followers: the two
+# cores, about one of them busy. Beside the CPU-bound tests (pass 1, niced) 1 run in 7 ended on
+# a follower link's lag failsafe (a 50 ms wall stall is 1 s of telemetry), so it runs alone,
+# in CI's serial pass (tests/conftest.py).
+@pytest.mark.exclusive
 def test_demo_formation_at_20x(tmp_path):
     """companion demo configs/demo/formation.toml: four followers (two ArduCopter faces, two
     ArduPlane faces) each |e_t| <= 0.2 %, arrival spread <= 0.2 s (see E_T_BOUND_PCT), and
@@ -76,7 +81,8 @@ def test_demo_formation_at_20x(tmp_path):
     assert form["reached"] == 4
     for f in out["followers"]:
         assert abs(f["engagement_time_error_pct"]) <= E_T_BOUND_PCT, f
-    assert form["arrival_spread_s"] <= SPREAD_BOUND_S
+    assert form["arrival_spread_s"] <= SPREAD_BOUND_S, [
+        (f["sysid"], f["engagement_time_error_pct"]) for f in out["followers"]]
     evs = events(tmp_path / "demo.events.jsonl")
     # One tlog for the whole formation; the events name the follower they concern.
     tracks = tracks_from(tmp_path / "demo.tlog", evs, master=2)
