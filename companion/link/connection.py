@@ -45,6 +45,7 @@ from typing import Any, Literal, Protocol
 
 from companion.link import signing
 from companion.link._mav import MAVLinkMessage, mavlink2, mavutil
+from companion.link.frames import Header, crc_ok, header_at
 
 __all__ = [
     "ACCEPTED_FORMS",
@@ -153,6 +154,10 @@ class Received:
     receive_time: float
 
 
+class _LinkFailed(Exception):
+    """Raised out of a datagram's frame walk once Link._fail has run: stop reading."""
+
+
 @dataclass
 class LinkStats:
     """Mutable counters owned by one Link (read them, don't write them)."""
@@ -163,6 +168,7 @@ class LinkStats:
     self_echo: int = 0
     filtered_sysid: collections.Counter[int] = field(default_factory=collections.Counter)
     dropped_queue_full: int = 0
+    skipped: int = 0  # whole frames of skip_unused ids: recorded, counted, not parsed
     sent: int = 0
     send_errors: int = 0
     disconnects: int = 0
@@ -224,6 +230,8 @@ class Link:
         self._heartbeat_task: asyncio.Task[None] | None = None
         self._listeners: list[Callable[[Received], None]] = []
         self._failure_listeners: list[Callable[[str], None]] = []
+        self._skip_ids: frozenset[int] = frozenset()
+        self._skip_listener: Callable[[int, int, float], None] | None = None
         self.failure: str | None = None
         # MAVLink 2 encoder/parser for this link (see _mav.py).
         self.mav = mavlink2.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
@@ -269,6 +277,18 @@ class Link:
 
     async def __aexit__(self, *exc: object) -> None:
         self.close()
+
+    def skip_unused(self, msgids: Iterable[int],
+                    listener: Callable[[int, int, float], None] | None = None) -> None:
+        """Whole, unsigned MAVLink 2 frames of these ids, on a UDP link, are CRC-checked,
+        recorded and counted (``stats.skipped``) in their place in the datagram, but not
+        parsed by pymavlink nor dispatched; ``listener(sysid, msgid, receive_time)`` hears
+        of each one from an accepted system. ArduPilot's default streams are mostly what a
+        companion does not read (ATTITUDE, LOCAL_POSITION_NED, VFR_HUD, ...: 60 % of the
+        frames of the formation demo). Signed frames are always parsed: their signature is
+        checked on every one."""
+        self._skip_ids = frozenset(msgids)
+        self._skip_listener = listener
 
     def signing_counters(self) -> dict[str, int]:
         """Frames accepted with a good signature, rejected for a bad one or for none."""
@@ -382,7 +402,13 @@ class Link:
                 break
             t = self._clock()
             try:
-                msgs = self.mav.parse_buffer(data)
+                if self._skip_ids and kind in UDP_KINDS and not self.signing:
+                    rest = self._skip_frames(data, t)
+                else:
+                    rest = data
+                msgs = self.mav.parse_buffer(rest) if rest else None
+            except _LinkFailed:
+                return
             except Exception:  # robust_parsing should prevent this; never kill the loop
                 self.stats.bad_data += 1
                 continue
@@ -417,6 +443,61 @@ class Link:
             return
         self.close()
         self._fail(f"link {self.endpoint.text} closed: {why}")
+
+    def _skip_frames(self, data: bytes, t: float) -> bytes:
+        """Walk the datagram's frames: those of skip_unused ids are handled here, in order;
+        the others are parsed and dispatched as they come. Returns what is left after the
+        last whole frame (normally nothing), for the parser and its damaged-frame count."""
+        n, i, keep = len(data), 0, 0
+        skip = self._skip_ids
+        while i < n:
+            h = header_at(data, i, n)
+            if not h:
+                break
+            if h.msgid in skip and not h.signed:
+                if keep < i:
+                    self._parse_dispatch(data[keep:i], t)
+                try:
+                    self._skipped(data[i : i + h.length], h, t)
+                except Exception as exc:  # the recorder or the listener: never swallowed
+                    self._fail(f"link {self.endpoint.text}: {type(exc).__name__}: {exc}", exc)
+                    raise _LinkFailed from exc
+                keep = i + h.length
+            i += h.length
+        return data[keep:] if keep else data
+
+    def _parse_dispatch(self, chunk: bytes, t: float) -> None:
+        try:
+            msgs = self.mav.parse_buffer(chunk)
+        except Exception:  # robust_parsing should prevent this; never kill the loop
+            self.stats.bad_data += 1
+            return
+        try:
+            for m in msgs or ():
+                self._dispatch(m, t)
+        except Exception as exc:  # a listener or the recorder: never swallowed
+            self._fail(f"link {self.endpoint.text}: {type(exc).__name__}: {exc}", exc)
+            raise _LinkFailed from exc
+
+    def _skipped(self, data: bytes, h: Header, t: float) -> None:
+        """One frame of a skip_unused id: what _dispatch does, without the parse."""
+        st = self.stats
+        if not crc_ok(data, 0, len(data)):
+            st.bad_data += 1
+            return
+        st.frames_received += 1
+        st.skipped += 1
+        if self._recorder is not None:
+            self._recorder.record(data, t)
+        if h.sysid == self.source_system and h.compid == self.source_component:
+            st.self_echo += 1
+            return
+        if self.accept_sysids is not None and h.sysid not in self.accept_sysids:
+            st.filtered_sysid[h.sysid] += 1
+            return
+        st.accepted += 1
+        if self._skip_listener is not None:
+            self._skip_listener(h.sysid, h.msgid, t)
 
     def _dispatch(self, m: MAVLinkMessage, t: float) -> None:
         st = self.stats

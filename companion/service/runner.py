@@ -84,6 +84,25 @@ SYSTEM_TIME_INTERVAL_US = 1_000_000  # ArduPilot sends it in EXTENDED_STATUS, ab
 WIND_INTERVAL_US = 1_000_000  # ArduPilot streams WIND in EXTRA3, 1-2 Hz by default
 
 SEVERITY = {"info": 6, "warning": 4, "critical": 2}  # MAV_SEVERITY_*
+# What ArduPilot's default stream groups carry (the SRn_ groups of ArduCopter/ArduPlane
+# GCS_Mavlink.cpp: RAW_SENSORS, EXTENDED_STATUS, POSITION, RC_CHANNELS, EXTRA1-3) that the
+# service never reads (it reads link/telemetry.py's decoders, TIMESYNC and PARAM_VALUE).
+# Their frames are CRC-checked, recorded and counted in message_rates_hz, not parsed
+# (Link.skip_unused): 60 % of the frames of the formation demo.
+UNREAD_TELEMETRY = (
+    "RAW_IMU", "SCALED_IMU2", "SCALED_IMU3", "SCALED_PRESSURE", "SCALED_PRESSURE2",
+    "SCALED_PRESSURE3", "SYS_STATUS", "POWER_STATUS", "MCU_STATUS", "MEMINFO",
+    "MISSION_CURRENT", "GPS_RAW_INT", "GPS_RTK", "GPS2_RAW", "GPS2_RTK",
+    "NAV_CONTROLLER_OUTPUT", "FENCE_STATUS", "POSITION_TARGET_GLOBAL_INT",
+    "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW", "RC_CHANNELS", "RC_CHANNELS_RAW", "ATTITUDE",
+    "SIMSTATE", "AHRS2", "PID_TUNING", "VFR_HUD", "AHRS", "HWSTATUS", "RANGEFINDER",
+    "DISTANCE_SENSOR", "BATTERY_STATUS", "EKF_STATUS_REPORT", "VIBRATION", "ESC_TELEMETRY_1_TO_4",
+    "EXTENDED_SYS_STATE", "ATTITUDE_QUATERNION", "ESTIMATOR_STATUS",
+)  # fmt: skip
+_UNREAD_IDS = {
+    cls.id: name for cls in mavlink2.mavlink_map.values()
+    if (name := cls.msgname) in UNREAD_TELEMETRY
+}
 
 
 WATCHDOG_MIN_WALL_S = 0.3
@@ -141,6 +160,7 @@ def link_stats(link) -> dict[str, Any]:
     return {
         "bad_data": link.stats.bad_data,
         "accepted": link.stats.accepted,
+        "skipped": link.stats.skipped,
         "filtered_sysid": dict(link.stats.filtered_sysid),
         **link.signing_counters(),
     }
@@ -327,6 +347,7 @@ class BaseService:
                 # Called from the link's reader as each frame is parsed: no queue and no extra
                 # event-loop pass between a datagram and the setpoint it causes.
                 vl.link.add_listener(self._on_received)
+                vl.link.skip_unused(_UNREAD_IDS, self._on_skipped)
                 vl.link.add_failure_listener(lambda why: self._fail("link", why))
             self._spawn(self._watchdog(), "watchdog")
             self._spawn(self._keep_streams(), "streams")
@@ -448,6 +469,12 @@ class BaseService:
         return []
 
     # ------------------------------------------------------------------ receive
+
+    def _on_skipped(self, sysid: int, msgid: int, receive_time: float) -> None:
+        """A frame of UNREAD_TELEMETRY: heard, and in message_rates_hz, nothing more."""
+        self._heard.add(sysid)
+        if self.clock.started:
+            self.rates.observe(sysid, _UNREAD_IDS[msgid], self.clock.now(receive_time))
 
     def _on_received(self, rx) -> None:
         """Every frame from the vehicles, also after the end: the exit/failsafe mode

@@ -280,3 +280,47 @@ async def test_links_work_off_a_backlog_in_arrival_order(vehicles: list[FakeVehi
 
     assert await _backlog_skew(None, vehicles) <= 2 * MAX_READS_PER_WAKEUP
     assert await _backlog_skew(256, vehicles) >= 100  # one link drained whole first
+
+
+async def test_skip_unused_records_frames_in_their_place_and_parses_the_rest() -> None:
+    """Link.skip_unused: in a datagram of [GLOBAL_POSITION_INT, ATTITUDE, HEARTBEAT] (the stub
+    sends several frames in one datagram), ATTITUDE is recorded in its place and
+    heard by the listener, never parsed; the other two are dispatched in order. A skipped
+    frame with a bad CRC counts as bad data and is neither recorded nor heard."""
+    from pymavlink.dialects.v20 import ardupilotmega as m2
+
+    tx = m2.MAVLink(None, srcSystem=1, srcComponent=1)
+    gpi = m2.MAVLink_global_position_int_message(1000, 1, 2, 3, 4, 5, 6, 7, 8).pack(tx)
+    att = m2.MAVLink_attitude_message(1000, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0).pack(tx)
+    hb = m2.MAVLink_heartbeat_message(1, 3, 0, 0, 4, 3).pack(tx)
+    bad = bytearray(att)
+    bad[-1] ^= 0xFF
+
+    class Recorder:
+        frames: list[bytes] = []
+
+        def record(self, msgbuf, when=None):
+            self.frames.append(bytes(msgbuf))
+
+    rec, dispatched, skipped = Recorder(), [], []
+    port = free_port()
+    link = Link(f"udpin:127.0.0.1:{port}", source_system=2, recorder=rec)
+    await link.start(heartbeat_period_s=None)
+    link.add_listener(lambda rx: dispatched.append(rx.msg.get_type()))
+    link.skip_unused({30}, lambda sysid, msgid, t: skipped.append((sysid, msgid)))
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.sendto(gpi + att + hb, ("127.0.0.1", port))
+        s.sendto(bytes(bad) + hb, ("127.0.0.1", port))
+        deadline = asyncio.get_running_loop().time() + 5.0
+        while len(dispatched) < 3:
+            assert asyncio.get_running_loop().time() < deadline, dispatched
+            await asyncio.sleep(0.005)
+    finally:
+        s.close()
+        link.close()
+    assert dispatched == ["GLOBAL_POSITION_INT", "HEARTBEAT", "HEARTBEAT"]
+    assert skipped == [(1, 30)]
+    assert rec.frames == [gpi, att, hb, hb]
+    assert link.stats.skipped == 1 and link.stats.bad_data == 1
+    assert link.stats.frames_received == 4
