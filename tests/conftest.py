@@ -65,11 +65,23 @@ def _is_flight(item) -> bool:
 
 
 # CPU-bound tests that use both cores on their own (process pools, a dask LocalCluster, the
-# benchmarks' smoke runs): `.ci/run` runs them in a second, serial pass, with nothing beside
-# them, so that no flight ever shares the machine with one.
-# A test marks itself `pytest.mark.exclusive` when it needs the machine to itself for another
-# reason (the formation demo at 20x: tests/fleet/test_formation_flight.py).
-EXCLUSIVE_DIRS = ("montecarlo/", "benchmarks/")
+# benchmarks' smoke runs that start several processes or pools): `.ci/run` runs them in a
+# second, serial pass, with nothing beside them, so that no flight ever shares the machine with
+# one. The other Monte Carlo and benchmark tests are one process each: they run in the CPU
+# group beside the flights (which are pass 1's longer half: 515 s of flights against 273 s of
+# CPU-bound tests, measured on 0e1e3e1). A test marks itself `pytest.mark.exclusive` when it
+# needs the machine to itself for another reason (the formation demo at 20x:
+# tests/fleet/test_formation_flight.py).
+EXCLUSIVE_MODULES = frozenset({
+    "montecarlo/test_bench_scale_smoke.py",
+    "montecarlo/test_bench_smoke.py",
+    "montecarlo/test_dask_determinism.py",
+    "montecarlo/test_determinism.py",
+    "montecarlo/test_issue10_outputs.py",
+    "montecarlo/test_mc_cli.py",
+    "benchmarks/test_bench_formation_smoke.py",
+    "benchmarks/test_bench_service_smoke.py",
+})
 
 
 _NICED = False
@@ -89,6 +101,6 @@ def pytest_collection_modifyitems(config, items):
     # xdist schedules its largest unit first (loadscope reorder), so the CPU group starts at
     # once on one worker and the flights, one unit each, share the others.
     for item in items:
-        if _module(item).startswith(EXCLUSIVE_DIRS):
+        if _module(item) in EXCLUSIVE_MODULES:
             item.add_marker(pytest.mark.exclusive)
         item.add_marker(pytest.mark.xdist_group("flights" if _is_flight(item) else "cpu"))

@@ -77,7 +77,8 @@ VARIANTS = {
 
 
 def _scalar_arrays(cfg, campaign, samples, n):
-    rows = run_many(cfg, samples, range(n), "kinematic", 20.0, workers=2)
+    # One process: the module runs in CI's CPU group, beside the flights (tests/conftest.py).
+    rows = run_many(cfg, samples, range(n), "kinematic", 20.0, workers=1)
     arrays = _empty(n)
     _put_rows(arrays, rows)
     _derive(arrays, cfg, campaign)

@@ -67,4 +67,12 @@ def test_a_speedup_the_stub_cannot_hold_is_named(tmp_path):
         assert summary["end_reason"].startswith("failsafe:"), summary["end_reason"]
         assert "lag" in summary["end_reason"] or "lost" in summary["end_reason"]
     else:
-        assert summary["reached"] and summary["passes_through_slot"] == 0
+        # Reached for real: the held arrival test (engagement._arrival_test). At 200x a
+        # telemetry burst can carry the follower through eps_p and out again before it holds
+        # (seen once in CI beside the CPU-bound tests): that pass is reported, never counted,
+        # and the arrival after it is the one held.
+        assert summary["reached"], summary["end_reason"]
+        assert summary["engagement_time_actual"] is not None
+        if summary["passes_through_slot"]:
+            notes = [e["text"] for e in notices if e["kind"] == "notice"]
+            assert any("without holding formation: not an arrival" in t for t in notes)
