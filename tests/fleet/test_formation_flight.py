@@ -42,9 +42,10 @@ def _arrivals(summary):
 # <= 0.2 s. What used to scatter the arrivals by +-0.2 % (up to +3 % for one follower) was the
 # demo's geometry, not the link: followers 2 and 3 flew at their track line until the release,
 # which comes later on a loaded host, and k came out 260-2300 m, where 1 mm of position is
-# 0.1-0.8 s of arrival (configs/demo/formation.toml); and the 3 s line fit read the closing gap
-# short, 0.04 s early (estimator.line_fit_reading). Measured since, at load 2-3: e_t -0.126 to
-# +0.080 %, spread 0.036-0.164 s in every run that completed (7). A run on a host short of CPU
+# 0.1-0.8 s of arrival (configs/demo/formation.toml); the 3 s line fit read the closing gap
+# short, 0.04 s early (estimator.line_fit_reading); and on the last tick before t_f the
+# re-anchored k' could collapse to 1e-4 m, +3 to +11 % late (engagement.REANCHOR_HOLD_S).
+# Measured since, on a quiet host: e_t -0.189 to +0.056 %, spread 0.061-0.177 s (8 runs). A run on a host short of CPU
 # can still end on a lag failsafe (leader telemetry lost, telemetry lag) before arriving: that
 # is the machine's, not the accuracy's, and fails `reached == 4` whatever these bounds.
 E_T_BOUND_PCT, SPREAD_BOUND_S = 0.2, 0.2
