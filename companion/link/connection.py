@@ -406,19 +406,10 @@ class Link:
                     rest = self._skip_frames(data, t)
                 else:
                     rest = data
-                msgs = self.mav.parse_buffer(rest) if rest else None
+                if rest:
+                    self._parse_dispatch(rest, t)
             except _LinkFailed:
                 return
-            except Exception:  # robust_parsing should prevent this; never kill the loop
-                self.stats.bad_data += 1
-                continue
-            if msgs:
-                try:
-                    for m in msgs:
-                        self._dispatch(m, t)
-                except Exception as exc:  # a listener or the recorder: never swallowed
-                    self._fail(f"link {self.endpoint.text}: {type(exc).__name__}: {exc}", exc)
-                    return
             if kind in UDP_KINDS and self.mav.buf_len():
                 # A datagram holds whole frames: what is left is a damaged one. Parse the next
                 # datagram from a clean state, or one bad length byte would eat a good frame.
@@ -467,6 +458,7 @@ class Link:
         return data[keep:] if keep else data
 
     def _parse_dispatch(self, chunk: bytes, t: float) -> None:
+        """Parse `chunk` with pymavlink and dispatch each message (a failure: _LinkFailed)."""
         try:
             msgs = self.mav.parse_buffer(chunk)
         except Exception:  # robust_parsing should prevent this; never kill the loop
