@@ -123,7 +123,7 @@ def test_forged_unsigned_leader_position_changes_nothing(tmp_path):
     report, service, _, _ = fly_proxied(tmp_path, cfg=_signed_config(), stub_extra=STUB_SIGNING,
                                         actions=[(30.0, forge)],
                                         service_hook=_hooked(events, forge))
-    assert FORGERS, "the flight ended before the forgery"
+    assert FORGERS, ("the flight ended before the forgery", report.summary.get("end_reason"))
     _forgers_done()
     assert_reached(report)
     s = report.summary
@@ -150,7 +150,7 @@ def test_third_system_with_the_wrong_key_cannot_take_the_follower(tmp_path):
     report, service, _, _ = fly_proxied(tmp_path, cfg=_signed_config(), stub_extra=STUB_SIGNING,
                                         actions=[(30.0, forge)],
                                         service_hook=_hooked(events, forge))
-    assert FORGERS, "the flight ended before the forgery"
+    assert FORGERS, ("the flight ended before the forgery", report.summary.get("end_reason"))
     _forgers_done()
     assert_reached(report)
     s = report.summary
