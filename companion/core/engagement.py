@@ -806,6 +806,9 @@ class Engagement:
         eng.plan, eng.frame, eng.path_start = plan, candidate.frame, candidate.time
         k = 1e12 if candidate.flat or plan.k is None else plan.k
         eng.path = TrackPath(k, plan.y_final)
+        # A k' re-anchored on the old track line says nothing of the new path: until one is
+        # re-anchored on this one, the last second before t_f flies the new path itself.
+        eng.reanchored_k = None
         eng.replans += 1
 
     def _replan(
