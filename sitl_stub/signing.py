@@ -9,6 +9,7 @@ import hashlib
 import struct
 import time
 import types
+from collections.abc import Callable
 from typing import Any
 
 SIGNING_EPOCH = 1420070400  # 2015-01-01, MAVLink's signing epoch
@@ -25,12 +26,19 @@ def key_bytes(text: str) -> bytes:
     return key
 
 
-def configure(mav: Any, key: bytes, require: bool) -> None:
+def start_timestamp(unix_s: float) -> int:
+    """As companion.link.signing.start_timestamp: 0 for a clock before 2015 (a board
+    without a real-time clock), so that signed sends never raise."""
+    return max(int((unix_s - SIGNING_EPOCH) * 100_000), 0)
+
+
+def configure(mav: Any, key: bytes, require: bool,
+              wall_clock: Callable[[], float] = time.time) -> None:
     sig = mav.signing
     sig.secret_key = bytearray(key)
     mav.check_signature = types.MethodType(check_signature, mav)
     sig.sign_outgoing = True
-    sig.timestamp = int((time.time() - SIGNING_EPOCH) * 100_000)
+    sig.timestamp = start_timestamp(wall_clock())
     sig.allow_unsigned_callback = (
         (lambda _m, msg_id: msg_id == RADIO_STATUS) if require else (lambda _m, msg_id: True)
     )

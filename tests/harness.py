@@ -73,11 +73,24 @@ def run_service(service, wall_limit: float, actions: Sequence[Action] = (), args
     return asyncio.run(main())
 
 
-def assert_reached(report) -> None:
-    """The flight reached formation; if not, the failure says how the flight ended."""
+def assert_reached(report, events: Path | None = None) -> None:
+    """The flight reached formation; if not, the failure says how the flight ended: the
+    summary's verdicts and, from the event log `events` if given, the story of the flight
+    (transitions, failsafes, warnings, notices), so that a failure seen once on a CI machine
+    explains itself."""
     s = report.summary
-    assert s["reached"], {k: s.get(k) for k in (
-        "end_reason", "stop_reason", "state", "elapsed", "links", "max_lag_s", "exit")}
+    if s["reached"]:
+        return
+    why: dict = {k: s.get(k) for k in (
+        "end_reason", "stop_reason", "state", "elapsed", "links", "telemetry_lag",
+        "time_rate", "exit", "error")}
+    if events is not None and events.exists():
+        story = [e for e in read_events(events)
+                 if e.get("kind") not in ("stream_request", "stream_ack", "setpoint")]
+        why["events"] = [{k: (v if len(str(v)) <= 200 else f"{str(v)[:200]}...")
+                          for k, v in e.items() if k not in ("t", "config_text")}
+                         for e in story[-15:]]
+    raise AssertionError(f"formation not reached: {json.dumps(why, default=str, indent=1)}")
 
 
 def send_from_gcs(address: tuple[str, int], build) -> None:

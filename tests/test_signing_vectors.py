@@ -158,3 +158,26 @@ def test_the_copies_are_the_same_check() -> None:
         return "\n".join(ast.unparse(s) for s in stmts)
 
     assert body(companion_signing.check_signature) == body(stub_signing.check_signature)
+
+
+@pytest.mark.parametrize("impl", [companion_signing, stub_signing], ids=IMPLEMENTATIONS)
+def test_a_board_without_a_clock_signs_from_zero_and_adopts_its_peers_time(impl: Any) -> None:
+    """A Raspberry Pi without a real-time clock boots in 1970, before the signing epoch: the
+    link starts at timestamp 0 instead of raising on its first signed send, and the first
+    verified frame from a peer with the time moves its clock up (mavlink.io, message
+    signing, timestamp handling)."""
+    assert impl.start_timestamp(0.0) == 0
+    assert impl.start_timestamp(impl.SIGNING_EPOCH + 1.0) == 100_000
+    boot_1970 = m.MAVLink(None, srcSystem=2, srcComponent=191)
+    if impl is companion_signing:
+        impl.configure(boot_1970, KEY, require=True, wall_clock=lambda: 86_400.0)
+    else:
+        impl.configure(boot_1970, KEY, True, wall_clock=lambda: 86_400.0)
+    assert boot_1970.signing.timestamp == 0
+    frame = m.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3).pack(boot_1970)  # did not raise
+    peer = m.MAVLink(None, srcSystem=1, srcComponent=1)
+    _configure_companion(peer, KEY, True)
+    peer.signing.timestamp = 0  # a peer as young: a new stream at 0 is not a minute old
+    assert _accepted(peer, frame)
+    assert _accepted(boot_1970, Sent(timestamp=RX_TIMESTAMP).frame())
+    assert boot_1970.signing.timestamp >= RX_TIMESTAMP

@@ -46,6 +46,12 @@ def parse_key(text: str) -> bytes:
     raise ValueError("signing key: 64 hex digits, a key file, or passphrase:WORDS expected")
 
 
+def start_timestamp(unix_s: float) -> int:
+    """The signing timestamp (10 us units since 2015-01-01) a link starts from at
+    `unix_s`; 0 for a clock before 2015."""
+    return max(int((unix_s - SIGNING_EPOCH) * 100_000), 0)
+
+
 def configure(
     mav: Any,
     key: bytes,
@@ -60,7 +66,11 @@ def configure(
     mav.check_signature = types.MethodType(check_signature, mav)
     sig.sign_outgoing = True
     sig.link_id = link_id & 0xFF
-    sig.timestamp = int((wall_clock() - SIGNING_EPOCH) * 100_000)
+    # A companion computer without a real-time clock (a Raspberry Pi before NTP) boots in
+    # 1970: a negative timestamp would make every signed send raise. Start at 0 then; the
+    # first verified frame moves it up (the spec's 'greater of the clock and the stored
+    # timestamp', mavlink.io guide/message_signing, with nothing stored).
+    sig.timestamp = start_timestamp(wall_clock())
     if require:
         sig.allow_unsigned_callback = lambda _mav, msg_id: msg_id == RADIO_STATUS
     else:

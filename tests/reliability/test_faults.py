@@ -21,7 +21,7 @@ def test_loss_and_delay_still_reach_formation(tmp_path):
     f = Faults(loss=0.2, delay_s=0.1, jitter_s=0.05)
     report, service, _, proxies = fly_proxied(tmp_path, f, f)
     s = report.summary
-    assert_reached(report)
+    assert_reached(report, tmp_path / "flight.events.jsonl")
     print(f"loss+delay: e_t {s['engagement_time_error_pct']:+.3f} %")
     assert abs(s["engagement_time_error_pct"]) <= 1.0
     for p in proxies.values():
@@ -53,7 +53,7 @@ def test_corruption_never_crashes_and_no_setpoint_from_a_bad_frame(tmp_path):
     assert setpoints and set(setpoints) - {round(t0 * 1000)} <= fixes
     print(f"corruption: bad frames {s['links']['follower']['bad_data']}"
           f" + {s['links']['leader']['bad_data']}, e_t {s['engagement_time_error_pct']:+.3f} %")
-    assert_reached(report)
+    assert_reached(report, tmp_path / "flight.events.jsonl")
 
 
 def test_leader_cut_for_3_s_then_restored(tmp_path):
@@ -69,12 +69,17 @@ def test_leader_cut_for_3_s_then_restored(tmp_path):
     assert any("regained" in t for t in notices)
     assert not [e for e in evs if e["kind"] == "transition" and e["new"] == "failsafe"]
     print(f"leader cut 3 s: e_t {report.summary['engagement_time_error_pct']:+.3f} %")
-    assert_reached(report)
+    assert_reached(report, tmp_path / "flight.events.jsonl")
     assert abs(report.summary["engagement_time_error_pct"]) <= 1.0
 
 
 def test_duplicated_and_reordered_telemetry_never_moves_the_estimate_backwards(tmp_path):
-    f = Faults(duplicate=0.2, reorder=0.2)
+    # A held-back unit goes out after its successor, or after reorder_hold_s if none comes.
+    # The companion's uplink is sparse (HEARTBEAT, TIMESYNC), so a held TIMESYNC request waits
+    # the whole hold: with the default 1 s, three in a row measure a 0.5 s lag against the
+    # 1 s max_telemetry_lag, and a scheduler hiccup of 25 ms wall (at 20x) on a busy machine
+    # then fails the flight safe. A quarter second keeps reordering a reordering, not a lag.
+    f = Faults(duplicate=0.2, reorder=0.2, reorder_hold_s=0.25)
     seen = []
 
     def hook(service):
@@ -97,7 +102,7 @@ def test_duplicated_and_reordered_telemetry_never_moves_the_estimate_backwards(t
     follower_times = [b for _, b in seen if b is not None]
     assert leader_times == sorted(leader_times)
     assert follower_times == sorted(follower_times)
-    assert_reached(report)
+    assert_reached(report, tmp_path / "flight.events.jsonl")
     assert report.summary["rejected"].get("follower_old", 0) > 0  # duplicates were refused
 
 

@@ -82,11 +82,17 @@ def _hooked(store, act):
     return hook
 
 
+FORGED: list[int] = []  # the return codes of the forgers of this test, once done
+
+
 def _forgers_done():
+    """Wait (bounded) for this test's forgers, which stop by themselves after 200 frames."""
+    FORGED.clear()
     while FORGERS:
         p = FORGERS.pop()
         out, err = p.communicate(timeout=30)
         assert p.returncode == 0, err
+        FORGED.append(p.returncode)
 
 
 def _signed_config(hold_after_arrival=None):
@@ -123,9 +129,9 @@ def test_forged_unsigned_leader_position_changes_nothing(tmp_path):
     report, service, _, _ = fly_proxied(tmp_path, cfg=_signed_config(), stub_extra=STUB_SIGNING,
                                         actions=[(30.0, forge)],
                                         service_hook=_hooked(events, forge))
-    assert FORGERS, ("the flight ended before the forgery", report.summary.get("end_reason"))
     _forgers_done()
-    assert_reached(report)
+    assert_reached(report, tmp_path / "flight.events.jsonl")
+    assert FORGED, "formation reached without the forgery"
     s = report.summary
     leader = [e.fix for e in events if isinstance(e, LeaderFix)]
     assert leader
@@ -150,9 +156,9 @@ def test_third_system_with_the_wrong_key_cannot_take_the_follower(tmp_path):
     report, service, _, _ = fly_proxied(tmp_path, cfg=_signed_config(), stub_extra=STUB_SIGNING,
                                         actions=[(30.0, forge)],
                                         service_hook=_hooked(events, forge))
-    assert FORGERS, ("the flight ended before the forgery", report.summary.get("end_reason"))
     _forgers_done()
-    assert_reached(report)
+    assert_reached(report, tmp_path / "flight.events.jsonl")
+    assert FORGED, "formation reached without the forgery"
     s = report.summary
     modes = {e.mode for e in events if isinstance(e, FollowerMode)}
     assert "LOITER" not in modes
@@ -165,7 +171,7 @@ def test_outgoing_frames_are_signed(tmp_path):
 
     report, service, world, _ = fly_proxied(tmp_path, cfg=_signed_config(10.0),
                                             stub_extra=STUB_SIGNING)
-    assert_reached(report)
+    assert_reached(report, tmp_path / "flight.events.jsonl")
     with TlogReader(tmp_path / "flight.tlog", types=["SET_POSITION_TARGET_LOCAL_NED"]) as r:
         n = sum(1 for _ in r)
         signed = r.stats.counters.get("signed", 0)
