@@ -79,7 +79,7 @@ def assert_reached(report, events: Path | None = None) -> None:
     (transitions, failsafes, warnings, notices), so that a failure seen once on a CI machine
     explains itself."""
     s = report.summary
-    if s["reached"]:
+    if s.get("reached"):
         return
     why: dict = {k: s.get(k) for k in (
         "end_reason", "stop_reason", "state", "elapsed", "links", "telemetry_lag",

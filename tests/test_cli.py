@@ -130,3 +130,31 @@ def test_simulate_compare_times_overlays_the_three_case1_runs(tmp_path):
     assert (tmp_path / "engagement_times_trajectories.png").stat().st_size > 10_000
     assert companion("simulate", ROOT / "configs/paper/case1-60.toml", "--compare-times",
                      "10").returncode == 3
+
+
+@pytest.mark.parametrize("config", ["case2.toml", "formation.toml"])
+def test_run_on_a_port_taken_by_another_process_exits_1_naming_it(tmp_path, config):
+    """`companion run` whose leader port another process holds: exit 1, one stderr line
+    naming the cause, and a result line that says ERROR (not a formation of None followers)."""
+    import socket
+
+    from companion.service.commands import free_udp_ports
+
+    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # no SO_REUSEADDR: exclusive
+    taken.bind(("127.0.0.1", 0))
+    try:
+        busy = taken.getsockname()[1]
+        (free,) = free_udp_ports(1)
+        text = (ROOT / "configs" / "demo" / config).read_text()
+        text = text.replace("udpin:127.0.0.1:14550", f"udpin:127.0.0.1:{busy}")
+        text = text.replace("udpin:127.0.0.1:14551", f"udpin:127.0.0.1:{free}")
+        assert f":{busy}" in text
+        cfg = tmp_path / config
+        cfg.write_text(text)
+        p = companion("run", cfg, timeout=60)
+    finally:
+        taken.close()
+    assert p.returncode == 1, p.stdout + p.stderr
+    assert "companion: error: cannot open links:" in p.stderr
+    assert f"udpin:127.0.0.1:{busy}: Address already in use" in p.stderr
+    assert p.stdout.startswith("ERROR: cannot open links:"), p.stdout

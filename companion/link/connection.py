@@ -262,7 +262,11 @@ class Link:
                 None, lambda: mavutil.mavlink_connection(ep.pymavlink_device(), **kwargs)
             )
         else:
-            self._conn = mavutil.mavlink_connection(ep.pymavlink_device(), **kwargs)
+            try:
+                self._conn = mavutil.mavlink_connection(ep.pymavlink_device(), **kwargs)
+            except OSError as e:
+                # "Address already in use" alone does not say which of several links
+                raise OSError(e.errno, f"{ep.text}: {e.strerror or e}") from e
         # Route writes through our MAVLink-2 instance; mavtcpin.recv asks conn.mav for
         # bytes_needed, so the attribute must be a MAVLink object.
         self.mav.file = self._conn

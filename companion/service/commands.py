@@ -6,6 +6,7 @@ import asyncio
 import json
 import math
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -44,6 +45,8 @@ def result_line(s: dict) -> str:
 
     if s.get("refusal"):
         return f"REFUSED: {s['refusal']}"
+    if s.get("error") and "state" not in s:  # failed before the engagement existed
+        return f"ERROR: {s['error']}"
     if s.get("reached"):
         head = f"formation reached after {f(s['engagement_time_actual'])} s"
     else:
@@ -79,6 +82,8 @@ def formation_result_lines(s: dict) -> str:
     form = s.get("formation") or {}
     if form.get("refusal"):
         return f"REFUSED: {form['refusal']}"
+    if not form and s.get("error"):  # failed before the formation existed (links not open)
+        return f"ERROR: {s['error']}"
     lines = []
     for fs in s.get("followers", []):
         lines.append(f"follower {fs['sysid']}: " + result_line(dict(fs, model="mavlink")))
@@ -121,13 +126,43 @@ def cmd_run(args) -> int:
 # ------------------------------------------------------------------------------ demo
 
 
+EPHEMERAL_RANGE_FILE = Path("/proc/sys/net/ipv4/ip_local_port_range")
+_PORT_PICKER = random.Random()  # its own generator: a test's random.seed() must not repeat ports
+
+
+def _below_ephemeral_range() -> range | None:
+    """Ports the kernel never hands to a socket bound to port 0: the 16,384 below its
+    ephemeral range (Linux: 32768-60999 by default, so 16384-32767), above the MAVLink
+    ports people use by hand (14550, 5760). None off Linux or with a range too low."""
+    try:
+        low = int(EPHEMERAL_RANGE_FILE.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+    start = max(low - 16384, 15000)
+    return range(start, low) if low - start >= 1024 else None
+
+
 def free_udp_ports(n: int) -> list[int]:
-    socks = []
+    """n distinct loopback UDP ports that are free now, for the links the service will bind.
+
+    They come from below the kernel's ephemeral range: the stub vehicles, fault proxies and
+    other clients bind port 0, and the kernel may give one of them a port just released here
+    before the service has bound it (the service then fails: EADDRINUSE). Off Linux: ports
+    the kernel picked (bound to port 0, released)."""
+    pool = _below_ephemeral_range()
+    socks: list[socket.socket] = []
     try:
         for _ in range(n):
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
             socks.append(s)
+            for _try in range(100 if pool is not None else 0):
+                try:
+                    s.bind(("127.0.0.1", _PORT_PICKER.choice(pool)))
+                    break
+                except OSError:
+                    continue
+            else:
+                s.bind(("127.0.0.1", 0))
         return [s.getsockname()[1] for s in socks]
     finally:
         for s in socks:

@@ -332,9 +332,16 @@ class BaseService:
         try:
             await self._open_links()
         except (OSError, ValueError) as exc:
-            self._log("error", text=f"cannot open links: {exc}")
+            # Before any link is open: no exit action to command, but the same one stderr
+            # line as any other failure (a port taken by another process is the usual cause)
+            self.failure = f"cannot open links: {exc}"
+            if self._errors is not None:
+                with contextlib.suppress(Exception):
+                    self._errors.write(f"companion: error: {self.failure}\n")
+                    self._errors.flush()
+            self._log("error", text=self.failure)
             self._close_records()
-            return ServiceReport(EXIT_ERROR, {"error": str(exc)}, self.event_list)
+            return ServiceReport(EXIT_ERROR, {"error": self.failure}, self.event_list)
         self._log("start", **self._start_fields(), output=m.output, config=self.cfg.source,
                   config_text=self._config_text())
         loop = asyncio.get_running_loop()

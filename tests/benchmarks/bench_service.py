@@ -2,13 +2,18 @@
 and a formation's: one leader and eight followers at 20 Hz.
 
     python tests/benchmarks/bench_service.py [--duration 20] [--warmup 5] [--repeats 3] [--quick]
-        [--followers 1,8]
+        [--followers 1,8] [--phases lockstep,independent]
 
 Issue 11 targets (--followers 8): one leader and eight followers at 20 Hz, each follower on its
 own loopback link: telemetry-in -> setpoint-out p99 <= 2 ms (every follower's fixes), CPU of the
 service <= 10 % of one core. The floor then echoes one setpoint per fix of each follower, and the
 service runs a formation config (`[[followers]]`, eight slots in a wedge behind the leader,
-every follower in GUIDED, planned by plan_formation at the start).
+every follower in GUIDED, planned by plan_formation at the start). Two timings of the eight
+followers' fixes, each measured with its own floor (`--phases`): *lockstep*, all eight in one
+burst at the same instant of every period (what one stub stepping every vehicle on one tick
+sends, and the worst case: the eighth fix waits for the seven before it), and *independent*,
+each follower at its own whole-millisecond offset into the period, drawn once from a fixed
+seed (PHASE_SEED), as from eight autopilots that booted at unrelated instants.
 
 Issue 7 targets: latency from a follower GLOBAL_POSITION_INT datagram arriving to the
 SET_POSITION_TARGET_LOCAL_NED datagram leaving, over loopback, both vehicles at 50 Hz:
@@ -42,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import random
 import signal
 import statistics
 import struct
@@ -73,6 +79,7 @@ FLOOR_ISSUE = "issue: p50 0.14, p99 0.32 ms"
 # Issue 11: one leader and eight followers at 20 Hz.
 FLEET_RATE_HZ, FLEET_P99_TARGET_MS, FLEET_CPU_TARGET_PCT = 20.0, 2.0, 10.0
 FLEET_HEAD_START_M = 60.0  # the followers' start behind their slots (see _follower_state)
+PHASE_SEED = 11  # the draw of the followers' phases with --phases independent
 
 
 def follower_sysid(i: int) -> int:
@@ -169,13 +176,17 @@ class Vehicles:
     time_boot_ms).
     """
 
-    def __init__(self, leader_port: int, follower_ports: list[int], rate_hz: float = 50.0) -> None:
+    def __init__(self, leader_port: int, follower_ports: list[int], rate_hz: float = 50.0,
+                 phases_ms: list[int] | None = None) -> None:
         from pymavlink import mavutil
         from pymavlink.dialects.v20 import ardupilotmega as mav2
 
         self._mav2 = mav2
         self.period_ms = int(round(1000.0 / rate_hz))
         self.n = len(follower_ports)
+        # Each follower's fixes go out at this offset into the period (ms): all 0 is the
+        # lockstep burst (one stub stepping every vehicle on one tick)
+        self.phases_ms = list(phases_ms) if phases_ms is not None else [0] * self.n
         self.conns = {}
         for name, sysid, port in (
             ("leader", LEADER_SYSID, leader_port),
@@ -294,36 +305,40 @@ class Vehicles:
         p = self.period_ms
         t0 = time.perf_counter() + 0.01
         k = 0
+        # The period's events in time order: each follower's fix at its phase, the leader's
+        # fix and (once a second) every vehicle's HEARTBEAT and SYSTEM_TIME half a period in.
+        # Events at the same offset go out as one burst. Messages are built 1 ms before their
+        # slot, so nothing runs on this thread while a setpoint is on its way back (in the
+        # lockstep burst; with independent phases another follower's may be).
+        offsets = sorted({*self.phases_ms, p // 2})
         while not self._stop.is_set():
             t_ms = k * p
-            # Follower fix at k*p; leader fix and (once a second) both vehicles' HEARTBEAT
-            # and SYSTEM_TIME half a period later. Messages are built 1 ms before their slot,
-            # so nothing runs on this thread while a setpoint is on its way back.
-            slot = t0 + t_ms / 1000.0
-            if not self._sleep_until(slot - 0.001):
-                return
-            # Each follower booted at its own time (1 s apart).
-            boots = [FOLLOWER_BOOT_MS + 1000 * i + t_ms for i in range(self.n)]
-            fixes = [self._position(fb, self._follower_state(t_ms / 1000.0, i, self.n > 1))
-                     for i, fb in enumerate(boots)]
-            if not self._sleep_until(slot):
-                return
-            for i, (fb, msg) in enumerate(zip(boots, fixes, strict=True)):
-                self._send(f"follower{i}", msg, stamp_key=(i, fb))
-            lt_ms = t_ms + p // 2
-            if not self._sleep_until(t0 + lt_ms / 1000.0 - 0.001):
-                return
-            lb = LEADER_BOOT_MS + lt_ms
-            msgs = [("leader", self._position(lb, self._leader_state(lt_ms / 1000.0)))]
-            if k % int(round(1000 / p)) == 0:
-                msgs += [("leader", x) for x in self._status("leader", lb, lt_ms)]
-                for i, fb in enumerate(boots):
-                    msgs += [(f"follower{i}", x)
-                             for x in self._status(f"follower{i}", fb + p // 2, lt_ms)]
-            if not self._sleep_until(t0 + lt_ms / 1000.0):
-                return
-            for name, msg in msgs:
-                self._send(name, msg)
+            for off in offsets:
+                slot = t0 + (t_ms + off) / 1000.0
+                if not self._sleep_until(slot - 0.001):
+                    return
+                msgs = []
+                for i, phase in enumerate(self.phases_ms):
+                    if phase == off:
+                        # Each follower booted at its own time (1 s apart).
+                        fb = FOLLOWER_BOOT_MS + 1000 * i + t_ms + off
+                        state = self._follower_state((t_ms + off) / 1000.0, i, self.n > 1)
+                        msgs.append((f"follower{i}", self._position(fb, state), (i, fb)))
+                if off == p // 2:
+                    lt_ms = t_ms + off
+                    lb = LEADER_BOOT_MS + lt_ms
+                    msgs.append(("leader", self._position(lb, self._leader_state(lt_ms / 1000.0)),
+                                 None))
+                    if k % int(round(1000 / p)) == 0:
+                        msgs += [("leader", x, None) for x in self._status("leader", lb, lt_ms)]
+                        for i in range(self.n):
+                            fb = FOLLOWER_BOOT_MS + 1000 * i + lt_ms
+                            msgs += [(f"follower{i}", x, None)
+                                     for x in self._status(f"follower{i}", fb, lt_ms)]
+                if not self._sleep_until(slot):
+                    return
+                for name, msg, key in msgs:
+                    self._send(name, msg, stamp_key=key)
             k += 1
 
     def _receive(self) -> None:
@@ -464,12 +479,24 @@ def stop_process(proc: subprocess.Popen, timeout: float = 5.0) -> None:
             proc.wait(5.0)
 
 
-def run_once(kind: str, a, tmp: Path, index: int, n: int = 1) -> Run:
+def phase_offsets(n: int, period_ms: int, phases: str) -> list[int] | None:
+    """Each follower's offset into the period, ms: None for the lockstep burst; for
+    independent phases, n distinct whole milliseconds drawn once with a fixed seed, as from
+    autopilots that booted at unrelated instants (the same draw in every run)."""
+    if phases == "lockstep" or n == 1:
+        return None
+    return sorted(random.Random(PHASE_SEED).sample(range(period_ms), n))
+
+
+def run_once(kind: str, a, tmp: Path, index: int, n: int = 1, phases: str = "lockstep") -> Run:
     rate = a.rate if n == 1 else FLEET_RATE_HZ
     ports = free_udp_ports(1 + n)
     lp, fps = ports[0], ports[1:]
     lifetime = a.warmup + a.duration + a.startup_timeout + 30.0
     tag = "" if n == 1 else f", 1 leader + {n} followers"
+    offsets = phase_offsets(n, int(round(1000.0 / rate)), phases)
+    if offsets is not None:
+        tag += ", independent phases"
     if kind == "floor":
         name = f"floor: asyncio + pymavlink echo{tag}"
         argv = [
@@ -482,20 +509,21 @@ def run_once(kind: str, a, tmp: Path, index: int, n: int = 1) -> Run:
         ]
     else:
         name = f"service: companion run{tag}"
-        cfg = tmp / f"service-{n}-{index}.toml"
+        cfg = tmp / f"service-{n}-{phases}-{index}.toml"
         text = service_config(lp, fps[0], rate) if n == 1 else formation_config(lp, fps, rate)
         cfg.write_text(text, encoding="utf-8")
         argv = [sys.executable, "-m", "companion", "run", str(cfg)]
         if a.profile:  # cProfile of the whole service process (startup and planning too)
-            prof = Path(a.profile) / f"service-{n}-{index}.prof"
+            prof = Path(a.profile) / f"service-{n}-{phases}-{index}.prof"
             argv[1:1] = ["-m", "cProfile", "-o", str(prof)]
-    out_path, err_path = tmp / f"{kind}-{n}-{index}.out", tmp / f"{kind}-{n}-{index}.err"
+    stem = f"{kind}-{n}-{phases}-{index}"
+    out_path, err_path = tmp / f"{stem}.out", tmp / f"{stem}.err"
     with open(out_path, "w") as out, open(err_path, "w") as err:
         t_start = time.perf_counter()
         nice = a.nice
         proc = subprocess.Popen(argv, stdout=out, stderr=err, cwd=ROOT,
                                 preexec_fn=(lambda: os.nice(nice)) if nice else None)
-        veh = Vehicles(lp, fps, rate)
+        veh = Vehicles(lp, fps, rate, offsets)
         run = Run(name, ok=False)
         try:
             veh.start()
@@ -546,10 +574,10 @@ def run_once(kind: str, a, tmp: Path, index: int, n: int = 1) -> Run:
     return run
 
 
-def diagnose(kind: str, tmp: Path, index: int, n: int = 1) -> str:
+def diagnose(kind: str, tmp: Path, index: int, n: int = 1, phases: str = "lockstep") -> str:
     parts = []
     for suffix in ("out", "err"):
-        p = tmp / f"{kind}-{n}-{index}.{suffix}"
+        p = tmp / f"{kind}-{n}-{phases}-{index}.{suffix}"
         text = p.read_text(errors="replace") if p.exists() else ""
         lines = text.splitlines()
         parts.append(f"--- {kind} std{suffix} (last 30 lines) ---\n" + "\n".join(lines[-30:]))
@@ -590,6 +618,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="position rate of each vehicle with one follower, Hz (a formation: 20)")
     p.add_argument("--followers", default="1,8",
                    help="comma-separated follower counts to measure (1: issue 7, 8: issue 11)")
+    p.add_argument("--phases", default="lockstep,independent",
+                   help="with several followers, when their fixes go out in each period: "
+                        "'lockstep' (all eight in one burst, as one stub stepping every vehicle "
+                        "sends them: the worst case) and/or 'independent' (each at its own "
+                        "offset, as from separate autopilots)")
     p.add_argument("--startup-timeout", type=float, default=30.0)
     p.add_argument("--only", choices=("floor", "service"), default=None)
     p.add_argument("--quick", action="store_true", help="smoke run: 1 repeat, 1 s + 1 s")
@@ -597,7 +630,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="both servers (floor and service) at this nice value (negative: root; "
                         "a scheduling priority the deployment may give the service)")
     p.add_argument("--profile", metavar="DIR", default=None,
-                   help="run the service under cProfile, writing DIR/service-N-I.prof (the "
+                   help="run the service under cProfile, writing DIR/service-N-PHASES-I.prof (the "
                         "latencies then include the profiler's cost: figures not meaningful)")
     p.add_argument(
         "--floor-server", nargs=3, metavar=("LPORT", "FPORTS", "LIFETIME"), help=argparse.SUPPRESS
@@ -614,20 +647,25 @@ def main(argv: list[str] | None = None) -> int:
         counts = []
     if not counts or any(not 1 <= c <= 8 for c in counts):
         p.error(f"--followers {a.followers!r}: comma-separated counts from 1 to 8")
+    phase_modes = [x.strip() for x in a.phases.split(",") if x.strip()]
+    if not phase_modes or any(x not in ("lockstep", "independent") for x in phase_modes):
+        p.error(f"--phases {a.phases!r}: lockstep, independent or both")
     kinds = [a.only] if a.only else ["floor", "service"]
-    results: dict[tuple[int, str], list[Run]] = {(n, k): [] for n in counts for k in kinds}
+    cases = [(n, ph) for n in counts for ph in (phase_modes if n > 1 else ["lockstep"])]
+    results: dict[tuple[int, str, str], list[Run]] = {
+        (n, ph, k): [] for n, ph in cases for k in kinds}
     failed_diag = []
     with tempfile.TemporaryDirectory(prefix="bench_service-") as td:
         tmp = Path(td)
         for i in range(a.repeats):
-            for n in counts:
+            for n, ph in cases:
                 for kind in kinds:
-                    r = run_once(kind, a, tmp, i, n)
-                    results[(n, kind)].append(r)
+                    r = run_once(kind, a, tmp, i, n, ph)
+                    results[(n, ph, kind)].append(r)
                     if not r.ok:
                         failed_diag.append(
-                            f"{kind} ({n} followers) run {i + 1}: {r.note}\n"
-                            + diagnose(kind, tmp, i, n)
+                            f"{kind} ({n} followers, {ph}) run {i + 1}: {r.note}\n"
+                            + diagnose(kind, tmp, i, n, ph)
                         )
 
     print(f"# bench_service on {machine()}")
@@ -638,12 +676,18 @@ def main(argv: list[str] | None = None) -> int:
         + f" over loopback; window {a.duration:g} s after {a.warmup:g} s warm-up; each figure "
         f"the median of {a.repeats} run(s){' (--quick: figures not meaningful)' if a.quick else ''}"
     )
+    if any(n > 1 and ph == "independent" for n, ph in cases):
+        fleet_ms = int(round(1000.0 / FLEET_RATE_HZ))
+        print("# independent phases: follower fixes at "
+              + ", ".join(f"{n}: {phase_offsets(n, fleet_ms, 'independent')} ms"
+                          for n, ph in cases if n > 1 and ph == "independent")
+              + f" into each {fleet_ms} ms period, the leader's at {fleet_ms // 2} ms")
     rows = []
-    for n in counts:
+    for n, ph in cases:
         p99_t = P99_TARGET_MS if n == 1 else FLEET_P99_TARGET_MS
         cpu_t = CPU_TARGET_PCT if n == 1 else FLEET_CPU_TARGET_PCT
         for kind in kinds:
-            r = median_run(results[(n, kind)])
+            r = median_run(results[(n, ph, kind)])
             if kind == "floor":
                 rows.append((r.name, r.p50_ms, r.p99_ms, r.cpu_pct,
                              FLOOR_ISSUE if n == 1 else "(same machine, same run)", None))
@@ -670,16 +714,18 @@ def main(argv: list[str] | None = None) -> int:
         )
     print()
     print("# every run: p50 / p99 / max ms, server CPU %, client CPU %, matched/sent, startup s")
-    for (n, kind), runs in results.items():
+    for (n, ph, kind), runs in results.items():
         for i, r in enumerate(runs):
+            mode = "" if n == 1 else f" {ph}"
             print(
-                f"#   {kind:<7} {n} follower(s) {i + 1}: {fmt(r.p50_ms)} / {fmt(r.p99_ms)} / "
+                f"#   {kind:<7} {n} follower(s){mode} {i + 1}: {fmt(r.p50_ms)} / {fmt(r.p99_ms)} / "
                 f"{fmt(r.max_ms)} ms, {fmt(r.cpu_pct, '.2f')} %, client "
                 f"{fmt(r.client_cpu_pct, '.2f')} %, {r.matched}/{r.sent}, "
                 f"{fmt(r.startup_s, '.2f')} s {r.note}".rstrip()
             )
             if r.by_place:
-                print("#       p50 ms by place in the burst: "
+                where = "in the burst" if ph == "lockstep" else "(follower 1..n)"
+                print(f"#       p50 ms by place {where}: "
                       + " ".join(fmt(x) for x in r.by_place))
     if failed_diag:
         print("\n".join(failed_diag), file=sys.stderr)

@@ -22,6 +22,11 @@ def test_bench_service_quick_runs_and_prints_its_table():
     assert "target" in out and "result" in out
     assert "floor: asyncio + pymavlink echo" in out
     assert "service: companion run latency" in out and "service: companion run CPU" in out
+    # The formation, with its fixes in one burst and at independent phases, each beside a floor
+    for tag in (", 1 leader + 8 followers latency",
+                ", 1 leader + 8 followers, independent phases latency"):
+        assert "service: companion run" + tag in out
+    assert "floor: asyncio + pymavlink echo, 1 leader + 8 followers, independent phases" in out
     assert "CPUs" in out  # the machine line
     # Both servers answered: every run line shows matched setpoints, not "no setpoint".
     assert "no setpoint" not in out
