@@ -146,7 +146,8 @@ def test_check_signature_rejects_a_short_buffer(impl: Any) -> None:
 
 
 def test_the_copies_are_the_same_check() -> None:
-    """The two check_signature bodies are word for word the same (docstrings aside)."""
+    """The two check_signature (and start_timestamp) bodies are word for word the same
+    (docstrings aside)."""
     import ast
     import inspect
 
@@ -158,6 +159,7 @@ def test_the_copies_are_the_same_check() -> None:
         return "\n".join(ast.unparse(s) for s in stmts)
 
     assert body(companion_signing.check_signature) == body(stub_signing.check_signature)
+    assert body(companion_signing.start_timestamp) == body(stub_signing.start_timestamp)
 
 
 @pytest.mark.parametrize("impl", [companion_signing, stub_signing], ids=IMPLEMENTATIONS)

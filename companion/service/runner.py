@@ -335,10 +335,7 @@ class BaseService:
             # Before any link is open: no exit action to command, but the same one stderr
             # line as any other failure (a port taken by another process is the usual cause)
             self.failure = f"cannot open links: {exc}"
-            if self._errors is not None:
-                with contextlib.suppress(Exception):
-                    self._errors.write(f"companion: error: {self.failure}\n")
-                    self._errors.flush()
+            self._error_line()
             self._log("error", text=self.failure)
             self._close_records()
             return ServiceReport(EXIT_ERROR, {"error": self.failure}, self.event_list)
@@ -438,10 +435,7 @@ class BaseService:
         if self.failure is not None:
             return
         self.failure = f"{where}: {why}"
-        if self._errors is not None:
-            with contextlib.suppress(Exception):
-                self._errors.write(f"companion: error: {self.failure}\n")
-                self._errors.flush()
+        self._error_line()
         self._log("error", where=where, text=why)
         if self._stop_reason is None:
             self._stop_reason = f"internal error ({where})"
@@ -452,6 +446,13 @@ class BaseService:
                 with contextlib.suppress(Exception):
                     self._log("error", where="exit action", text=f"{type(exc).__name__}: {exc}")
         self._done.set()
+
+    def _error_line(self) -> None:
+        """The one stderr line of a failure (self.failure), as `companion: error: ...`."""
+        if self._errors is not None:
+            with contextlib.suppress(Exception):
+                self._errors.write(f"companion: error: {self.failure}\n")
+                self._errors.flush()
 
     def _close_records(self) -> None:
         if self.recorder is not None:

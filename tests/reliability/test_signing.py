@@ -82,17 +82,16 @@ def _hooked(store, act):
     return hook
 
 
-FORGED: list[int] = []  # the return codes of the forgers of this test, once done
-
-
-def _forgers_done():
-    """Wait (bounded) for this test's forgers, which stop by themselves after 200 frames."""
-    FORGED.clear()
+def _forgers_done() -> int:
+    """Wait (bounded) for this test's forgers, which stop by themselves after 200 frames;
+    how many there were."""
+    done = 0
     while FORGERS:
         p = FORGERS.pop()
         out, err = p.communicate(timeout=30)
         assert p.returncode == 0, err
-        FORGED.append(p.returncode)
+        done += 1
+    return done
 
 
 def _signed_config(hold_after_arrival=None):
@@ -129,9 +128,9 @@ def test_forged_unsigned_leader_position_changes_nothing(tmp_path):
     report, service, _, _ = fly_proxied(tmp_path, cfg=_signed_config(), stub_extra=STUB_SIGNING,
                                         actions=[(30.0, forge)],
                                         service_hook=_hooked(events, forge))
-    _forgers_done()
+    forged = _forgers_done()
     assert_reached(report, tmp_path / "flight.events.jsonl")
-    assert FORGED, "formation reached without the forgery"
+    assert forged, "formation reached without the forgery"
     s = report.summary
     leader = [e.fix for e in events if isinstance(e, LeaderFix)]
     assert leader
@@ -156,9 +155,9 @@ def test_third_system_with_the_wrong_key_cannot_take_the_follower(tmp_path):
     report, service, _, _ = fly_proxied(tmp_path, cfg=_signed_config(), stub_extra=STUB_SIGNING,
                                         actions=[(30.0, forge)],
                                         service_hook=_hooked(events, forge))
-    _forgers_done()
+    forged = _forgers_done()
     assert_reached(report, tmp_path / "flight.events.jsonl")
-    assert FORGED, "formation reached without the forgery"
+    assert forged, "formation reached without the forgery"
     s = report.summary
     modes = {e.mode for e in events if isinstance(e, FollowerMode)}
     assert "LOITER" not in modes
