@@ -13,7 +13,13 @@ from sitl_stub.world import BackgroundWorld, World
 from tests.harness import ROOT, on_loopback, run_service
 
 DEMO = ROOT / "configs" / "demo" / "case2.toml"
-SPEEDUP = 20.0
+# Service, stub world and both proxies share this process (one GIL): at 20x they need 3.5 s
+# of CPU per 5.6 s flight on a quiet 2-vCPU host, and with the other vCPU busy (CI's CPU-bound
+# tests, even niced or SCHED_IDLE) the same work took 5.2 s: the flight fell behind and the lag
+# failsafe ended it (CI failures of the dup/reorder and signed flights, reproduced beside two
+# busy loops). At 10x it keeps half a core of headroom, and 1 s of max_telemetry_lag is 100 ms
+# of wall time instead of 50.
+SPEEDUP = 10.0
 
 
 def fly_proxied(tmp: Path, leader: Faults | None = None, follower: Faults | None = None, *,

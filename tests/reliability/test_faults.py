@@ -77,8 +77,8 @@ def test_duplicated_and_reordered_telemetry_never_moves_the_estimate_backwards(t
     # A held-back unit goes out after its successor, or after reorder_hold_s if none comes.
     # The companion's uplink is sparse (HEARTBEAT, TIMESYNC), so a held TIMESYNC request waits
     # the whole hold: with the default 1 s, three in a row measure a 0.5 s lag against the
-    # 1 s max_telemetry_lag, and a scheduler hiccup of 25 ms wall (at 20x) on a busy machine
-    # then fails the flight safe. A quarter second keeps reordering a reordering, not a lag.
+    # 1 s max_telemetry_lag, and a scheduler hiccup of 50 ms wall (proxied.SPEEDUP, 10x) on a
+    # busy machine then fails the flight safe. A quarter second keeps reordering a reordering.
     f = Faults(duplicate=0.2, reorder=0.2, reorder_hold_s=0.25)
     seen = []
 
