@@ -229,7 +229,10 @@ def test_leader_lost_every_follower_loiters_separated(tmp_path, step):
     t_cut = tracks.tracks[LEADER][0][-1]  # the leader's last fix the service recorded
     t_failsafe = min(e["time"] for e in evs
                      if e["kind"] == "transition" and e["new"] == "failsafe")
-    assert t_cut < t_failsafe  # the window holds the hold before the failsafe, and the transit
+    # the window holds the hold before the failsafe, and the transit; a failsafe before the
+    # cut names its reason (a lag failsafe on a squeezed host, not the leader's loss)
+    assert t_cut < t_failsafe, [(e.get("follower"), e["time"], e["reason"]) for e in evs
+                                if e["kind"] == "transition" and e["new"] == "failsafe"]
     d, pair, t = tracks.closest_approach_3d(t_cut, float("inf"), sysids=[2, 3, 4, 5])
     assert d >= cfg.formation.min_separation, (d, pair, t)
     # The circles were flown: at least 30 s of every follower's telemetry after the failsafe.
