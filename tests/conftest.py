@@ -81,6 +81,10 @@ EXCLUSIVE_MODULES = frozenset({
     "montecarlo/test_mc_cli.py",
     "benchmarks/test_bench_formation_smoke.py",
     "benchmarks/test_bench_service_smoke.py",
+    # Four or five vehicles in a stub process and the service with its proxies in this one:
+    # beside the CPU-bound tests (niced) two fresh-clone CI runs of nine each lost one of
+    # these flights to an early lag failsafe (the vCPUs slow each other; niceness does not help)
+    "fleet/test_formation_flight.py",
 })
 
 

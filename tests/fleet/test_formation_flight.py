@@ -56,9 +56,8 @@ FAULT_E_T_BOUND_PCT = 0.5
 
 # The demo at 20x runs five vehicles in one stub and the service for four followers: the two
 # cores, about one of them busy. Beside the CPU-bound tests (pass 1, niced) 1 run in 7 ended on
-# a follower link's lag failsafe (a 50 ms wall stall is 1 s of telemetry), so it runs alone,
-# in CI's serial pass (tests/conftest.py).
-@pytest.mark.exclusive
+# a follower link's lag failsafe (a 50 ms wall stall is 1 s of telemetry), so this module runs
+# alone, in CI's serial pass (EXCLUSIVE_MODULES in tests/conftest.py).
 def test_demo_formation_at_20x(tmp_path):
     """companion demo configs/demo/formation.toml: four followers (two ArduCopter faces, two
     ArduPlane faces) each |e_t| <= 0.2 %, arrival spread <= 0.2 s (see E_T_BOUND_PCT), and
